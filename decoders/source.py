@@ -1,0 +1,91 @@
+"""The one face every source shows: live links and recorded files alike.
+
+A source reads raw units from somewhere (a datagram or a chunk of a byte stream for MAVLink, one frame for CAN),
+hands each to its decoder, and yields ``Received`` items: the raw unit with its ground receive time and the
+samples decoded from it (possibly none: garbage, a partial frame, a rejected value). Keeping the raw unit next to
+its samples lets the recorder store exactly what arrived, so a log can always be decoded again with the same
+result and the same statistics.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Iterator
+
+from .stats import LinkStats
+
+
+class SourceError(Exception):
+    """A source cannot be opened or read (bad path, port in use, no such interface). One-line message."""
+
+
+@dataclass(frozen=True, slots=True)
+class CanFrame:
+    """A raw CAN (FD) frame as received."""
+
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool = False
+    is_fd: bool = False
+    bitrate_switch: bool = False
+
+
+@dataclass(slots=True)
+class Received:
+    """One raw unit and what was decoded from it.
+
+    ``rx_time_ns``: ground receive time (host clock, ns since the Unix epoch; for files, the time stamp the file
+    recorded). ``transport``: ``"mavlink"`` or ``"can"``. ``raw``: the bytes as read (MAVLink) or the frame (CAN).
+    """
+
+    rx_time_ns: int
+    transport: str
+    raw: bytes | CanFrame
+    samples: list = field(default_factory=list)
+
+
+class Source(abc.ABC):
+    """A link or file that yields ``Received`` items and keeps ``LinkStats``.
+
+    Iterating ends at the end of a file, at ``close()``, or (live links) when ``stop()`` is called from another
+    thread; ``read(timeout)`` returns the next item or ``None`` on timeout. Sources are context managers.
+    """
+
+    #: ``"mavlink"`` or ``"can"``.
+    transport: str = ""
+    #: True for recorded files (iteration ends at the end of the file).
+    is_file: bool = False
+
+    def __init__(self) -> None:
+        self.stats = LinkStats()
+        self._stopped = False
+
+    @abc.abstractmethod
+    def read(self, timeout: float | None = None) -> Received | None:
+        """The next item; ``None`` on timeout or when the source is exhausted (then ``exhausted`` is True)."""
+
+    @property
+    def exhausted(self) -> bool:
+        """True once a file has been read to its end or the source was stopped/closed."""
+        return self._stopped
+
+    def stop(self) -> None:
+        """Ask a blocking ``read`` / the iterator to finish (safe from another thread or a signal handler)."""
+        self._stopped = True
+
+    def close(self) -> None:
+        """Release the link or file. Idempotent."""
+        self._stopped = True
+
+    def __iter__(self) -> Iterator[Received]:
+        while not self.exhausted:
+            item = self.read(timeout=0.2)
+            if item is not None:
+                yield item
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,1 @@
+"""Bundled scenarios (TOML), installed as package data of replay.scenarios."""
