@@ -1,0 +1,295 @@
+"""The MCAP recorder: every raw unit, sample, reference estimate, metric and event of a run in one indexed file.
+
+The file is zstd-chunked and indexed (mcap ``Writer``). A chunk is closed as soon as the next message's log time is
+``chunk_interval_s`` or more past the chunk's first message (and, as the writer does anyway, when a chunk exceeds
+``chunk_size`` bytes), and the stream is flushed to the OS then, so a crash loses at most about one interval of data;
+``gse.logread`` reads such a cut file up to its last complete chunk.
+
+Times: ``log_time`` of every message is the ground receive time, ns since the Unix epoch (``Received.rx_time_ns``);
+``publish_time`` is the payload time ``time_us × 1000`` where the message has one (``acs_time_us`` for a stimulus),
+else the log time. All messages are JSON with a JSON Schema (``gse.mcap_schemas``); attitudes are also written as
+``foxglove.PoseInFrame`` and monitor events as ``foxglove.Log`` so Foxglove shows them without set-up.
+
+The caller's metadata records (e.g. ``gse.config``, ``gse.versions``) and attachments (the dialect XML, the DBC)
+are written at the start of the file, before any chunk, so even a cut log is self-describing. The recorder adds a
+``gse.recorder`` metadata record (transport, chunk interval, schema version, start time).
+
+Not thread-safe: call it from the station's one thread.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import operator
+import os
+import time
+from typing import Any
+
+from mcap.writer import CompressionType, Writer
+
+from decoders.source import CanFrame, Received
+
+from . import mcap_schemas as MS
+
+def _default(o: Any):
+    """JSON fallback for numpy scalars/arrays and other sequences (called only for non-JSON types)."""
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, (set, frozenset)):
+        return sorted(o)
+    if isinstance(o, (bytes, bytearray)):
+        return base64.b64encode(o).decode("ascii")
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+_encode_fast = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_default).encode
+_dumps = _encode_fast
+
+
+def _sanitize(o: Any):
+    """Replace NaN and ±inf by None (JSON has no such numbers; Foxglove would reject the message)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _sanitize(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_sanitize(v) for v in o]
+    if hasattr(o, "tolist"):
+        return _sanitize(o.tolist())
+    return o
+
+
+def encode_json(obj: Any) -> bytes:
+    """Compact JSON bytes; non-finite floats become ``null``; numpy values become plain numbers/lists."""
+    try:
+        return _encode_fast(obj).encode()
+    except ValueError:  # NaN / inf somewhere: take the slow path only then
+        return _encode_fast(_sanitize(obj)).encode()
+
+
+def _stamp(ns: int) -> dict:
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _log_level(level: Any, kind: Any) -> int:
+    if isinstance(level, int) and 0 <= level <= 5:
+        return level
+    if isinstance(level, str) and level.upper() in MS.LOG_LEVELS:
+        return MS.LOG_LEVELS[level.upper()]
+    if level is not None and str(level).upper() == "WARN":
+        return 3
+    return MS.LOG_LEVELS["WARNING" if kind == "raise" else "INFO"]
+
+
+class Recorder:
+    """Writes one run to an MCAP file. Use as a context manager or call ``close()``.
+
+    ``transport``: ``"mavlink"`` or ``"can"`` (which raw channel is set up front; the other is added if it appears).
+    ``metadata``: name -> {key: value} records (non-string values are stored as JSON text).
+    ``attachments``: ``(name, media_type, data)``, e.g. ``("dialect.xml", "application/xml", xml_bytes)``.
+    ``chunk_interval_s``: log time a chunk may span before it is closed (s). ``chunk_size``: bytes, likewise.
+    ``force``: overwrite an existing file; otherwise ``FileExistsError``.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        transport: str,
+        metadata: dict[str, dict[str, str]] | None = None,
+        attachments: list[tuple[str, str, bytes]] | None = None,
+        chunk_interval_s: float = 1.0,
+        chunk_size: int = 1024 * 1024,
+        force: bool = False,
+    ) -> None:
+        if transport not in ("mavlink", "can"):
+            raise ValueError(f"transport must be 'mavlink' or 'can', not {transport!r}")
+        if chunk_interval_s <= 0:
+            raise ValueError("chunk_interval_s must be > 0")
+        self.path = os.fspath(path)
+        self.transport = transport
+        try:
+            self._stream = open(self.path, "wb" if force else "xb")
+        except FileExistsError:
+            raise FileExistsError(f"{self.path} exists; refusing to overwrite it (use --force)") from None
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="gse.recorder")
+        self._interval_ns = int(chunk_interval_s * 1e9)
+        self._chunk_t0: int | None = None  # log time of the first message of the open chunk
+        self._closed = False
+        self._schema_ids: dict[str, int] = {}
+        self._channels: dict[str, int] = {}  # topic -> channel id
+        self._counts: dict[str, int] = {}
+        self._getters = {}  # sample type -> (topic, field names, attrgetter)
+        now = time.time_ns()
+        info = {
+            "transport": transport,
+            "chunk_interval_s": repr(chunk_interval_s),
+            "schema_version": MS.SCHEMA_VERSION,
+            "start_time_ns": str(now),
+        }
+        self._writer.add_metadata("gse.recorder", info)
+        for name, rec in (metadata or {}).items():
+            self._writer.add_metadata(name, {str(k): v if isinstance(v, str) else encode_json(v).decode()
+                                             for k, v in rec.items()})
+        for name, media_type, data in attachments or ():
+            self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type,
+                                        data=bytes(data))
+        for topic in (f"/raw/{transport}", "/payload/gyro", "/payload/acs_attitude", "/payload/estimate",
+                      "/payload/estimate/pose", "/payload/acs_attitude/pose", "/payload/status",
+                      "/reference/estimate", "/reference/estimate/pose", "/monitor/metrics", "/monitor/events",
+                      "/monitor/log", "/link/stats"):
+            self._channel(topic)
+
+    # -- plumbing -------------------------------------------------------------------------------------------------
+
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema = MS.TOPICS[topic]
+            name = schema["title"]
+            sid = self._schema_ids.get(name)
+            if sid is None:
+                sid = self._writer.register_schema(name=name, encoding="jsonschema",
+                                                   data=json.dumps(schema, ensure_ascii=False).encode())
+                self._schema_ids[name] = sid
+            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = cid
+            self._counts[topic] = 0
+        return cid
+
+    def _write(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int) -> None:
+        if self._closed:
+            raise ValueError(f"recorder for {self.path} is closed")
+        cid = self._channels.get(topic) or self._channel(topic)
+        t0 = self._chunk_t0
+        if t0 is None:
+            self._chunk_t0 = log_time_ns
+        elif log_time_ns - t0 >= self._interval_ns:
+            self._writer.flush()  # closes the open chunk (mcap >= 1.2) and flushes the stream
+            self._chunk_t0 = log_time_ns
+        n = self._counts[topic]
+        self._writer.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
+                                 sequence=n & 0xFFFFFFFF)
+        self._counts[topic] = n + 1
+
+    def _pose(self, topic: str, q, log_time_ns: int, publish_time_ns: int) -> None:
+        msg = {
+            "timestamp": _stamp(log_time_ns),
+            "frame_id": "inertial",
+            "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": MS.foxglove_orientation(q)},
+        }
+        self._write(topic, log_time_ns, encode_json(msg), publish_time_ns)
+
+    # -- public API -----------------------------------------------------------------------------------------------
+
+    def raw(self, received: Received) -> None:
+        """Record one raw unit on ``/raw/mavlink`` or ``/raw/can`` at its receive time (byte-exact, base64)."""
+        raw = received.raw
+        t = received.rx_time_ns
+        if isinstance(raw, CanFrame):
+            msg = {"rx_time_ns": t, "arbitration_id": raw.arbitration_id, "is_extended_id": raw.is_extended_id,
+                   "is_fd": raw.is_fd, "bitrate_switch": raw.bitrate_switch,
+                   "data": base64.b64encode(raw.data).decode("ascii")}
+            topic = "/raw/can"
+        else:
+            msg = {"rx_time_ns": t, "data": base64.b64encode(raw).decode("ascii")}
+            topic = "/raw/mavlink"
+        self._write(topic, t, _dumps(msg).encode(), t)
+
+    def sample(self, sample, log_time_ns: int) -> None:
+        """Record a typed sample on its topic (``mcap_schemas.SAMPLE_TOPICS``); attitudes also as PoseInFrame.
+
+        ``OnboardEstimate`` → ``/payload/estimate`` + ``/payload/estimate/pose``; ``AcsAttitude`` →
+        ``/payload/acs_attitude`` + ``/payload/acs_attitude/pose``. ``TypeError`` for anything else.
+        """
+        cls = type(sample)
+        g = self._getters.get(cls)
+        if g is None:
+            if cls not in MS.SAMPLE_TOPICS:
+                raise TypeError(f"not a sample type: {cls.__name__}")
+            names = tuple(cls.__dataclass_fields__)
+            getter = operator.attrgetter(*names)
+            pose = {"OnboardEstimate": "/payload/estimate/pose", "AcsAttitude": "/payload/acs_attitude/pose"}
+            tfield = "time_us" if "time_us" in names else "acs_time_us" if "acs_time_us" in names else None
+            g = (MS.SAMPLE_TOPICS[cls][0], names, getter, pose.get(cls.__name__), tfield)
+            self._getters[cls] = g
+        topic, names, getter, pose_topic, tfield = g
+        d = dict(zip(names, getter(sample)))
+        pub = d[tfield] * 1000 if tfield else log_time_ns
+        self._write(topic, log_time_ns, encode_json(d), pub)
+        if pose_topic:
+            self._pose(pose_topic, sample.q, log_time_ns, pub)
+
+    def reference(self, d: dict, log_time_ns: int) -> None:
+        """Record a reference-MEKF estimate (``time_us``, ``q``, ``bias``, ``cov``, ``nis``, ...) and its pose."""
+        pub = int(d["time_us"]) * 1000 if "time_us" in d else log_time_ns
+        self._write("/reference/estimate", log_time_ns, encode_json(d), pub)
+        q = d.get("q")
+        if q is not None:
+            self._pose("/reference/estimate/pose", [float(x) for x in q], log_time_ns, pub)
+
+    def metrics(self, d: dict, log_time_ns: int) -> None:
+        """Record one set of monitor metrics on ``/monitor/metrics``."""
+        pub = int(d["time_us"]) * 1000 if "time_us" in d else log_time_ns
+        self._write("/monitor/metrics", log_time_ns, encode_json(d), pub)
+
+    def event(self, d: dict, log_time_ns: int) -> None:
+        """Record a monitor event on ``/monitor/events`` and as a ``foxglove.Log`` line on ``/monitor/log``.
+
+        Log fields: ``name`` = ``d["name"]`` (the flag), ``level`` = ``d["level"]`` (name or 0..5) or WARNING for a
+        raise and INFO otherwise, ``message`` = ``d["message"]`` or "<kind> <evidence>".
+        """
+        pub = int(d["time_us"]) * 1000 if "time_us" in d else log_time_ns
+        self._write("/monitor/events", log_time_ns, encode_json(d), pub)
+        kind = d.get("kind", "")
+        message = d.get("message")
+        if not message:
+            evidence = d.get("evidence")
+            message = f"{kind} {encode_json(evidence).decode()}".strip() if evidence else str(kind)
+        log = {
+            "timestamp": _stamp(log_time_ns),
+            "level": _log_level(d.get("level"), kind),
+            "message": str(message),
+            "name": str(d.get("name", "gse.monitor")),
+            "file": "",
+            "line": 0,
+        }
+        self._write("/monitor/log", log_time_ns, encode_json(log), pub)
+
+    def link_stats(self, d: dict, log_time_ns: int) -> None:
+        """Record a ``LinkStats.as_dict()`` snapshot on ``/link/stats``."""
+        self._write("/link/stats", log_time_ns, encode_json(d), log_time_ns)
+
+    def flush(self) -> None:
+        """Close the open chunk now and flush to the OS (e.g. from a live display timer when data is sparse)."""
+        if not self._closed:
+            self._writer.flush()
+            self._chunk_t0 = None
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written so far, per topic (every registered topic, zeros included)."""
+        return dict(self._counts)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Finish the file (last chunk, indexes, summary, footer) and close it. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._stream.close()
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
