@@ -24,9 +24,13 @@ import json
 import math
 import operator
 import os
+import struct
 import time
 from typing import Any
 
+from mcap._chunk_builder import ChunkBuilder
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from decoders.source import CanFrame, Received
@@ -69,6 +73,60 @@ def encode_json(obj: Any) -> bytes:
         return _encode_fast(_sanitize(obj)).encode()
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, byte length of the (time, offset) array
+
+
+class _FastMessageIndex(MessageIndex):
+    """``MessageIndex`` written with one ``struct`` call (same bytes as ``MessageIndex.write``)."""
+
+    def write(self, stream) -> None:
+        n = len(self.records)
+        flat = [v for pair in self.records for v in pair]
+        stream.write(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n))
+        stream.write(struct.pack(f"<{2 * n}Q", *flat))
+
+
+class _FastChunkBuilder(ChunkBuilder):
+    """``ChunkBuilder`` whose ``add_message`` packs the Message record in one ``struct`` call.
+
+    Same bytes as ``Message.write`` (MCAP spec: opcode 0x05, u64 length, u16 channel, u32 sequence, u64 log time,
+    u64 publish time, data), about three times faster; everything else is inherited. Installed by the recorder
+    when the writer has the expected private slot, else the stock builder is kept (see ``_install_fast_builder``).
+    """
+
+    def add_message(self, message) -> None:
+        t = message.log_time
+        if self.num_messages == 0:
+            self.message_start_time = t
+            self.message_end_time = t
+        else:
+            if t < self.message_start_time:
+                self.message_start_time = t
+            if t > self.message_end_time:
+                self.message_end_time = t
+        index = self.message_indices.get(message.channel_id)
+        if index is None:
+            index = self.message_indices[message.channel_id] = _FastMessageIndex(channel_id=message.channel_id,
+                                                                                 records=[])
+        rw = self.record_writer
+        index.records.append((t, rw.count))
+        data = message.data
+        rw.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), message.channel_id, message.sequence, t,
+                                    message.publish_time))
+        rw.write(data)
+        self.num_messages += 1
+
+
+def _install_fast_builder(writer: Writer) -> bool:
+    """Swap the writer's (empty, fresh) chunk builder for ``_FastChunkBuilder``; False if mcap's layout differs."""
+    slot = "_Writer__chunk_builder"
+    if type(getattr(writer, slot, None)) is ChunkBuilder:
+        setattr(writer, slot, _FastChunkBuilder())
+        return True
+    return False
+
+
 def _stamp(ns: int) -> dict:
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
@@ -91,6 +149,7 @@ class Recorder:
     ``attachments``: ``(name, media_type, data)``, e.g. ``("dialect.xml", "application/xml", xml_bytes)``.
     ``chunk_interval_s``: log time a chunk may span before it is closed (s). ``chunk_size``: bytes, likewise.
     ``force``: overwrite an existing file; otherwise ``FileExistsError``.
+    ``fast``: pack message records with ``_FastChunkBuilder`` (identical bytes; False uses mcap's own builder).
     """
 
     def __init__(
@@ -103,6 +162,7 @@ class Recorder:
         chunk_interval_s: float = 1.0,
         chunk_size: int = 1024 * 1024,
         force: bool = False,
+        fast: bool = True,
     ) -> None:
         if transport not in ("mavlink", "can"):
             raise ValueError(f"transport must be 'mavlink' or 'can', not {transport!r}")
@@ -115,6 +175,7 @@ class Recorder:
         except FileExistsError:
             raise FileExistsError(f"{self.path} exists; refusing to overwrite it (use --force)") from None
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self.fast_path = _install_fast_builder(self._writer) if fast else False
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
         self._chunk_t0: int | None = None  # log time of the first message of the open chunk

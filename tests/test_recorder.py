@@ -339,3 +339,24 @@ def test_schemas_follow_the_dataclasses():
         assert MS.TOPICS[topic] is schema
     est = MS.SAMPLE_TOPICS[OnboardEstimate][1]["properties"]
     assert est["q"]["minItems"] == 4 and est["bias"]["maxItems"] == 3 and est["time_us"]["type"] == "integer"
+
+
+def test_fast_record_packing_gives_the_same_bytes(tmp_path):
+    """The recorder's one-struct message and index packing equals mcap's own record writers, byte for byte."""
+    files = []
+    for fast in (True, False):
+        path = tmp_path / f"fast_{fast}.mcap"
+        rec, _ = write_run(path, seconds=3.0, fast=fast)
+        assert rec.fast_path is fast
+        rec.close()
+        files.append(path)
+    a, b = (p.read_bytes() for p in files)
+    # the only difference allowed is the recorder's start_time_ns metadata value (same length) and attachment times
+    from mcap.stream_reader import StreamReader
+    ra, rb = (list(StreamReader(str(p), emit_chunks=True).records) for p in files)
+    assert len(ra) == len(rb)
+    for x, y in zip(ra, rb):
+        if type(x).__name__ in ("Metadata", "Attachment", "AttachmentIndex", "Footer", "SummaryOffset"):
+            continue
+        assert x == y, type(x).__name__
+    assert len(a) == len(b)
