@@ -218,6 +218,14 @@ MONITOR_METRICS = {
     "type": "object",
     "properties": {
         "time_us": {"type": "integer", "description": FIELD_DOCS["time_us"]},
+        "diff_angle_deg": dict(_NUM, description="difference angle onboard vs reference, deg"),
+        "d2_attitude": dict(_NUM, description="covariance-aware attitude distance D^2 (chi-square, 3 dof)"),
+        "d2_bias": dict(_NUM, description="covariance-aware bias distance D^2 (chi-square, 3 dof)"),
+        "bias_diff_dps": dict(_NUM, description="norm of the bias difference onboard - reference, deg/s"),
+        "sigma_ratio": {"type": ["array", "null"], "items": _NUM,
+                        "description": "per-axis onboard / reference attitude sigma"},
+        "nis": dict(_NUM, description="reference NIS of the last ACS update (chi-square, 3 dof)"),
+        "parity": dict(_NUM, description="gyro parity residual, rad/s"),
     },
     "additionalProperties": True,
 }

@@ -360,3 +360,29 @@ def test_fast_record_packing_gives_the_same_bytes(tmp_path):
             continue
         assert x == y, type(x).__name__
     assert len(a) == len(b)
+
+
+def test_foxglove_layout_uses_recorded_topics_and_fields():
+    import pathlib
+    import re
+    layout = json.loads((pathlib.Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+
+    def panel_ids(node):
+        return [node] if isinstance(node, str) else panel_ids(node["first"]) + panel_ids(node["second"])
+
+    assert sorted(panel_ids(layout["layout"])) == sorted(layout["configById"])
+    paths = []
+    for pid, cfg in layout["configById"].items():
+        paths += [p["value"] for p in cfg.get("paths", [])]
+        paths += [cfg[k] for k in ("topicPath", "topicToRender") if k in cfg]
+        for topic in cfg.get("topics", {}):
+            assert topic in MS.TOPICS and MS.TOPICS[topic]["title"] == "foxglove.PoseInFrame"
+    assert paths
+    for path in paths:
+        m = re.fullmatch(r"(/[a-z_/]+?)(?:\.([a-z0-9_]+)(?:\[\d+\])?)?", path)
+        assert m, path
+        topic, fieldname = m.groups()
+        assert topic in MS.TOPICS, path
+        if fieldname:
+            assert fieldname in MS.TOPICS[topic]["properties"], path
+    assert layout["configById"]["RosOut!events"]["topicToRender"] == "/monitor/log"
