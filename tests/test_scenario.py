@@ -171,3 +171,35 @@ def test_unknown_name_syntax_error_and_missing_file(tmp_path):
     msg = _error(_write(tmp_path, "[scenario\nx = 1"))
     assert "case.toml" in msg and "TOML" in msg
     assert "cannot read" in _error(tmp_path / "missing.toml")
+
+
+def test_layouts_alternative_units_and_duplicates(tmp_path):
+    s = load_scenario(_variant(tmp_path, 'layout = "tetra_z"', 'layout = "tetra_cube"'))
+    assert s.gyro.geometry.W.shape == (4, 3) and np.allclose(s.filter.initial_bias_sigma, np.sqrt(0.75) * s.gyro.bias_sigma)
+    rows = "[[0, 0, 2], [1, 0, 0], [0, 1, 0], [1, 1, 1]]"
+    s = load_scenario(_variant(tmp_path, 'layout = "tetra_z"', f"layout = {rows}"))
+    w = np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0], [1, 1, 1] / np.sqrt(3)])
+    assert np.allclose(s.gyro.layout, w)
+    # a non-regular layout: the auto initial bias σ follows sqrt(diag((WᵀW)⁻¹))
+    assert np.allclose(s.filter.initial_bias_sigma, np.sqrt(np.diag(np.linalg.inv(w.T @ w))) * s.gyro.bias_sigma)
+    assert "gyro.layout" in _error(_variant(tmp_path, 'layout = "tetra_z"', "layout = [[0, 0, 1], [0, 0, 1], [0, 0, 1], [1, 0, 0]]"))
+    s = load_scenario(_variant(tmp_path, "noise_dps = 3.0", "noise_rad_s = 0.05"))
+    assert s.gyro.noise == 0.05
+    s = load_scenario(_variant(tmp_path, "spin_rate_rpm = 0.0", "spin_rate_dps = 240.0"))
+    assert math.isclose(s.motion.spin_rate, 240 * DEG)
+    msg = _error(_variant(tmp_path, "noise_dps = 3.0", "noise_dps = 3.0\nnoise_rad_s = 0.05"))
+    assert "gyro.noise_rad_s" in msg and "twice" in msg
+    s = load_scenario(_variant(tmp_path, 'initial_bias_sigma_dps = "auto"', "initial_bias_sigma_dps = [0.1, 0.2, 0.3]"))
+    assert np.allclose(s.filter.initial_bias_sigma, np.array([0.1, 0.2, 0.3]) * DEG)
+    s = load_scenario(_variant(tmp_path, "outages_s = []", "outages_s = [[10, 20], [30.5, 31]]"))
+    assert s.acs.outages == ((10.0, 20.0), (30.5, 31.0))
+
+
+def test_fault_duration_inf_and_configs_are_read_only(tmp_path):
+    f = load_scenario(_fault_file(tmp_path, extra="magnitude_dps = 1\nduration_s = inf")).gyro.faults[0]
+    assert math.isinf(f.duration_s)
+    s = load_scenario("static")
+    with pytest.raises(ValueError):
+        s.acs.sun_ref[0] = 2.0
+    with pytest.raises(Exception):
+        s.gyro.noise = 1.0  # frozen

@@ -194,3 +194,25 @@ def test_acs_measurement_statistics():
     err = quat.error_angle_vector(q, qm)
     nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(r), err)
     assert abs(nees.mean() - 3) < 4.5 * np.sqrt(6 / nees.size)
+
+
+def test_noise_free_chain_reproduces_the_truth():
+    """Truth → gyros → W⁺ → propagation gives back the true attitude, and a noise-free ACS returns q_true: the frames
+    and sign conventions of truth, sensors and ACS agree."""
+    from replay.truth import Motion
+
+    rng = np.random.default_rng(20)
+    m = Motion.piecewise([0.0, 3.0], [[0.2, -0.4, 4.18], [1.0, 0.5, -0.3]])
+    cfg = _quiet()
+    g = GyroArray(cfg, rng, 3)
+    acs = AcsModel(AcsConfig(sun_sigma=0.0, mag_sigma=0.0), rng, 3)
+    q0 = quat.random_unit(rng, (3,))
+    q = q0.copy()
+    for k in range(60):
+        t = k * cfg.dt
+        s, st = g.sample(t, m.body_rate(t))
+        assert np.all(st == 0)
+        q = quat.multiply(quat.rotation_quaternion(g.nominal.body_rate(s) * cfg.dt), q)
+    assert np.max(quat.angle_between(q, m.attitude(60 * cfg.dt, q0))) < 1e-10
+    qm, _ = acs.measure(m.attitude(4.2, q0))
+    assert np.max(quat.angle_between(qm, m.attitude(4.2, q0))) < 1e-10
