@@ -127,6 +127,23 @@ def _install_fast_builder(writer: Writer) -> bool:
     return False
 
 
+def _chunk_closer(writer: Writer, stream):
+    """A function that closes the writer's open chunk and flushes the stream to the OS.
+
+    mcap's public ``Writer.flush()`` (mcap 1.6) does exactly this; older releases only finalise a chunk by size,
+    so fall back to their private ``__finalize_chunk`` then.
+    """
+    if hasattr(writer, "flush"):
+        return writer.flush
+    finalize = getattr(writer, "_Writer__finalize_chunk")
+
+    def close_chunk() -> None:
+        finalize()
+        stream.flush()
+
+    return close_chunk
+
+
 def _stamp(ns: int) -> dict:
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
@@ -174,8 +191,18 @@ class Recorder:
             self._stream = open(self.path, "wb" if force else "xb")
         except FileExistsError:
             raise FileExistsError(f"{self.path} exists; refusing to overwrite it (use --force)") from None
+        try:
+            self._setup(metadata, attachments, chunk_size, chunk_interval_s, fast)
+        except BaseException:  # e.g. a metadata value that is not JSON-able: leave no half-written file
+            self._stream.close()
+            os.unlink(self.path)
+            raise
+
+    def _setup(self, metadata, attachments, chunk_size: int, chunk_interval_s: float, fast: bool) -> None:
+        transport = self.transport
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.fast_path = _install_fast_builder(self._writer) if fast else False
+        self._close_chunk = _chunk_closer(self._writer, self._stream)
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
         self._chunk_t0: int | None = None  # log time of the first message of the open chunk
@@ -229,7 +256,7 @@ class Recorder:
         if t0 is None:
             self._chunk_t0 = log_time_ns
         elif log_time_ns - t0 >= self._interval_ns:
-            self._writer.flush()  # closes the open chunk (mcap >= 1.2) and flushes the stream
+            self._close_chunk()
             self._chunk_t0 = log_time_ns
         n = self._counts[topic]
         self._writer.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
@@ -327,7 +354,7 @@ class Recorder:
     def flush(self) -> None:
         """Close the open chunk now and flush to the OS (e.g. from a live display timer when data is sparse)."""
         if not self._closed:
-            self._writer.flush()
+            self._close_chunk()
             self._chunk_t0 = None
 
     @property

@@ -386,3 +386,25 @@ def test_foxglove_layout_uses_recorded_topics_and_fields():
         if fieldname:
             assert fieldname in MS.TOPICS[topic]["properties"], path
     assert layout["configById"]["RosOut!events"]["topicToRender"] == "/monitor/log"
+
+
+def test_bad_setup_leaves_no_file(tmp_path):
+    path = tmp_path / "run.mcap"
+    with pytest.raises(TypeError):
+        Recorder(path, transport="mavlink", metadata={"gse.config": {"x": object()}})
+    assert not path.exists()
+    with pytest.raises(ValueError):
+        Recorder(path, transport="serial")
+    assert not path.exists()
+
+
+def test_flush_closes_the_open_chunk(tmp_path):
+    path = tmp_path / "live.mcap"
+    rec = Recorder(path, transport="mavlink")
+    rec.raw(Received(T0, "mavlink", b"\xfd\x09", []))
+    rec.flush()  # a live link with sparse data: the message is on disk in a complete chunk now
+    it = logread.iter_raw(path)
+    assert [r.raw for r in it] == [b"\xfd\x09"] and it.truncated and it.chunks == 1
+    rec.raw(Received(T0 + 1, "mavlink", b"\xfd\x0a", []))
+    rec.close()
+    assert [r.raw for r in logread.iter_raw(path)] == [b"\xfd\x09", b"\xfd\x0a"]
