@@ -37,6 +37,7 @@ from decoders.source import CanFrame, Received
 
 from . import mcap_schemas as MS
 
+
 def _default(o: Any):
     """JSON fallback for numpy scalars/arrays and other sequences (called only for non-JSON types)."""
     if hasattr(o, "tolist"):
@@ -49,7 +50,6 @@ def _default(o: Any):
 
 
 _encode_fast = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_default).encode
-_dumps = _encode_fast
 
 
 def _sanitize(o: Any):
@@ -258,6 +258,8 @@ class Recorder:
         elif log_time_ns - t0 >= self._interval_ns:
             self._close_chunk()
             self._chunk_t0 = log_time_ns
+        if publish_time_ns < 0:  # a payload clock before its epoch: MCAP times are unsigned
+            publish_time_ns = 0
         n = self._counts[topic]
         self._writer.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
                                  sequence=n & 0xFFFFFFFF)
@@ -285,7 +287,7 @@ class Recorder:
         else:
             msg = {"rx_time_ns": t, "data": base64.b64encode(raw).decode("ascii")}
             topic = "/raw/mavlink"
-        self._write(topic, t, _dumps(msg).encode(), t)
+        self._write(topic, t, _encode_fast(msg).encode(), t)
 
     def sample(self, sample, log_time_ns: int) -> None:
         """Record a typed sample on its topic (``mcap_schemas.SAMPLE_TOPICS``); attitudes also as PoseInFrame.
