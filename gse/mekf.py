@@ -132,14 +132,44 @@ class Mekf:
         return self.nis.copy()
 
     # ------------------------------------------------------------------ diagnostics
-    def nees(self, q_true: np.ndarray, b_true: np.ndarray, attitude_only: bool = False) -> np.ndarray:
-        """Normalised estimation error squared (B,): χ²(6), or χ²(3) with ``attitude_only``."""
+    def nees(self, q_true: np.ndarray, b_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised estimation error squared (B,) against the truth: (6-dof χ², attitude-only 3-dof χ²)."""
         e = np.concatenate([quat.error_angle_vector(q_true, self.q), np.asarray(b_true) - self.b], axis=-1)
-        if attitude_only:
-            e, P = e[:, :3], self.P[:, :3, :3]
-        else:
-            P = self.P
-        return np.einsum("bi,bi->b", e, np.linalg.solve(P, e[..., None])[..., 0])
+        return quadratic_forms(self.P, e)
+
+
+def inv3(m: np.ndarray) -> np.ndarray:
+    """Inverse of a batch of 3×3 matrices (..., 3, 3) by cofactors (much faster than ``np.linalg`` for 3×3)."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    co = np.empty(m.shape)
+    co[..., 0, 0] = e * i - f * h
+    co[..., 0, 1] = c * h - b * i
+    co[..., 0, 2] = b * f - c * e
+    co[..., 1, 0] = f * g - d * i
+    co[..., 1, 1] = a * i - c * g
+    co[..., 1, 2] = c * d - a * f
+    co[..., 2, 0] = d * h - e * g
+    co[..., 2, 1] = b * g - a * h
+    co[..., 2, 2] = a * e - b * d
+    det = a * co[..., 0, 0] + b * co[..., 1, 0] + c * co[..., 2, 0]
+    return co / det[..., None, None]
+
+
+def quadratic_forms(P: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``eᵀP⁻¹e`` for 6-vectors and 6×6 covariances (B,), and the same for the leading 3×3 block, by the Schur
+    complement of the attitude block (two 3×3 inverses instead of a 6×6 solve)."""
+    A, Bm, D = P[:, :3, :3], P[:, :3, 3:], P[:, 3:, 3:]
+    ea, eb = e[:, :3, None], e[:, 3:, None]
+    Ai = inv3(A)
+    y = Ai @ ea
+    n3 = np.sum(ea * y, axis=(1, 2))
+    Bt = np.swapaxes(Bm, 1, 2)
+    S = D - Bt @ Ai @ Bm
+    r = eb - Bt @ y
+    n6 = n3 + np.sum(r * (inv3(S) @ r), axis=(1, 2))
+    return n6, n3
 
 
 def transition_matrix(q: np.ndarray, b: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:

@@ -29,14 +29,20 @@ def cross_matrix(v: np.ndarray) -> np.ndarray:
 
 
 def multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """``p ⊗ q`` with ``A(p ⊗ q) = A(p) A(q)``."""
+    """``p ⊗ q`` with ``A(p ⊗ q) = A(p) A(q)``: ``[p4 q + q4 p − p × q ; p4 q4 − p·q]`` (vector parts p, q)."""
     p = np.asarray(p, dtype=float)
     q = np.asarray(q, dtype=float)
-    pv, p4 = p[..., :3], p[..., 3:]
-    qv, q4 = q[..., :3], q[..., 3:]
-    vec = p4 * qv + q4 * pv - np.cross(pv, qv)
-    sca = p4 * q4 - np.sum(pv * qv, axis=-1, keepdims=True)
-    return np.concatenate([vec, sca], axis=-1)
+    p1, p2, p3, p4 = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    q1, q2, q3, q4 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            p4 * q1 + q4 * p1 - (p2 * q3 - p3 * q2),
+            p4 * q2 + q4 * p2 - (p3 * q1 - p1 * q3),
+            p4 * q3 + q4 * p3 - (p1 * q2 - p2 * q1),
+            p4 * q4 - (p1 * q1 + p2 * q2 + p3 * q3),
+        ],
+        axis=-1,
+    )
 
 
 def conjugate(q: np.ndarray) -> np.ndarray:
@@ -63,14 +69,19 @@ def positive(q: np.ndarray) -> np.ndarray:
 def attitude_matrix(q: np.ndarray) -> np.ndarray:
     """``A(q)`` (..., 3, 3): maps reference-frame vectors into the body frame."""
     q = np.asarray(q, dtype=float)
-    v, s = q[..., :3], q[..., 3]
-    eye = np.eye(3)
-    vv = np.sum(v * v, axis=-1)
-    return (
-        (s * s - vv)[..., None, None] * eye
-        + 2.0 * v[..., :, None] * v[..., None, :]
-        - 2.0 * s[..., None, None] * cross_matrix(v)
-    )
+    q1, q2, q3, q4 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    d = q4 * q4 - q1 * q1 - q2 * q2 - q3 * q3
+    a = np.empty(q.shape[:-1] + (3, 3))
+    a[..., 0, 0] = d + 2 * q1 * q1
+    a[..., 1, 1] = d + 2 * q2 * q2
+    a[..., 2, 2] = d + 2 * q3 * q3
+    a[..., 0, 1] = 2 * (q1 * q2 + q4 * q3)
+    a[..., 1, 0] = 2 * (q1 * q2 - q4 * q3)
+    a[..., 0, 2] = 2 * (q1 * q3 - q4 * q2)
+    a[..., 2, 0] = 2 * (q1 * q3 + q4 * q2)
+    a[..., 1, 2] = 2 * (q2 * q3 + q4 * q1)
+    a[..., 2, 1] = 2 * (q2 * q3 - q4 * q1)
+    return a
 
 
 def from_matrix(a: np.ndarray) -> np.ndarray:

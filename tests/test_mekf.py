@@ -181,3 +181,17 @@ def test_time_averaged_nis_is_chi2_consistent():
     lo, hi = stats.chi2.ppf([0.0005, 0.9995], 3 * n) / n
     assert lo <= nis.mean() <= hi
     assert np.all(np.linalg.eigvalsh(f.P) > 0)
+
+
+def test_quadratic_forms_match_a_direct_solve():
+    from gse.mekf import inv3, quadratic_forms
+
+    rng = np.random.default_rng(9)
+    A = rng.standard_normal((40, 6, 6))
+    P = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(6)
+    e = rng.standard_normal((40, 6))
+    n6, n3 = quadratic_forms(P, e)
+    np.testing.assert_allclose(n6, np.einsum("bi,bi->b", e, np.linalg.solve(P, e[..., None])[..., 0]), rtol=1e-9)
+    np.testing.assert_allclose(n3, np.einsum("bi,bi->b", e[:, :3], np.linalg.solve(P[:, :3, :3], e[:, :3, None])[..., 0]),
+                               rtol=1e-9)
+    np.testing.assert_allclose(inv3(P[:, :3, :3]) @ P[:, :3, :3], np.broadcast_to(np.eye(3), (40, 3, 3)), atol=1e-9)
