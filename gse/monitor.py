@@ -1,0 +1,679 @@
+"""The divergence monitor: metrics, flags with persistence and hysteresis, events with evidence, the verdict.
+
+The pipeline calls one ``Monitor`` per payload (``system_id``) in payload-time order:
+
+- ``on_gyro`` at each raw gyro sample: parity residual (GYRO_FAULT) and the stuck-output detector;
+- ``on_acs`` at each ACS attitude the payload used; ``on_reference_update`` after each reference-MEKF update
+  (REFERENCE_INCONSISTENT, and the count that ends a suspension); ``on_input_gap`` when the reference missed inputs;
+- ``on_compare`` at each onboard estimate, with the reference state at the same time: the metrics dict
+  (``/monitor/metrics``) and ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE, COVARIANCE_MISMATCH;
+- ``on_link`` about once a second (LINK_DEGRADED), ``on_time`` as time advances (STALE_DATA), ``finish`` at the end.
+
+Every method returns the events it produced (raise, clear, info). Conventions: payload time in integer µs
+(``time_us``) throughout, seconds only in evidence and records (``*_s``); angles rad and rates rad/s inside,
+degrees only in the metrics and evidence fields whose names say ``_deg``/``_dps``; quaternions scalar-last,
+attitude errors full-angle body-frame (DESIGN.md §3, §7). Defaults and reasoning: docs/monitor.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate
+from decoders.stats import LinkStats
+
+from .geometry import Geometry
+from .monitor_config import FLAG_NAMES, MonitorConfig
+
+_R2D = 180.0 / math.pi
+
+#: Pseudo-flag name of the info events that suspend and resume the onboard/reference comparison.
+COMPARISON = "COMPARISON"
+#: The flags a suspension holds (their evaluations count neither way while suspended).
+SUSPENDED_FLAGS = ("ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH")
+
+# Indices into the 21-number upper triangle (row-major) of a 6×6 covariance.
+_TRI_DIAG = (0, 6, 11, 15, 18, 20)
+_TRI_ATT = (0, 1, 2, 6, 7, 11)  # (xx, xy, xz, yy, yz, zz) of the attitude block
+_TRI_BIAS = (15, 16, 17, 18, 19, 20)
+_AXES = ("att_x", "att_y", "att_z", "bias_x", "bias_y", "bias_z")
+
+
+@dataclass
+class Event:
+    """A flag raised or cleared, or an info note (comparison suspended/resumed, flag open at the end).
+
+    ``flag`` is one of FLAG_NAMES, or ``"COMPARISON"`` for suspension notes. ``evidence`` is JSON-ready.
+    """
+
+    time_us: int
+    flag: str
+    kind: str  # "raise" | "clear" | "info"
+    message: str
+    evidence: dict
+    system_id: int
+
+    def as_dict(self) -> dict:
+        """JSON-ready; ``name`` repeats ``flag`` and ``level`` is set for the recorder's ``foxglove.Log`` line."""
+        return {
+            "time_us": self.time_us,
+            "time_s": self.time_us * 1e-6,
+            "flag": self.flag,
+            "name": self.flag,
+            "kind": self.kind,
+            "level": "WARNING" if self.kind == "raise" else "INFO",
+            "message": self.message,
+            "evidence": self.evidence,
+            "system_id": self.system_id,
+        }
+
+
+@dataclass
+class FlagRecord:
+    """One raise of a flag (summary.json ``flags``): payload times in s, the raise evidence; ``cleared_s`` stays
+    None while the flag is raised (and at the end of a run that ends with it raised)."""
+
+    name: str
+    raised_s: float
+    cleared_s: float | None
+    evidence: dict
+    clear_evidence: dict | None = field(default=None, repr=False)
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "raised_s": self.raised_s, "cleared_s": self.cleared_s, "evidence": self.evidence}
+
+
+class Persistence:
+    """Persistence and hysteresis of one flag, on payload time (integer µs).
+
+    ``update(t_us, bad)`` takes one evaluation of the flag's condition: ``True`` (violated), ``False`` (absent) or
+    ``None`` (not evaluated: suspended or not computable). Consecutive evaluations of the same kind form a run; the
+    run's ``held_us`` is the payload time from its first to its latest evaluation. The flag raises when a bad run has
+    held for ``persistence_us`` and clears when a good run has held for ``clear_us``. A ``None`` evaluation counts
+    neither way: it neither ends the run nor credits the time across it. Returns +1 on a raise, −1 on a clear, else 0.
+    """
+
+    __slots__ = ("persist_us", "clear_us", "raised", "run_bad", "run_start_us", "held_us", "peak", "_last_us")
+
+    def __init__(self, persistence_s: float, clear_s: float):
+        self.persist_us = int(round(persistence_s * 1e6))
+        self.clear_us = int(round(clear_s * 1e6))
+        self.raised = False
+        self.run_bad: bool | None = None  # kind of the current run
+        self.run_start_us = 0  # first evaluation of the current run
+        self.held_us = 0  # credited time of the current run
+        self.peak = 0.0  # largest value seen in the current bad run
+        self._last_us: int | None = None  # last evaluation, None after a suspended one
+
+    def update(self, t_us: int, bad: bool | None, value: float = 0.0) -> int:
+        if bad is None:
+            self._last_us = None
+            return 0
+        if bad is not self.run_bad:
+            self.run_bad = bad
+            self.run_start_us = t_us
+            self.held_us = 0
+            self.peak = value
+        else:
+            if self._last_us is not None and t_us > self._last_us:
+                self.held_us += t_us - self._last_us
+            if bad and value > self.peak:
+                self.peak = value
+        self._last_us = t_us
+        if bad:
+            if not self.raised and self.held_us >= self.persist_us:
+                self.raised = True
+                return 1
+        elif self.raised and self.held_us >= self.clear_us:
+            self.raised = False
+            return -1
+        return 0
+
+
+def _tri3(c, idx) -> tuple[float, float, float, float, float, float]:
+    return (c[idx[0]], c[idx[1]], c[idx[2]], c[idx[3]], c[idx[4]], c[idx[5]])
+
+
+def _quad3(s, x, y, z) -> float | None:
+    """``dᵀ S⁻¹ d`` for a symmetric 3×3 ``S = (xx, xy, xz, yy, yz, zz)`` by cofactors; None if S is not positive
+    definite."""
+    a, b, c, d, e, f = s
+    ca = d * f - e * e
+    cb = c * e - b * f
+    cc = b * e - c * d
+    det = a * ca + b * cb + c * cc
+    if not (a > 0.0 and a * d - b * b > 0.0 and det > 0.0):
+        return None
+    cd = a * f - c * c
+    ce = b * c - a * e
+    cf = a * d - b * b
+    return (ca * x * x + cd * y * y + cf * z * z + 2.0 * (cb * x * y + cc * x * z + ce * y * z)) / det
+
+
+def _tri6(P) -> list[float]:
+    """A 6×6 covariance (numpy array or nested sequence) or its 21-number upper triangle → the triangle."""
+    if hasattr(P, "tolist"):
+        P = P.tolist()
+    if len(P) == 21:
+        return [float(x) for x in P]
+    return [float(P[i][j]) for i in range(6) for j in range(i, 6)]
+
+
+def _flt(v) -> list[float]:
+    if hasattr(v, "tolist"):
+        v = v.tolist()
+    return [float(x) for x in v]
+
+
+def _s(t_us: int) -> float:
+    return t_us * 1e-6
+
+
+class Monitor:
+    """Compares one payload's onboard estimate with the reference and watches its gyros, link and streams.
+
+    ``geometry`` gives the gyro sense axes for the parity vector and isolation (default: the ``tetra_z`` layout).
+    """
+
+    def __init__(self, config: MonitorConfig, system_id: int = 1, geometry: Geometry | None = None):
+        self.config = config
+        self.system_id = system_id
+        self.geometry = geometry if geometry is not None else Geometry.from_layout("tetra_z")
+        self._p = {n: Persistence(config.flag(n).persistence_s, config.flag(n).clear_s) for n in FLAG_NAMES}
+        self._records: list[FlagRecord] = []
+        self._open: dict[str, FlagRecord] = {}
+
+        # Parity (GYRO_FAULT).
+        g = config.gyro_fault
+        v = [float(x) for x in self.geometry.parity]
+        self._v = v
+        vn = math.sqrt(sum(x * x for x in v))
+        self._sigma_e = config.gyro_noise * vn  # rad/s
+        self._inv_var = 1.0 / (self._sigma_e * self._sigma_e)
+        self._g_thr = g.threshold
+        self._offset = g.offset  # rad/s, tracked v·b_s
+        self._off_n = 0
+        self._off_nmax = max(1, int(round(g.offset_tau_s * config.gyro_rate_hz)))
+        self._stuck_n = g.stuck_samples
+        self._runs = [0, 0, 0, 0]
+        self._last_rates: tuple | None = None
+        self._parity: float | None = None  # last residual after the offset, rad/s
+        self._parity_chi2: float | None = None
+
+        # Reference NIS (REFERENCE_INCONSISTENT).
+        self._nis: deque = deque(maxlen=config.reference_inconsistent.window)
+        self._last_nis: float | None = None
+
+        # Link (LINK_DEGRADED): (t_us, frames, lost, bad) snapshots.
+        self._link: deque = deque()
+
+        # Streams (STALE_DATA).
+        self._seen = {"gyro": None, "acs": None, "estimate": None}
+        rates = {"gyro": config.gyro_rate_hz, "acs": config.acs_rate_hz, "estimate": config.estimate_rate_hz}
+        sc = config.stale_data
+        self._stale_limit_us = {k: int(round(max(sc.threshold / r, sc.min_s) * 1e6)) for k, r in rates.items()}
+        self._t0: int | None = None  # first payload time the monitor saw
+        self._t_last: int | None = None
+
+        # Comparison suspension.
+        self._settle = config.settle_updates
+        self._suspended = bool(config.settle_at_start and self._settle > 0)
+        self._suspend_reason = "start" if self._suspended else None
+        self._suspend_since: int | None = None
+        self._settled = 0
+        self._gaps = {"gyro": 0, "acs": 0}
+        self._gap_events = 0
+        self._suspended_us = 0
+        self._suspensions = 0
+
+    # ---------------------------------------------------------------------------------------------------- flags
+    def _step(self, name: str, t_us: int, bad: bool | None, value: float, evidence, message) -> Event | None:
+        """Feed one evaluation to the flag's persistence; on a raise or clear build the event and the record.
+        ``evidence`` and ``message`` are callables, so the per-sample path builds nothing unless it must."""
+        p = self._p[name]
+        r = p.update(t_us, bad, value)
+        if not r:
+            return None
+        ev = evidence()
+        ev["held_s"] = p.held_us * 1e-6
+        ev["since_s"] = _s(p.run_start_us)
+        t_s = _s(t_us)
+        if r > 0:
+            ev["persistence_s"] = p.persist_us * 1e-6
+            rec = FlagRecord(name, t_s, None, ev)
+            self._records.append(rec)
+            self._open[name] = rec
+            return Event(t_us, name, "raise", f"{name} raised: {message()} (held {ev['held_s']:.2f} s)", ev,
+                         self.system_id)
+        ev["clear_s"] = p.clear_us * 1e-6
+        rec = self._open.pop(name, None)
+        if rec is not None:
+            rec.cleared_s = t_s
+            rec.clear_evidence = ev
+            ev["raised_s"] = rec.raised_s
+        return Event(t_us, name, "clear", f"{name} cleared: {message()} (absent {ev['held_s']:.2f} s)", ev,
+                     self.system_id)
+
+    def _tick(self, t_us: int) -> None:
+        if self._t0 is None:
+            self._t0 = t_us
+        if self._t_last is None or t_us > self._t_last:
+            self._t_last = t_us
+
+    # ---------------------------------------------------------------------------------------------------- gyro
+    def on_gyro(self, s: GyroSample, predicted_rate=None) -> list[Event]:
+        """Parity and stuck-output test of one raw sample (GYRO_FAULT).
+
+        Parity residual ``e = v·s − offset`` (rad/s), normalised ``e²/σ²`` with ``σ = gyro_noise·|v|`` (χ²(1) when
+        healthy). The offset tracks ``v·b_s`` (the sensor biases' parity component): a running mean over the first
+        ``offset_tau_s·gyro_rate_hz`` samples, then an exponential average with that time constant, updated only
+        with samples that pass the test while GYRO_FAULT is not raised, so a fault is never learned as an offset.
+        A gyro whose raw reading repeats exactly for ``stuck_samples`` consecutive samples is stuck (a noisy
+        quantised MEMS gyro never repeats that often). Samples with a saturation bit set are not parity-tested.
+
+        ``predicted_rate`` (optional, rad/s, body): the rate the gyros should read, ``ω̂ + b̂``, from a source
+        independent of this sample (e.g. the reference before the fault); used to isolate the faulty gyro in the
+        raise evidence (``Geometry.isolate``).
+        """
+        t = s.time_us
+        self._seen["gyro"] = t
+        if self._t_last is None or t > self._t_last:
+            self._tick(t)
+        g = self.config.gyro_fault
+        if not g.enabled:
+            return []
+        rates = s.rates
+        r0, r1, r2, r3 = rates
+        stuck = False
+        n = self._stuck_n
+        if n:
+            last = self._last_rates
+            runs = self._runs
+            if last is None:
+                runs[0] = runs[1] = runs[2] = runs[3] = 1
+            else:
+                runs[0] = runs[0] + 1 if r0 == last[0] else 1
+                runs[1] = runs[1] + 1 if r1 == last[1] else 1
+                runs[2] = runs[2] + 1 if r2 == last[2] else 1
+                runs[3] = runs[3] + 1 if r3 == last[3] else 1
+            self._last_rates = rates
+            stuck = max(runs) >= n
+        v = self._v
+        e = v[0] * r0 + v[1] * r1 + v[2] * r2 + v[3] * r3 - self._offset
+        chi2 = e * e * self._inv_var
+        self._parity = e
+        self._parity_chi2 = chi2
+        p = self._p["GYRO_FAULT"]
+        if g.skip_saturated and s.status & 0x0F:
+            bad = True if stuck else None
+        else:
+            bad = stuck or chi2 > self._g_thr
+            if not bad and not p.raised:
+                k = self._off_n + 1
+                if k <= self._off_nmax:
+                    self._off_n = k
+                self._offset += e / self._off_n
+        ev = self._step("GYRO_FAULT", t, bad, chi2,
+                        lambda: self._gyro_evidence(s, e, chi2, stuck, predicted_rate),
+                        lambda: self._gyro_message(chi2, stuck))
+        return [ev] if ev is not None else []
+
+    def _gyro_message(self, chi2: float, stuck: bool) -> str:
+        if self._p["GYRO_FAULT"].raised:
+            if stuck:
+                return f"gyro {[i for i in range(4) if self._runs[i] >= self._stuck_n]} output stuck"
+            return f"parity chi2 {chi2:.1f} > {self._g_thr:g}"
+        return f"parity chi2 {chi2:.2f} <= {self._g_thr:g} and no stuck output"
+
+    def _gyro_evidence(self, s: GyroSample, e: float, chi2: float, stuck: bool, predicted_rate) -> dict:
+        n = self._stuck_n
+        stuck_gyros = [i for i in range(4) if n and self._runs[i] >= n]
+        ev = {
+            "parity_dps": float(e) * _R2D,
+            "parity_chi2": float(chi2),
+            "threshold": self._g_thr,
+            "peak_parity_chi2": float(self._p["GYRO_FAULT"].peak),
+            "sigma_dps": self._sigma_e * _R2D,
+            "offset_dps": float(self._offset) * _R2D,
+            "rates_dps": [float(x) * _R2D for x in s.rates],
+            "stuck_gyros": stuck_gyros,
+            "stuck_runs": list(self._runs) if n else [],
+            "stuck_samples": n,
+            "payload_fault_bits": [i for i in range(4) if s.status & (0x10 << i)],
+            "saturated": [i for i in range(4) if s.status & (0x01 << i)],
+            "gyro": None,
+            "isolation": "none: parity detects a fault but cannot isolate it without a predicted rate",
+        }
+        if len(stuck_gyros) == 1:
+            ev["gyro"] = stuck_gyros[0]
+            ev["isolation"] = "stuck output"
+        elif predicted_rate is not None:
+            res = [float(x) for x in self.geometry.isolate(s.rates, _flt(predicted_rate))]
+            ev["isolation_residuals_dps"] = [x * _R2D for x in res]
+            order = sorted(range(4), key=lambda i: -abs(res[i]))
+            big, second = abs(res[order[0]]), abs(res[order[1]])
+            if big > math.sqrt(self._g_thr) * self.config.gyro_noise and big > 2.0 * second:
+                ev["gyro"] = order[0]
+                ev["isolation"] = "largest residual against the predicted rate"
+            else:
+                ev["isolation"] = "ambiguous: residuals against the predicted rate do not single out one gyro"
+        return ev
+
+    # ---------------------------------------------------------------------------------------------------- acs
+    def on_acs(self, a: AcsAttitude) -> list[Event]:
+        """Notes an ACS attitude the payload used (for STALE_DATA)."""
+        self._seen["acs"] = a.time_us
+        self._tick(a.time_us)
+        return []
+
+    # ---------------------------------------------------------------------------------------------------- reference
+    def on_reference_update(self, time_us: int, nis: float | None, accepted: bool) -> list[Event]:
+        """One reference-MEKF measurement update: its NIS (χ²(3)) and whether the gate accepted it.
+
+        REFERENCE_INCONSISTENT is evaluated once ``window`` updates are in: the mean NIS of the last ``window``
+        (rejected ones included) above ``threshold`` (χ²(3N)/N quantile), or more than ``max_rejections`` gate
+        rejections among them. Accepted updates also count towards ending a comparison suspension.
+        """
+        self._tick(time_us)
+        events: list[Event] = []
+        rc = self.config.reference_inconsistent
+        if nis is not None and math.isfinite(nis):
+            self._last_nis = float(nis)
+            self._nis.append((float(nis), bool(accepted)))
+        if rc.enabled:
+            bad = None
+            w = self._nis
+            if len(w) == w.maxlen:
+                mean = sum(x for x, _ in w) / len(w)
+                rej = sum(1 for _, ok in w if not ok)
+                bad = mean > rc.threshold or rej > rc.max_rejections
+                ev = self._step(
+                    "REFERENCE_INCONSISTENT", time_us, bad, mean,
+                    lambda: {"mean_nis": mean, "threshold": rc.threshold, "window": len(w), "rejections": rej,
+                             "max_rejections": rc.max_rejections, "nis": [x for x, _ in w]},
+                    lambda: f"mean NIS {mean:.2f} over {len(w)} updates (threshold {rc.threshold:.3f}), "
+                            f"{rej} gate rejections (max {rc.max_rejections})")
+                if ev is not None:
+                    events.append(ev)
+        if accepted and self._suspended:
+            self._settled += 1
+            if self._settled >= self._settle:
+                events.append(self._resume(time_us))
+        return events
+
+    # ---------------------------------------------------------------------------------------------------- gaps
+    def on_input_gap(self, time_us: int, what: str, count: int) -> list[Event]:
+        """The reference missed ``count`` inputs of stream ``what`` ("gyro" or "acs"): suspend the divergence and
+        covariance tests until ``settle_updates`` reference updates have been applied after the (last) gap.
+
+        An info event is emitted when the comparison goes from running to suspended; further gaps while suspended
+        restart the settle count silently and are tallied in the resume event's evidence.
+        """
+        self._tick(time_us)
+        if what in self._gaps:
+            self._gaps[what] += int(count)
+        else:
+            self._gaps[what] = int(count)
+        self._gap_events += 1
+        if self._settle <= 0:
+            return []
+        self._settled = 0
+        if self._suspended:
+            return []
+        self._suspended = True
+        self._suspend_reason = "input gap"
+        self._suspend_since = time_us
+        self._suspensions += 1
+        self._gaps = {"gyro": 0, "acs": 0}
+        self._gaps[what] = int(count)
+        self._gap_events = 1
+        ev = {"what": what, "count": int(count), "settle_updates": self._settle, "suspends": list(SUSPENDED_FLAGS)}
+        msg = (f"comparison suspended: the reference missed {count} {what} input(s); divergence and covariance tests "
+               f"resume after {self._settle} reference updates")
+        return [Event(time_us, COMPARISON, "info", msg, ev, self.system_id)]
+
+    def _resume(self, time_us: int) -> Event:
+        start = self._suspend_reason == "start"
+        since = self._suspend_since
+        dur = (time_us - since) if since is not None else 0
+        if not start:
+            self._suspended_us += max(dur, 0)
+        ev = {"reason": self._suspend_reason, "updates": self._settled, "settle_updates": self._settle,
+              "suspended_s": dur * 1e-6 if since is not None else None}
+        if start:
+            msg = f"comparison started after {self._settled} reference updates"
+        else:
+            ev.update(gaps=self._gap_events, missing=dict(self._gaps))
+            msg = (f"comparison resumed after {self._settled} reference updates; suspended {dur * 1e-6:.2f} s "
+                   f"across {self._gap_events} input gap(s) (missing {dict(self._gaps)})")
+        self._suspended = False
+        self._suspend_reason = None
+        self._suspend_since = None
+        self._settled = 0
+        return Event(time_us, COMPARISON, "info", msg, ev, self.system_id)
+
+    # ---------------------------------------------------------------------------------------------------- compare
+    def on_compare(self, onb: OnboardEstimate, ref_q, ref_b, ref_P) -> tuple[dict, list[Event]]:
+        """Compare an onboard estimate with the reference state at the same payload time.
+
+        ``ref_q`` scalar-last quaternion, ``ref_b`` body bias (rad/s), ``ref_P`` the reference 6×6 covariance of
+        ``[δθ (rad, full angle, body); Δb (rad/s)]`` (array, nested lists, or its 21-number upper triangle).
+        Returns the metrics dict (JSON-ready, keys listed in docs/monitor.md) and the events.
+        """
+        t = onb.time_us
+        self._seen["estimate"] = t
+        self._tick(t)
+        cfg = self.config
+        q1, q2, q3, q4 = _flt(onb.q)
+        r1, r2, r3, r4 = _flt(ref_q)
+        # δq = q_onb ⊗ q_ref⁻¹ (Shuster product, A(p ⊗ q) = A(p) A(q)); q_ref⁻¹ = (−r, r4).
+        x = q4 * -r1 + r4 * q1 - (q2 * -r3 - q3 * -r2)
+        y = q4 * -r2 + r4 * q2 - (q3 * -r1 - q1 * -r3)
+        z = q4 * -r3 + r4 * q3 - (q1 * -r2 - q2 * -r1)
+        w = q4 * r4 + q1 * r1 + q2 * r2 + q3 * r3
+        vn = math.sqrt(x * x + y * y + z * z)
+        angle = 2.0 * math.atan2(vn, abs(w))
+        k = 2.0 / math.sqrt(vn * vn + w * w)
+        if w < 0.0:
+            k = -k
+        dx, dy, dz = k * x, k * y, k * z  # full-angle error vector, rad, body
+
+        co = _flt(onb.cov)
+        cr = _tri6(ref_P)
+        sa = [a + b for a, b in zip(_tri3(co, _TRI_ATT), _tri3(cr, _TRI_ATT))]
+        sb = [a + b for a, b in zip(_tri3(co, _TRI_BIAS), _tri3(cr, _TRI_BIAS))]
+        att_d2 = _quad3(sa, dx, dy, dz)
+        b1, b2, b3 = _flt(ref_b)
+        o1, o2, o3 = _flt(onb.bias)
+        bx, by, bz = o1 - b1, o2 - b2, o3 - b3
+        bias_d2 = _quad3(sb, bx, by, bz)
+        bnorm = math.sqrt(bx * bx + by * by + bz * bz)
+        ratios: list[float | None] = []
+        for i in _TRI_DIAG:
+            po, pr = co[i], cr[i]
+            ratios.append(math.sqrt(po / pr) if po >= 0.0 and pr > 0.0 else None)
+
+        events: list[Event] = []
+        susp = self._suspended
+        ac, bc, cc = cfg.attitude_divergence, cfg.bias_divergence, cfg.covariance_mismatch
+        if ac.enabled:
+            bad = None if susp or att_d2 is None else (att_d2 > ac.threshold and angle > ac.min_diff)
+            ev = self._step(
+                "ATTITUDE_DIVERGENCE", t, bad, att_d2 or 0.0,
+                lambda: {"att_d2": att_d2, "threshold": ac.threshold, "diff_angle_deg": angle * _R2D,
+                         "min_diff_deg": ac.min_diff * _R2D, "peak_att_d2": self._p["ATTITUDE_DIVERGENCE"].peak,
+                         "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D]},
+                lambda: f"attitude D2 {att_d2:.2f} vs {ac.threshold:g}, difference {angle * _R2D:.3f} deg")
+            if ev is not None:
+                events.append(ev)
+        if bc.enabled:
+            bad = None if susp or bias_d2 is None else (bias_d2 > bc.threshold and bnorm > bc.min_diff)
+            ev = self._step(
+                "BIAS_DIVERGENCE", t, bad, bias_d2 or 0.0,
+                lambda: {"bias_d2": bias_d2, "threshold": bc.threshold,
+                         "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D], "bias_diff_norm_dps": bnorm * _R2D,
+                         "min_diff_dps": bc.min_diff * _R2D, "peak_bias_d2": self._p["BIAS_DIVERGENCE"].peak},
+                lambda: f"bias D2 {bias_d2:.2f} vs {bc.threshold:g}, |db| {bnorm * _R2D:.4f} deg/s")
+            if ev is not None:
+                events.append(ev)
+        if cc.enabled:
+            hi = cc.threshold
+            lo = 1.0 / hi
+            if susp or None in ratios:
+                bad, worst = None, 0.0
+            else:
+                bad = False
+                worst = 1.0
+                for r in ratios:
+                    if r > hi or r < lo:
+                        bad = True
+                    m = r if r >= 1.0 else (1.0 / r if r > 0.0 else math.inf)
+                    if m > worst:
+                        worst = m
+            ev = self._step(
+                "COVARIANCE_MISMATCH", t, bad, worst,
+                lambda: {"sigma_ratio": list(ratios), "bounds": [lo, hi], "threshold": hi,
+                         "axes_outside": [a for a, r in zip(_AXES, ratios) if r is not None and not lo <= r <= hi],
+                         "worst_factor": worst},
+                lambda: f"sigma ratios {[round(r, 3) for r in ratios]} vs [{lo:g}, {hi:g}]")
+            if ev is not None:
+                events.append(ev)
+
+        par = self._parity
+        metrics = {
+            "time_us": t,
+            "system_id": onb.system_id,
+            "diff_angle_deg": angle * _R2D,
+            "att_d2": att_d2,
+            "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D],
+            "bias_diff_norm_dps": bnorm * _R2D,
+            "bias_d2": bias_d2,
+            "sigma_ratio": ratios,
+            "ref_nis": self._last_nis,
+            "parity_dps": float(par) * _R2D if par is not None else None,
+            "parity_chi2": float(self._parity_chi2) if par is not None else None,
+            "suspended": susp,
+            "flags": self._raised_list(),
+        }
+        return metrics, events
+
+    # ---------------------------------------------------------------------------------------------------- link
+    def on_link(self, time_us: int, stats: LinkStats) -> list[Event]:
+        """A link-statistics snapshot (totals since the decoder started), about once a second of payload time.
+
+        Over the last ``window_s``: loss = Δlost / (Δframes + Δlost), bad = Δ(crc_failures + malformed) /
+        (Δframes + Δlost). LINK_DEGRADED when either is above its limit; not evaluated before two snapshots or while
+        fewer than ``min_packets`` packets were expected in the window.
+        """
+        self._tick(time_us)
+        lc = self.config.link_degraded
+        if not lc.enabled:
+            return []
+        snap = (time_us, stats.frames_in, stats.lost_packets, stats.crc_failures + stats.malformed)
+        q = self._link
+        q.append(snap)
+        horizon = time_us - int(round(lc.window_s * 1e6))
+        while len(q) >= 2 and q[1][0] <= horizon:
+            q.popleft()
+        if len(q) < 2:
+            return []
+        t0, f0, l0, b0 = q[0]
+        df, dl, db = snap[1] - f0, snap[2] - l0, snap[3] - b0
+        expected = df + dl
+        if expected < lc.min_packets:
+            bad = None
+            loss = badf = 0.0
+        else:
+            loss = dl / expected
+            badf = db / expected
+            bad = loss > lc.threshold or badf > lc.bad_fraction
+        ev = self._step(
+            "LINK_DEGRADED", time_us, bad, loss,
+            lambda: {"loss_fraction": loss, "threshold": lc.threshold, "bad_fraction": badf,
+                     "bad_fraction_max": lc.bad_fraction, "window_s": (time_us - t0) * 1e-6, "frames": df,
+                     "lost": dl, "bad_frames": db},
+            lambda: f"loss {100 * loss:.2f} % (limit {100 * lc.threshold:g} %), bad frames {100 * badf:.2f} % "
+                    f"(limit {100 * lc.bad_fraction:g} %) over {(time_us - t0) * 1e-6:.1f} s")
+        return [ev] if ev is not None else []
+
+    # ---------------------------------------------------------------------------------------------------- time
+    def on_time(self, time_us: int) -> list[Event]:
+        """Payload time advanced to ``time_us``: STALE_DATA when a stream (gyro, acs, estimate) has not been seen
+        for more than its limit (``threshold`` nominal periods, at least ``min_s``). A stream never seen counts from
+        the first time the monitor saw."""
+        self._tick(time_us)
+        sc = self.config.stale_data
+        if not sc.enabled:
+            return []
+        t0 = self._t0
+        stale = []
+        for name, last in self._seen.items():
+            age = time_us - (last if last is not None else t0)
+            if age > self._stale_limit_us[name]:
+                stale.append(name)
+
+        def evidence():
+            return {"stale": stale, "threshold": sc.threshold,
+                    "age_s": {n: (time_us - (l if l is not None else t0)) * 1e-6 for n, l in self._seen.items()},
+                    "limit_s": {n: u * 1e-6 for n, u in self._stale_limit_us.items()},
+                    "last_seen_s": {n: (_s(l) if l is not None else None) for n, l in self._seen.items()}}
+
+        ev = self._step("STALE_DATA", time_us, bool(stale), float(len(stale)), evidence,
+                        lambda: (f"stream(s) {', '.join(stale)} not seen within their limits" if stale
+                                 else "all streams seen within their limits"))
+        return [ev] if ev is not None else []
+
+    # ---------------------------------------------------------------------------------------------------- end
+    def finish(self, time_us: int) -> list[Event]:
+        """End of run: raised flags stay open (``cleared_s`` None); one info event per open flag, and one if the
+        comparison is suspended (or never started)."""
+        self._tick(time_us)
+        events = []
+        for name in self._raised_list():
+            rec = self._open.get(name)
+            events.append(Event(time_us, name, "info", f"{name} still raised at end of run",
+                                {"raised_s": rec.raised_s if rec else None, "open": True}, self.system_id))
+        if self._suspended:
+            if self._suspend_reason != "start" and self._suspend_since is not None:
+                self._suspended_us += max(time_us - self._suspend_since, 0)
+                self._suspend_since = time_us
+            msg = ("comparison never started: " if self._suspend_reason == "start" else
+                   "comparison suspended at end of run: ") + \
+                f"{self._settled} of {self._settle} reference updates applied"
+            events.append(Event(time_us, COMPARISON, "info", msg,
+                                {"reason": self._suspend_reason, "updates": self._settled,
+                                 "settle_updates": self._settle}, self.system_id))
+        return events
+
+    # ---------------------------------------------------------------------------------------------------- state
+    def _raised_list(self) -> list[str]:
+        p = self._p
+        return [n for n in FLAG_NAMES if p[n].raised]
+
+    @property
+    def flags(self) -> list[FlagRecord]:
+        """One record per raise, in raise order."""
+        return list(self._records)
+
+    @property
+    def raised(self) -> set[str]:
+        """Names of the flags raised now."""
+        return set(self._raised_list())
+
+    @property
+    def suspended(self) -> bool:
+        """True while the comparison is suspended (at start or after an input gap)."""
+        return self._suspended
+
+    def summary(self) -> dict:
+        """JSON-ready monitor totals for summary.json (beyond ``flags`` and ``verdict``)."""
+        return {"suspensions": self._suspensions, "suspended_s": self._suspended_us * 1e-6,
+                "parity_offset_dps": float(self._offset) * _R2D, "raised": self._raised_list(),
+                "verdict": self.verdict()}
+
+    def verdict(self) -> str:
+        """``"fail"`` if any flag in ``config.fail_on`` was ever raised, else ``"pass"``."""
+        fail_on = self.config.fail_on
+        return "fail" if any(r.name in fail_on for r in self._records) else "pass"
