@@ -1,0 +1,899 @@
+"""The run report: one self-contained HTML page (``DIR/report.html``) with plots, from ``run.mcap`` and the summary.
+
+``write_report(mcap_path, summary, out_html)`` streams the MCAP once (``gse.logread.read_messages``, which
+tolerates a truncated file) and keeps, per plotted series, a ``MinMaxDecimator``: at most ``max_points`` buckets,
+each remembering the minimum and maximum sample (with their times), so memory does not grow with the length of the
+log and a single-sample spike survives decimation. Event tables and flag intervals are capped likewise.
+
+The page holds: a header with the verdict, the scenario/source, counts, the flags table (from the summary), the
+metrics table, and per payload (``system_id``) four plots (matplotlib, Agg backend, PNG as base64 data URIs, no
+external assets, inline CSS):
+
+1. difference angle [deg] and the covariance-aware attitude distance D² (log y) with its χ²(3) threshold, shaded
+   where the comparison was suspended;
+2. onboard vs reference bias per axis [deg/s] with ±3σ bands from each covariance, and the bias D²;
+3. the flags timeline (one row per flag, bars from raise to clear, open bars to the end of the data);
+4. link statistics (cumulative lost packets, CRC failures, bytes skipped, rejected values vs receive time) and a
+   table of the final counts (shown once, the link is shared by all payloads).
+
+Everything taken from the log or the summary is escaped with ``html.escape``: a log is untrusted input.
+How to read the page: docs/report.md.
+
+Times: payload time ``time_us`` → seconds (float) on the x axis of plots 1–3; link statistics carry only the
+ground receive time, plotted as seconds since the first message of the log.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from . import logread
+
+#: Upper-triangle (row-major) indices of the diagonal of the 6×6 covariance [δθ; Δb]:
+#: index(i, i) = 6 i − i (i − 1) / 2 → 0, 6, 11 (attitude), 15, 18, 20 (bias).
+ATT_DIAG = (0, 6, 11)
+BIAS_DIAG = (15, 18, 20)
+
+RAD2DEG = 180.0 / math.pi
+TOPICS = ("/payload/estimate", "/reference/estimate", "/monitor/metrics", "/monitor/events", "/link/stats")
+LINK_COUNTERS = ("lost_packets", "crc_failures", "bytes_skipped", "rejected")
+MAX_EVENTS_SHOWN = 300  # event rows kept for the events table (the rest are counted)
+MAX_INTERVALS = 512  # flag / suspension intervals kept per row; beyond that neighbours are merged
+MAX_REJECT_REASONS = 8  # rejected-value reasons plotted separately; more are summed into "other"
+
+
+def upper_index(i: int, j: int, n: int = 6) -> int:
+    """Index of element (i, j) of an n×n symmetric matrix stored as its upper triangle, row-major."""
+    if i > j:
+        i, j = j, i
+    return i * n - i * (i - 1) // 2 + (j - i)
+
+
+# -- decimation -------------------------------------------------------------------------------------------------
+
+# bucket columns
+_N, _TF, _TL, _VMIN, _TMIN, _VMAX, _TMAX = range(7)
+
+
+class MinMaxDecimator:
+    """Streaming min/max decimation of one (t, v) series into at most ``max_points`` buckets.
+
+    Samples arrive in any number (the length need not be known): they are buffered in blocks of ``block``
+    samples and folded into buckets of ``width`` consecutive samples. When all ``max_points`` buckets are full,
+    neighbouring buckets are merged pairwise and ``width`` doubles. Each bucket keeps its sample count, first and
+    last time, and its minimum and maximum value with their times, so an extreme (a one-sample spike) is never
+    averaged away. Non-finite values (None, NaN, ±inf) are skipped and counted in ``skipped``.
+
+    The state is bounded: ``max_points`` buckets of 7 floats plus one block of at most ``block`` pending samples,
+    whatever the length of the input (``state_size()``).
+    """
+
+    def __init__(self, max_points: int = 4000, block: int = 1024) -> None:
+        if max_points < 2:
+            raise ValueError("max_points must be >= 2")
+        self.max_points = max_points - (max_points % 2)  # pairwise merging wants an even count
+        self.block = max(1, int(block))
+        self._b = np.empty((self.max_points, 7))
+        self._nb = 0  # complete buckets
+        self.width = 1  # samples per complete bucket
+        self._cur: list[float] | None = None  # the open bucket (same columns), None when empty
+        self._pt: list[float] = []
+        self._pv: list[float] = []
+        self.count = 0  # finite samples taken
+        self.skipped = 0
+
+    def add(self, t: float, v: Any) -> None:
+        """One sample; ``v`` None or non-finite is skipped."""
+        if v is None:
+            self.skipped += 1
+            return
+        try:
+            fv = float(v)
+        except (TypeError, ValueError):
+            self.skipped += 1
+            return
+        if not math.isfinite(fv):
+            self.skipped += 1
+            return
+        self._pt.append(float(t))
+        self._pv.append(fv)
+        self.count += 1
+        if len(self._pv) >= self.block:
+            self._flush()
+
+    def extend(self, ts: Iterable[float], vs: Iterable[Any]) -> None:
+        for t, v in zip(ts, vs):
+            self.add(t, v)
+
+    def state_size(self) -> int:
+        """Numbers held now: bucket storage + open bucket + pending block. Bounded by 7·max_points + 7 + 2·block."""
+        return self._b.size + (7 if self._cur is not None else 0) + len(self._pt) + len(self._pv)
+
+    def _flush(self) -> None:
+        if not self._pv:
+            return
+        t = np.asarray(self._pt, dtype=float)
+        v = np.asarray(self._pv, dtype=float)
+        self._pt = []
+        self._pv = []
+        i, n = 0, len(v)
+        while i < n:
+            w = self.width
+            if self._cur is None and n - i >= w:
+                # whole buckets at once: reshape into rows of ``w`` samples
+                if self._nb == self.max_points:
+                    self._merge()
+                    continue
+                k = min((n - i) // w, self.max_points - self._nb)
+                ts = t[i:i + k * w].reshape(k, w)
+                vs = v[i:i + k * w].reshape(k, w)
+                a, b = np.argmin(vs, axis=1), np.argmax(vs, axis=1)
+                r = np.arange(k)
+                rows = self._b[self._nb:self._nb + k]
+                rows[:, _N] = w
+                rows[:, _TF] = ts[:, 0]
+                rows[:, _TL] = ts[:, -1]
+                rows[:, _VMIN] = vs[r, a]
+                rows[:, _TMIN] = ts[r, a]
+                rows[:, _VMAX] = vs[r, b]
+                rows[:, _TMAX] = ts[r, b]
+                self._nb += k
+                i += k * w
+                continue
+            cur = self._cur
+            have = 0 if cur is None else int(cur[_N])
+            take = min(w - have, n - i)
+            ts, vs = t[i:i + take], v[i:i + take]
+            a, b = int(np.argmin(vs)), int(np.argmax(vs))
+            if cur is None:
+                cur = [take, ts[0], ts[-1], vs[a], ts[a], vs[b], ts[b]]
+            else:
+                cur[_N] += take
+                cur[_TL] = ts[-1]
+                if vs[a] < cur[_VMIN]:
+                    cur[_VMIN], cur[_TMIN] = vs[a], ts[a]
+                if vs[b] > cur[_VMAX]:
+                    cur[_VMAX], cur[_TMAX] = vs[b], ts[b]
+            i += take
+            if int(cur[_N]) >= w:
+                self._push(cur)
+                cur = None
+            self._cur = cur
+
+    def _push(self, bucket) -> None:
+        if self._nb == self.max_points:
+            self._merge()
+        self._b[self._nb] = bucket
+        self._nb += 1
+
+    def _merge(self) -> None:
+        b = self._b[: self._nb]
+        x, y = b[0::2], b[1::2]
+        m = np.empty_like(x)
+        m[:, _N] = x[:, _N] + y[:, _N]
+        m[:, _TF] = x[:, _TF]
+        m[:, _TL] = y[:, _TL]
+        lo = y[:, _VMIN] < x[:, _VMIN]
+        m[:, _VMIN] = np.where(lo, y[:, _VMIN], x[:, _VMIN])
+        m[:, _TMIN] = np.where(lo, y[:, _TMIN], x[:, _TMIN])
+        hi = y[:, _VMAX] > x[:, _VMAX]
+        m[:, _VMAX] = np.where(hi, y[:, _VMAX], x[:, _VMAX])
+        m[:, _TMAX] = np.where(hi, y[:, _TMAX], x[:, _TMAX])
+        k = len(m)
+        self._b[:k] = m
+        self._nb = k
+        self.width *= 2
+
+    def buckets(self) -> np.ndarray:
+        """All buckets so far (complete ones and the open one), rows ``[n, t_first, t_last, vmin, t_vmin, vmax,
+        t_vmax]``, in time order. Flushes the pending block first."""
+        self._flush()
+        rows = self._b[: self._nb]
+        if self._cur is not None:
+            rows = np.vstack([rows, np.asarray(self._cur, dtype=float)[None, :]])
+        return rows.copy()
+
+    def series(self) -> tuple[np.ndarray, np.ndarray]:
+        """The decimated series: per bucket its minimum and maximum sample in time order (one point when they
+        are the same sample), so at most 2·max_points + 2 points."""
+        b = self.buckets()
+        if len(b) == 0:
+            return np.empty(0), np.empty(0)
+        first_min = b[:, _TMIN] <= b[:, _TMAX]
+        t1 = np.where(first_min, b[:, _TMIN], b[:, _TMAX])
+        v1 = np.where(first_min, b[:, _VMIN], b[:, _VMAX])
+        t2 = np.where(first_min, b[:, _TMAX], b[:, _TMIN])
+        v2 = np.where(first_min, b[:, _VMAX], b[:, _VMIN])
+        t = np.column_stack([t1, t2]).ravel()
+        v = np.column_stack([v1, v2]).ravel()
+        same = np.column_stack([np.zeros(len(b), bool), (b[:, _TMIN] == b[:, _TMAX]) & (b[:, _VMIN] == b[:, _VMAX])])
+        keep = ~same.ravel()
+        return t[keep], v[keep]
+
+    def envelope(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per bucket: (mid time, minimum, maximum), for bands."""
+        b = self.buckets()
+        if len(b) == 0:
+            return np.empty(0), np.empty(0), np.empty(0)
+        return 0.5 * (b[:, _TF] + b[:, _TL]), b[:, _VMIN], b[:, _VMAX]
+
+    def max(self) -> float | None:
+        b = self.buckets()
+        return float(b[:, _VMAX].max()) if len(b) else None
+
+
+def decimate(ts: Iterable[float], vs: Iterable[Any], max_points: int = 4000) -> tuple[np.ndarray, np.ndarray]:
+    """Min/max-decimate a whole series at once (see ``MinMaxDecimator``); returns (t, v) arrays."""
+    d = MinMaxDecimator(max_points)
+    d.extend(ts, vs)
+    return d.series()
+
+
+class Intervals:
+    """On/off intervals of one row (a flag, the suspension), bounded: beyond ``cap`` closed intervals the two
+    closest neighbours are merged into one span (``merged`` counts it), so memory stays bounded."""
+
+    def __init__(self, cap: int = MAX_INTERVALS) -> None:
+        self.cap = cap
+        self.closed: list[list[float]] = []
+        self.open_at: float | None = None
+        self.raises = 0
+        self.clears = 0
+        self.merged = 0
+
+    def on(self, t: float) -> None:
+        self.raises += 1
+        if self.open_at is None:
+            self.open_at = t
+
+    def off(self, t: float) -> None:
+        self.clears += 1
+        if self.open_at is None:
+            return  # a clear without a raise (e.g. the raise was in a lost chunk): counted, nothing drawn
+        self.closed.append([self.open_at, max(t, self.open_at)])
+        self.open_at = None
+        if len(self.closed) > self.cap:
+            gaps = [self.closed[k + 1][0] - self.closed[k][1] for k in range(len(self.closed) - 1)]
+            k = int(np.argmin(gaps))
+            self.closed[k][1] = self.closed[k + 1][1]
+            del self.closed[k + 1]
+            self.merged += 1
+
+    def spans(self, t_end: float | None) -> list[tuple[float, float, bool]]:
+        """(start, end, still_open) per interval; an open one runs to ``t_end``."""
+        out = [(a, b, False) for a, b in self.closed]
+        if self.open_at is not None:
+            end = self.open_at if t_end is None else max(t_end, self.open_at)
+            out.append((self.open_at, end, True))
+        return out
+
+
+# -- accumulation ---------------------------------------------------------------------------------------------------
+
+
+def _num(x: Any) -> float | None:
+    if x is None or isinstance(x, bool):
+        return None
+    try:
+        f = float(x)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _vec(x: Any, n: int) -> list | None:
+    if isinstance(x, (list, tuple)) and len(x) >= n:
+        return list(x[:n])
+    return None
+
+
+def _time_s(d: dict) -> float | None:
+    t = _num(d.get("time_us"))
+    if t is not None:
+        return t * 1e-6
+    return _num(d.get("time_s"))
+
+
+def _sid(d: dict) -> Any:
+    s = d.get("system_id")
+    if isinstance(s, (int, str)) and not isinstance(s, bool):
+        return s
+    return None
+
+
+@dataclass
+class PayloadData:
+    """Decimated series of one payload (system_id)."""
+
+    mp: int
+    series: dict[str, MinMaxDecimator] = field(default_factory=dict)
+    flags: dict[str, Intervals] = field(default_factory=dict)
+    suspended: Intervals = field(default_factory=Intervals)
+    t_first: float | None = None
+    t_last: float | None = None
+    n_estimates: int = 0
+    n_reference: int = 0
+    n_metrics: int = 0
+
+    def s(self, name: str) -> MinMaxDecimator:
+        d = self.series.get(name)
+        if d is None:
+            d = self.series[name] = MinMaxDecimator(self.mp)
+        return d
+
+    def time(self, t: float) -> None:
+        if self.t_first is None or t < self.t_first:
+            self.t_first = t
+        if self.t_last is None or t > self.t_last:
+            self.t_last = t
+
+
+class _Collector:
+    """Everything the report needs from one pass over the log, bounded in memory."""
+
+    def __init__(self, max_points: int) -> None:
+        self.mp = max_points
+        self.payloads: dict[Any, PayloadData] = {}
+        self.link: dict[str, MinMaxDecimator] = {}
+        self.link_last: dict | None = None
+        self.link_n = 0
+        self.reasons: list[str] = []
+        self.t0_ns: int | None = None
+        self.events: list[dict] = []
+        self.events_total = 0
+        self.events_by_kind: dict[str, int] = {}
+        self.topic_counts: dict[str, int] = {t: 0 for t in TOPICS}
+
+    def payload(self, sid: Any) -> PayloadData:
+        p = self.payloads.get(sid)
+        if p is None:
+            p = self.payloads[sid] = PayloadData(self.mp)
+        return p
+
+    def take(self, topic: str, log_ns: int, d: Any) -> None:
+        if not isinstance(d, dict):
+            return
+        if self.t0_ns is None:
+            self.t0_ns = log_ns
+        self.topic_counts[topic] = self.topic_counts.get(topic, 0) + 1
+        if topic == "/payload/estimate":
+            self._estimate(d, "onb")
+        elif topic == "/reference/estimate":
+            self._estimate(d, "ref")
+        elif topic == "/monitor/metrics":
+            self._metrics(d)
+        elif topic == "/monitor/events":
+            self._event(d)
+        elif topic == "/link/stats":
+            self._link(log_ns, d)
+
+    def _estimate(self, d: dict, who: str) -> None:
+        t = _time_s(d)
+        if t is None:
+            return
+        p = self.payload(_sid(d))
+        p.time(t)
+        if who == "onb":
+            p.n_estimates += 1
+        else:
+            p.n_reference += 1
+        bias = _vec(d.get("bias"), 3)
+        cov = _vec(d.get("cov"), 21)
+        if bias is None:
+            return
+        for k in range(3):
+            b = _num(bias[k])
+            if b is None:
+                continue
+            b *= RAD2DEG
+            p.s(f"{who}_b{k}").add(t, b)
+            var = _num(cov[BIAS_DIAG[k]]) if cov is not None else None
+            if var is not None and var >= 0.0:
+                s3 = 3.0 * math.sqrt(var) * RAD2DEG
+                p.s(f"{who}_b{k}_lo").add(t, b - s3)
+                p.s(f"{who}_b{k}_hi").add(t, b + s3)
+
+    def _metrics(self, d: dict) -> None:
+        t = _time_s(d)
+        if t is None:
+            return
+        p = self.payload(_sid(d))
+        p.time(t)
+        p.n_metrics += 1
+        p.s("diff_angle_deg").add(t, _num(d.get("diff_angle_deg")))
+        p.s("att_d2").add(t, _num(d.get("att_d2", d.get("d2_attitude"))))
+        p.s("bias_d2").add(t, _num(d.get("bias_d2", d.get("d2_bias"))))
+        norm = d.get("bias_diff_norm_dps")
+        if norm is None and not isinstance(d.get("bias_diff_dps"), (list, tuple)):
+            norm = d.get("bias_diff_dps")
+        p.s("bias_diff_norm_dps").add(t, _num(norm))
+        p.s("ref_nis").add(t, _num(d.get("ref_nis", d.get("nis"))))
+        p.s("parity_chi2").add(t, _num(d.get("parity_chi2")))
+        sr = d.get("sigma_ratio")
+        if isinstance(sr, (list, tuple)):
+            vals = [v for v in (_num(x) for x in sr) if v is not None and v > 0]
+            if vals:
+                p.s("sigma_ratio_max").add(t, max(vals))
+                p.s("sigma_ratio_min").add(t, min(vals))
+        if d.get("suspended") is True:
+            if p.suspended.open_at is None:
+                p.suspended.on(t)
+        elif d.get("suspended") is False and p.suspended.open_at is not None:
+            p.suspended.off(t)
+
+    def _event(self, d: dict) -> None:
+        self.events_total += 1
+        kind = str(d.get("kind", ""))
+        self.events_by_kind[kind] = self.events_by_kind.get(kind, 0) + 1
+        if len(self.events) < MAX_EVENTS_SHOWN:
+            ev = d.get("evidence")
+            self.events.append({
+                "time_s": _time_s(d), "flag": str(d.get("flag", d.get("name", ""))), "kind": kind,
+                "message": str(d.get("message", ""))[:500], "system_id": _sid(d),
+                "evidence": _short_json(ev, 300) if ev is not None else "",
+            })
+        flag = d.get("flag", d.get("name"))
+        t = _time_s(d)
+        if not flag or t is None or kind not in ("raise", "clear"):
+            return
+        p = self.payload(_sid(d))
+        p.time(t)
+        iv = p.flags.get(str(flag))
+        if iv is None:
+            if len(p.flags) >= 64:  # a hostile log inventing flag names: bounded
+                return
+            iv = p.flags[str(flag)] = Intervals()
+        (iv.on if kind == "raise" else iv.off)(t)
+
+    def _link(self, log_ns: int, d: dict) -> None:
+        self.link_n += 1
+        self.link_last = d
+        t = (log_ns - (self.t0_ns or log_ns)) * 1e-9
+        for name in ("lost_packets", "crc_failures", "bytes_skipped", "malformed", "unknown_ids", "dropped"):
+            if name in d:
+                self._ls(name).add(t, _num(d.get(name)))
+        rej = d.get("rejected")
+        if isinstance(rej, dict):
+            total = 0.0
+            other = 0.0
+            for reason, n in rej.items():
+                v = _num(n)
+                if v is None:
+                    continue
+                total += v
+                reason = str(reason)
+                if reason in self.reasons or len(self.reasons) < MAX_REJECT_REASONS:
+                    if reason not in self.reasons:
+                        self.reasons.append(reason)
+                    self._ls("rejected:" + reason).add(t, v)
+                else:
+                    other += v
+            self._ls("rejected").add(t, total)
+            if other:
+                self._ls("rejected:(other)").add(t, other)
+
+    def _ls(self, name: str) -> MinMaxDecimator:
+        d = self.link.get(name)
+        if d is None:
+            d = self.link[name] = MinMaxDecimator(self.mp)
+        return d
+
+
+def _short_json(x: Any, limit: int) -> str:
+    import json
+
+    try:
+        s = json.dumps(x, sort_keys=True, default=str)
+    except (TypeError, ValueError):
+        s = repr(x)
+    return s if len(s) <= limit else s[: limit - 1] + "…"
+
+
+# -- plots ----------------------------------------------------------------------------------------------------------
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _t(x: Any, limit: int = 40) -> str:
+    """Log text made inert for matplotlib: no mathtext (``$``), no legend-hiding leading underscore."""
+    s = str(x)[:limit].replace("$", r"\$")
+    return " " + s if s.startswith("_") else s
+
+
+def _layout(fig, left: float = 0.08) -> None:
+    """Fixed margins (``tight_layout`` draws the figure twice: too slow for a report of many plots)."""
+    h = fig.get_figheight()
+    fig.subplots_adjust(left=left, right=0.98, top=1 - 0.25 / h, bottom=0.6 / h, hspace=0.25 if h > 4 else 0.2)
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    _plt().close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _flag_cfg(thresholds: Any, name: str) -> dict:
+    if not isinstance(thresholds, dict):
+        return {}
+    for key in (name, name.lower()):
+        v = thresholds.get(key)
+        if isinstance(v, dict):
+            return v
+    return {}
+
+
+def _threshold(thresholds: Any, name: str) -> float | None:
+    return _num(_flag_cfg(thresholds, name).get("threshold"))
+
+
+def _shade(ax, spans, label: str) -> None:
+    first = True
+    for a, b, _ in spans:
+        ax.axvspan(a, b if b > a else a + 1e-3, color="0.6", alpha=0.3, lw=0, label=label if first else None)
+        first = False
+
+
+def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
+    da, d2 = p.series.get("diff_angle_deg"), p.series.get("att_d2")
+    if (da is None or da.count == 0) and (d2 is None or d2.count == 0):
+        return None
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 5.6), sharex=True)
+    susp = p.suspended.spans(p.t_last)
+    if da is not None and da.count:
+        t, v = da.series()
+        a1.plot(t, v, lw=0.8, color="C0", label="difference angle")
+    cfg = _flag_cfg(thresholds, "ATTITUDE_DIVERGENCE")
+    floor = _num(cfg.get("min_diff_deg"))
+    if floor is None and _num(cfg.get("min_diff_rad")) is not None:
+        floor = _num(cfg.get("min_diff_rad")) * RAD2DEG
+    if floor:
+        a1.axhline(floor, color="C3", ls="--", lw=1, label=f"min difference {floor:.3g}°")
+    _shade(a1, susp, "comparison suspended")
+    a1.set_ylabel("difference angle [deg]")
+    a1.grid(alpha=0.3)
+    a1.legend(loc="upper right", fontsize=8)
+    if d2 is not None and d2.count:
+        t, v = d2.series()
+        pos = v > 0
+        a2.plot(t[pos], v[pos], lw=0.8, color="C1", label="attitude D² (χ², 3 dof)")
+    thr = _threshold(thresholds, "ATTITUDE_DIVERGENCE")
+    if thr and thr > 0:
+        a2.axhline(thr, color="C3", ls="--", lw=1, label=f"threshold {thr:.4g}")
+    _shade(a2, susp, "comparison suspended")
+    a2.set_yscale("log")
+    a2.set_ylabel("attitude D²")
+    a2.set_xlabel("payload time [s]")
+    a2.grid(alpha=0.3, which="both")
+    a2.legend(loc="upper right", fontsize=8)
+    _layout(fig)
+    return _png(fig)
+
+
+def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
+    if not any(p.series.get(f"{w}_b0") is not None for w in ("onb", "ref")) and "bias_d2" not in p.series:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    styles = {"onb": ("C0", "onboard"), "ref": ("C2", "reference")}
+    for k, ax in enumerate(axes[:3]):
+        for who, (color, label) in styles.items():
+            lo, hi = p.series.get(f"{who}_b{k}_lo"), p.series.get(f"{who}_b{k}_hi")
+            if lo is not None and hi is not None and lo.count and hi.count:
+                tl, vlo, _ = lo.envelope()
+                th, _, vhi = hi.envelope()
+                n = min(len(tl), len(th))
+                ax.fill_between(tl[:n], vlo[:n], vhi[:n], color=color, alpha=0.18, lw=0, label=f"{label} ±3σ")
+            s = p.series.get(f"{who}_b{k}")
+            if s is not None and s.count:
+                t, v = s.series()
+                ax.plot(t, v, lw=0.8, color=color, label=label)
+        ax.set_ylabel(f"bias {'xyz'[k]} [deg/s]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8, ncol=2)
+    ax = axes[3]
+    d2 = p.series.get("bias_d2")
+    if d2 is not None and d2.count:
+        t, v = d2.series()
+        pos = v > 0
+        ax.plot(t[pos], v[pos], lw=0.8, color="C1", label="bias D² (χ², 3 dof)")
+        ax.set_yscale("log")
+    thr = _threshold(thresholds, "BIAS_DIVERGENCE")
+    if thr and thr > 0:
+        ax.axhline(thr, color="C3", ls="--", lw=1, label=f"threshold {thr:.4g}")
+        ax.set_yscale("log")
+    _shade(ax, p.suspended.spans(p.t_last), "comparison suspended")
+    ax.set_ylabel("bias D²")
+    ax.set_xlabel("payload time [s]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="upper right", fontsize=8)
+    _layout(fig)
+    return _png(fig)
+
+
+def _plot_flags(p: PayloadData, fail_on: set[str]) -> str | None:
+    names = sorted(p.flags)
+    if not names:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(10, 0.9 + 0.45 * len(names)))
+    t_end = p.t_last
+    for row, name in enumerate(names):
+        color = "C3" if name in fail_on else "C1"
+        for a, b, still_open in p.flags[name].spans(t_end):
+            w = b - a
+            ax.barh(row, w if w > 0 else 1e-3, left=a, height=0.6, color=color, alpha=0.85,
+                    hatch="//" if still_open else None, edgecolor="k" if still_open else color)
+            if w <= 0:
+                ax.plot([a], [row], marker="|", color=color, ms=12)
+    if p.t_first is not None and p.t_last is not None and p.t_last > p.t_first:
+        ax.set_xlim(p.t_first, p.t_last)
+    ax.set_yticks(range(len(names)))
+    ax.set_yticklabels([_t(n) for n in names], fontsize=8)
+    ax.set_ylim(-0.6, len(names) - 0.4)
+    ax.set_xlabel("payload time [s]  (red: fails the verdict, hatched: still raised at the end)")
+    ax.grid(alpha=0.3, axis="x")
+    _layout(fig, left=0.2)
+    return _png(fig)
+
+
+def _plot_link(c: _Collector) -> str | None:
+    present = [n for n in LINK_COUNTERS if n in c.link and c.link[n].count]
+    if not present:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(len(present), 1, figsize=(10, 1.2 + 1.9 * len(present)), sharex=True, squeeze=False)
+    labels = {"lost_packets": "lost packets", "crc_failures": "CRC failures", "bytes_skipped": "bytes skipped",
+              "rejected": "rejected values"}
+    for ax, name in zip(axes[:, 0], present):
+        t, v = c.link[name].series()
+        ax.step(t, v, where="post", lw=1, label=labels[name] + (" (total)" if name == "rejected" else ""))
+        if name == "rejected":
+            for key in sorted(k for k in c.link if k.startswith("rejected:")):
+                tt, vv = c.link[key].series()
+                ax.step(tt, vv, where="post", lw=0.8, ls="--", label=_t(key.split(":", 1)[1]))
+        ax.set_ylabel(labels[name])
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=8)
+    axes[-1, 0].set_xlabel("receive time since the start of the log [s] (cumulative counters)")
+    _layout(fig)
+    return _png(fig)
+
+
+# -- HTML ----------------------------------------------------------------------------------------------------------
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:1.5em auto;max-width:1100px;
+color:#222;padding:0 1em}
+h1{margin-bottom:.2em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
+.verdict{display:inline-block;font-size:2.2em;font-weight:700;padding:.15em .7em;border-radius:.3em;color:#fff}
+.pass{background:#2e7d32}.fail{background:#c62828}.unknown{background:#757575}
+table{border-collapse:collapse;margin:.6em 0;font-size:.9em}
+th,td{border:1px solid #ccc;padding:.25em .6em;text-align:left;vertical-align:top}
+th{background:#f3f3f3}td.num{text-align:right;font-variant-numeric:tabular-nums}
+td.ev{font-family:ui-monospace,Menlo,Consolas,monospace;font-size:.85em;max-width:40em;word-break:break-all}
+img{max-width:100%;height:auto;display:block;margin:.5em 0}
+.note{color:#666;font-size:.9em}.warn{color:#b26a00;font-weight:600}
+"""
+
+
+def _e(x: Any) -> str:
+    return html.escape("" if x is None else str(x), quote=True)
+
+
+def _fmt(x: Any, nd: int = 4) -> str:
+    f = _num(x)
+    if f is None:
+        return _e(x) if x is not None else "—"
+    if f == int(f) and abs(f) < 1e15:
+        return str(int(f))
+    return f"{f:.{nd}g}"
+
+
+def _kv_table(d: dict, title: str | None = None) -> str:
+    rows = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            v = ", ".join(f"{_e(kk)}: {_fmt(vv)}" for kk, vv in v.items()) or "—"
+            rows.append(f"<tr><th>{_e(k)}</th><td>{v}</td></tr>")
+        else:
+            rows.append(f"<tr><th>{_e(k)}</th><td class='num'>{_fmt(v)}</td></tr>")
+    head = f"<h3>{_e(title)}</h3>" if title else ""
+    return head + "<table>" + "".join(rows) + "</table>" if rows else head + "<p class='note'>none</p>"
+
+
+def _flags_table(flags: Any) -> str:
+    if not isinstance(flags, list) or not flags:
+        return "<p>No flag was raised.</p>"
+    rows = ["<tr><th>flag</th><th>raised [s]</th><th>cleared [s]</th><th>evidence</th></tr>"]
+    for f in flags:
+        if not isinstance(f, dict):
+            continue
+        cleared = f.get("cleared_s")
+        rows.append(
+            f"<tr><td>{_e(f.get('name'))}</td><td class='num'>{_fmt(f.get('raised_s'), 6)}</td>"
+            f"<td class='num'>{_fmt(cleared, 6) if cleared is not None else 'still raised'}</td>"
+            f"<td class='ev'>{_e(_short_json(f.get('evidence'), 600))}</td></tr>")
+    return "<table>" + "".join(rows) + "</table>"
+
+
+def _metrics_table(metrics: Any) -> str:
+    if not isinstance(metrics, dict) or not metrics:
+        return "<p class='note'>no metrics in the summary</p>"
+    stats: list[str] = []
+    for m in metrics.values():
+        if isinstance(m, dict):
+            for k in m:
+                if k not in stats:
+                    stats.append(str(k))
+    rows = ["<tr><th>metric</th>" + "".join(f"<th>{_e(s)}</th>" for s in stats) + "</tr>"]
+    for name, m in metrics.items():
+        if isinstance(m, dict):
+            rows.append(f"<tr><td>{_e(name)}</td>" + "".join(f"<td class='num'>{_fmt(m.get(s))}</td>"
+                                                            for s in stats) + "</tr>")
+        else:
+            rows.append(f"<tr><td>{_e(name)}</td><td class='num' colspan='{max(1, len(stats))}'>{_fmt(m)}</td></tr>")
+    return "<table>" + "".join(rows) + "</table>"
+
+
+def _events_table(c: _Collector) -> str:
+    if not c.events_total:
+        return "<p class='note'>no monitor events in the log</p>"
+    rows = ["<tr><th>time [s]</th><th>system</th><th>flag</th><th>kind</th><th>message</th><th>evidence</th></tr>"]
+    for ev in c.events:
+        rows.append(f"<tr><td class='num'>{_fmt(ev['time_s'], 7)}</td><td>{_e(ev['system_id'])}</td>"
+                    f"<td>{_e(ev['flag'])}</td><td>{_e(ev['kind'])}</td><td class='ev'>{_e(ev['message'])}</td>"
+                    f"<td class='ev'>{_e(ev['evidence'])}</td></tr>")
+    more = c.events_total - len(c.events)
+    tail = f"<p class='note'>{more} further events not listed (see /monitor/events in the MCAP).</p>" if more else ""
+    return "<table>" + "".join(rows) + "</table>" + tail
+
+
+def _safe_plot(fn, *args) -> str | None | Exception:
+    """A plot's data URI, None when there is nothing to plot, or the exception: one bad plot must not cost the
+    whole report."""
+    try:
+        return fn(*args)
+    except Exception as e:  # noqa: BLE001 - reported on the page
+        _plt().close("all")
+        return e
+
+
+def _img(uri: str | None | Exception, alt: str, missing: str) -> str:
+    if isinstance(uri, Exception):
+        return f"<p class='warn'>The {_e(alt)} plot failed: {_e(type(uri).__name__)}: {_e(uri)}</p>"
+    if uri is None:
+        return f"<p class='note'>{_e(missing)}</p>"
+    return f"<img alt='{_e(alt)}' src='{uri}'>"
+
+
+def _payload_section(sid: Any, p: PayloadData, thresholds: Any, fail_on: set[str], multi: bool) -> str:
+    title = "Payload" if sid is None else f"Payload system_id {sid}"
+    if sid is None and multi:
+        title = "Station / link (no system_id)"
+    parts = [f"<h2>{_e(title)}</h2>"]
+    span = (f"payload time {p.t_first:.3f} s … {p.t_last:.3f} s"
+            if p.t_first is not None and p.t_last is not None else "no timed data")
+    parts.append(f"<p class='note'>{_e(span)}; onboard estimates {p.n_estimates}, reference estimates "
+                 f"{p.n_reference}, metric sets {p.n_metrics}.</p>")
+    da = p.series.get("diff_angle_deg")
+    if da is not None and da.count:
+        parts.append(f"<p>Largest difference angle in the log: <b>{_fmt(da.max())}°</b>.</p>")
+    parts.append("<h3>Difference angle and attitude D²</h3>")
+    parts.append(_img(_safe_plot(_plot_attitude, p, thresholds), "difference angle and attitude D2",
+                      "no monitor metrics for this payload"))
+    parts.append("<h3>Gyro bias: onboard vs reference, ±3σ</h3>")
+    parts.append(_img(_safe_plot(_plot_bias, p, thresholds), "onboard and reference bias", "no estimates for this payload"))
+    parts.append("<h3>Flags timeline</h3>")
+    parts.append(_img(_safe_plot(_plot_flags, p, fail_on), "flags timeline", "no flag was raised or cleared"))
+    merged = sum(iv.merged for iv in p.flags.values())
+    if merged:
+        parts.append(f"<p class='note'>{merged} flag intervals were merged with a neighbour to bound memory.</p>")
+    return "\n".join(parts)
+
+
+def _link_section(c: _Collector, summary_link: Any) -> str:
+    parts = ["<h2>Link statistics</h2>"]
+    parts.append(_img(_safe_plot(_plot_link, c), "link statistics", "no /link/stats messages in the log"))
+    last = c.link_last
+    if isinstance(last, dict):
+        scalars = {k: v for k, v in last.items() if not isinstance(v, (dict, list))}
+        nested = {k: v for k, v in last.items() if isinstance(v, dict)}
+        parts.append(_kv_table({**scalars, **nested}, f"Final counters (last of {c.link_n} /link/stats snapshots)"))
+    if isinstance(summary_link, dict) and summary_link:
+        parts.append(_kv_table(summary_link, "Link (summary.json)"))
+    return "\n".join(parts)
+
+
+def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os.PathLike,
+                 max_points: int = 4000) -> Path:
+    """Write the run report to ``out_html`` and return its path.
+
+    ``mcap_path``: the run's MCAP (read once, streaming; a truncated file is read up to its last complete chunk
+    and the page says so). ``summary``: the summary.json dict (verdict, counts, link, flags, metrics, thresholds,
+    outputs; any key may be missing). ``max_points``: buckets per plotted series (each keeps its min and max).
+    """
+    summary = summary if isinstance(summary, dict) else {}
+    c = _Collector(max_points)
+    it = logread.read_messages(mcap_path, topics=TOPICS)
+    for topic, log_ns, d in it:
+        c.take(topic, log_ns, d)
+    thresholds = summary.get("thresholds") or {}
+    fail_on_raw = summary.get("fail_on") or (thresholds.get("fail_on") if isinstance(thresholds, dict) else None)
+    fail_on = {str(x) for x in fail_on_raw} if isinstance(fail_on_raw, (list, tuple)) else {
+        "ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH", "GYRO_FAULT"}
+
+    verdict = str(summary.get("verdict", "unknown")).lower()
+    vclass = verdict if verdict in ("pass", "fail") else "unknown"
+    head = ["<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
+            "<meta name='viewport' content='width=device-width,initial-scale=1'>",
+            f"<title>gse report: {_e(verdict.upper())}</title><style>{_CSS}</style></head><body>",
+            "<h1>gse run report</h1>",
+            f"<p><span class='verdict {vclass}'>{_e(verdict.upper())}</span></p>"]
+    info = {}
+    for key in ("scenario", "source", "input", "mode", "transport", "started", "finished", "expected_verdict"):
+        if key in summary and not isinstance(summary[key], (dict, list)):
+            info[key] = summary[key]
+    info["log"] = os.fspath(mcap_path)
+    rows = "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in info.items())
+    head.append(f"<table>{rows}</table>")
+    if it.truncated:
+        head.append(f"<p class='warn'>The MCAP log is truncated ({_e(it.error)}); the plots show it up to its "
+                    f"last complete chunk ({it.chunks} chunks read).</p>")
+    if it.skipped:
+        head.append(f"<p class='warn'>{it.skipped} messages could not be parsed and were skipped.</p>")
+
+    body = ["<h2>Flags</h2>", _flags_table(summary.get("flags")),
+            "<h2>Metrics</h2>", _metrics_table(summary.get("metrics"))]
+    counts = summary.get("counts")
+    if isinstance(counts, dict):
+        body.append(_kv_table(counts, "Counts (summary.json)"))
+    body.append(_kv_table(c.topic_counts, "Messages read from the log, by topic"))
+
+    sids = list(c.payloads)
+    multi = len([s for s in sids if s is not None]) > 1
+    if not multi and None in c.payloads and len(sids) == 2:
+        # one payload plus station-level events (no system_id): fold them into that payload's section
+        other = next(s for s in sids if s is not None)
+        none = c.payloads.pop(None)
+        tgt = c.payloads[other]
+        for name, iv in none.flags.items():
+            tgt.flags.setdefault(name, iv)
+        sids = [other]
+    if not sids:
+        body.append("<p class='warn'>The log holds no estimates, metrics or events.</p>")
+    for sid in sorted(sids, key=lambda s: (s is None, str(s))):
+        body.append(_payload_section(sid, c.payloads[sid], thresholds, fail_on, multi))
+    body.append(_link_section(c, summary.get("link")))
+    body.append("<h2>Monitor events</h2>")
+    kinds = ", ".join(f"{_e(k)}: {n}" for k, n in sorted(c.events_by_kind.items()))
+    body.append(f"<p class='note'>{c.events_total} events ({kinds}).</p>" if c.events_total else "")
+    body.append(_events_table(c))
+    outputs = summary.get("outputs")
+    if isinstance(outputs, dict) and outputs:
+        body.append(_kv_table(outputs, "Outputs"))
+    body.append("<p class='note'>How to read this page: docs/report.md in the gse repository.</p></body></html>")
+
+    out = Path(out_html)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text("\n".join(head + body), encoding="utf-8")
+    os.replace(tmp, out)
+    return out

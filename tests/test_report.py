@@ -1,0 +1,262 @@
+"""The HTML run report (gse/report.py): on a synthetic MCAP written with the real recorder — verdict, flags,
+embedded PNGs, min/max decimation keeping spikes with bounded state, escaping of hostile log text, truncated logs,
+several payloads."""
+
+from __future__ import annotations
+
+import base64
+import math
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from decoders.samples import OnboardEstimate
+from gse import report as R
+from gse.recorder import Recorder
+
+T0 = 1_765_000_000_000_000_000  # ns, ground clock
+DEG = math.pi / 180.0
+HOSTILE = "<script>alert('x')</script>&<img src=x onerror=alert(1)>"
+
+
+def _cov(att_sigma: float, bias_sigma: float) -> tuple[float, ...]:
+    """21-number upper triangle of diag(att², att², att², b², b², b²)."""
+    c = [0.0] * 21
+    for k in R.ATT_DIAG:
+        c[k] = att_sigma ** 2
+    for k in R.BIAS_DIAG:
+        c[k] = bias_sigma ** 2
+    return tuple(c)
+
+
+def write_run(path, *, seconds=180.0, systems=(1,), spike_at=None, hostile=True, chunk_interval_s=1.0):
+    """A synthetic 10 Hz run per payload: onboard + reference estimate + metrics; a BIAS_DIVERGENCE raised at
+    60 s and cleared at 90 s, a GYRO_FAULT raised at 150 s and never cleared, the comparison suspended 20–25 s,
+    link stats at 1 Hz with growing counters."""
+    rng = np.random.default_rng(3)
+    rec = Recorder(path, transport="mavlink", chunk_interval_s=chunk_interval_s)
+    n = int(round(seconds * 10))
+    q = (0.0, 0.0, 0.0, 1.0)
+    lost = crc = skipped = rej = 0
+    for i in range(n):
+        t_ns = T0 + i * 100_000_000
+        tu = 1_000_000 + i * 100_000
+        ts = tu * 1e-6
+        for sid in systems:
+            b_onb = 0.01 * DEG + (0.05 * DEG if 60.0 <= ts < 90.0 else 0.0)
+            rec.sample(OnboardEstimate(sid, tu, q, (b_onb, -0.02 * DEG, 0.0), _cov(1e-3, 1e-4), 15, 0), t_ns)
+            rec.reference({"system_id": sid, "time_us": tu, "q": list(q), "bias": [0.01 * DEG, -0.02 * DEG, 0.0],
+                           "cov": list(_cov(1e-3, 2e-4)), "nis": 3.0}, t_ns)
+            angle = 0.02 + 0.005 * rng.standard_normal()
+            if spike_at is not None and i == spike_at:
+                angle = 42.0
+            rec.metrics({"system_id": sid, "time_us": tu, "diff_angle_deg": angle,
+                         "att_d2": float(rng.chisquare(3)), "bias_diff_dps": [b_onb / DEG - 0.01, 0.0, 0.0],
+                         "bias_diff_norm_dps": abs(b_onb / DEG - 0.01),
+                         "bias_d2": 40.0 if 60.0 <= ts < 90.0 else float(rng.chisquare(3)),
+                         "sigma_ratio": [1.0] * 6, "ref_nis": 3.0, "parity_dps": 0.0, "parity_chi2": 1.0,
+                         "suspended": 20.0 <= ts < 25.0, "flags": []}, t_ns)
+            for t_ev, flag, kind in ((60.0, "BIAS_DIVERGENCE", "raise"), (90.0, "BIAS_DIVERGENCE", "clear"),
+                                     (150.0, "GYRO_FAULT", "raise")):
+                if abs(ts - t_ev) < 1e-9:
+                    msg = f"{flag} {kind}" + (f" {HOSTILE}" if hostile else "")
+                    rec.event({"time_us": tu, "time_s": ts, "flag": flag, "name": flag, "kind": kind,
+                               "message": msg, "evidence": {"bias_d2": 40.0, "note": HOSTILE if hostile else ""},
+                               "system_id": sid}, t_ns)
+        if i % 10 == 0:
+            lost += int(rng.integers(0, 3))
+            crc += int(i % 50 == 0)
+            skipped += 17 * int(i % 50 == 0)
+            rej += int(i % 70 == 0)
+            rec.link_stats({"bytes_in": 100 * i, "bytes_skipped": skipped, "crc_failures": crc,
+                            "lost_packets": lost, "rejected": {"quaternion_norm": rej, HOSTILE: 1},
+                            "counts": {"OnboardEstimate": i}}, t_ns)
+    rec.close()
+    return path
+
+
+def summary(verdict="fail"):
+    return {
+        "verdict": verdict,
+        "scenario": "bias_step <b>static</b>",
+        "counts": {"OnboardEstimate": 1800, "GyroSample": 18000},
+        "link": {"crc_failures": 4, "bytes_skipped": 68, "lost_packets": 170, "rejected": {"quaternion_norm": 3}},
+        "flags": [{"name": "BIAS_DIVERGENCE", "raised_s": 60.0, "cleared_s": 90.0, "evidence": {"bias_d2": 40.0}},
+                  {"name": "GYRO_FAULT", "raised_s": 150.0, "cleared_s": None, "evidence": {"x": HOSTILE}}],
+        "metrics": {"diff_angle_deg": {"max": 0.05, "p95": 0.03, "rms": 0.02},
+                    "bias_diff_dps": {"max": 0.05, "p95": 0.05, "rms": 0.02}},
+        "thresholds": {"ATTITUDE_DIVERGENCE": {"threshold": 14.16, "persistence_s": 3.0},
+                       "bias_divergence": {"threshold": 14.16, "min_diff_rad": 0.0}},
+        "outputs": {"mcap": "run.mcap", "summary": "summary.json"},
+    }
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    return write_run(d / "run.mcap", spike_at=777)
+
+
+def _pngs(text: str) -> list[bytes]:
+    return [base64.b64decode(m) for m in re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", text)]
+
+
+# -- the report ---------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rendered(run, tmp_path_factory):
+    """The report of the synthetic run, written once for the tests that only read it."""
+    s = summary("fail")
+    s["scenario"] = HOSTILE
+    out = R.write_report(run, s, tmp_path_factory.mktemp("out") / "report.html")
+    return out, out.read_text(encoding="utf-8")
+
+
+def test_report_has_verdict_flags_and_pngs(rendered):
+    out, text = rendered
+    assert out.name == "report.html" and out.exists()
+    assert not (out.parent / "report.html.tmp").exists()
+    assert "class='verdict fail'" in text and ">FAIL<" in text
+    for flag in ("BIAS_DIVERGENCE", "GYRO_FAULT"):
+        assert flag in text
+    assert "still raised" in text  # GYRO_FAULT never cleared
+    pngs = _pngs(text)
+    assert len(pngs) >= 4  # attitude, bias, flags, link
+    for png in pngs:
+        assert png.startswith(b"\x89PNG\r\n\x1a\n")
+    # self-contained: no external references, no scripts
+    assert not re.search(r"(src|href)=['\"](?!data:)", text)
+    assert "<link" not in text and "<script" not in text
+    # the largest difference angle (the one-sample spike) is reported; metrics and counts tables present
+    assert "42°" in text
+    assert "p95" in text and "GyroSample" in text and "quaternion_norm" in text
+    assert "plot failed" not in text
+    assert out.stat().st_size < 3_000_000
+
+
+def test_hostile_strings_are_escaped(rendered):
+    _, text = rendered
+    assert "<script" not in text and "<img src=x" not in text
+    assert "&lt;script&gt;alert(&#x27;x&#x27;)&lt;/script&gt;" in text  # event message / scenario, escaped
+    assert "onerror" in text  # present, but only as inert escaped text
+    for m in re.finditer(r"onerror", text):
+        assert "&lt;img src=x " in text[max(0, m.start() - 20):m.start()]
+
+
+def test_pass_verdict_and_mathtext_safe_labels(tmp_path):
+    """A short run; a rejected-value reason with matplotlib mathtext ($...$) must not break the plot."""
+    p = tmp_path / "short.mcap"
+    with Recorder(p, transport="mavlink") as rec:
+        for i in range(50):
+            tu = i * 100_000
+            rec.sample(OnboardEstimate(1, tu, (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), _cov(1e-3, 1e-4), 15, 0),
+                       T0 + tu * 1000)
+            rec.link_stats({"lost_packets": i, "crc_failures": 0, "bytes_skipped": 0,
+                            "rejected": {"$\\frac{bad$": i, "_under": 1}}, T0 + tu * 1000)
+        rec.event({"time_us": 1000, "flag": "$x^$", "kind": "raise", "message": "m"}, T0)
+    text = R.write_report(p, summary("pass"), tmp_path / "r.html", max_points=100).read_text()
+    assert "class='verdict pass'" in text and ">PASS<" in text
+    assert "plot failed" not in text
+    assert len(_pngs(text)) >= 3  # bias, flags, link
+
+
+def test_truncated_mcap_still_reports(run, tmp_path):
+    cut = tmp_path / "cut.mcap"
+    data = run.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    text = R.write_report(cut, summary(), tmp_path / "r.html").read_text()
+    assert "truncated" in text
+    assert len(_pngs(text)) >= 3
+    assert "BIAS_DIVERGENCE" in text
+
+
+def test_empty_summary_and_cut_to_header(run, tmp_path):
+    cut = tmp_path / "head.mcap"
+    cut.write_bytes(run.read_bytes()[:200])
+    text = R.write_report(cut, {}, tmp_path / "r.html").read_text()
+    assert "UNKNOWN" in text and "no estimates" in text.lower()
+
+
+def test_several_payloads_get_sections(tmp_path):
+    p = write_run(tmp_path / "two.mcap", seconds=20.0, systems=(1, 7), hostile=False)
+    text = R.write_report(p, summary(), tmp_path / "r.html", max_points=200).read_text()
+    assert "Payload system_id 1" in text and "Payload system_id 7" in text
+    assert len(_pngs(text)) >= 2 * 2 + 1
+
+
+# -- covariance layout --------------------------------------------------------------------------------------------
+
+
+def test_upper_triangle_diagonal_indices():
+    m = np.arange(36).reshape(6, 6)
+    m = m + m.T
+    packed = m[np.triu_indices(6)]  # row-major upper triangle
+    for i in range(6):
+        assert packed[R.upper_index(i, i)] == m[i, i]
+    assert tuple(R.upper_index(i, i) for i in range(3)) == R.ATT_DIAG
+    assert tuple(R.upper_index(i, i) for i in range(3, 6)) == R.BIAS_DIAG == (15, 18, 20)
+
+
+# -- decimation ---------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n,where", [(100_000, 54_321), (100_000, 0), (100_000, 99_999), (5, 2)])
+def test_decimation_keeps_single_sample_spike(n, where):
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal(n) * 0.01
+    v[where] = 1000.0
+    t = np.arange(n) * 0.1
+    td, vd = R.decimate(t, v, max_points=100)
+    assert len(vd) <= 2 * 100 + 2
+    assert vd.max() == 1000.0
+    assert td[np.argmax(vd)] == pytest.approx(t[where])
+    # a negative spike survives too, and the overall minimum is exact
+    v[where] = -1000.0
+    td, vd = R.decimate(t, v, max_points=100)
+    assert vd.min() == -1000.0 and vd.max() == pytest.approx(v.max())
+    assert np.all(np.diff(td) >= 0)  # time order kept
+
+
+def test_decimation_small_series_is_exact():
+    t = np.arange(10.0)
+    v = np.sin(t)
+    td, vd = R.decimate(t, v, max_points=100)
+    np.testing.assert_array_equal(td, t)
+    np.testing.assert_array_equal(vd, v)
+
+
+def test_decimator_skips_non_finite():
+    d = R.MinMaxDecimator(10)
+    for i, x in enumerate([1.0, None, float("nan"), float("inf"), "x", 2.0]):
+        d.add(i, x)
+    t, v = d.series()
+    assert list(v) == [1.0, 2.0] and d.skipped == 4
+
+
+def test_decimator_state_is_bounded():
+    d = R.MinMaxDecimator(max_points=64, block=256)
+    sizes = []
+    for k in range(1_000_000):
+        d.add(k * 0.1, math.sin(k))
+        if k in (10_000, 999_999):
+            sizes.append(d.state_size())
+    bound = 7 * 64 + 7 + 2 * 256
+    assert max(sizes) <= bound
+    assert len(d.buckets()) <= 64 + 1
+    assert d.count == 1_000_000
+    b = d.buckets()
+    assert b[:, 0].sum() == 1_000_000  # every sample accounted for in exactly one bucket
+
+
+def test_intervals_bounded():
+    iv = R.Intervals(cap=8)
+    for k in range(100):
+        iv.on(2.0 * k)
+        iv.off(2.0 * k + 1.0)
+    iv.on(500.0)
+    spans = iv.spans(600.0)
+    assert len(spans) == 9 and spans[-1] == (500.0, 600.0, True)
+    assert spans[0][0] == 0.0 and spans[-2][1] == 199.0
