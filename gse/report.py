@@ -48,6 +48,7 @@ TOPICS = ("/payload/estimate", "/reference/estimate", "/monitor/metrics", "/moni
 LINK_COUNTERS = ("lost_packets", "crc_failures", "bytes_skipped", "rejected")
 MAX_EVENTS_SHOWN = 300  # event rows kept for the events table (the rest are counted)
 MAX_INTERVALS = 512  # flag / suspension intervals kept per row; beyond that neighbours are merged
+MAX_PAYLOADS = 16  # system ids with their own section; messages of further ids are counted, not plotted
 MAX_REJECT_REASONS = 8  # rejected-value reasons plotted separately; more are summed into "other"
 
 
@@ -352,10 +353,15 @@ class _Collector:
         self.events_total = 0
         self.events_by_kind: dict[str, int] = {}
         self.topic_counts: dict[str, int] = {t: 0 for t in TOPICS}
+        self.ignored = 0  # messages of system ids past MAX_PAYLOADS
 
-    def payload(self, sid: Any) -> PayloadData:
+    def payload(self, sid: Any) -> PayloadData | None:
+        """The payload's accumulator; None (message counted in ``ignored``) past ``MAX_PAYLOADS`` system ids."""
         p = self.payloads.get(sid)
         if p is None:
+            if len(self.payloads) >= MAX_PAYLOADS:
+                self.ignored += 1
+                return None
             p = self.payloads[sid] = PayloadData(self.mp)
         return p
 
@@ -381,6 +387,8 @@ class _Collector:
         if t is None:
             return
         p = self.payload(_sid(d))
+        if p is None:
+            return
         p.time(t)
         if who == "onb":
             p.n_estimates += 1
@@ -407,6 +415,8 @@ class _Collector:
         if t is None:
             return
         p = self.payload(_sid(d))
+        if p is None:
+            return
         p.time(t)
         p.n_metrics += 1
         p.s("diff_angle_deg").add(t, _num(d.get("diff_angle_deg")))
@@ -446,6 +456,8 @@ class _Collector:
         if not flag or t is None or kind not in ("raise", "clear"):
             return
         p = self.payload(_sid(d))
+        if p is None:
+            return
         p.time(t)
         iv = p.flags.get(str(flag))
         if iv is None:
@@ -628,6 +640,48 @@ def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
     return _png(fig)
 
 
+def _plot_health(p: PayloadData, thresholds: Any) -> str | None:
+    """Reference NIS, parity χ² and the onboard/reference σ ratios, each with its flag's threshold (log y)."""
+    rows = []
+    if _has(p, "ref_nis"):
+        rows.append(("ref_nis", "reference NIS", "REFERENCE_INCONSISTENT", "window-mean threshold"))
+    if _has(p, "parity_chi2"):
+        rows.append(("parity_chi2", "parity χ² (1 dof)", "GYRO_FAULT", "threshold"))
+    if _has(p, "sigma_ratio_max") or _has(p, "sigma_ratio_min"):
+        rows.append(("sigma_ratio", "σ ratio onboard / reference", "COVARIANCE_MISMATCH", "limits"))
+    if not rows:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(len(rows), 1, figsize=(10, 1.0 + 1.9 * len(rows)), sharex=True, squeeze=False)
+    for ax, (key, label, flag, thr_label) in zip(axes[:, 0], rows):
+        names = ("sigma_ratio_max", "sigma_ratio_min") if key == "sigma_ratio" else (key,)
+        for k, name in enumerate(names):
+            if _has(p, name):
+                t, v = p.series[name].series()
+                pos = v > 0
+                ax.plot(t[pos], v[pos], lw=0.8, color=f"C{k}",
+                        label={"sigma_ratio_max": "largest of 6", "sigma_ratio_min": "smallest of 6"}.get(name, label))
+        thr = _threshold(thresholds, flag)
+        if thr and thr > 0:
+            ax.axhline(thr, color="C3", ls="--", lw=1, label=f"{flag} {thr_label} {thr:.4g}")
+            if key == "sigma_ratio":
+                ax.axhline(1.0 / thr, color="C3", ls="--", lw=1)
+        ax.set_yscale("log")
+        ax.set_ylabel(label, fontsize=9)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(loc="upper right", fontsize=8)
+    for ax in axes[:, 0]:
+        _shade(ax, p.suspended.spans(p.t_last), "comparison suspended")
+    axes[-1, 0].set_xlabel("payload time [s]")
+    _layout(fig)
+    return _png(fig)
+
+
+def _has(p: PayloadData, name: str) -> bool:
+    d = p.series.get(name)
+    return d is not None and d.count > 0
+
+
 def _plot_flags(p: PayloadData, fail_on: set[str]) -> str | None:
     names = sorted(p.flags)
     if not names:
@@ -801,6 +855,9 @@ def _payload_section(sid: Any, p: PayloadData, thresholds: Any, fail_on: set[str
                       "no monitor metrics for this payload"))
     parts.append("<h3>Gyro bias: onboard vs reference, ±3σ</h3>")
     parts.append(_img(_safe_plot(_plot_bias, p, thresholds), "onboard and reference bias", "no estimates for this payload"))
+    parts.append("<h3>Reference NIS, gyro parity, covariance ratio</h3>")
+    parts.append(_img(_safe_plot(_plot_health, p, thresholds), "monitor health",
+                      "no NIS, parity or sigma-ratio metrics for this payload"))
     parts.append("<h3>Flags timeline</h3>")
     parts.append(_img(_safe_plot(_plot_flags, p, fail_on), "flags timeline", "no flag was raised or cleared"))
     merged = sum(iv.merged for iv in p.flags.values())
@@ -872,13 +929,18 @@ def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os
     if not multi and None in c.payloads and len(sids) == 2:
         # one payload plus station-level events (no system_id): fold them into that payload's section
         other = next(s for s in sids if s is not None)
-        none = c.payloads.pop(None)
-        tgt = c.payloads[other]
+        none, tgt = c.payloads[None], c.payloads[other]
         for name, iv in none.flags.items():
-            tgt.flags.setdefault(name, iv)
-        sids = [other]
+            tgt.flags[name if name not in tgt.flags else f"{name} (no system_id)"] = iv
+        none.flags = {}
+        if not (none.n_estimates or none.n_reference or none.n_metrics):
+            del c.payloads[None]
+            sids = [other]
     if not sids:
         body.append("<p class='warn'>The log holds no estimates, metrics or events.</p>")
+    if c.ignored:
+        body.append(f"<p class='warn'>More than {MAX_PAYLOADS} system ids in the log: {c.ignored} messages of "
+                    f"further ids are not plotted.</p>")
     for sid in sorted(sids, key=lambda s: (s is None, str(s))):
         body.append(_payload_section(sid, c.payloads[sid], thresholds, fail_on, multi))
     body.append(_link_section(c, summary.get("link")))
