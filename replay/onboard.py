@@ -11,9 +11,15 @@ station must be able to catch it disagreeing. Same equations as DESIGN.md §4 (s
 - Update with ``q_m``, ``R`` (rad², full angle): ``z = 2 s Ξ(q̂)ᵀ q_m``, ``S = P_θθ + R``, ``K = P Hᵀ S⁻¹``,
   Joseph form, NIS gate ``zᵀS⁻¹z ≤ nis_gate`` (χ², 3 dof).
 - Optional constant steady-state gain (``steady_gain=True``): ``K`` per axis from python-control's ``dlqe`` on the
-  static single-axis model over one ACS period (``gse.steady_state.steady_gain_matrix``); ``P`` is then not
-  propagated and the reported covariance is the constant steady-state post-update covariance of the same ``dlqe``
-  solution (``P⁺ = P⁻ − K H P⁻`` per axis, attitude/bias cross term included).
+  static single-axis model over one ACS period (``gse.steady_state.steady_gain_matrix``); once the gain is constant
+  ``P`` is not propagated and the reported covariance is the constant steady-state post-update covariance of the
+  same ``dlqe`` solution (``P⁺ = P⁻ − K H P⁻`` per axis, attitude/bias cross term included), and the gate uses
+  ``S = P⁻_θθ + R``. The constant gain cannot acquire a turn-on bias (its bias loop has a time constant of minutes
+  and the gate then rejects the growing innovations), so the filter first runs with the propagated covariance
+  (acquisition) and switches to the constant gain after an accepted update leaves every diagonal element of P
+  within ``steady_switch_factor`` of P⁺_ss, or ``steady_acquisition_s`` after initialisation (0: constant from the
+  first update). The gain is the *static-body* design: under a spin P never reaches it (bias is far less observable),
+  so without ``steady_acquisition_s`` the filter stays time-varying there.
 
 Every array and scalar in the filter path is ``np.float32`` (constants too); inputs are converted once on entry and
 outputs converted to Python floats on exit. Time is the payload clock in integer µs; Δt = Δµs · 1e-6 in float32.
@@ -21,6 +27,7 @@ outputs converted to Python floats on exit. Time is the payload clock in integer
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -48,6 +55,16 @@ _K48 = F32(1.0 / 48.0)
 _EYE3 = np.eye(3, dtype=F32)
 _EYE6 = np.eye(6, dtype=F32)
 _IU = np.triu_indices(6)
+
+def _quiet(fn):
+    """Flight code does not trap floating-point exceptions: overflow/invalid give inf/NaN, caught by the health
+    check (EST_DIVERGED), not Python warnings."""
+    @functools.wraps(fn)
+    def wrapper(*a, **kw):
+        with np.errstate(all="ignore"):
+            return fn(*a, **kw)
+    return wrapper
+
 
 FAULT_KINDS = ("bias_sign", "no_exclusion", "wrong_dt", "skip_acs", "covariance_blowup", "bit_flip")
 _TARGETS = {"q0": ("q", 0), "q1": ("q", 1), "q2": ("q", 2), "q3": ("q", 3),
@@ -182,6 +199,8 @@ class OnboardFilter:
     ``initial_bias_sigma`` rad/s. ``nis_gate``: χ²(3) threshold or ``None``. ``steady_gain``: constant dlqe gain
     for ACS σ ``acs_sigma`` (rad, per axis) and ACS period ``1/acs_rate_hz`` (s). ``faults``: injected faults.
     ``stuck_after``: identical consecutive readings after which a gyro is declared stuck and excluded.
+    ``steady_switch_factor`` / ``steady_acquisition_s``: when the steady-gain filter leaves acquisition (module
+    docstring).
 
     Gyro exclusion is latched (until ``reset``); only the first failed gyro is excluded (with two failed the
     filter keeps the first exclusion and raises ``EST_DIVERGED``).
@@ -200,6 +219,8 @@ class OnboardFilter:
         faults: tuple[OnboardFault, ...] = (),
         stuck_after: int = 10,
         acs_rate_hz: float = 1.0,
+        steady_switch_factor: float = 2.0,
+        steady_acquisition_s: float | None = None,
     ) -> None:
         W64 = np.asarray(W, dtype=float)
         if W64.shape != (4, 3):
@@ -217,6 +238,10 @@ class OnboardFilter:
         self.nis_gate = None if nis_gate is None else F32(nis_gate)
         self.steady_gain = bool(steady_gain)
         self.K_ss = self.P_ss = self._Ppre_ss = None
+        self.steady_switch_factor = F32(steady_switch_factor)
+        self.steady_acquisition_s = None if steady_acquisition_s is None else float(steady_acquisition_s)
+        self.gain_constant = False  # True once the steady-gain filter runs on K_ss (no P propagation)
+        self._init_us: int | None = None
         if self.steady_gain:
             self.K_ss, self.P_ss, self._Ppre_ss = _steady_state(float(acs_sigma), sv, su, 1.0 / float(acs_rate_hz))
         self.faults = tuple(faults)
@@ -260,7 +285,7 @@ class OnboardFilter:
                 continue
             if f.kind == "covariance_blowup":
                 self.P = (self.P * F32(f.magnitude)).astype(F32, copy=False)
-                if self.steady_gain:  # the reported (constant) P is what the payload carries
+                if self.gain_constant:  # the reported (constant) P is what the payload carries
                     self.P_ss = (self.P_ss * F32(f.magnitude)).astype(F32, copy=False)
             elif f.kind == "bit_flip":
                 name, k = _TARGETS[f.target]
@@ -293,6 +318,7 @@ class OnboardFilter:
         if any(i != self.excluded_gyro for i in bad):
             self._status |= EST_DIVERGED  # a second gyro failed: no 3-gyro solution left
 
+    @_quiet
     def on_gyro(self, time_us: int, rates, status: int) -> None:
         """Take one gyro sample (``rates`` rad/s along the four sense axes, ``status`` GYRO_* bits): propagate from
         the filter time to ``time_us`` with the held rate of the previous sample, then hold this sample's body rate
@@ -328,7 +354,7 @@ class OnboardFilter:
         w = self._u + sign * self.b  # ω̂ = u − b̂ (u + b̂ under the bias_sign fault)
         r = _rotq(w * dt)
         self.q = _normalise(_qmul(r, self.q))
-        if self.steady_gain:
+        if self.gain_constant:
             return  # constant gain: P is not propagated
         theta = _attitude(r)
         phi = np.zeros((6, 6), dtype=F32)
@@ -346,12 +372,13 @@ class OnboardFilter:
     # ------------------------------------------------------------------ ACS path
     def _init_attitude(self, q: np.ndarray, R: np.ndarray) -> None:
         self.q = _normalise(q)
-        if not self.steady_gain:
+        if not self.gain_constant:
             self.P[:3, :] = _ZERO
             self.P[:, :3] = _ZERO
             self.P[:3, :3] = R
         self._pending_attitude_reset = False
 
+    @_quiet
     def on_acs(self, time_us: int, q, cov6) -> bool:
         """Apply an ACS attitude ``q`` (scalar-last) with covariance ``cov6`` (rad², full angle, upper triangle
         xx, xy, xz, yy, yz, zz, or 3×3) at ``time_us``. The first initialises ``q̂ = q, b̂ = 0,
@@ -361,11 +388,12 @@ class OnboardFilter:
         R = _sym3(cov6)
         if self.q is None:
             self.b = np.zeros(3, dtype=F32)
-            self.P = self.P_ss.copy() if self.steady_gain else np.zeros((6, 6), dtype=F32)
-            if not self.steady_gain:
-                self.P[3:, 3:] = self.initial_bias_sigma * self.initial_bias_sigma * _EYE3
+            self.P = np.zeros((6, 6), dtype=F32)
+            self.P[3:, 3:] = self.initial_bias_sigma * self.initial_bias_sigma * _EYE3
             self._init_attitude(qm, R)
-            self.time_us = time_us
+            self.time_us = self._init_us = time_us
+            if self.steady_gain and self.steady_acquisition_s == 0.0:
+                self.gain_constant = True
             self._status = (self._status | EST_INITIALISED) & ~EST_ACS_REJECTED
             self.accepted += 1
             self.nis = None
@@ -389,18 +417,28 @@ class OnboardFilter:
         if ok:
             self.accepted += 1
             self._status &= ~EST_ACS_REJECTED
+            if self.steady_gain and not self.gain_constant:
+                self._maybe_switch(time_us)
         else:
             self.rejected += 1
             self._status |= EST_ACS_REJECTED
         self._one_shots(time_us)
         return ok
 
+    def _maybe_switch(self, time_us: int) -> None:
+        """Leave acquisition: P near the steady state, or the acquisition time is over."""
+        near = bool(np.all(np.diag(self.P) <= self.steady_switch_factor * np.diag(self.P_ss)))
+        late = (self.steady_acquisition_s is not None
+                and (time_us - self._init_us) * 1e-6 >= self.steady_acquisition_s)
+        if near or late:
+            self.gain_constant = True
+
     def _update(self, qm: np.ndarray, R: np.ndarray) -> bool:
         q = self.q
         s = _ONE if np.dot(qm, q) >= _ZERO else -_ONE
         z = _TWO * s * (_xi(q).T @ qm)  # full-angle innovation, rad
-        if self.steady_gain:
-            Sinv = _inv3(self._Ppre_ss + R)
+        if self.gain_constant:
+            Sinv = _inv3(self._Ppre_ss[:3, :3] + R)
             K = self.K_ss
         else:
             Sinv = _inv3(self.P[:3, :3] + R)
@@ -410,7 +448,7 @@ class OnboardFilter:
         if not np.isfinite(nis) or (self.nis_gate is not None and nis > self.nis_gate):
             return False
         dx = K @ z
-        if not self.steady_gain:
+        if not self.gain_constant:
             ikh = _EYE6.copy()
             ikh[:, :3] -= K
             P = ikh @ self.P @ ikh.T + K @ R @ K.T
@@ -425,11 +463,14 @@ class OnboardFilter:
         ``RESET_BIAS`` sets b̂ = 0 with the initial bias σ (cross terms zeroed) now. Also clears a latched gyro
         exclusion and the divergence flag."""
         what = int(what)
+        if what & (RESET_ATTITUDE | RESET_BIAS) and self.gain_constant and self.steady_acquisition_s != 0.0:
+            self.P = self.P_ss.copy()  # back to acquisition from the steady-state covariance
+            self.gain_constant = False
         if what & RESET_ATTITUDE:
             self._pending_attitude_reset = True
         if what & RESET_BIAS:
             self.b = np.zeros(3, dtype=F32)
-            if not self.steady_gain:
+            if not self.gain_constant:
                 self.P[3:, :] = _ZERO
                 self.P[:, 3:] = _ZERO
                 self.P[3:, 3:] = self.initial_bias_sigma * self.initial_bias_sigma * _EYE3
@@ -443,7 +484,7 @@ class OnboardFilter:
     @property
     def covariance(self) -> np.ndarray:
         """The reported 6×6 covariance (float32): propagated P, or the constant steady-state P⁺."""
-        return self.P_ss if self.steady_gain else self.P
+        return self.P_ss if self.gain_constant else self.P
 
     def _health(self) -> int:
         P = self.covariance
@@ -459,6 +500,7 @@ class OnboardFilter:
             return 0xF
         return 0xF & ~(1 << self.excluded_gyro)
 
+    @_quiet
     def estimate(self, system_id: int, time_us: int) -> OnboardEstimate | None:
         """The estimate as the payload reports it (None before initialisation): Python floats from float32."""
         if self.q is None:
