@@ -32,20 +32,22 @@ def _cov(att_sigma: float, bias_sigma: float) -> tuple[float, ...]:
 
 
 def write_run(path, *, seconds=180.0, systems=(1,), spike_at=None, hostile=True, chunk_interval_s=1.0):
-    """A synthetic 10 Hz run per payload: onboard + reference estimate + metrics; a BIAS_DIVERGENCE raised at
-    60 s and cleared at 90 s, a GYRO_FAULT raised at 150 s and never cleared, the comparison suspended 20–25 s,
-    link stats at 1 Hz with growing counters."""
+    """A synthetic 10 Hz run per payload: onboard + reference estimate + metrics; a bias error with
+    BIAS_DIVERGENCE raised at 1/3 of the run and cleared at 1/2, a GYRO_FAULT raised at 5/6 and never cleared,
+    the comparison suspended over 1/9..5/36 of the run, link stats at 1 Hz with growing counters."""
     rng = np.random.default_rng(3)
     rec = Recorder(path, transport="mavlink", chunk_interval_s=chunk_interval_s)
     n = int(round(seconds * 10))
     q = (0.0, 0.0, 0.0, 1.0)
     lost = crc = skipped = rej = 0
+    t1, t2, t3 = 1.0 + round(seconds / 3), 1.0 + round(seconds / 2), 1.0 + round(seconds * 5 / 6)
+    s1, s2 = 1.0 + seconds / 9, 1.0 + seconds * 5 / 36
     for i in range(n):
         t_ns = T0 + i * 100_000_000
         tu = 1_000_000 + i * 100_000
         ts = tu * 1e-6
         for sid in systems:
-            b_onb = 0.01 * DEG + (0.05 * DEG if 60.0 <= ts < 90.0 else 0.0)
+            b_onb = 0.01 * DEG + (0.05 * DEG if t1 <= ts < t2 else 0.0)
             rec.sample(OnboardEstimate(sid, tu, q, (b_onb, -0.02 * DEG, 0.0), _cov(1e-3, 1e-4), 15, 0), t_ns)
             rec.reference({"system_id": sid, "time_us": tu, "q": list(q), "bias": [0.01 * DEG, -0.02 * DEG, 0.0],
                            "cov": list(_cov(1e-3, 2e-4)), "nis": 3.0}, t_ns)
@@ -55,11 +57,11 @@ def write_run(path, *, seconds=180.0, systems=(1,), spike_at=None, hostile=True,
             rec.metrics({"system_id": sid, "time_us": tu, "diff_angle_deg": angle,
                          "att_d2": float(rng.chisquare(3)), "bias_diff_dps": [b_onb / DEG - 0.01, 0.0, 0.0],
                          "bias_diff_norm_dps": abs(b_onb / DEG - 0.01),
-                         "bias_d2": 40.0 if 60.0 <= ts < 90.0 else float(rng.chisquare(3)),
+                         "bias_d2": 40.0 if t1 <= ts < t2 else float(rng.chisquare(3)),
                          "sigma_ratio": [1.0] * 6, "ref_nis": 3.0, "parity_dps": 0.0, "parity_chi2": 1.0,
-                         "suspended": 20.0 <= ts < 25.0, "flags": []}, t_ns)
-            for t_ev, flag, kind in ((60.0, "BIAS_DIVERGENCE", "raise"), (90.0, "BIAS_DIVERGENCE", "clear"),
-                                     (150.0, "GYRO_FAULT", "raise")):
+                         "suspended": s1 <= ts < s2, "flags": []}, t_ns)
+            for t_ev, flag, kind in ((t1, "BIAS_DIVERGENCE", "raise"), (t2, "BIAS_DIVERGENCE", "clear"),
+                                     (t3, "GYRO_FAULT", "raise")):
                 if abs(ts - t_ev) < 1e-9:
                     msg = f"{flag} {kind}" + (f" {HOSTILE}" if hostile else "")
                     rec.event({"time_us": tu, "time_s": ts, "flag": flag, "name": flag, "kind": kind,
@@ -97,6 +99,12 @@ def summary(verdict="fail"):
 def run(tmp_path_factory):
     d = tmp_path_factory.mktemp("run")
     return write_run(d / "run.mcap", spike_at=777)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """20 s, two payloads (system ids 1 and 7)."""
+    return write_run(tmp_path_factory.mktemp("small") / "two.mcap", seconds=20.0, systems=(1, 7), hostile=False)
 
 
 def _pngs(text: str) -> list[bytes]:
@@ -163,9 +171,9 @@ def test_pass_verdict_and_mathtext_safe_labels(tmp_path):
     assert len(_pngs(text)) >= 3  # bias, flags, link
 
 
-def test_truncated_mcap_still_reports(run, tmp_path):
+def test_truncated_mcap_still_reports(small_run, tmp_path):
     cut = tmp_path / "cut.mcap"
-    data = run.read_bytes()
+    data = small_run.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.6)])
     text = R.write_report(cut, summary(), tmp_path / "r.html").read_text()
     assert "truncated" in text
@@ -180,11 +188,11 @@ def test_empty_summary_and_cut_to_header(run, tmp_path):
     assert "UNKNOWN" in text and "no estimates" in text.lower()
 
 
-def test_several_payloads_get_sections(tmp_path):
-    p = write_run(tmp_path / "two.mcap", seconds=20.0, systems=(1, 7), hostile=False)
-    text = R.write_report(p, summary(), tmp_path / "r.html", max_points=200).read_text()
+def test_several_payloads_get_sections(small_run, tmp_path):
+    text = R.write_report(small_run, summary(), tmp_path / "r.html", max_points=200).read_text()
     assert "Payload system_id 1" in text and "Payload system_id 7" in text
-    assert len(_pngs(text)) >= 2 * 2 + 1
+    assert "plot failed" not in text
+    assert len(_pngs(text)) == 2 * 4 + 1  # per payload: attitude, bias, health, flags; the link once
 
 
 # -- covariance layout --------------------------------------------------------------------------------------------
