@@ -395,7 +395,9 @@ def test_no_exclusion_keeps_the_stuck_gyro():
     # a gyro frozen while the bias moves its reading: the unexcluded filter is biased on that sense axis
     h = W[2]
     stuck_err = abs(h @ (b.b - BIAS_TRUE))
-    print("no_exclusion: bias error along the stuck axis", stuck_err, "nominal", abs(h @ (a.b - BIAS_TRUE)))
+    nominal_err = abs(h @ (a.b - BIAS_TRUE))
+    print("no_exclusion: bias error along the stuck axis", stuck_err, "nominal", nominal_err)
+    assert stuck_err > 3 * nominal_err  # the frozen reading's noise sample is now a permanent rate error
 
 
 def test_gyro_fault_status_bit_excludes_and_no_exclusion_overrides():
