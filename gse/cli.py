@@ -77,6 +77,157 @@ def _print_montecarlo(s: dict) -> None:
             f"convergence {s['convergence_time_s']:.1f} s   verdict [bold]{s['verdict']}[/]")
 
 
+def _signing_key(args):
+    """The MAVLink signing key from ``--signing-key-file`` or the ``GSE_SIGNING_KEY`` environment variable (hex);
+    never from a visible command-line argument, never printed."""
+    import os
+
+    from decoders.mavlink import load_signing_key
+
+    src = getattr(args, "signing_key_file", None) or os.environ.get("GSE_SIGNING_KEY")
+    if not src:
+        return None
+    try:
+        return load_signing_key(src)
+    except (ValueError, OSError) as e:
+        raise UsageError(f"signing key: {e}") from None
+
+
+def _station_config(args, recorded: dict | None = None):
+    from .config import ConfigError, StationConfig, load_config
+
+    try:
+        if args.config:
+            return load_config(args.config)
+        if recorded is not None:
+            return StationConfig.from_json(recorded, where="recorded configuration")
+        return load_config(None)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+
+
+def open_input(path: str, config, signing_key=None):
+    """A recorded file as a Source: ``.mcap`` (its raw channel), ``.tlog``, ``.log``/``.asc``/``.blf``."""
+    from decoders.links import open_source
+    from decoders.source import SourceError
+
+    from .mcap_source import McapRawSource
+
+    try:
+        if path.lower().endswith(".mcap"):
+            return McapRawSource(path, limits=config.limits(), signing_key=signing_key)
+        return open_source(path, limits=config.limits(), signing_key=signing_key)
+    except SourceError as e:
+        raise UsageError(str(e)) from None
+
+
+def recorded_config(path: str) -> dict | None:
+    """The station configuration stored in a gse MCAP log's metadata, if any."""
+    import json
+
+    from .logread import read_metadata
+
+    try:
+        meta = read_metadata(path)
+    except Exception:  # noqa: BLE001 - a damaged log has no usable metadata; decoding still proceeds
+        return None
+    js = meta.get("gse.config", {}).get("json")
+    return json.loads(js) if js else None
+
+
+def _print_run(summary: dict) -> None:
+    from rich.console import Console
+
+    c = Console(stderr=False)
+    v = summary["verdict"]
+    colour = "green" if v == "pass" else "red"
+    m = summary["metrics"]["diff_angle_deg"]
+    c.print(f"verdict [bold {colour}]{v}[/]   counts {summary['counts']}")
+    if m.get("n"):
+        c.print(f"difference angle: max {m['max']:.4f}°, p95 {m['p95']:.4f}°, RMS {m['rms']:.4f}°")
+    link = summary["link"]
+    c.print(f"link: CRC failures {link['crc_failures']}, bytes skipped {link['bytes_skipped']}, lost packets "
+            f"{link['lost_packets']}, rejected {link['rejected'] or 0}")
+    for f in summary["flags"]:
+        cleared = "open" if f["cleared_s"] is None else f"{f['cleared_s']:.2f} s"
+        c.print(f"  flag {f['name']} (payload {f.get('system_id', '')}) raised {f['raised_s']:.2f} s, cleared {cleared}")
+    if summary.get("input_truncated"):
+        c.print("[yellow]input log was truncated: analysed what was there[/]")
+    c.print(f"outputs: {', '.join(summary['outputs'].values())}")
+
+
+def _cmd_analyze(args) -> int:
+    from .outputs import OutputExistsError
+    from .run import run_station
+
+    path = args.file
+    recorded = recorded_config(path) if path.lower().endswith(".mcap") else None
+    config = _station_config(args, recorded)
+    source = open_input(path, config, _signing_key(args))
+    import os
+
+    size = os.path.getsize(path) if os.path.isfile(path) else 0
+    from rich.progress import BarColumn, Progress, TextColumn
+
+    try:
+        with Progress(TextColumn("[bold]analyze[/] {task.description}"), BarColumn(),
+                      TextColumn("{task.fields[n]} raw units"), transient=True, disable=args.quiet) as bar:
+            task = bar.add_task(os.path.basename(path), total=None, n=0)
+            tick = [0]
+
+            def on_item(station, item):
+                tick[0] += 1
+                if tick[0] % 2000 == 0:
+                    done = station.link_stats.bytes_in
+                    bar.update(task, n=station.raw_units, total=size or None, completed=min(done, size))
+
+            res = run_station(source, args.out, config, force=args.force, source_desc=path, on_item=on_item,
+                              write_report=not args.no_report)
+    except OutputExistsError as e:
+        source.close()
+        raise UsageError(str(e)) from None
+    if not args.quiet:
+        _print_run(res.summary)
+    return res.exit_code
+
+
+def _cmd_live(args) -> int:
+    from decoders.links import open_source
+    from decoders.source import SourceError
+
+    from .live_display import LiveDisplay
+    from .outputs import OutputExistsError, prepare_out_dir
+    from .run import run_station
+
+    config = _station_config(args)
+    try:
+        prepare_out_dir(args.out, args.force)
+    except OutputExistsError as e:
+        raise UsageError(str(e)) from None
+    try:
+        source = open_source(args.link, limits=config.limits(), signing_key=_signing_key(args))
+    except SourceError as e:
+        raise UsageError(str(e)) from None
+    display = LiveDisplay(f"gse live {args.link}", enabled=not args.quiet)
+    with display:
+        res = run_station(source, args.out, config, force=True, source_desc=args.link, duration_s=args.duration,
+                          on_item=display.update, on_event=display.event, write_report=not args.no_report)
+    if not args.quiet:
+        _print_run(res.summary)
+    return res.exit_code
+
+
+def _add_common(p, config=True):
+    p.add_argument("--out", required=True, help="output directory (must be empty unless --force)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty output directory")
+    if config:
+        p.add_argument("--config", help="station configuration TOML ([payload], [station], [monitor])")
+    p.add_argument("--signing-key-file", help="MAVLink 2 signing key file (32 bytes, or 64 hex digits); or set "
+                   "GSE_SIGNING_KEY to the hex key")
+    p.add_argument("--no-report", action="store_true", help="skip report.html")
+    p.add_argument("--quiet", action="store_true", help="no progress or display")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="gse",
@@ -104,6 +255,34 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     mc.add_argument("--quiet", action="store_true", help="no progress bar or table")
     mc.set_defaults(func=_cmd_montecarlo)
+
+    an = sub.add_parser(
+        "analyze",
+        help="analyse a recorded log (.tlog, .log/.asc/.blf, .mcap)",
+        description="Decode a recorded log, re-run the reference MEKF on the payload's own inputs, compare with the "
+        "onboard estimate, and write run.mcap, summary.json and report.html. For a gse .mcap log the raw packets "
+        "are decoded again and the recorded station configuration is used unless --config is given.",
+        epilog="Example: gse analyze pass.tlog --out out/pass   (exit 0 pass, 1 fail, 2 bad usage/input)",
+    )
+    an.add_argument("file", help="recorded log: .tlog, candump .log, .asc, .blf, or a gse .mcap")
+    _add_common(an)
+    an.set_defaults(func=_cmd_analyze)
+
+    from decoders.links import describe_links
+
+    lv = sub.add_parser(
+        "live",
+        help="monitor a live MAVLink or CAN link",
+        description="Receive payload telemetry on a live link, monitor it with a live terminal display, and record "
+        "run.mcap, summary.json and report.html. Ctrl-C finishes the MCAP and the summary cleanly.",
+        epilog="Links:\n" + describe_links() + "\n\nExample: gse live udpin:127.0.0.1:14550 --out out/bench "
+        "--duration 600",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    lv.add_argument("link", help="connection string (see below)")
+    lv.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
+    _add_common(lv)
+    lv.set_defaults(func=_cmd_live)
     return p
 
 

@@ -1,0 +1,349 @@
+"""The one pipeline every source goes through: source → decoder → time ordering → reference MEKF → monitor →
+recorder.
+
+Live links, recorded files, MCAP logs and the simulated payload all arrive as ``Received`` items (raw unit +
+decoded samples) and are handled by ``Station.process``; nothing else feeds the reference or the monitor.
+
+- Every raw unit is recorded first (``/raw/*``), then its samples on their ``/payload/*`` topics, so the log keeps
+  what arrived even if the station cannot use it.
+- Samples are put in payload-time order per payload in a bounded reorder window (``reorder_window_s`` of payload
+  time). A sample older than what was already processed is *late*; a second copy of a sample is a *duplicate*;
+  both are counted and not processed (the reference cannot go back in time).
+- Each payload (``system_id``) has its own reference filter and monitor.
+- Memory is bounded: the reorder window, the metric histograms and the flag list, never the log's length.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from decoders.samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.source import Received
+from decoders.stats import LinkStats
+
+from .config import StationConfig
+from .monitor import Event, Monitor
+from .reference import ReferenceFilter
+
+#: Processing order of samples stamped with the same payload time.
+_RANK = {GyroSample: 0, AcsAttitude: 1, OnboardEstimate: 2, PayloadStatus: 3}
+#: summary.json ``counts`` names per sample type.
+COUNT_NAMES = {GyroSample: "gyro", AcsAttitude: "acs_attitude", OnboardEstimate: "estimate",
+               PayloadStatus: "status", AcsStimulus: "stimulus", FilterReset: "reset"}
+
+
+class Histogram:
+    """Streaming max / RMS / percentiles of a non-negative quantity, in constant memory.
+
+    Log-spaced bins from ``lo`` to ``hi`` (200 per decade: percentiles to about 1.2 % relative); values below
+    ``lo`` fall in the first bin, above ``hi`` in the last. Max, mean square and count are exact.
+    """
+
+    def __init__(self, lo: float = 1e-9, hi: float = 1e6, per_decade: int = 200) -> None:
+        self.lo = lo
+        self.per_decade = per_decade
+        self.n_bins = int(math.ceil(math.log10(hi / lo) * per_decade)) + 1
+        self.counts = np.zeros(self.n_bins, dtype=np.int64)
+        self.n = 0
+        self.sum_sq = 0.0
+        self.max = 0.0
+
+    def add(self, x: float) -> None:
+        if not math.isfinite(x):
+            return
+        x = abs(x)
+        self.n += 1
+        self.sum_sq += x * x
+        if x > self.max:
+            self.max = x
+        i = 0 if x <= self.lo else min(self.n_bins - 1, int(math.log10(x / self.lo) * self.per_decade) + 1)
+        self.counts[i] += 1
+
+    def percentile(self, p: float) -> float | None:
+        """The upper edge of the bin holding the p-th percentile (never above the exact max)."""
+        if self.n == 0:
+            return None
+        k = int(np.searchsorted(np.cumsum(self.counts), math.ceil(p / 100.0 * self.n)))
+        edge = self.lo * 10 ** (k / self.per_decade)
+        return min(edge, self.max)
+
+    def summary(self) -> dict:
+        if self.n == 0:
+            return {"max": None, "p95": None, "rms": None, "n": 0}
+        return {"max": self.max, "p95": self.percentile(95.0), "rms": math.sqrt(self.sum_sq / self.n), "n": self.n}
+
+
+class ReorderBuffer:
+    """Puts samples of one payload in payload-time order within ``window_us`` of payload time.
+
+    ``push`` returns the samples that can be released (in order); ``flush`` the rest. A sample older than the last
+    released one is ``late``; a repeat of one already seen (same type, time and counter) is a ``duplicate``.
+    """
+
+    def __init__(self, window_us: int) -> None:
+        self.window_us = window_us
+        self._heap: list = []
+        self._seq = 0
+        self._newest = -(1 << 62)
+        self.released_until = -(1 << 62)
+        self._seen: dict = {}  # key -> time_us, for duplicates, pruned behind the window
+        self.late = 0
+        self.duplicate = 0
+
+    @staticmethod
+    def _key(s):
+        return (type(s), s.time_us, getattr(s, "counter", None))
+
+    def push(self, s, log_time_ns: int) -> list:
+        t = s.time_us
+        if t < self.released_until:
+            self.late += 1
+            return []
+        key = self._key(s)
+        if key in self._seen:
+            self.duplicate += 1
+            return []
+        self._seen[key] = t
+        heapq.heappush(self._heap, (t, _RANK.get(type(s), 9), self._seq, s, log_time_ns))
+        self._seq += 1
+        if t > self._newest:
+            self._newest = t
+        return self._release(self._newest - self.window_us)
+
+    def flush(self) -> list:
+        return self._release(1 << 62)
+
+    def _release(self, until: int) -> list:
+        out = []
+        h = self._heap
+        while h and h[0][0] <= until:
+            t, _r, _q, s, lt = heapq.heappop(h)
+            self.released_until = t
+            out.append((s, lt))
+        if len(self._seen) > 4 * len(h) + 64:
+            floor = self.released_until
+            self._seen = {k: v for k, v in self._seen.items() if v >= floor}
+        return out
+
+
+@dataclass
+class PayloadChannel:
+    """Reference filter, monitor and statistics of one payload."""
+
+    system_id: int
+    reference: ReferenceFilter
+    monitor: Monitor
+    reorder: ReorderBuffer
+    diff_angle: Histogram = field(default_factory=Histogram)
+    bias_diff: Histogram = field(default_factory=Histogram)
+    gaps: Counter = field(default_factory=Counter)
+    last_time_us: int | None = None
+    next_link_us: int | None = None
+    last_metrics: dict | None = None
+
+
+class Station:
+    """The station's core loop for one run. ``process`` each ``Received``; ``finish`` for the summary.
+
+    ``recorder`` may be None (no MCAP). ``link_stats`` is the source's LinkStats (read at each link check).
+    ``on_event`` is called with each monitor event (the live display uses it).
+    """
+
+    def __init__(self, config: StationConfig, recorder=None, link_stats: LinkStats | None = None,
+                 on_event=None) -> None:
+        self.config = config
+        self.recorder = recorder
+        self.link_stats = link_stats if link_stats is not None else LinkStats()
+        self.on_event = on_event
+        self.channels: dict[int, PayloadChannel] = {}
+        self.counts: Counter = Counter()
+        self.raw_units = 0
+        self.events: list[dict] = []  # bounded by the number of flag changes, not by the log length
+        self._ref_settings = config.reference_settings()
+        self._window_us = int(config.station.reorder_window_s * 1e6)
+        self._link_period_us = int(config.station.link_stats_period_s * 1e6)
+        self._started = time.time()
+        self._last_rx_ns = 0
+
+    # ------------------------------------------------------------------ input
+    def process(self, item: Received) -> None:
+        """Record one raw unit and its samples, and run what is ready through reference and monitor."""
+        rec = self.recorder
+        self.raw_units += 1
+        rx = item.rx_time_ns
+        if rx:
+            self._last_rx_ns = rx
+        else:
+            rx = self._last_rx_ns
+        if rec is not None and item.raw:
+            rec.raw(item)
+        for s in item.samples:
+            self.counts[COUNT_NAMES.get(type(s), type(s).__name__)] += 1
+            if rec is not None:
+                rec.sample(s, rx)
+            if type(s) in _RANK:
+                ch = self._channel(s.system_id)
+                for sample, lt in ch.reorder.push(s, rx):
+                    self._handle(ch, sample, lt)
+
+    def _channel(self, system_id: int) -> PayloadChannel:
+        ch = self.channels.get(system_id)
+        if ch is None:
+            ch = PayloadChannel(
+                system_id=system_id,
+                reference=ReferenceFilter(self._ref_settings),
+                monitor=Monitor(self.config.monitor, system_id=system_id, geometry=self._ref_settings.geometry),
+                reorder=ReorderBuffer(self._window_us),
+            )
+            self.channels[system_id] = ch
+        return ch
+
+    # ------------------------------------------------------------------ per sample, in payload-time order
+    def _handle(self, ch: PayloadChannel, s, log_time_ns: int) -> None:
+        mon = ch.monitor
+        ref = ch.reference
+        events: list[Event] = []
+        t = s.time_us
+        cls = type(s)
+        if cls is GyroSample:
+            gap = ref.on_gyro(s)
+            if gap is not None:
+                ch.gaps["gyro"] += gap.count
+                events += mon.on_input_gap(gap.time_us, gap.what, gap.count)
+            events += mon.on_gyro(s)
+        elif cls is AcsAttitude:
+            nis, accepted, gap = ref.on_acs(s)
+            if gap is not None:
+                ch.gaps["acs"] += gap.count
+                events += mon.on_input_gap(gap.time_us, gap.what, gap.count)
+            if nis is not None:
+                events += mon.on_reference_update(t, nis, accepted)
+            events += mon.on_acs(s)
+        elif cls is OnboardEstimate:
+            if ref.initialised:
+                ref.propagate_to(t)
+                q, b, P = ref.state()
+                metrics, ev = mon.on_compare(s, q, b, P)
+                events += ev
+                ch.last_metrics = metrics
+                if not metrics.get("suspended"):
+                    ch.diff_angle.add(metrics["diff_angle_deg"])
+                    ch.bias_diff.add(metrics["bias_diff_norm_dps"])
+                if self.recorder is not None:
+                    self.recorder.reference(ref.as_dict(ch.system_id), log_time_ns)
+                    self.recorder.metrics(metrics, log_time_ns)
+        # PayloadStatus: counted and recorded only.
+        if ch.last_time_us is None or t > ch.last_time_us:
+            ch.last_time_us = t
+        events += mon.on_time(t)
+        if ch.next_link_us is None:
+            ch.next_link_us = t + self._link_period_us
+        elif t >= ch.next_link_us:
+            ch.next_link_us = t + self._link_period_us
+            events += mon.on_link(t, self.link_stats)
+            if self.recorder is not None:
+                d = self.link_stats.as_dict()
+                d["time_us"] = t
+                d["system_id"] = ch.system_id
+                self.recorder.link_stats(d, log_time_ns)
+        if events:
+            self._emit(ch, events, log_time_ns)
+
+    def _emit(self, ch: PayloadChannel, events: list[Event], log_time_ns: int) -> None:
+        for e in events:
+            if e.flag == "GYRO_FAULT" and e.kind in ("raise", "clear"):
+                g = e.evidence.get("gyro") if isinstance(e.evidence, dict) else None
+                if isinstance(g, int) and 0 <= g < 4:
+                    ch.reference.exclude_gyro(g if e.kind == "raise" else None)
+            d = e.as_dict()
+            self.events.append(d)
+            if self.recorder is not None:
+                self.recorder.event(d, log_time_ns)
+            if self.on_event is not None:
+                self.on_event(d)
+
+    # ------------------------------------------------------------------ end of run
+    def finish(self) -> dict:
+        """Flush the reorder windows, close the monitors, and return the summary (without outputs)."""
+        for ch in self.channels.values():
+            for sample, lt in ch.reorder.flush():
+                self._handle(ch, sample, lt)
+            if ch.last_time_us is not None:
+                events = ch.monitor.on_link(ch.last_time_us, self.link_stats)
+                events += ch.monitor.finish(ch.last_time_us)
+                if events:
+                    self._emit(ch, events, self._last_rx_ns)
+        return self.summary()
+
+    def verdict(self) -> str:
+        return "fail" if any(ch.monitor.verdict() == "fail" for ch in self.channels.values()) else "pass"
+
+    def summary(self) -> dict:
+        st = self.link_stats.as_dict()
+        late = sum(ch.reorder.late for ch in self.channels.values())
+        dup = sum(ch.reorder.duplicate for ch in self.channels.values())
+        da, bd = Histogram(), Histogram()
+        payloads = {}
+        flags = []
+        for sid in sorted(self.channels):
+            ch = self.channels[sid]
+            for h, agg in ((ch.diff_angle, da), (ch.bias_diff, bd)):
+                agg.counts += h.counts
+                agg.n += h.n
+                agg.sum_sq += h.sum_sq
+                agg.max = max(agg.max, h.max)
+            ch_flags = [
+                {"name": f.name, "raised_s": f.raised_s, "cleared_s": f.cleared_s, "evidence": f.evidence,
+                 "system_id": sid}
+                for f in ch.monitor.flags
+            ]
+            flags += ch_flags
+            ref = ch.reference
+            payloads[str(sid)] = {
+                "verdict": ch.monitor.verdict(),
+                "flags": ch_flags,
+                "metrics": {"diff_angle_deg": ch.diff_angle.summary(), "bias_diff_dps": ch.bias_diff.summary()},
+                "reference": {
+                    "initialised": ref.initialised,
+                    "gyro_used": ref.gyro_used,
+                    "acs_used": ref.acs_used,
+                    "acs_rejected": int(ref.filter.rejected[0]) if ref.initialised else 0,
+                    "excluded_gyro": ref.excluded_gyro,
+                    "gaps": dict(sorted(ch.gaps.items())),
+                },
+                "late": ch.reorder.late,
+                "duplicate": ch.reorder.duplicate,
+            }
+        flags.sort(key=lambda f: (f["raised_s"], f["name"], f["system_id"]))
+        counts = dict(sorted(self.counts.items()))
+        return {
+            "verdict": self.verdict(),
+            "counts": counts,
+            "raw_units": self.raw_units,
+            "ordering": {"late": late, "duplicate": dup},
+            "link": {
+                "crc_failures": st["crc_failures"],
+                "bytes_skipped": st["bytes_skipped"],
+                "lost_packets": st["lost_packets"],
+                "rejected": st["rejected"],
+                "unknown_ids": st["unknown_ids"],
+                "malformed": st["malformed"],
+                "signing": st["signing"],
+                "bytes_in": st["bytes_in"],
+                "frames_in": st["frames_in"],
+                "lost_by_stream": st["lost_by_stream"],
+                "dropped": st["dropped"],
+            },
+            "flags": flags,
+            "metrics": {"diff_angle_deg": da.summary(), "bias_diff_dps": bd.summary()},
+            "payloads": payloads,
+            "thresholds": self.config.monitor.as_dict(),
+            "fail_on": list(self.config.monitor.fail_on),
+            "config": self.config.as_dict(),
+        }

@@ -1,0 +1,171 @@
+"""The station's reference filter: the reference MEKF (batch of one) fed with exactly the payload's inputs.
+
+Rules, stated once (docs/architecture.md):
+
+- Time is the payload clock (int µs). A gyro sample holds its body rate ``u = W⁺ s`` from its time until the next
+  sample (zero-order hold forward), as the payload does; the filter is propagated to each input's time with the
+  held rate, in sub-steps of at most 1.5 gyro periods.
+- The filter starts at the first ACS attitude: ``q̂ = q_m``, ``b̂ = 0``, ``P = diag(R, σ_b0² I)``.
+- An ACS attitude is applied at the payload's receive time ``time_us`` (when the payload applied it).
+- Missing gyro samples (a jump in the sample counter) are bridged by holding the last rate across the gap; missing
+  ACS attitudes (a jump in their counter) are simply absent. Both are reported as gaps, so the monitor can suspend
+  the comparison instead of reading a lossy link as a wrong onboard filter.
+- When the monitor isolates a faulty gyro, ``exclude_gyro(i)`` makes the reference use the other three (``W₃⁻¹``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from decoders.samples import AcsAttitude, GyroSample
+
+from .geometry import Geometry
+from .mekf import Mekf
+
+_TRIU3 = np.triu_indices(3)
+_TRIU6 = np.triu_indices(6)
+
+
+def sym_from_upper(values, n: int) -> np.ndarray:
+    """Full symmetric n×n matrix from its upper triangle, row-major (6 numbers for 3×3, 21 for 6×6)."""
+    m = np.zeros((n, n))
+    iu = _TRIU3 if n == 3 else _TRIU6
+    m[iu] = values
+    return m + np.triu(m, 1).T
+
+
+def upper_from_sym(m: np.ndarray) -> list[float]:
+    """Upper triangle, row-major, of a symmetric matrix (the wire layout)."""
+    iu = _TRIU3 if m.shape[0] == 3 else _TRIU6
+    return [float(x) for x in m[iu]]
+
+
+@dataclass(frozen=True)
+class ReferenceSettings:
+    """Noise model and start-up of the reference filter (SI, body frame after W⁺ unless stated)."""
+
+    geometry: Geometry
+    gyro_rate_hz: float
+    sigma_v: np.ndarray  # (3,) rad/√s
+    sigma_u: np.ndarray  # (3,) rad/s^1.5
+    initial_bias_sigma: float  # rad/s per axis
+    nis_gate: float | None = 16.27
+
+
+@dataclass
+class Gap:
+    """Inputs the reference did not get: ``what`` is "gyro" or "acs", ``count`` how many, from ``time_us``."""
+
+    what: str
+    count: int
+    time_us: int
+
+
+class ReferenceFilter:
+    """One payload's reference estimate, advanced sample by sample in payload time."""
+
+    def __init__(self, settings: ReferenceSettings) -> None:
+        self.settings = settings
+        self.geometry = settings.geometry
+        self._pinv = settings.geometry.pinv
+        self.filter: Mekf | None = None
+        self.time_us: int | None = None  # filter time
+        self._u = np.zeros(3)  # held body rate, rad/s
+        self._have_rate = False
+        self._last_gyro_counter: int | None = None
+        self._last_acs_counter: int | None = None
+        self.excluded_gyro: int | None = None
+        self.gyro_used = 0
+        self.acs_used = 0
+        self.last_nis: float | None = None
+        self.last_accepted: bool | None = None
+        self._period_us = int(round(1e6 / settings.gyro_rate_hz))
+
+    @property
+    def initialised(self) -> bool:
+        return self.filter is not None
+
+    def exclude_gyro(self, i: int | None) -> None:
+        """Use only the other three gyros from now on (``None``: all four again)."""
+        self.excluded_gyro = i
+
+    def body_rate(self, rates) -> np.ndarray:
+        """Body rate (rad/s) from the four sense-axis rates, honouring an excluded gyro."""
+        s = np.asarray(rates, dtype=float)
+        if self.excluded_gyro is None:
+            return self._pinv @ s
+        return self.geometry.body_rate(s, exclude=self.excluded_gyro)
+
+    def propagate_to(self, time_us: int) -> None:
+        """Advance the filter to ``time_us`` with the held rate (no-op before start or for times not ahead)."""
+        if self.filter is None or self.time_us is None or time_us <= self.time_us:
+            return
+        self.filter.propagate(self._u, (time_us - self.time_us) * 1e-6)
+        self.time_us = time_us
+
+    def on_gyro(self, s: GyroSample) -> Gap | None:
+        """Take a gyro sample: propagate to its time, then hold its rate. Returns a Gap if samples were missing."""
+        gap = None
+        if self._last_gyro_counter is not None:
+            missing = (s.counter - self._last_gyro_counter - 1) & 0xFFFFFFFF
+            if 0 < missing < 0x80000000:
+                gap = Gap("gyro", missing, s.time_us)
+        self._last_gyro_counter = s.counter
+        self.propagate_to(s.time_us)
+        if self.filter is None:
+            self.time_us = s.time_us
+        self._u = self.body_rate(s.rates)
+        self._have_rate = True
+        self.gyro_used += 1
+        return gap
+
+    def on_acs(self, a: AcsAttitude) -> tuple[float | None, bool, Gap | None]:
+        """Apply an ACS attitude at its time. Returns (NIS or None at start-up, accepted, gap)."""
+        gap = None
+        if self._last_acs_counter is not None:
+            missing = (a.counter - self._last_acs_counter - 1) & 0xFFFF
+            if 0 < missing < 0x8000:
+                gap = Gap("acs", missing, a.time_us)
+        self._last_acs_counter = a.counter
+        R = sym_from_upper(a.cov, 3)
+        q = np.asarray(a.q, dtype=float)
+        if self.filter is None:
+            st = self.settings
+            P0 = np.zeros((6, 6))
+            P0[:3, :3] = R
+            P0[3:, 3:] = np.eye(3) * st.initial_bias_sigma**2
+            self.filter = Mekf(q, np.zeros(3), P0, st.sigma_v, st.sigma_u, nis_gate=st.nis_gate,
+                               max_step_s=1.5 / st.gyro_rate_hz)
+            self.time_us = a.time_us
+            self.acs_used += 1
+            self.last_nis, self.last_accepted = None, True
+            return None, True, gap
+        self.propagate_to(a.time_us)
+        nis = float(self.filter.update(q, R)[0])
+        gate = self.filter.nis_gate
+        accepted = bool(np.isfinite(nis) and (gate is None or nis <= gate))
+        self.acs_used += 1
+        self.last_nis, self.last_accepted = nis, accepted
+        return nis, accepted, gap
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Current (q (4,), b (3,) rad/s, P (6, 6)); only valid once initialised."""
+        f = self.filter
+        return f.q[0], f.b[0], f.P[0]
+
+    def as_dict(self, system_id: int) -> dict:
+        """JSON-ready estimate for the recorder's ``/reference/estimate`` topic."""
+        q, b, P = self.state()
+        return {
+            "system_id": system_id,
+            "time_us": int(self.time_us),
+            "q": [float(x) for x in q],
+            "bias": [float(x) for x in b],
+            "cov": upper_from_sym(P),
+            "nis": self.last_nis,
+            "updates": int(self.filter.updates[0]),
+            "rejected": int(self.filter.rejected[0]),
+            "excluded_gyro": self.excluded_gyro,
+        }

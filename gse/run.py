@@ -1,0 +1,155 @@
+"""Running the station on a source and writing a run's outputs: ``run.mcap``, ``summary.json``, ``report.html``.
+
+Used by ``gse analyze`` (files and MCAP logs), ``gse live`` (links) and replay (the simulated payload): one code
+path. Ctrl-C (KeyboardInterrupt) or ``stop()`` ends the loop cleanly: the reorder windows are flushed, the MCAP is
+finished with its index, and the summary says ``interrupted``.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata as md
+import json
+import platform
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from decoders.source import Source
+
+from .config import StationConfig
+from .outputs import prepare_out_dir, write_json
+from .pipeline import Station
+from .recorder import Recorder
+
+
+
+def versions() -> dict[str, str]:
+    """Versions of gse and the libraries that decide how data is decoded and recorded."""
+    out = {"python": platform.python_version()}
+    for name in ("gse", "pymavlink", "python-can", "cantools", "mcap", "numpy", "control"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = "unknown"
+    return out
+
+
+def protocol_attachments() -> list[tuple[str, str, bytes]]:
+    """The dialect XML and DBC, stored in every log so it is self-describing."""
+    import decoders
+
+    base = Path(decoders.__file__).resolve().parent
+    out = []
+    for name, media in (("gse_payload.xml", "application/xml"), ("minimal.xml", "application/xml"),
+                        ("gse_payload.dbc", "text/plain")):
+        p = base / name
+        if p.is_file():
+            out.append((name, media, p.read_bytes()))
+    return out
+
+
+@dataclass
+class RunResult:
+    summary: dict
+    exit_code: int
+    out_dir: Path
+    paths: dict = field(default_factory=dict)
+
+
+class StopFlag:
+    """Thread-safe stop request shared by a run loop and whoever wants it to end (signal handler, test)."""
+
+    def __init__(self) -> None:
+        self._e = threading.Event()
+
+    def set(self) -> None:
+        self._e.set()
+
+    def is_set(self) -> bool:
+        return self._e.is_set()
+
+
+def run_station(
+    source: Source,
+    out_dir: str | Path,
+    config: StationConfig,
+    *,
+    force: bool = False,
+    source_desc: str = "",
+    duration_s: float | None = None,
+    stop: StopFlag | None = None,
+    on_item: Callable | None = None,
+    on_event: Callable | None = None,
+    write_report: bool = True,
+    extra_metadata: dict[str, dict[str, str]] | None = None,
+    transport: str | None = None,
+) -> RunResult:
+    """Run ``source`` through a Station into ``out_dir``. ``duration_s`` (wall clock) bounds a live run.
+
+    ``on_item(station, item)`` is called after each item (progress, live display); ``on_event(event_dict)`` with
+    each monitor event. Returns the summary and exit code (0 pass, 1 fail).
+    """
+    out = prepare_out_dir(out_dir, force)
+    mcap_path = out / "run.mcap"
+    if mcap_path.exists() and force:
+        mcap_path.unlink()
+    transport = transport or source.transport or "mavlink"
+    metadata = {
+        "gse.config": {"json": json.dumps(config.as_dict(), sort_keys=True)},
+        "gse.versions": versions(),
+        "gse.source": {"source": source_desc, "transport": transport},
+    }
+    if extra_metadata:
+        metadata.update(extra_metadata)
+    rec = Recorder(mcap_path, transport=transport, metadata=metadata, attachments=protocol_attachments(),
+                   force=force)
+    station = Station(config, recorder=rec, link_stats=source.stats, on_event=on_event)
+    interrupted = False
+    started = time.time()
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        try:
+            while True:
+                if stop is not None and stop.is_set():
+                    interrupted = not source.is_file
+                    break
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                item = source.read(timeout=0.1)
+                if item is None:
+                    if source.exhausted:
+                        break
+                    if on_item is not None:
+                        on_item(station, None)
+                    continue
+                station.process(item)
+                # a source may replace its stats object when it learns its transport (MCAP input)
+                station.link_stats = source.stats
+                if on_item is not None:
+                    on_item(station, item)
+        except KeyboardInterrupt:
+            interrupted = True
+        summary = station.finish()
+    finally:
+        source.close()
+        rec.close()
+    summary["interrupted"] = interrupted
+    summary["source"] = {"spec": source_desc, "transport": transport}
+    summary["recorded"] = rec.counts
+    truncated = getattr(source, "truncated", None)
+    if truncated is not None:
+        summary["input_truncated"] = bool(truncated)
+    summary["wall_clock"] = {"started_unix_s": started, "elapsed_s": time.time() - started}
+    paths = {"mcap": str(mcap_path), "summary": str(out / "summary.json")}
+    if write_report:
+        paths["report"] = str(out / "report.html")
+    summary["outputs"] = paths
+    write_json(out / "summary.json", summary)
+    if write_report:
+        from .report import write_report as _write_report
+
+        _write_report(mcap_path, summary, out / "report.html")
+    code = 0 if summary["verdict"] == "pass" else 1
+    return RunResult(summary=summary, exit_code=code, out_dir=out, paths=paths)
