@@ -198,7 +198,8 @@ class OnboardFilter:
     bound over gaps). ``sigma_v`` rad/√s and ``sigma_u`` rad/s^{3/2}: body-frame noise (scalar or (3,)).
     ``initial_bias_sigma`` rad/s. ``nis_gate``: χ²(3) threshold or ``None``. ``steady_gain``: constant dlqe gain
     for ACS σ ``acs_sigma`` (rad, per axis) and ACS period ``1/acs_rate_hz`` (s). ``faults``: injected faults.
-    ``stuck_after``: identical consecutive readings after which a gyro is declared stuck and excluded.
+    ``stuck_after``: identical consecutive readings after which a gyro is declared stuck and excluded (≤ 0: no
+    stuck check, e.g. for noise-free test streams, where every reading repeats).
     ``steady_switch_factor`` / ``steady_acquisition_s``: when the steady-gain filter leaves acquisition (module
     docstring).
 
@@ -310,7 +311,8 @@ class OnboardFilter:
             same = s == self._last_rates
             self._repeat = np.where(same, self._repeat + 1, 1)
         self._last_rates = s.copy()
-        bad = [i for i in range(4) if self._repeat[i] >= self.stuck_after or status & (GYRO_FAULT << i)]
+        stuck = self._repeat >= self.stuck_after if self.stuck_after > 0 else np.zeros(4, dtype=bool)
+        bad = [i for i in range(4) if stuck[i] or status & (GYRO_FAULT << i)]
         if not bad:
             return
         if self.excluded_gyro is None:

@@ -385,6 +385,17 @@ def test_stuck_gyro_is_excluded_after_stuck_after_samples():
     assert np.all(np.abs(f.b - BIAS_TRUE) < 4 * np.sqrt(np.diag(f.P)[3:]))  # still a good filter on three gyros
 
 
+def test_stuck_check_can_be_disabled_for_noise_free_streams():
+    f = make_filter(stuck_after=0)
+    for k in range(50):
+        f.on_gyro(k * 100_000, (0.1, 0.2, 0.3, 0.4), 0)
+    assert f.gyros_in_use() == 0xF and f.excluded_gyro is None
+    g = make_filter()
+    for k in range(50):
+        g.on_gyro(k * 100_000, (0.1, 0.2, 0.3, 0.4), 0)
+    assert g.excluded_gyro == 0 and g._status & EST_DIVERGED  # all four "stuck": no 3-gyro solution left
+
+
 def test_no_exclusion_keeps_the_stuck_gyro():
     k0 = 150
     stream = make_stream(0.0, 60.0, seed=14, stuck=(2, k0))
