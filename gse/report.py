@@ -83,7 +83,7 @@ class MinMaxDecimator:
             raise ValueError("max_points must be >= 2")
         self.max_points = max_points - (max_points % 2)  # pairwise merging wants an even count
         self.block = max(1, int(block))
-        self._b = np.empty((self.max_points, 7))
+        self._b = np.empty((min(self.max_points, 64), 7))  # grown on demand up to max_points rows
         self._nb = 0  # complete buckets
         self.width = 1  # samples per complete bucket
         self._cur: list[float] | None = None  # the open bucket (same columns), None when empty
@@ -116,7 +116,7 @@ class MinMaxDecimator:
             self.add(t, v)
 
     def state_size(self) -> int:
-        """Numbers held now: bucket storage + open bucket + pending block. Bounded by 7·max_points + 7 + 2·block."""
+        """Numbers held now: bucket storage + open bucket + pending block. At most 7·max_points + 7 + 2·block."""
         return self._b.size + (7 if self._cur is not None else 0) + len(self._pt) + len(self._pv)
 
     def _flush(self) -> None:
@@ -135,6 +135,7 @@ class MinMaxDecimator:
                     self._merge()
                     continue
                 k = min((n - i) // w, self.max_points - self._nb)
+                self._reserve(self._nb + k)
                 ts = t[i:i + k * w].reshape(k, w)
                 vs = v[i:i + k * w].reshape(k, w)
                 a, b = np.argmin(vs, axis=1), np.argmax(vs, axis=1)
@@ -170,9 +171,16 @@ class MinMaxDecimator:
                 cur = None
             self._cur = cur
 
+    def _reserve(self, rows: int) -> None:
+        if rows > len(self._b):
+            grown = np.empty((min(self.max_points, max(rows, 2 * len(self._b))), 7))
+            grown[: self._nb] = self._b[: self._nb]
+            self._b = grown
+
     def _push(self, bucket) -> None:
         if self._nb == self.max_points:
             self._merge()
+        self._reserve(self._nb + 1)
         self._b[self._nb] = bucket
         self._nb += 1
 
@@ -768,7 +776,8 @@ def _kv_table(d: dict, title: str | None = None) -> str:
             v = ", ".join(f"{_e(kk)}: {_fmt(vv)}" for kk, vv in v.items()) or "—"
             rows.append(f"<tr><th>{_e(k)}</th><td>{v}</td></tr>")
         else:
-            rows.append(f"<tr><th>{_e(k)}</th><td class='num'>{_fmt(v)}</td></tr>")
+            cls = " class='num'" if _num(v) is not None else ""
+            rows.append(f"<tr><th>{_e(k)}</th><td{cls}>{_fmt(v)}</td></tr>")
     head = f"<h3>{_e(title)}</h3>" if title else ""
     return head + "<table>" + "".join(rows) + "</table>" if rows else head + "<p class='note'>none</p>"
 

@@ -171,9 +171,10 @@ def test_pass_verdict_and_mathtext_safe_labels(tmp_path):
     assert len(_pngs(text)) >= 3  # bias, flags, link
 
 
-def test_truncated_mcap_still_reports(small_run, tmp_path):
+def test_truncated_mcap_still_reports(tmp_path):
+    full = write_run(tmp_path / "full.mcap", seconds=20.0, hostile=False)
     cut = tmp_path / "cut.mcap"
-    data = small_run.read_bytes()
+    data = full.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.6)])
     text = R.write_report(cut, summary(), tmp_path / "r.html").read_text()
     assert "truncated" in text
@@ -268,3 +269,20 @@ def test_intervals_bounded():
     spans = iv.spans(600.0)
     assert len(spans) == 9 and spans[-1] == (500.0, 600.0, True)
     assert spans[0][0] == 0.0 and spans[-2][1] == 199.0
+
+
+@pytest.mark.parametrize("n,mp,block", [(1, 4, 3), (7, 4, 3), (1000, 10, 7), (12_345, 64, 1024), (3000, 5, 1)])
+def test_decimator_buckets_match_brute_force(n, mp, block):
+    rng = np.random.default_rng(n)
+    t = np.cumsum(rng.random(n)) + 1.0
+    v = rng.standard_normal(n)
+    d = R.MinMaxDecimator(mp, block=block)
+    d.extend(t, v)
+    b = d.buckets()
+    assert len(b) <= (mp - mp % 2) + 1 and b[:, 0].sum() == n
+    for n_b, tf, tl, vmin, tmin, vmax, tmax in b:
+        sel = (t >= tf) & (t <= tl)
+        assert sel.sum() == n_b
+        assert vmin == v[sel].min() and vmax == v[sel].max()
+        assert t[sel][np.argmin(v[sel])] == tmin and t[sel][np.argmax(v[sel])] == tmax
+    assert np.all(b[1:, 1] > b[:-1, 2])  # buckets are disjoint and in time order
