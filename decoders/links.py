@@ -1,0 +1,89 @@
+"""Connection strings -> sources, in the style of pymavlink's ``mavutil.mavlink_connection``.
+
+See ``describe_links()`` for the forms. Network sources bind/connect to 127.0.0.1 unless the string names
+another host.
+"""
+
+from __future__ import annotations
+
+import os
+
+from .source import Source, SourceError
+
+_CAN_FILE_SUFFIXES = (".log", ".asc", ".blf")
+DEFAULT_BAUD = 115200
+
+
+def describe_links() -> str:
+    """Help text listing every connection-string form ``open_source`` accepts."""
+    return """\
+MAVLink links and files:
+  udpin:HOST:PORT     listen for UDP datagrams (udpin:PORT binds 127.0.0.1; replies go to the last sender)
+  udpout:HOST:PORT    send UDP datagrams to HOST:PORT and receive its replies
+  tcp:HOST:PORT       TCP client
+  tcpin:HOST:PORT     TCP server (one client at a time)
+  serial:DEV:BAUD     serial port, e.g. serial:/dev/ttyUSB0:115200 (also DEV,BAUD or just DEV at 115200)
+  FILE.tlog           MAVLink telemetry log (MAVProxy/mavlogdump format)
+CAN buses and files:
+  can:INTERFACE:CHANNEL   python-can bus, e.g. can:virtual:chan0, can:socketcan:can0
+  FILE.log|.asc|.blf      candump log, Vector ASC or BLF recording"""
+
+
+def _host_port(rest: str, spec: str) -> tuple[str, int]:
+    host, sep, port = rest.rpartition(":")
+    if not sep:
+        host, port = "", rest
+    try:
+        number = int(port)
+    except ValueError:
+        raise SourceError("bad port in %r (expected HOST:PORT)" % spec) from None
+    if not 0 <= number <= 65535:
+        raise SourceError("port out of range in %r" % spec)
+    return host or "127.0.0.1", number
+
+
+def _serial(rest: str, spec: str) -> tuple[str, int]:
+    for sep in (",", ":"):
+        device, found, baud = rest.rpartition(sep)
+        if found and baud.isdigit() and device:
+            return device, int(baud)
+    return rest, DEFAULT_BAUD
+
+
+def open_source(spec: str, *, limits=None, signing_key=None, **kw) -> Source:
+    """Open the link or file ``spec`` names; raises SourceError (one line) when it cannot be opened.
+
+    ``limits`` (decoders.validate.Limits) and, for MAVLink, ``signing_key`` (32 bytes, key file or hex) go to the
+    decoder; other keywords go to the source class.
+    """
+    from . import mavlink_sources as ms
+
+    spec = spec.strip()
+    scheme, _, rest = spec.partition(":")
+    scheme = scheme.lower()
+    if scheme == "can" or spec.lower().endswith(_CAN_FILE_SUFFIXES):
+        try:
+            from .can_sources import open_can_source
+        except ImportError as e:
+            raise SourceError("CAN support is not available: %s" % e) from None
+        return open_can_source(spec, limits=limits, **kw)
+    if scheme in ("udpin", "udp"):
+        host, port = _host_port(rest, spec)
+        return ms.UdpSource(host, port, listen=True, limits=limits, signing_key=signing_key, **kw)
+    if scheme == "udpout":
+        host, port = _host_port(rest, spec)
+        return ms.UdpSource(host, port, listen=False, limits=limits, signing_key=signing_key, **kw)
+    if scheme in ("tcp", "tcpin"):
+        host, port = _host_port(rest, spec)
+        return ms.TcpSource(host, port, server=scheme == "tcpin", limits=limits, signing_key=signing_key, **kw)
+    if scheme == "serial":
+        device, baud = _serial(rest, spec)
+        return ms.SerialSource(device, baud, limits=limits, signing_key=signing_key, **kw)
+    if spec.lower().endswith(".tlog"):
+        return ms.TlogSource(spec, limits=limits, signing_key=signing_key, **kw)
+    if spec.startswith("/dev/") or spec.upper().startswith("COM"):
+        device, baud = _serial(spec, spec)
+        return ms.SerialSource(device, baud, limits=limits, signing_key=signing_key, **kw)
+    if os.path.exists(spec):
+        raise SourceError("unknown file type %r (expected .tlog, .log, .asc or .blf)" % spec)
+    raise SourceError("unrecognised link %r; see the list of link forms in --help" % spec)
