@@ -6,7 +6,8 @@ reported — ``truncated`` True and ``error`` the reason — instead of raised. 
 fails its CRC ends the read the same way. Memory stays bounded by one chunk.
 
 Only JSON is parsed (``json.loads``) and base64 decoded; nothing from a log is evaluated or unpickled.
-A file that is not MCAP at all (wrong magic) raises ``LogReadError``; so does a missing file (``OSError``).
+A file that is not MCAP at all (wrong magic) raises ``LogReadError`` and a missing one ``OSError``, both when the
+iterator is made (not at its first item).
 """
 
 from __future__ import annotations
@@ -57,20 +58,27 @@ class LogInfo:
     error: str | None = None
 
 
+def _check_magic(path: str) -> bool:
+    """True if the file starts with the MCAP magic, False if it ends inside it; ``LogReadError`` otherwise."""
+    with open(path, "rb") as f:
+        head = f.read(MAGIC_SIZE)
+    if head == MCAP_MAGIC:
+        return True
+    if len(head) < MAGIC_SIZE and MCAP_MAGIC.startswith(head):
+        return False
+    raise LogReadError(f"{path}: not an MCAP file (bad magic)")
+
+
 def _records(path: str | os.PathLike, state) -> Iterator:
     """Every record of the file in order, chunks opened (CRC-checked); stops quietly at a damaged tail.
 
     ``state`` gets ``truncated``/``error`` set when the end was not a clean footer, and ``chunks`` counted.
     """
     path = os.fspath(path)
+    if not _check_magic(path):
+        state.truncated, state.error = True, "file ends inside the MCAP magic"
+        return
     with open(path, "rb") as f:
-        head = f.read(MAGIC_SIZE)
-        if head != MCAP_MAGIC:
-            if len(head) < MAGIC_SIZE and MCAP_MAGIC.startswith(head):
-                state.truncated, state.error = True, "file ends inside the MCAP magic"
-                return
-            raise LogReadError(f"{path}: not an MCAP file (bad magic)")
-        f.seek(0)
         reader = StreamReader(f, emit_chunks=True)
         it = reader.records
         while True:
@@ -104,6 +112,7 @@ class LogIterator(Generic[T]):
     def __init__(self, path: str | os.PathLike, convert: Callable[[Channel, Message], T | None],
                  topics: set[str] | None) -> None:
         self.path = os.fspath(path)
+        _check_magic(self.path)  # a missing file or a non-MCAP file fails here, not at the first next()
         self.truncated = False
         self.error: str | None = None
         self.chunks = 0

@@ -57,8 +57,10 @@ def write_run(path, *, seconds=10.0, transport="mavlink", seed=1, chunk_interval
         rec.sample(OnboardEstimate(1, tu, q, (1e-4, -2e-4, 3e-5), tuple(float(x) for x in rng.random(21)), 15, 1), t)
         rec.reference({"time_us": tu, "q": np.array(q), "bias": [1e-4, -2e-4, 3e-5], "cov": [0.0] * 21,
                        "nis": float("nan") if i == 0 else 2.9}, t)
-        rec.metrics({"time_us": tu, "diff_angle_deg": 0.01 * i, "d2_attitude": 1.2, "d2_bias": 0.7,
-                     "nis": None}, t)
+        rec.metrics({"time_us": tu, "system_id": 1, "diff_angle_deg": 0.01 * i, "att_d2": 1.2, "bias_d2": 0.7,
+                     "bias_diff_dps": [0.001, 0.0, -0.002], "bias_diff_norm_dps": 0.0022,
+                     "sigma_ratio": [1.0, 1.1, None], "ref_nis": None, "parity_dps": 0.01, "parity_chi2": 0.5,
+                     "suspended": False, "flags": []}, t)
         if i % 10 == 0:
             rec.sample(AcsAttitude(1, tu, tu - 2000, unit(rng), (1e-4, 0, 0, 1e-4, 0, 1e-4), i // 10), t)
             rec.sample(PayloadStatus(1, tu, 2, i, i // 10, 0, 0, 0.3), t)
@@ -249,11 +251,15 @@ def test_truncated_file_reads_up_to_last_complete_chunk(tmp_path):
             assert len(got) == len(full)
 
 
-def test_not_an_mcap_raises(tmp_path):
+def test_not_an_mcap_raises_at_once(tmp_path):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"this is not an mcap file at all")
     with pytest.raises(logread.LogReadError):
-        list(logread.read_messages(bad))
+        logread.iter_raw(bad)  # before the first next(), so a source can refuse the file when it opens it
+    with pytest.raises(logread.LogReadError):
+        logread.read_info(bad)
+    with pytest.raises(FileNotFoundError):
+        logread.read_messages(tmp_path / "missing.mcap")
 
 
 def test_corrupt_chunk_stops_the_read_cleanly(tmp_path):
