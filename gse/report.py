@@ -731,6 +731,8 @@ def _plot_link(c: _Collector) -> str | None:
             for key in sorted(k for k in c.link if k.startswith("rejected:")):
                 tt, vv = c.link[key].series()
                 ax.step(tt, vv, where="post", lw=0.8, ls="--", label=_t(key.split(":", 1)[1]))
+        top = float(v.max()) if len(v) else 0.0
+        ax.set_ylim(0.0, max(1.0, top * 1.08))
         ax.set_ylabel(labels[name])
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left", fontsize=8)
@@ -746,7 +748,7 @@ body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;mar
 color:#222;padding:0 1em}
 h1{margin-bottom:.2em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
 .verdict{display:inline-block;font-size:2.2em;font-weight:700;padding:.15em .7em;border-radius:.3em;color:#fff}
-.pass{background:#2e7d32}.fail{background:#c62828}.unknown{background:#757575}
+.verdict.small{font-size:1em;padding:.05em .5em}.pass{background:#2e7d32}.fail{background:#c62828}.unknown{background:#757575}
 table{border-collapse:collapse;margin:.6em 0;font-size:.9em}
 th,td{border:1px solid #ccc;padding:.25em .6em;text-align:left;vertical-align:top}
 th{background:#f3f3f3}td.num{text-align:right;font-variant-numeric:tabular-nums}
@@ -785,13 +787,16 @@ def _kv_table(d: dict, title: str | None = None) -> str:
 def _flags_table(flags: Any) -> str:
     if not isinstance(flags, list) or not flags:
         return "<p>No flag was raised.</p>"
-    rows = ["<tr><th>flag</th><th>raised [s]</th><th>cleared [s]</th><th>evidence</th></tr>"]
+    with_sid = any(isinstance(f, dict) and "system_id" in f for f in flags)
+    rows = ["<tr><th>flag</th>" + ("<th>system</th>" if with_sid else "")
+            + "<th>raised [s]</th><th>cleared [s]</th><th>evidence</th></tr>"]
     for f in flags:
         if not isinstance(f, dict):
             continue
         cleared = f.get("cleared_s")
+        sid = f"<td>{_e(f.get('system_id'))}</td>" if with_sid else ""
         rows.append(
-            f"<tr><td>{_e(f.get('name'))}</td><td class='num'>{_fmt(f.get('raised_s'), 6)}</td>"
+            f"<tr><td>{_e(f.get('name'))}</td>{sid}<td class='num'>{_fmt(f.get('raised_s'), 6)}</td>"
             f"<td class='num'>{_fmt(cleared, 6) if cleared is not None else 'still raised'}</td>"
             f"<td class='ev'>{_e(_short_json(f.get('evidence'), 600))}</td></tr>")
     return "<table>" + "".join(rows) + "</table>"
@@ -847,11 +852,22 @@ def _img(uri: str | None | Exception, alt: str, missing: str) -> str:
     return f"<img alt='{_e(alt)}' src='{uri}'>"
 
 
-def _payload_section(sid: Any, p: PayloadData, thresholds: Any, fail_on: set[str], multi: bool) -> str:
+def _payload_section(sid: Any, p: PayloadData, thresholds: Any, fail_on: set[str], multi: bool,
+                     psum: Any = None) -> str:
     title = "Payload" if sid is None else f"Payload system_id {sid}"
     if sid is None and multi:
         title = "Station / link (no system_id)"
     parts = [f"<h2>{_e(title)}</h2>"]
+    if isinstance(psum, dict):  # summary.json -> payloads[str(system_id)]
+        v = str(psum.get("verdict", "")).lower()
+        if v:
+            cls = v if v in ("pass", "fail") else "unknown"
+            parts.append(f"<p>Verdict for this payload: <span class='verdict small {cls}'>{_e(v.upper())}</span></p>")
+        if isinstance(psum.get("metrics"), dict):
+            parts.append(_metrics_table(psum["metrics"]))
+        ref = psum.get("reference")
+        if isinstance(ref, dict):
+            parts.append(_kv_table(ref, "Reference filter"))
     span = (f"payload time {p.t_first:.3f} s … {p.t_last:.3f} s"
             if p.t_first is not None and p.t_last is not None else "no timed data")
     parts.append(f"<p class='note'>{_e(span)}; onboard estimates {p.n_estimates}, reference estimates "
@@ -914,9 +930,15 @@ def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os
             "<h1>gse run report</h1>",
             f"<p><span class='verdict {vclass}'>{_e(verdict.upper())}</span></p>"]
     info = {}
-    for key in ("scenario", "source", "input", "mode", "transport", "started", "finished", "expected_verdict"):
-        if key in summary and not isinstance(summary[key], (dict, list)):
-            info[key] = summary[key]
+    for key in ("scenario", "source", "input", "mode", "transport", "started", "finished", "expected_verdict",
+                "interrupted", "input_truncated", "wall_clock"):
+        v = summary.get(key)
+        if isinstance(v, dict):
+            for k2, v2 in list(v.items())[:8]:
+                if not isinstance(v2, (dict, list)):
+                    info[f"{key}.{k2}"] = _fmt(v2, 8) if _num(v2) is not None else v2
+        elif v is not None and not isinstance(v, list):
+            info[key] = v
     info["log"] = os.fspath(mcap_path)
     rows = "".join(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in info.items())
     head.append(f"<table>{rows}</table>")
@@ -933,6 +955,7 @@ def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os
         body.append(_kv_table(counts, "Counts (summary.json)"))
     body.append(_kv_table(c.topic_counts, "Messages read from the log, by topic"))
 
+    payload_summaries = summary.get("payloads")
     sids = list(c.payloads)
     multi = len([s for s in sids if s is not None]) > 1
     if not multi and None in c.payloads and len(sids) == 2:
@@ -951,7 +974,8 @@ def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os
         body.append(f"<p class='warn'>More than {MAX_PAYLOADS} system ids in the log: {c.ignored} messages of "
                     f"further ids are not plotted.</p>")
     for sid in sorted(sids, key=lambda s: (s is None, str(s))):
-        body.append(_payload_section(sid, c.payloads[sid], thresholds, fail_on, multi))
+        psum = payload_summaries.get(str(sid)) if isinstance(payload_summaries, dict) and sid is not None else None
+        body.append(_payload_section(sid, c.payloads[sid], thresholds, fail_on, multi, psum))
     body.append(_link_section(c, summary.get("link")))
     body.append("<h2>Monitor events</h2>")
     kinds = ", ".join(f"{_e(k)}: {n}" for k, n in sorted(c.events_by_kind.items()))

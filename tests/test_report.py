@@ -92,6 +92,10 @@ def summary(verdict="fail"):
         "thresholds": {"ATTITUDE_DIVERGENCE": {"threshold": 14.16, "persistence_s": 3.0},
                        "bias_divergence": {"threshold": 14.16, "min_diff_rad": 0.0}},
         "outputs": {"mcap": "run.mcap", "summary": "summary.json"},
+        "source": {"spec": "bias.tlog", "transport": "mavlink"},
+        "fail_on": ["ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH", "GYRO_FAULT"],
+        "payloads": {"1": {"verdict": verdict, "metrics": {"diff_angle_deg": {"max": 0.05, "p95": 0.03, "rms": 0.02}},
+                           "reference": {"initialised": True, "acs_used": 180, "gaps": {}}}},
     }
 
 
@@ -141,6 +145,7 @@ def test_report_has_verdict_flags_and_pngs(rendered):
     # the largest difference angle (the one-sample spike) is reported; metrics and counts tables present
     assert "42°" in text
     assert "p95" in text and "GyroSample" in text and "quaternion_norm" in text
+    assert "bias.tlog" in text and "Verdict for this payload" in text and "acs_used" in text
     assert "plot failed" not in text
     assert out.stat().st_size < 3_000_000
 
