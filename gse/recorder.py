@@ -353,6 +353,12 @@ class Recorder:
         """Record a ``LinkStats.as_dict()`` snapshot on ``/link/stats``."""
         self._write("/link/stats", log_time_ns, encode_json(d), log_time_ns)
 
+    def add_metadata(self, name: str, record: dict) -> None:
+        """Add a metadata record during the run (e.g. the run's result at its end); values as in ``metadata``."""
+        if not self._closed:
+            self._writer.add_metadata(name, {str(k): v if isinstance(v, str) else encode_json(v).decode()
+                                             for k, v in record.items()})
+
     def flush(self) -> None:
         """Close the open chunk now and flush to the OS (e.g. from a live display timer when data is sparse)."""
         if not self._closed:
