@@ -1,0 +1,126 @@
+"""Decode throughput: our MAVLink file path vs pymavlink's own ``parse_buffer`` loop, side by side in one process.
+
+Builds a tlog of ``--messages`` packets (default 1,000,000) in a temporary directory with the payload's mix
+(10 Hz gyro, 1 Hz ACS attitude, 10 Hz estimate, 1 Hz status), then times, on the same packets:
+
+- ``pymavlink``: ``MAVLink.parse_buffer`` of the generated dialect over the packet bytes (the tlog's time stamps
+  stripped beforehand, untimed), 4 KiB at a time: the bare library loop, no statistics, no sample objects;
+- ``ours (tlog)``: ``TlogSource`` over the file: reading, record framing, CRC, samples, validation, LinkStats;
+- ``ours (stream)``: ``MavlinkDecoder.feed`` over the same packet bytes as pymavlink, 4 KiB at a time.
+
+Usage: ``python bench/decode_mavlink.py [--messages N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from decoders import mavlink_dialect as dialect  # noqa: E402
+from decoders.mavlink import MavlinkDecoder, MavlinkEncoder  # noqa: E402
+from decoders.mavlink_sources import TlogSource, TlogWriter  # noqa: E402
+from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus  # noqa: E402
+
+SYS = 1
+T0_US = 1_765_000_000_000_000
+CHUNK = 4096
+
+
+def payload_stream(n: int):
+    """``n`` samples in time order: per 100 ms a gyro sample and an estimate, per second an ACS attitude and a status."""
+    k = 0
+    tick = 0
+    cov3 = (1e-4, 0.0, 0.0, 1e-4, 0.0, 1e-4)
+    cov6 = tuple(1e-4 if i in (0, 6, 11, 15, 18, 20) else 1e-8 for i in range(21))
+    while True:
+        t = 100_000 * tick
+        a = 0.01 * tick
+        q = (0.0, 0.0, math.sin(a / 2), math.cos(a / 2))
+        batch = [GyroSample(SYS, t, tick, (0.1, -0.05, 0.02, 0.03), 0, 25.0),
+                 OnboardEstimate(SYS, t + 50, q, (1e-4, -1e-4, 2e-4), cov6, 0x0F, 0x01)]
+        if tick % 10 == 0:
+            batch += [AcsAttitude(SYS, t + 20, t, q, cov3, tick // 10),
+                      PayloadStatus(SYS, t + 30, 2, tick, tick // 10, 0, 0, 0.3)]
+        for s in batch:
+            yield s
+            k += 1
+            if k == n:
+                return
+        tick += 1
+
+
+def build(path: str, n: int) -> bytes:
+    """Write the tlog; returns the packets alone (what pymavlink's bare loop gets)."""
+    enc = MavlinkEncoder(SYS, 191)
+    packets = []
+    with TlogWriter(path) as w:
+        for s in payload_stream(n):
+            p = enc.encode(s)
+            t = T0_US + s.time_us
+            w.write(p, t)
+            packets.append(p)
+    return b"".join(packets)
+
+
+def bench_pymavlink(data: bytes) -> tuple[float, int]:
+    mav = dialect.MAVLink(None)
+    n = 0
+    t0 = time.perf_counter()
+    for i in range(0, len(data), CHUNK):
+        msgs = mav.parse_buffer(data[i:i + CHUNK])
+        if msgs:
+            n += len(msgs)
+    return time.perf_counter() - t0, n
+
+
+def bench_tlog(path: str) -> tuple[float, int, object]:
+    t0 = time.perf_counter()
+    n = 0
+    with TlogSource(path) as src:
+        for item in src:
+            n += len(item.samples)
+    return time.perf_counter() - t0, n, src.stats
+
+
+def bench_stream(data: bytes) -> tuple[float, int, object]:
+    dec = MavlinkDecoder()
+    n = 0
+    t0 = time.perf_counter()
+    for i in range(0, len(data), CHUNK):
+        n += len(dec.feed(data[i:i + CHUNK], 0))
+    n += len(dec.flush())
+    return time.perf_counter() - t0, n, dec.stats
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--messages", type=int, default=1_000_000)
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "bench.tlog")
+        t0 = time.perf_counter()
+        data = build(path, args.messages)
+        print("built %s: %d messages, %.1f MB, in %.1f s" % (os.path.basename(path), args.messages,
+                                                             os.path.getsize(path) / 1e6, time.perf_counter() - t0))
+        tp, np_ = bench_pymavlink(data)
+        tt, nt, st_t = bench_tlog(path)
+        ts, ns, st_s = bench_stream(data)
+    assert np_ == nt == ns == args.messages, (np_, nt, ns)
+    assert st_t.bytes_skipped == 0 and st_t.lost_packets == 0 and not st_t.rejected
+    rp = np_ / tp
+    print("%-40s %12s %8s" % ("decoder", "msgs/s", "ratio"))
+    print("%-40s %12.0f %8.2f" % ("pymavlink parse_buffer (bare loop)", rp, 1.0))
+    print("%-40s %12.0f %8.2f" % ("ours: TlogSource file path + stats", nt / tt, nt / tt / rp))
+    print("%-40s %12.0f %8.2f" % ("ours: MavlinkDecoder.feed + stats", ns / ts, ns / ts / rp))
+    print("stats (tlog): " + ", ".join("%s=%s" % kv for kv in st_t.as_dict().items() if kv[1]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
