@@ -6,14 +6,15 @@ each remembering the minimum and maximum sample (with their times), so memory do
 log and a single-sample spike survives decimation. Event tables and flag intervals are capped likewise.
 
 The page holds: a header with the verdict, the scenario/source, counts, the flags table (from the summary), the
-metrics table, and per payload (``system_id``) four plots (matplotlib, Agg backend, PNG as base64 data URIs, no
-external assets, inline CSS):
+metrics table, and per payload (``system_id``) its verdict and metrics from ``summary["payloads"]`` and these
+plots (matplotlib, Agg backend, PNG as base64 data URIs, no external assets, inline CSS):
 
 1. difference angle [deg] and the covariance-aware attitude distance D² (log y) with its χ²(3) threshold, shaded
    where the comparison was suspended;
 2. onboard vs reference bias per axis [deg/s] with ±3σ bands from each covariance, and the bias D²;
-3. the flags timeline (one row per flag, bars from raise to clear, open bars to the end of the data);
-4. link statistics (cumulative lost packets, CRC failures, bytes skipped, rejected values vs receive time) and a
+3. reference NIS, parity χ² and the onboard/reference σ ratios with their flags' thresholds;
+4. the flags timeline (one row per flag, bars from raise to clear, open bars to the end of the data);
+5. link statistics (cumulative lost packets, CRC failures, bytes skipped, rejected values vs receive time) and a
    table of the final counts (shown once, the link is shared by all payloads).
 
 Everything taken from the log or the summary is escaped with ``html.escape``: a log is untrusted input.
@@ -26,8 +27,10 @@ ground receive time, plotted as seconds since the first message of the log.
 from __future__ import annotations
 
 import base64
+import datetime
 import html
 import io
+import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -509,8 +512,6 @@ class _Collector:
 
 
 def _short_json(x: Any, limit: int) -> str:
-    import json
-
     try:
         s = json.dumps(x, sort_keys=True, default=str)
     except (TypeError, ValueError):
@@ -748,7 +749,8 @@ body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;mar
 color:#222;padding:0 1em}
 h1{margin-bottom:.2em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
 .verdict{display:inline-block;font-size:2.2em;font-weight:700;padding:.15em .7em;border-radius:.3em;color:#fff}
-.verdict.small{font-size:1em;padding:.05em .5em}.pass{background:#2e7d32}.fail{background:#c62828}.unknown{background:#757575}
+.verdict.small{font-size:1em;padding:.05em .5em}
+.pass{background:#2e7d32}.fail{background:#c62828}.unknown{background:#757575}
 table{border-collapse:collapse;margin:.6em 0;font-size:.9em}
 th,td{border:1px solid #ccc;padding:.25em .6em;text-align:left;vertical-align:top}
 th{background:#f3f3f3}td.num{text-align:right;font-variant-numeric:tabular-nums}
@@ -879,7 +881,8 @@ def _payload_section(sid: Any, p: PayloadData, thresholds: Any, fail_on: set[str
     parts.append(_img(_safe_plot(_plot_attitude, p, thresholds), "difference angle and attitude D2",
                       "no monitor metrics for this payload"))
     parts.append("<h3>Gyro bias: onboard vs reference, ±3σ</h3>")
-    parts.append(_img(_safe_plot(_plot_bias, p, thresholds), "onboard and reference bias", "no estimates for this payload"))
+    parts.append(_img(_safe_plot(_plot_bias, p, thresholds), "onboard and reference bias",
+                      "no estimates for this payload"))
     parts.append("<h3>Reference NIS, gyro parity, covariance ratio</h3>")
     parts.append(_img(_safe_plot(_plot_health, p, thresholds), "monitor health",
                       "no NIS, parity or sigma-ratio metrics for this payload"))
@@ -935,8 +938,12 @@ def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os
         v = summary.get(key)
         if isinstance(v, dict):
             for k2, v2 in list(v.items())[:8]:
-                if not isinstance(v2, (dict, list)):
-                    info[f"{key}.{k2}"] = _fmt(v2, 8) if _num(v2) is not None else v2
+                if isinstance(v2, (dict, list)):
+                    continue
+                if str(k2).endswith("_unix_s") and _num(v2) is not None:
+                    v2 = datetime.datetime.fromtimestamp(_num(v2), datetime.timezone.utc).isoformat(
+                        timespec="seconds")
+                info[f"{key}.{k2}"] = _fmt(v2, 8) if _num(v2) is not None else v2
         elif v is not None and not isinstance(v, list):
             info[key] = v
     info["log"] = os.fspath(mcap_path)
