@@ -227,9 +227,10 @@ def _packet_length(buf, i: int) -> int:
 
 
 class TlogSource(MavlinkSource):
-    """A ``.tlog`` file. A record is taken where a marker sits 8 bytes on, the frame fits in the file and the
-    time stamp is plausible (within ``max_step_s`` after / 1 h before the last good one); anything else is one
-    byte of garbage, passed to the decoder (which counts it). ``records`` counts the records read."""
+    """A ``.tlog`` file. A record is taken where a marker sits 8 bytes on, the frame fits in the file, and the
+    time stamp is plausible (within ``max_step_s`` after / 1 h before the last record's) or the next record
+    follows right behind it (a clock reset); anything else is one byte of garbage, passed to the decoder (which
+    counts it as skipped). ``records`` counts the records read: file size = 8 * records + ``stats.bytes_in``."""
 
     is_file = True
 
@@ -252,7 +253,7 @@ class TlogSource(MavlinkSource):
             more = self._f.read(1 << 20)
             self._buf = self._buf[self._pos:] + more
             self._pos = 0
-            self._eof = not more
+            self._eof = len(more) < (1 << 20)
 
     def _record_at(self, p: int) -> int:
         """Frame length of a record at ``p`` or 0."""
@@ -269,7 +270,10 @@ class TlogSource(MavlinkSource):
         if self._last_us is not None:
             t = int.from_bytes(buf[p:p + 8], "big")
             if not (self._last_us - 3_600_000_000 <= t <= self._last_us + self._max_step_us):
-                return 0
+                # an odd time stamp (clock reset, long pause): still a record if the next one follows it
+                q = p + 8 + flen
+                if not ((q == n and self._eof) or (q + 8 < n and buf[q + 8] in (STX_V2, STX_V1))):
+                    return 0
         return flen
 
     def read(self, timeout: float | None = None) -> Received | None:
@@ -296,7 +300,7 @@ class TlogSource(MavlinkSource):
             if q + 8 + 280 > len(self._buf) and not self._eof:
                 self._buf, self._pos, p, q = self._buf[p:], 0, 0, q - p
                 more = self._f.read(1 << 20)
-                self._eof = not more
+                self._eof = len(more) < (1 << 20)
                 self._buf += more
             if q >= len(self._buf) or self._record_at(q):
                 break

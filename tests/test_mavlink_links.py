@@ -220,3 +220,48 @@ def test_describe_links_names_every_form():
     text = describe_links()
     for form in ("udpin:", "udpout:", "tcp:", "tcpin:", "serial:", ".tlog", "can:", ".log", ".asc", ".blf"):
         assert form in text
+
+
+def test_tlog_host_clock_jumps_do_not_lose_records(tmp_path):
+    path = tmp_path / "jumps.tlog"
+    want = downlink(4)
+    enc = MavlinkEncoder(SYS, 1)
+    times = [10_000_000_000, 10_000_100_000, 1_000, 1_100, 900_000_000_000_000] + [900_000_000_000_000 + k
+                                                                                   for k in range(1, 20)]
+    with TlogWriter(path) as w:
+        for s, t in zip(want, times):
+            w.write(enc.encode(s), t)
+    with open_source(str(path)) as src:
+        items = list(src)
+    check([s for it in items for s in it.samples], want)
+    assert [it.rx_time_ns // 1000 for it in items] == times[:len(want)]
+    assert src.stats.bytes_skipped == 0
+
+
+def test_tlog_larger_than_the_read_block_with_garbage_everywhere(tmp_path):
+    import struct
+
+    rng = random.Random(3)
+    enc = MavlinkEncoder(SYS, 1)
+    packets = [enc.encode(s) for s in downlink(100)]
+    clean = bytes(b for b in range(256) if b not in (0xFD, 0xFE))
+    out, garbage, records, t = bytearray(), 0, 0, 1_765_000_000_000_000
+    for rep in range(60):
+        for k, p in enumerate(packets):
+            if rng.random() < 0.01:
+                g = bytes(rng.choice(clean) for _ in range(rng.randint(9, 300)))
+                out += g
+                garbage += len(g)
+            t += 50_000
+            out += struct.pack(">Q", t) + p
+            records += 1
+    path = tmp_path / "big.tlog"
+    path.write_bytes(bytes(out))
+    assert len(out) > (1 << 20)  # more than one read block
+    with open_source(str(path)) as src:
+        n = sum(len(it.samples) for it in src)
+    st = src.stats
+    assert src.records == records and st.bytes_skipped == garbage and st.frames_in == records
+    assert st.bytes_decoded == 60 * sum(map(len, packets))
+    assert n + sum(st.rejected.values()) == records  # repeats go back in payload time: rejected, counted
+    assert st.rejected["time_backwards"] > 0
