@@ -39,7 +39,9 @@ class Limits:
 
 
 def _finite(values) -> bool:
-    return all(math.isfinite(v) for v in values)
+    # A NaN or infinity anywhere makes the sum non-finite, so a finite sum settles it in one C call (fast path
+    # for the decoders); a non-finite sum (a bad value, or an overflow of huge finite ones) is checked one by one.
+    return math.isfinite(sum(values)) or all(math.isfinite(v) for v in values)
 
 
 def _qnorm_ok(q, tol: float) -> bool:

@@ -1,0 +1,87 @@
+"""CAN decode throughput: cantools' bare ``decode_message`` loop against our CanDecoder, side by side.
+
+A recorded-like stream of a payload (10 Hz gyro + 10 Hz two-frame estimate, 1 Hz ACS attitude and status) is
+encoded once into in-memory CanFrames; both loops decode the same frames in this process.
+
+    python bench/decode_can.py [--frames 1000000] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+from decoders.can import NODE_MASK, CanDecoder, CanEncoder, load_database
+from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+
+
+def make_frames(n_frames: int, system_id: int = 1) -> list:
+    """About ``n_frames`` frames of one payload's downlink (32 frames per second of payload time)."""
+    enc = CanEncoder(system_id)
+    frames: list = []
+    cov6 = tuple(1e-6 if i in (0, 6, 11, 15, 18, 20) else 1e-9 for i in range(21))
+    k = 0
+    while len(frames) < n_frames:
+        t = 1_000_000 + k * 100_000
+        a = 0.01 * k
+        q = (0.0, 0.0, math.sin(a / 2), math.cos(a / 2))
+        frames += enc.encode(GyroSample(system_id, t, k, (0.1, -0.05, 0.02, 0.03), 0, 21.5))
+        frames += enc.encode(OnboardEstimate(system_id, t + 50, q, (1e-4, -2e-4, 3e-4), cov6, 0xF, 1))
+        if k % 10 == 0:
+            frames += enc.encode(AcsAttitude(system_id, t + 20, t, q, (1e-5, 0, 0, 1e-5, 0, 1e-5), k // 10))
+            frames += enc.encode(PayloadStatus(system_id, t + 30, 2, k, k // 10, 0, 0, 0.3))
+        k += 1
+    return frames[:n_frames]
+
+
+def bare_cantools(frames, db) -> int:
+    """The plain library loop: ``Database.decode_message`` on every frame (default arguments)."""
+    decode = db.decode_message
+    mask = ~NODE_MASK
+    n = 0
+    for f in frames:
+        decode(f.arbitration_id & mask, f.data)
+        n += 1
+    return n
+
+
+def ours(frames) -> int:
+    """Our path: CanDecoder (lookup cache, reassembly, sequence gaps, validation, statistics)."""
+    dec = CanDecoder()
+    feed = dec.feed
+    n = 0
+    for f in frames:
+        n += len(feed(f, 0))
+    dec.flush()
+    assert dec.stats.malformed == dec.stats.unknown_ids == dec.stats.lost_packets == 0, dec.stats.as_dict()
+    return dec.stats.frames_in
+
+
+def best_rate(fn, frames, repeat: int) -> float:
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn(frames)
+        best = min(best, time.perf_counter() - t0)
+    return len(frames) / best
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=1_000_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    frames = make_frames(args.frames)
+    print(f"encoded {len(frames):,} frames in {time.perf_counter() - t0:.1f} s")
+    db = load_database()
+    bare = best_rate(lambda fr: bare_cantools(fr, db), frames, args.repeat)
+    mine = best_rate(ours, frames, args.repeat)
+    print(f"cantools decode_message loop: {bare:12,.0f} frames/s")
+    print(f"gse CanDecoder (with stats):  {mine:12,.0f} frames/s")
+    print(f"ratio ours / bare:            {mine / bare:12.2f}")
+
+
+if __name__ == "__main__":
+    main()

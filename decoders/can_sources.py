@@ -1,0 +1,247 @@
+"""CAN sources and writers: any python-can bus, and candump ``.log`` / Vector ``.asc`` / ``.blf`` files.
+
+Specs (``open_can_source``):
+
+- ``can:<interface>:<channel>[:<bitrate>]`` — a live python-can bus, e.g. ``can:virtual:chan0``,
+  ``can:socketcan:can0``, ``can:pcan:PCAN_USBBUS1:500000``. The bus is opened with CAN FD on (``fd=True``);
+  further keyword arguments go to ``can.Bus`` (``data_bitrate=...``). A bus source can ``send`` (the uplink, or a
+  simulated payload on the other end of the same bus).
+- ``path.log`` / ``path.asc`` / ``path.blf`` (optionally prefixed ``can:``) — a recorded file, read with
+  python-can's readers; ``rx_time_ns`` is the file's time stamp (``.asc``: the header date plus the offset).
+
+Error frames reported by a bus or file count as ``crc_failures`` (the bus's own frame check failed); remote frames
+count as ``malformed`` (the payload protocol uses none). Both are otherwise skipped.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import can
+
+from .can import CanDecoder
+from .source import CanFrame, Received, Source, SourceError
+
+FILE_SUFFIXES = (".log", ".asc", ".blf")
+
+_READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": can.BLFReader}
+_WRITERS = {".log": can.CanutilsLogWriter, ".asc": can.ASCWriter, ".blf": can.BLFWriter}
+
+
+def to_message(frame: CanFrame, rx_time_ns: int | None = None) -> can.Message:
+    """A python-can Message for ``frame`` (timestamp in s from ``rx_time_ns``, else 0)."""
+    return can.Message(timestamp=0.0 if rx_time_ns is None else rx_time_ns / 1e9,
+                       arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id,
+                       is_fd=frame.is_fd, bitrate_switch=frame.bitrate_switch, data=frame.data)
+
+
+def from_message(msg: can.Message) -> CanFrame:
+    """Our CanFrame for a python-can Message."""
+    return CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_fd, msg.bitrate_switch)
+
+
+class _CanSource(Source):
+    transport = "can"
+
+    def __init__(self, limits=None) -> None:
+        super().__init__()
+        self.decoder = CanDecoder(limits)
+        self.stats = self.decoder.stats
+
+    def _decode(self, msg: can.Message, rx_time_ns: int) -> Received | None:
+        """Feed one python-can message; ``None`` for error and remote frames (counted, not decoded)."""
+        if msg.is_error_frame:
+            self.stats.crc_failures += 1
+            return None
+        if msg.is_remote_frame:
+            self.stats.malformed += 1
+            return None
+        frame = from_message(msg)
+        return Received(rx_time_ns, "can", frame, self.decoder.feed(frame, rx_time_ns))
+
+
+class CanBusSource(_CanSource):
+    """A live python-can bus. ``read`` blocks up to ``timeout`` s; ``send`` puts a frame on the same bus."""
+
+    def __init__(self, bus: can.BusABC, limits=None, name: str = "") -> None:
+        super().__init__(limits)
+        self.bus = bus
+        self.name = name
+
+    def read(self, timeout: float | None = None) -> Received | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        first = True
+        while not self._stopped:
+            wait = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
+            if wait < 0:
+                if not first:
+                    return None
+                wait = 0.0  # timeout=0 still takes a frame that is already waiting
+            first = False
+            try:
+                msg = self.bus.recv(wait)
+            except (can.CanError, OSError, ValueError) as e:
+                if self._stopped:
+                    return None
+                raise SourceError(f"CAN bus {self.name}: read failed: {e}") from None
+            if msg is None:
+                continue
+            rx = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
+            item = self._decode(msg, rx)
+            if item is not None:
+                return item
+        return None
+
+    def send(self, frame: CanFrame, timeout: float | None = 1.0) -> None:
+        """Transmit ``frame`` (uplink: stimulus, reset; or a simulated payload's downlink)."""
+        try:
+            self.bus.send(to_message(frame), timeout)
+        except (can.CanError, OSError, ValueError) as e:
+            raise SourceError(f"CAN bus {self.name}: send failed: {e}") from None
+
+    def close(self) -> None:
+        if not getattr(self, "_closed", False):
+            self._closed = True
+            self.bus.shutdown()
+        super().close()
+
+
+class CanFileSource(_CanSource):
+    """A recorded CAN file (``.log``, ``.asc``, ``.blf``); iteration ends at the end of the file.
+
+    A file that stops parsing part way (truncated, corrupt record) ends there: ``error`` holds the reason and
+    ``stats.malformed`` counts it once.
+    """
+
+    is_file = True
+
+    def __init__(self, path: str | Path, limits=None) -> None:
+        super().__init__(limits)
+        self.path = Path(path)
+        suffix = self.path.suffix.lower()
+        if suffix not in _READERS:
+            raise SourceError(f"{path}: not a CAN log (expected {', '.join(FILE_SUFFIXES)})")
+        if not self.path.is_file():
+            raise SourceError(f"{path}: no such file")
+        try:
+            kw = {"relative_timestamp": False} if suffix == ".asc" else {}
+            self._reader = _READERS[suffix](str(self.path), **kw)
+            self._it = iter(self._reader)
+        except Exception as e:  # noqa: BLE001 - python-can raises many kinds on a bad header
+            raise SourceError(f"{path}: cannot read CAN log: {e}") from None
+        self.error: str | None = None
+
+    def read(self, timeout: float | None = None) -> Received | None:
+        while not self._stopped:
+            try:
+                msg = next(self._it)
+            except StopIteration:
+                self._finish()
+                return None
+            except Exception as e:  # noqa: BLE001 - a corrupt or truncated record ends the file
+                self.error = f"{self.path}: {type(e).__name__}: {e}"
+                self.stats.malformed += 1
+                self._finish()
+                return None
+            item = self._decode(msg, int(round(msg.timestamp * 1e9)))
+            if item is not None:
+                return item
+        return None
+
+    def _finish(self) -> None:
+        self.decoder.flush()
+        self.close()
+
+    def close(self) -> None:
+        if not getattr(self, "_closed", False):
+            self._closed = True
+            self._reader.stop()
+        super().close()
+
+
+def parse_bus_spec(spec: str) -> tuple[str, str, int | None]:
+    """``can:<interface>:<channel>[:<bitrate>]`` -> (interface, channel, bitrate or None)."""
+    body = spec[4:] if spec.startswith("can:") else spec
+    interface, _, rest = body.partition(":")
+    bitrate = None
+    head, sep, tail = rest.rpartition(":")
+    if sep and tail.isdigit():
+        rest, bitrate = head, int(tail)
+    if not interface or not rest:
+        raise SourceError(f"bad CAN spec {spec!r}: expected can:<interface>:<channel>[:<bitrate>]")
+    return interface, rest, bitrate
+
+
+def open_can_bus(spec: str, *, fd: bool = True, receive_own_messages: bool = False, **bus_kw) -> can.BusABC:
+    """Open the python-can bus of a ``can:<interface>:<channel>[:<bitrate>]`` spec; SourceError if impossible."""
+    interface, channel, bitrate = parse_bus_spec(spec)
+    if bitrate is not None:
+        bus_kw["bitrate"] = bitrate
+    try:
+        return can.Bus(interface=interface, channel=channel, fd=fd, receive_own_messages=receive_own_messages,
+                       **bus_kw)
+    except Exception as e:  # noqa: BLE001 - CanInterfaceNotImplementedError, CanInitializationError, OSError, ...
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise SourceError(f"cannot open CAN bus {spec}: {msg}") from None
+
+
+def is_can_file(spec: str) -> bool:
+    """True if ``spec`` names a CAN log file by its suffix."""
+    return spec.lower().endswith(FILE_SUFFIXES)
+
+
+def open_can_source(spec: str, *, limits=None, **kw) -> Source:
+    """A CAN Source for ``spec`` (see the module docstring). Raises SourceError with a one-line message."""
+    if is_can_file(spec):
+        path = spec[4:] if spec.startswith("can:") else spec
+        if kw:
+            raise SourceError(f"{path}: unexpected options for a CAN file: {', '.join(sorted(kw))}")
+        return CanFileSource(path, limits)
+    if not spec.startswith("can:"):
+        raise SourceError(f"bad CAN spec {spec!r}: expected can:<interface>:<channel> or a .log/.asc/.blf file")
+    return CanBusSource(open_can_bus(spec, **kw), limits, name=spec)
+
+
+class CanFileWriter:
+    """Writes frames to a ``.log`` (candump -L), ``.asc`` or ``.blf`` file through python-can's writers.
+
+    ``write(frame, rx_time_ns)``; ``close()`` (or use as a context manager) finishes the file.
+    """
+
+    def __init__(self, path: str | Path, channel: str | int | None = None) -> None:
+        self.path = Path(path)
+        suffix = self.path.suffix.lower()
+        if suffix not in _WRITERS:
+            raise SourceError(f"{path}: not a CAN log name (expected {', '.join(FILE_SUFFIXES)})")
+        kw = {} if channel is None else {"channel": channel}
+        try:
+            self._writer = _WRITERS[suffix](str(self.path), **kw)
+        except OSError as e:
+            raise SourceError(f"{path}: cannot write: {e.strerror or e}") from None
+
+    def write(self, frame: CanFrame, rx_time_ns: int) -> None:
+        """Append ``frame`` with its receive time (ns since the Unix epoch)."""
+        self._writer.on_message_received(to_message(frame, rx_time_ns))
+
+    def close(self) -> None:
+        """Flush and close the file. Idempotent."""
+        if self._writer is not None:
+            self._writer.stop()
+            self._writer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_can_file(path: str | Path, items) -> int:
+    """Write ``(frame, rx_time_ns)`` pairs to ``path``; returns the number of frames written."""
+    n = 0
+    with CanFileWriter(path) as w:
+        for frame, rx_time_ns in items:
+            w.write(frame, rx_time_ns)
+            n += 1
+    return n
