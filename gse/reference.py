@@ -7,8 +7,9 @@ Rules, stated once (docs/architecture.md):
   held rate, in sub-steps of at most 1.5 gyro periods.
 - The filter starts at the first ACS attitude: ``q̂ = q_m``, ``b̂ = 0``, ``P = diag(R, σ_b0² I)``.
 - An ACS attitude is applied at the payload's receive time ``time_us`` (when the payload applied it).
-- Missing gyro samples (a jump in the sample counter) are bridged by holding the last rate across the gap; missing
-  ACS attitudes (a jump in their counter) are simply absent. Both are reported as gaps, so the monitor can suspend
+- Missing gyro samples (a jump in the sample counter) are bridged by holding the last rate across the gap, and the
+  attitude covariance is widened by what holding one noisy sample for the whole gap adds (see
+  ``_inflate_for_held_rate``); missing ACS attitudes (a jump in their counter) are simply absent. Both are reported as gaps, so the monitor can suspend
   the comparison instead of reading a lossy link as a wrong onboard filter.
 - When the monitor isolates a faulty gyro, ``exclude_gyro(i)`` makes the reference use the other three (``W₃⁻¹``).
 """
@@ -114,12 +115,23 @@ class ReferenceFilter:
                 gap = Gap("gyro", missing, s.time_us)
         self._last_gyro_counter = s.counter
         self.propagate_to(s.time_us)
+        if gap is not None and self.filter is not None:
+            self._inflate_for_held_rate(gap.count)
         if self.filter is None:
             self.time_us = s.time_us
         self._u = self.body_rate(s.rates)
         self._have_rate = True
         self.gyro_used += 1
         return gap
+
+    def _inflate_for_held_rate(self, missing: int) -> None:
+        """Across ``missing`` lost samples one noisy sample was held for ``(m+1)`` periods: its noise integrates to
+        a variance ``σ_v² Δt (m+1)²`` where the process model assumed ``σ_v² Δt (m+1)``; add the difference to
+        the attitude covariance so the reference stays consistent after a gap."""
+        dt = self._period_us * 1e-6
+        extra = np.asarray(self.settings.sigma_v, dtype=float) ** 2 * dt * (missing + 1) * missing
+        P = self.filter.P
+        P[0, [0, 1, 2], [0, 1, 2]] += extra
 
     def on_acs(self, a: AcsAttitude) -> tuple[float | None, bool, Gap | None]:
         """Apply an ACS attitude at its time. Returns (NIS or None at start-up, accepted, gap)."""

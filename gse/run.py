@@ -59,16 +59,20 @@ class RunResult:
 
 
 class StopFlag:
-    """Thread-safe stop request shared by a run loop and whoever wants it to end (signal handler, test)."""
+    """Thread-safe stop request shared by a run loop and whoever wants it to end. ``set(interrupted=False)`` is a
+    normal end (e.g. replay: the simulated payload has finished); ``set()`` an interruption."""
 
     def __init__(self) -> None:
-        self._e = threading.Event()
+        self.event = threading.Event()
+        self.interrupted = True
 
-    def set(self) -> None:
-        self._e.set()
+    def set(self, interrupted: bool = True) -> None:
+        if not self.event.is_set():
+            self.interrupted = interrupted
+        self.event.set()
 
     def is_set(self) -> bool:
-        return self._e.is_set()
+        return self.event.is_set()
 
 
 def run_station(
@@ -85,11 +89,14 @@ def run_station(
     write_report: bool = True,
     extra_metadata: dict[str, dict[str, str]] | None = None,
     transport: str | None = None,
+    post=None,
 ) -> RunResult:
     """Run ``source`` through a Station into ``out_dir``. ``duration_s`` (wall clock) bounds a live run.
 
     ``on_item(station, item)`` is called after each item (progress, live display); ``on_event(event_dict)`` with
-    each monitor event. Returns the summary and exit code (0 pass, 1 fail).
+    each monitor event. ``post(summary, paths)`` may add to the summary once the MCAP is closed (replay uses it to
+    compare). The verdict and flags are also stored in the MCAP (metadata ``gse.result``). Returns the summary and
+    the exit code (0 pass, 1 fail; ``post`` may set ``summary["exit_code"]``).
     """
     out = prepare_out_dir(out_dir, force)
     mcap_path = out / "run.mcap"
@@ -113,7 +120,7 @@ def run_station(
         try:
             while True:
                 if stop is not None and stop.is_set():
-                    interrupted = not source.is_file
+                    interrupted = stop.interrupted and not source.is_file
                     break
                 if deadline is not None and time.monotonic() >= deadline:
                     break
@@ -132,6 +139,8 @@ def run_station(
         except KeyboardInterrupt:
             interrupted = True
         summary = station.finish()
+        rec.add_metadata("gse.result", {"verdict": summary["verdict"], "interrupted": str(interrupted).lower(),
+                                        "flags": json.dumps(summary["flags"], sort_keys=True)})
     finally:
         source.close()
         rec.close()
@@ -146,10 +155,14 @@ def run_station(
     if write_report:
         paths["report"] = str(out / "report.html")
     summary["outputs"] = paths
+    if post is not None:
+        post(summary, paths)
+    code = summary.pop("exit_code", None)
     write_json(out / "summary.json", summary)
     if write_report:
         from .report import write_report as _write_report
 
         _write_report(mcap_path, summary, out / "report.html")
-    code = 0 if summary["verdict"] == "pass" else 1
+    if code is None:
+        code = 0 if summary["verdict"] == "pass" else 1
     return RunResult(summary=summary, exit_code=code, out_dir=out, paths=paths)

@@ -1,0 +1,156 @@
+"""One replay run of a scenario: link pair, station, stimulator and simulated payload; then the expectation check.
+
+``replay_scenario`` returns the station's RunResult; its summary gains ``replay`` (link, speed, seed, what the
+payload sent and the link conditions did) and ``expectation`` (the scenario's expected verdict and flags, what
+happened, and whether it matched). The exit code is 0 when the outcome matched the expectation, 1 when not.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+from gse.config import PayloadModel, StationConfig, StationSettings
+from gse.outputs import prepare_out_dir
+from gse.run import RunResult, StopFlag, run_station
+
+from .runner import Pacer, PayloadRunner, Stimulator, _has_peer, open_link_pair
+from .scenario import Scenario
+from .scenario_sections import Expectation, expectation, first_fault_s, link_settings, monitor_config
+
+
+def station_config_for(scn: Scenario) -> StationConfig:
+    """The station's configuration for a scenario: the payload model from its [gyro]/[acs]/[filter] sections,
+    the monitor from [monitor] (with the gyro noise and rates of the scenario unless [monitor] sets them)."""
+    g = scn.gyro
+    layout = g.layout if isinstance(g.layout, str) else tuple(tuple(float(x) for x in row) for row in g.layout)
+    payload = PayloadModel(gyro_layout=layout, gyro_rate_hz=g.rate_hz, acs_rate_hz=scn.acs.rate_hz,
+                           gyro_full_scale=g.full_scale, gyro_noise=g.noise, gyro_bias_rw=g.bias_rw,
+                           gyro_bias_sigma=g.bias_sigma)
+    mon = monitor_config(scn)
+    given = scn.sections.get("monitor", {}) or {}
+    overrides = {}
+    if not any(k.startswith("gyro_noise") for k in given):
+        overrides["gyro_noise"] = g.noise
+    if "gyro_rate_hz" not in given:
+        overrides["gyro_rate_hz"] = g.rate_hz
+    if "acs_rate_hz" not in given:
+        overrides["acs_rate_hz"] = scn.acs.rate_hz
+    if "estimate_rate_hz" not in given:
+        overrides["estimate_rate_hz"] = g.rate_hz
+    mon = dataclasses.replace(mon, **overrides)
+    return StationConfig(payload=payload, station=StationSettings(nis_gate=scn.filter.nis_gate), monitor=mon)
+
+
+def check_expectation(summary: dict, exp: Expectation, fail_on, fault_s: float | None) -> dict:
+    """Compare a run's verdict and flags with what the scenario declares."""
+    raised: dict[str, float] = {}
+    for f in summary["flags"]:
+        raised.setdefault(f["name"], f["raised_s"])
+    absent = list(exp.absent) if exp.absent is not None else [n for n in fail_on if n not in exp.flags]
+    missing = [n for n in exp.flags if n not in raised]
+    unexpected = [n for n in absent if n in raised]
+    late = {}
+    if exp.latency_s is not None and fault_s is not None:
+        for n in exp.flags:
+            if n in raised and raised[n] - fault_s > exp.latency_s:
+                late[n] = raised[n] - fault_s
+    latency = {n: raised[n] - fault_s for n in exp.flags if n in raised and fault_s is not None}
+    ok = summary["verdict"] == exp.verdict and not missing and not unexpected and not late
+    return {
+        "expected_verdict": exp.verdict,
+        "verdict": summary["verdict"],
+        "expected_flags": list(exp.flags),
+        "absent_flags": absent,
+        "raised_flags": sorted(raised),
+        "missing": missing,
+        "unexpected": unexpected,
+        "fault_start_s": fault_s,
+        "latency_s": latency,
+        "latency_limit_s": exp.latency_s,
+        "too_late": late,
+        "matched": ok,
+    }
+
+
+def replay_scenario(
+    scn: Scenario,
+    out_dir,
+    *,
+    link: str = "udp",
+    speed: float = math.inf,
+    seed: int | None = None,
+    force: bool = False,
+    signing_key=None,
+    write_report: bool = True,
+    on_item=None,
+    on_event=None,
+    lead_s: float = 0.5,
+    timeout_s: float | None = None,
+) -> RunResult:
+    """Run ``scn`` over a real ``link`` (udp, tcp, serial, can) at ``speed`` × real time (``inf`` = max)."""
+    seed = scn.seed if seed is None else seed
+    prepare_out_dir(out_dir, force)  # refuse a non-empty directory before anything starts
+    config = station_config_for(scn)
+    exp = expectation(scn)
+    link_settings(scn)  # validate now: a bad [link] section is a usage error before anything runs
+    pair = open_link_pair(link, limits=config.limits(), signing_key=signing_key)
+    stop = StopFlag()
+    pacer = Pacer(speed)
+    stim = Stimulator(scn, pair.station.send, pair.station.transport, seed=seed, pacer=pacer, lead_s=lead_s,
+                      signing_key=signing_key, can_send=_has_peer(pair.station), stop=stop.event)
+    payload = PayloadRunner(scn, pair.payload, seed=seed, pacer=pacer, signing_key=signing_key,
+                            expected_stimuli=stim.scheduled, stop=stop.event,
+                            received=lambda: pair.station.stats.bytes_in)
+    if timeout_s is None:
+        timeout_s = 120.0 + (scn.duration_s / speed if math.isfinite(speed) else scn.duration_s)
+    deadline = time.monotonic() + timeout_s
+    last = [time.monotonic()]
+
+    def watch(station, item):
+        now = time.monotonic()
+        if item is not None:
+            last[0] = now
+        if payload.done.is_set() and now - last[0] > 0.5:
+            stop.set(interrupted=False)
+        elif now > deadline:
+            stop.set(interrupted=True)
+        if on_item is not None:
+            on_item(station, item)
+
+    fault_s = first_fault_s(scn)
+
+    def post(summary, paths):
+        summary["replay"] = {
+            "scenario": scn.name,
+            "scenario_path": str(scn.path) if scn.path else None,
+            "link": link,
+            "link_spec": pair.description,
+            "speed": "max" if not math.isfinite(speed) else speed,
+            "seed": seed,
+            "payload_packets_sent": payload.packets_out,
+            "link_conditions": payload.link.as_dict(),
+            "stimuli_scheduled": stim.scheduled,
+            "stimuli_sent": stim.sent,
+            "stimuli_received": payload.stimuli_received,
+            "stimuli_late": payload.stimuli_late,
+            "payload_error": repr(payload.error) if payload.error else None,
+            "stimulator_error": repr(stim.error) if stim.error else None,
+        }
+        summary["expectation"] = check_expectation(summary, exp, config.monitor.fail_on, fault_s)
+        ok = summary["expectation"]["matched"] and payload.error is None and stim.error is None
+        summary["exit_code"] = 0 if ok else 1
+
+    stim.start()
+    payload.start()
+    try:
+        res = run_station(pair.station, out_dir, config, force=force, source_desc=f"replay {scn.name} over {link}",
+                          stop=stop, on_item=watch, on_event=on_event, write_report=write_report, post=post,
+                          extra_metadata={"gse.scenario": {"name": scn.name, "seed": str(seed), "link": link}})
+    finally:
+        stop.set(interrupted=False)
+        payload.join(timeout=5)
+        stim.join(timeout=5)
+        pair.close()
+    return res
