@@ -22,6 +22,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+from json.encoder import c_make_encoder, encode_basestring_ascii
 import operator
 import os
 import struct
@@ -49,7 +50,15 @@ def _default(o: Any):
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
-_encode_fast = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_default).encode
+def _make_encoder():
+    """Compact, NaN-refusing JSON encoder; the C encoder is built once here rather than once per message."""
+    if c_make_encoder is not None:
+        c = c_make_encoder(None, _default, encode_basestring_ascii, None, ":", ",", False, False, False)
+        return lambda obj: "".join(c(obj, 0))
+    return json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_default).encode
+
+
+_encode_fast = _make_encoder()
 
 
 def _sanitize(o: Any):
@@ -142,6 +151,10 @@ def _chunk_closer(writer: Writer, stream):
         stream.flush()
 
     return close_chunk
+
+
+_POSE = (b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"inertial",'
+         b'"pose":{"position":{"x":0.0,"y":0.0,"z":0.0},"orientation":{"x":%r,"y":%r,"z":%r,"w":%r}}}')
 
 
 def _stamp(ns: int) -> dict:
@@ -266,12 +279,15 @@ class Recorder:
         self._counts[topic] = n + 1
 
     def _pose(self, topic: str, q, log_time_ns: int, publish_time_ns: int) -> None:
-        msg = {
-            "timestamp": _stamp(log_time_ns),
-            "frame_id": "inertial",
-            "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": MS.foxglove_orientation(q)},
-        }
-        self._write(topic, log_time_ns, encode_json(msg), publish_time_ns)
+        """A ``foxglove.PoseInFrame`` of the body in ``inertial`` (orientation: ``mcap_schemas.foxglove_orientation``)."""
+        o = MS.foxglove_orientation([float(x) for x in q])
+        x, y, z, w = o["x"], o["y"], o["z"], o["w"]
+        if math.isfinite(x + y + z + w):  # the common case, formatted directly (same bytes as encode_json)
+            data = _POSE % (log_time_ns // 1_000_000_000, log_time_ns % 1_000_000_000, x, y, z, w)
+        else:
+            data = encode_json({"timestamp": _stamp(log_time_ns), "frame_id": "inertial",
+                                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": o}})
+        self._write(topic, log_time_ns, data, publish_time_ns)
 
     # -- public API -----------------------------------------------------------------------------------------------
 

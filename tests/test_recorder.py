@@ -414,3 +414,20 @@ def test_flush_closes_the_open_chunk(tmp_path):
     rec.raw(Received(T0 + 1, "mavlink", b"\xfd\x0a", []))
     rec.close()
     assert [r.raw for r in logread.iter_raw(path)] == [b"\xfd\x09", b"\xfd\x0a"]
+
+
+def test_pose_fast_format_equals_json(tmp_path):
+    path = tmp_path / "run.mcap"
+    qs = [(0.1, -0.2, 0.3, 0.927), (1e-300, -0.0, 5e-324, 1.0), (float("nan"), 0.0, 0.0, 1.0)]
+    with Recorder(path, transport="mavlink") as rec:
+        for i, q in enumerate(qs):
+            rec.reference({"time_us": i, "q": np.array(q)}, T0 + 1_000_000_007 * i)
+    with open(path, "rb") as f:
+        got = [m.data for _, c, m in make_reader(f).iter_messages(topics=["/reference/estimate/pose"])]
+    for i, (q, data) in enumerate(zip(qs, got)):
+        t = T0 + 1_000_000_007 * i
+        o = {k: (v if math.isfinite(v) else None) for k, v in zip("xyzw", q)}
+        want = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "frame_id": "inertial",
+                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": o}}
+        assert json.loads(data) == want
+        assert data == json.dumps(want, separators=(",", ":")).encode()
