@@ -590,7 +590,7 @@ def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
     _shade(a1, susp, "comparison suspended")
     a1.set_ylabel("difference angle [deg]")
     a1.grid(alpha=0.3)
-    a1.legend(loc="upper right", fontsize=8)
+    _legend(a1, loc="upper right", fontsize=8)
     if d2 is not None and d2.count:
         t, v = d2.series()
         pos = v > 0
@@ -603,7 +603,7 @@ def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
     a2.set_ylabel("attitude D²")
     a2.set_xlabel("payload time [s]")
     a2.grid(alpha=0.3, which="both")
-    a2.legend(loc="upper right", fontsize=8)
+    _legend(a2, loc="upper right", fontsize=8)
     _layout(fig)
     return _png(fig)
 
@@ -628,7 +628,7 @@ def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
                 ax.plot(t, v, lw=0.8, color=color, label=label)
         ax.set_ylabel(f"bias {'xyz'[k]} [deg/s]")
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8, ncol=2)
+        _legend(ax, loc="upper right", fontsize=8, ncol=2)
     ax = axes[3]
     d2 = p.series.get("bias_d2")
     if d2 is not None and d2.count:
@@ -644,7 +644,7 @@ def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
     ax.set_ylabel("bias D²")
     ax.set_xlabel("payload time [s]")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="upper right", fontsize=8)
+    _legend(ax, loc="upper right", fontsize=8)
     _layout(fig)
     return _png(fig)
 
@@ -678,12 +678,18 @@ def _plot_health(p: PayloadData, thresholds: Any) -> str | None:
         ax.set_yscale("log")
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3, which="both")
-        ax.legend(loc="upper right", fontsize=8)
+        _legend(ax, loc="upper right", fontsize=8)
     for ax in axes[:, 0]:
         _shade(ax, p.suspended.spans(p.t_last), "comparison suspended")
     axes[-1, 0].set_xlabel("payload time [s]")
     _layout(fig)
     return _png(fig)
+
+
+def _legend(ax, **kw) -> None:
+    """A legend only when something is labelled (no matplotlib warning on empty panels)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
 
 
 def _has(p: PayloadData, name: str) -> bool:
@@ -736,7 +742,7 @@ def _plot_link(c: _Collector) -> str | None:
         ax.set_ylim(0.0, max(1.0, top * 1.08))
         ax.set_ylabel(labels[name])
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8)
+        _legend(ax, loc="upper left", fontsize=8)
     axes[-1, 0].set_xlabel("receive time since the start of the log [s] (cumulative counters)")
     _layout(fig)
     return _png(fig)

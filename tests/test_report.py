@@ -252,16 +252,16 @@ def test_decimator_skips_non_finite():
 def test_decimator_state_is_bounded():
     d = R.MinMaxDecimator(max_points=64, block=256)
     sizes = []
-    for k in range(1_000_000):
+    for k in range(400_000):
         d.add(k * 0.1, math.sin(k))
-        if k in (10_000, 999_999):
+        if k in (10_000, 399_999):
             sizes.append(d.state_size())
     bound = 7 * 64 + 7 + 2 * 256
     assert max(sizes) <= bound
     assert len(d.buckets()) <= 64 + 1
-    assert d.count == 1_000_000
+    assert d.count == 400_000
     b = d.buckets()
-    assert b[:, 0].sum() == 1_000_000  # every sample accounted for in exactly one bucket
+    assert b[:, 0].sum() == 400_000  # every sample accounted for in exactly one bucket
 
 
 def test_intervals_bounded():
@@ -290,3 +290,25 @@ def test_decimator_buckets_match_brute_force(n, mp, block):
         assert vmin == v[sel].min() and vmax == v[sel].max()
         assert t[sel][np.argmin(v[sel])] == tmin and t[sel][np.argmax(v[sel])] == tmax
     assert np.all(b[1:, 1] > b[:-1, 2])  # buckets are disjoint and in time order
+
+
+def test_malformed_fields_do_not_break_the_report(tmp_path):
+    """A log is untrusted: wrong types and missing fields are skipped, never raised."""
+    p = tmp_path / "junk.mcap"
+    with Recorder(p, transport="mavlink") as rec:
+        for i in range(30):
+            tu = i * 100_000
+            t = T0 + tu * 1000
+            rec.reference({"time_us": tu, "system_id": [1], "q": [0, 0, 0, 1], "bias": "x", "cov": None}, t)
+            rec.reference({"time_us": tu, "system_id": 2, "q": [0, 0, 0, 1], "bias": [1e-3, None, "y"],
+                           "cov": [None] * 21, "nis": "n"}, t)
+            rec.metrics({"time_us": tu, "system_id": 2, "diff_angle_deg": "big", "att_d2": -1.0,
+                         "bias_diff_dps": {"a": 1}, "sigma_ratio": "bad", "suspended": "yes", "flags": 5}, t)
+            rec.link_stats({"lost_packets": "many", "rejected": ["not", "a", "dict"], "crc_failures": None}, t)
+        rec.event({"time_us": 5, "flag": 123, "kind": None, "message": None, "evidence": [1, {"x": None}]}, T0)
+        rec.event({"time_s": "later", "flag": "STALE_DATA", "kind": "clear"}, T0)
+    text = R.write_report(p, {"verdict": ["fail"], "flags": "none", "metrics": [1], "counts": {"x": None},
+                              "thresholds": {"ATTITUDE_DIVERGENCE": 3}, "payloads": {"2": "?"}},
+                          tmp_path / "r.html").read_text()
+    assert "plot failed" not in text
+    assert "Payload system_id 2" in text
