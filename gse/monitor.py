@@ -21,6 +21,8 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate
 from decoders.stats import LinkStats
 
@@ -35,9 +37,6 @@ COMPARISON = "COMPARISON"
 SUSPENDED_FLAGS = ("ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH")
 
 # Indices into the 21-number upper triangle (row-major) of a 6×6 covariance.
-_TRI_DIAG = (0, 6, 11, 15, 18, 20)
-_TRI_ATT = (0, 1, 2, 6, 7, 11)  # (xx, xy, xz, yy, yz, zz) of the attitude block
-_TRI_BIAS = (15, 16, 17, 18, 19, 20)
 _AXES = ("att_x", "att_y", "att_z", "bias_x", "bias_y", "bias_z")
 
 
@@ -132,10 +131,6 @@ class Persistence:
         return 0
 
 
-def _tri3(c, idx) -> tuple[float, float, float, float, float, float]:
-    return (c[idx[0]], c[idx[1]], c[idx[2]], c[idx[3]], c[idx[4]], c[idx[5]])
-
-
 def _quad3(s, x, y, z) -> float | None:
     """``dᵀ S⁻¹ d`` for a symmetric 3×3 ``S = (xx, xy, xz, yy, yz, zz)`` by cofactors; None if S is not positive
     definite."""
@@ -152,19 +147,32 @@ def _quad3(s, x, y, z) -> float | None:
     return (ca * x * x + cd * y * y + cf * z * z + 2.0 * (cb * x * y + cc * x * z + ce * y * z)) / det
 
 
-def _tri6(P) -> list[float]:
-    """A 6×6 covariance (numpy array or nested sequence) or its 21-number upper triangle → the triangle."""
-    if hasattr(P, "tolist"):
+# The 12 entries the comparison needs: attitude block (xx, xy, xz, yy, yz, zz), then the bias block.
+_PICK_TRI = (0, 1, 2, 6, 7, 11, 15, 16, 17, 18, 19, 20)  # in the 21-number upper triangle
+_PICK_RC = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2), (3, 3), (3, 4), (3, 5), (4, 4), (4, 5), (5, 5))
+_PICK_FLAT = np.array([6 * i + j for i, j in _PICK_RC])  # in a flattened 6×6
+_PICK_DIAG = (0, 3, 5, 6, 9, 11)  # positions of the six variances among the 12
+
+
+def _pick_tri(c) -> list[float]:
+    return [c[i] for i in _PICK_TRI]
+
+
+def _pick_ref(P) -> list[float]:
+    """The 12 needed entries of a 6×6 covariance given as a numpy array, nested sequences or a 21-number upper
+    triangle."""
+    if isinstance(P, np.ndarray):
+        if P.shape == (6, 6):
+            return P.take(_PICK_FLAT).tolist()
         P = P.tolist()
     if len(P) == 21:
-        return [float(x) for x in P]
-    return [float(P[i][j]) for i in range(6) for j in range(i, 6)]
+        return _pick_tri(P)
+    return [float(P[i][j]) for i, j in _PICK_RC]
 
 
-def _flt(v) -> list[float]:
-    if hasattr(v, "tolist"):
-        v = v.tolist()
-    return [float(x) for x in v]
+def _flt(v):
+    """A numpy vector as a list of floats; tuples and lists pass as they are (numpy float64 is a float)."""
+    return v.tolist() if isinstance(v, np.ndarray) else v
 
 
 def _s(t_us: int) -> float:
@@ -187,6 +195,9 @@ class Monitor:
 
         # Parity (GYRO_FAULT).
         g = config.gyro_fault
+        self._pg = self._p["GYRO_FAULT"]
+        self._g_enabled = g.enabled
+        self._skip_sat = g.skip_saturated
         v = [float(x) for x in self.geometry.parity]
         self._v = v
         vn = math.sqrt(sum(x * x for x in v))
@@ -209,13 +220,16 @@ class Monitor:
         # Link (LINK_DEGRADED): (t_us, frames, lost, bad) snapshots.
         self._link: deque = deque()
 
-        # Streams (STALE_DATA).
-        self._seen = {"gyro": None, "acs": None, "estimate": None}
-        rates = {"gyro": config.gyro_rate_hz, "acs": config.acs_rate_hz, "estimate": config.estimate_rate_hz}
+        # Streams (STALE_DATA): last payload time seen, and the limits (µs) of gyro, acs, estimate.
+        self._seen_gyro: int | None = None
+        self._seen_acs: int | None = None
+        self._seen_est: int | None = None
         sc = config.stale_data
-        self._stale_limit_us = {k: int(round(max(sc.threshold / r, sc.min_s) * 1e6)) for k, r in rates.items()}
+        self._stale_enabled = sc.enabled
+        self._stale_limit = tuple(int(round(max(sc.threshold / r, sc.min_s) * 1e6))
+                                  for r in (config.gyro_rate_hz, config.acs_rate_hz, config.estimate_rate_hz))
+        self._ac, self._bc, self._cc = config.attitude_divergence, config.bias_divergence, config.covariance_mismatch
         self._t0: int | None = None  # first payload time the monitor saw
-        self._t_last: int | None = None
 
         # Comparison suspension.
         self._settle = config.settle_updates
@@ -229,14 +243,11 @@ class Monitor:
         self._suspensions = 0
 
     # ---------------------------------------------------------------------------------------------------- flags
-    def _step(self, name: str, t_us: int, bad: bool | None, value: float, evidence, message) -> Event | None:
-        """Feed one evaluation to the flag's persistence; on a raise or clear build the event and the record.
-        ``evidence`` and ``message`` are callables, so the per-sample path builds nothing unless it must."""
+    def _step(self, name: str, t_us: int, r: int, evidence: dict, message: str) -> Event:
+        """The event and record of a transition ``r`` (+1 raise, −1 clear) of flag ``name``'s persistence.
+        Callers build evidence and message only when ``Persistence.update`` reported a transition."""
         p = self._p[name]
-        r = p.update(t_us, bad, value)
-        if not r:
-            return None
-        ev = evidence()
+        ev = evidence
         ev["held_s"] = p.held_us * 1e-6
         ev["since_s"] = _s(p.run_start_us)
         t_s = _s(t_us)
@@ -245,7 +256,7 @@ class Monitor:
             rec = FlagRecord(name, t_s, None, ev)
             self._records.append(rec)
             self._open[name] = rec
-            return Event(t_us, name, "raise", f"{name} raised: {message()} (held {ev['held_s']:.2f} s)", ev,
+            return Event(t_us, name, "raise", f"{name} raised: {message} (held {ev['held_s']:.2f} s)", ev,
                          self.system_id)
         ev["clear_s"] = p.clear_us * 1e-6
         rec = self._open.pop(name, None)
@@ -253,14 +264,12 @@ class Monitor:
             rec.cleared_s = t_s
             rec.clear_evidence = ev
             ev["raised_s"] = rec.raised_s
-        return Event(t_us, name, "clear", f"{name} cleared: {message()} (absent {ev['held_s']:.2f} s)", ev,
+        return Event(t_us, name, "clear", f"{name} cleared: {message} (absent {ev['held_s']:.2f} s)", ev,
                      self.system_id)
 
     def _tick(self, t_us: int) -> None:
         if self._t0 is None:
             self._t0 = t_us
-        if self._t_last is None or t_us > self._t_last:
-            self._t_last = t_us
 
     # ---------------------------------------------------------------------------------------------------- gyro
     def on_gyro(self, s: GyroSample, predicted_rate=None) -> list[Event]:
@@ -278,11 +287,10 @@ class Monitor:
         raise evidence (``Geometry.isolate``).
         """
         t = s.time_us
-        self._seen["gyro"] = t
-        if self._t_last is None or t > self._t_last:
-            self._tick(t)
-        g = self.config.gyro_fault
-        if not g.enabled:
+        self._seen_gyro = t
+        if self._t0 is None:
+            self._t0 = t
+        if not self._g_enabled:
             return []
         rates = s.rates
         r0, r1, r2, r3 = rates
@@ -305,8 +313,8 @@ class Monitor:
         chi2 = e * e * self._inv_var
         self._parity = e
         self._parity_chi2 = chi2
-        p = self._p["GYRO_FAULT"]
-        if g.skip_saturated and s.status & 0x0F:
+        p = self._pg
+        if self._skip_sat and s.status & 0x0F:
             bad = True if stuck else None
         else:
             bad = stuck or chi2 > self._g_thr
@@ -315,10 +323,13 @@ class Monitor:
                 if k <= self._off_nmax:
                     self._off_n = k
                 self._offset += e / self._off_n
-        ev = self._step("GYRO_FAULT", t, bad, chi2,
-                        lambda: self._gyro_evidence(s, e, chi2, stuck, predicted_rate),
-                        lambda: self._gyro_message(chi2, stuck))
-        return [ev] if ev is not None else []
+        if bad is False and p.run_bad is False and not p.raised:
+            return []  # healthy and steady: nothing Persistence.update could change that matters
+        r = p.update(t, bad, chi2)
+        if not r:
+            return []
+        return [self._step("GYRO_FAULT", t, r, self._gyro_evidence(s, e, chi2, stuck, predicted_rate),
+                           self._gyro_message(chi2, stuck))]
 
     def _gyro_message(self, chi2: float, stuck: bool) -> str:
         if self._p["GYRO_FAULT"].raised:
@@ -364,7 +375,7 @@ class Monitor:
     # ---------------------------------------------------------------------------------------------------- acs
     def on_acs(self, a: AcsAttitude) -> list[Event]:
         """Notes an ACS attitude the payload used (for STALE_DATA)."""
-        self._seen["acs"] = a.time_us
+        self._seen_acs = a.time_us
         self._tick(a.time_us)
         return []
 
@@ -389,14 +400,14 @@ class Monitor:
                 mean = sum(x for x, _ in w) / len(w)
                 rej = sum(1 for _, ok in w if not ok)
                 bad = mean > rc.threshold or rej > rc.max_rejections
-                ev = self._step(
-                    "REFERENCE_INCONSISTENT", time_us, bad, mean,
-                    lambda: {"mean_nis": mean, "threshold": rc.threshold, "window": len(w), "rejections": rej,
-                             "max_rejections": rc.max_rejections, "nis": [x for x, _ in w]},
-                    lambda: f"mean NIS {mean:.2f} over {len(w)} updates (threshold {rc.threshold:.3f}), "
-                            f"{rej} gate rejections (max {rc.max_rejections})")
-                if ev is not None:
-                    events.append(ev)
+                r = self._p["REFERENCE_INCONSISTENT"].update(time_us, bad, mean)
+                if r:
+                    events.append(self._step(
+                        "REFERENCE_INCONSISTENT", time_us, r,
+                        {"mean_nis": mean, "threshold": rc.threshold, "window": len(w), "rejections": rej,
+                         "max_rejections": rc.max_rejections, "nis": [x for x, _ in w]},
+                        f"mean NIS {mean:.2f} over {len(w)} updates (threshold {rc.threshold:.3f}), "
+                        f"{rej} gate rejections (max {rc.max_rejections})"))
         if accepted and self._suspended:
             self._settled += 1
             if self._settled >= self._settle:
@@ -463,15 +474,15 @@ class Monitor:
         Returns the metrics dict (JSON-ready, keys listed in docs/monitor.md) and the events.
         """
         t = onb.time_us
-        self._seen["estimate"] = t
-        self._tick(t)
-        cfg = self.config
+        self._seen_est = t
+        if self._t0 is None:
+            self._t0 = t
         q1, q2, q3, q4 = _flt(onb.q)
         r1, r2, r3, r4 = _flt(ref_q)
         # δq = q_onb ⊗ q_ref⁻¹ (Shuster product, A(p ⊗ q) = A(p) A(q)); q_ref⁻¹ = (−r, r4).
-        x = q4 * -r1 + r4 * q1 - (q2 * -r3 - q3 * -r2)
-        y = q4 * -r2 + r4 * q2 - (q3 * -r1 - q1 * -r3)
-        z = q4 * -r3 + r4 * q3 - (q1 * -r2 - q2 * -r1)
+        x = r4 * q1 - q4 * r1 + q2 * r3 - q3 * r2
+        y = r4 * q2 - q4 * r2 + q3 * r1 - q1 * r3
+        z = r4 * q3 - q4 * r3 + q1 * r2 - q2 * r1
         w = q4 * r4 + q1 * r1 + q2 * r2 + q3 * r3
         vn = math.sqrt(x * x + y * y + z * z)
         angle = 2.0 * math.atan2(vn, abs(w))
@@ -480,66 +491,61 @@ class Monitor:
             k = -k
         dx, dy, dz = k * x, k * y, k * z  # full-angle error vector, rad, body
 
-        co = _flt(onb.cov)
-        cr = _tri6(ref_P)
-        sa = [a + b for a, b in zip(_tri3(co, _TRI_ATT), _tri3(cr, _TRI_ATT))]
-        sb = [a + b for a, b in zip(_tri3(co, _TRI_BIAS), _tri3(cr, _TRI_BIAS))]
-        att_d2 = _quad3(sa, dx, dy, dz)
+        o = _pick_tri(onb.cov)
+        p = _pick_ref(ref_P)
+        att_d2 = _quad3((o[0] + p[0], o[1] + p[1], o[2] + p[2], o[3] + p[3], o[4] + p[4], o[5] + p[5]), dx, dy, dz)
         b1, b2, b3 = _flt(ref_b)
         o1, o2, o3 = _flt(onb.bias)
         bx, by, bz = o1 - b1, o2 - b2, o3 - b3
-        bias_d2 = _quad3(sb, bx, by, bz)
+        bias_d2 = _quad3((o[6] + p[6], o[7] + p[7], o[8] + p[8], o[9] + p[9], o[10] + p[10], o[11] + p[11]),
+                         bx, by, bz)
         bnorm = math.sqrt(bx * bx + by * by + bz * bz)
-        ratios: list[float | None] = []
-        for i in _TRI_DIAG:
-            po, pr = co[i], cr[i]
-            ratios.append(math.sqrt(po / pr) if po >= 0.0 and pr > 0.0 else None)
+        ratios = [math.sqrt(o[i] / p[i]) if o[i] >= 0.0 and p[i] > 0.0 else None for i in _PICK_DIAG]
 
         events: list[Event] = []
         susp = self._suspended
-        ac, bc, cc = cfg.attitude_divergence, cfg.bias_divergence, cfg.covariance_mismatch
+        P = self._p
+        ac, bc, cc = self._ac, self._bc, self._cc
         if ac.enabled:
             bad = None if susp or att_d2 is None else (att_d2 > ac.threshold and angle > ac.min_diff)
-            ev = self._step(
-                "ATTITUDE_DIVERGENCE", t, bad, att_d2 or 0.0,
-                lambda: {"att_d2": att_d2, "threshold": ac.threshold, "diff_angle_deg": angle * _R2D,
-                         "min_diff_deg": ac.min_diff * _R2D, "peak_att_d2": self._p["ATTITUDE_DIVERGENCE"].peak,
-                         "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D]},
-                lambda: f"attitude D2 {att_d2:.2f} vs {ac.threshold:g}, difference {angle * _R2D:.3f} deg")
-            if ev is not None:
-                events.append(ev)
+            r = P["ATTITUDE_DIVERGENCE"].update(t, bad, att_d2 or 0.0)
+            if r:
+                events.append(self._step(
+                    "ATTITUDE_DIVERGENCE", t, r,
+                    {"att_d2": att_d2, "threshold": ac.threshold, "diff_angle_deg": angle * _R2D,
+                     "min_diff_deg": ac.min_diff * _R2D, "peak_att_d2": P["ATTITUDE_DIVERGENCE"].peak,
+                     "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D]},
+                    f"attitude D2 {att_d2:.2f} vs {ac.threshold:g}, difference {angle * _R2D:.3f} deg"))
         if bc.enabled:
             bad = None if susp or bias_d2 is None else (bias_d2 > bc.threshold and bnorm > bc.min_diff)
-            ev = self._step(
-                "BIAS_DIVERGENCE", t, bad, bias_d2 or 0.0,
-                lambda: {"bias_d2": bias_d2, "threshold": bc.threshold,
-                         "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D], "bias_diff_norm_dps": bnorm * _R2D,
-                         "min_diff_dps": bc.min_diff * _R2D, "peak_bias_d2": self._p["BIAS_DIVERGENCE"].peak},
-                lambda: f"bias D2 {bias_d2:.2f} vs {bc.threshold:g}, |db| {bnorm * _R2D:.4f} deg/s")
-            if ev is not None:
-                events.append(ev)
+            r = P["BIAS_DIVERGENCE"].update(t, bad, bias_d2 or 0.0)
+            if r:
+                events.append(self._step(
+                    "BIAS_DIVERGENCE", t, r,
+                    {"bias_d2": bias_d2, "threshold": bc.threshold,
+                     "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D], "bias_diff_norm_dps": bnorm * _R2D,
+                     "min_diff_dps": bc.min_diff * _R2D, "peak_bias_d2": P["BIAS_DIVERGENCE"].peak},
+                    f"bias D2 {bias_d2:.2f} vs {bc.threshold:g}, |db| {bnorm * _R2D:.4f} deg/s"))
         if cc.enabled:
             hi = cc.threshold
             lo = 1.0 / hi
-            if susp or None in ratios:
+            if susp:
                 bad, worst = None, 0.0
+            elif None in ratios:  # a negative/NaN onboard variance is a mismatch; a bad reference one is not
+                bad = any(not o[i] >= 0.0 for i in _PICK_DIAG) or None
+                worst = math.inf if bad else 0.0
             else:
-                bad = False
-                worst = 1.0
-                for r in ratios:
-                    if r > hi or r < lo:
-                        bad = True
-                    m = r if r >= 1.0 else (1.0 / r if r > 0.0 else math.inf)
-                    if m > worst:
-                        worst = m
-            ev = self._step(
-                "COVARIANCE_MISMATCH", t, bad, worst,
-                lambda: {"sigma_ratio": list(ratios), "bounds": [lo, hi], "threshold": hi,
-                         "axes_outside": [a for a, r in zip(_AXES, ratios) if r is not None and not lo <= r <= hi],
-                         "worst_factor": worst},
-                lambda: f"sigma ratios {[round(r, 3) for r in ratios]} vs [{lo:g}, {hi:g}]")
-            if ev is not None:
-                events.append(ev)
+                rmax, rmin = max(ratios), min(ratios)
+                bad = rmax > hi or rmin < lo
+                worst = max(rmax, 1.0 / rmin if rmin > 0.0 else math.inf)
+            r = P["COVARIANCE_MISMATCH"].update(t, bad, worst)
+            if r:
+                events.append(self._step(
+                    "COVARIANCE_MISMATCH", t, r,
+                    {"sigma_ratio": list(ratios), "bounds": [lo, hi], "threshold": hi,
+                     "axes_outside": [a for a, q in zip(_AXES, ratios) if q is not None and not lo <= q <= hi],
+                     "worst_factor": worst if math.isfinite(worst) else None},
+                    f"sigma ratios {[round(q, 3) for q in ratios if q is not None]} vs [{lo:g}, {hi:g}]"))
 
         par = self._parity
         metrics = {
@@ -555,7 +561,7 @@ class Monitor:
             "parity_dps": float(par) * _R2D if par is not None else None,
             "parity_chi2": float(self._parity_chi2) if par is not None else None,
             "suspended": susp,
-            "flags": self._raised_list(),
+            "flags": [n for n in FLAG_NAMES if P[n].raised],
         }
         return metrics, events
 
@@ -589,41 +595,45 @@ class Monitor:
             loss = dl / expected
             badf = db / expected
             bad = loss > lc.threshold or badf > lc.bad_fraction
-        ev = self._step(
-            "LINK_DEGRADED", time_us, bad, loss,
-            lambda: {"loss_fraction": loss, "threshold": lc.threshold, "bad_fraction": badf,
-                     "bad_fraction_max": lc.bad_fraction, "window_s": (time_us - t0) * 1e-6, "frames": df,
-                     "lost": dl, "bad_frames": db},
-            lambda: f"loss {100 * loss:.2f} % (limit {100 * lc.threshold:g} %), bad frames {100 * badf:.2f} % "
-                    f"(limit {100 * lc.bad_fraction:g} %) over {(time_us - t0) * 1e-6:.1f} s")
-        return [ev] if ev is not None else []
+        r = self._p["LINK_DEGRADED"].update(time_us, bad, loss)
+        if not r:
+            return []
+        win = (time_us - t0) * 1e-6
+        return [self._step(
+            "LINK_DEGRADED", time_us, r,
+            {"loss_fraction": loss, "threshold": lc.threshold, "bad_fraction": badf,
+             "bad_fraction_max": lc.bad_fraction, "window_s": win, "frames": df, "lost": dl, "bad_frames": db},
+            f"loss {100 * loss:.2f} % (limit {100 * lc.threshold:g} %), bad frames {100 * badf:.2f} % "
+            f"(limit {100 * lc.bad_fraction:g} %) over {win:.1f} s")]
 
     # ---------------------------------------------------------------------------------------------------- time
     def on_time(self, time_us: int) -> list[Event]:
         """Payload time advanced to ``time_us``: STALE_DATA when a stream (gyro, acs, estimate) has not been seen
         for more than its limit (``threshold`` nominal periods, at least ``min_s``). A stream never seen counts from
         the first time the monitor saw."""
-        self._tick(time_us)
-        sc = self.config.stale_data
-        if not sc.enabled:
+        if self._t0 is None:
+            self._t0 = time_us
+        if not self._stale_enabled:
             return []
         t0 = self._t0
-        stale = []
-        for name, last in self._seen.items():
-            age = time_us - (last if last is not None else t0)
-            if age > self._stale_limit_us[name]:
-                stale.append(name)
-
-        def evidence():
-            return {"stale": stale, "threshold": sc.threshold,
-                    "age_s": {n: (time_us - (l if l is not None else t0)) * 1e-6 for n, l in self._seen.items()},
-                    "limit_s": {n: u * 1e-6 for n, u in self._stale_limit_us.items()},
-                    "last_seen_s": {n: (_s(l) if l is not None else None) for n, l in self._seen.items()}}
-
-        ev = self._step("STALE_DATA", time_us, bool(stale), float(len(stale)), evidence,
-                        lambda: (f"stream(s) {', '.join(stale)} not seen within their limits" if stale
-                                 else "all streams seen within their limits"))
-        return [ev] if ev is not None else []
+        lg, la, le = self._stale_limit
+        sg, sa, se = self._seen_gyro, self._seen_acs, self._seen_est
+        bad = (time_us - (t0 if sg is None else sg) > lg or time_us - (t0 if sa is None else sa) > la
+               or time_us - (t0 if se is None else se) > le)
+        r = self._p["STALE_DATA"].update(time_us, bad, 1.0 if bad else 0.0)
+        if not r:
+            return []
+        seen = {"gyro": sg, "acs": sa, "estimate": se}
+        limit = dict(zip(seen, self._stale_limit))
+        age = {n: time_us - (t0 if v is None else v) for n, v in seen.items()}
+        stale = [n for n in seen if age[n] > limit[n]]
+        ev = {"stale": stale, "threshold": self.config.stale_data.threshold,
+              "age_s": {n: a * 1e-6 for n, a in age.items()},
+              "limit_s": {n: u * 1e-6 for n, u in limit.items()},
+              "last_seen_s": {n: (_s(v) if v is not None else None) for n, v in seen.items()}}
+        msg = (f"stream(s) {', '.join(stale)} not seen within their limits" if stale
+               else "all streams seen within their limits")
+        return [self._step("STALE_DATA", time_us, r, ev, msg)]
 
     # ---------------------------------------------------------------------------------------------------- end
     def finish(self, time_us: int) -> list[Event]:

@@ -484,3 +484,33 @@ def test_configured_persistence_is_used():
     events, _ = run_compare(m, 0, 10 * US, b_fn=lambda t: np.array([1.0 * DEG, 0, 0]) if t < 5.0 else np.zeros(3))
     assert kinds(events) == [("raise", "BIAS_DIVERGENCE", 1 * US), ("clear", "BIAS_DIVERGENCE", 5 * US + 500_000)]
     assert isinstance(events[0], Event)
+
+
+def test_negative_onboard_variance_is_a_covariance_mismatch_and_a_bad_reference_one_is_not_evaluated():
+    m = started()
+    P_neg = P_NOM.copy()
+    P_neg[2, 2] = -1e-6
+    events, met = run_compare(m, 0, 6 * US, P_onb=P_neg)
+    assert kinds(events) == [("raise", "COVARIANCE_MISMATCH", 5 * US)] and met["sigma_ratio"][2] is None
+    json.dumps([e.as_dict() for e in events], allow_nan=False)
+    m = started()
+    P_ref = P_NOM.copy()
+    P_ref[3, 3] = 0.0
+    assert run_compare(m, 0, 10 * US, P_onb=P_NOM * 25, P_ref=P_ref)[0] == []
+
+
+def test_saturated_samples_are_not_parity_tested_and_settle_zero_never_suspends():
+    sigma = MonitorConfig().gyro_noise
+    m = started()
+    samples, _ = gyro_stream(200, seed=9, fault=(50, 0, 30.0 * sigma))
+    sat = [GyroSample(1, s.time_us, s.counter, s.rates, 0x01 if k >= 50 else 0, 20.0) for k, s in enumerate(samples)]
+    assert [e for s in sat for e in m.on_gyro(s)] == []
+    m = started(MonitorConfig(settle_updates=0))
+    assert m.on_input_gap(0, "gyro", 3) == []
+    events, met = run_compare(m, 0, 4 * US, b_fn=lambda t: np.array([1.0 * DEG, 0, 0]))
+    assert met["suspended"] is False and kinds(events) == [("raise", "BIAS_DIVERGENCE", 3 * US)]
+
+
+def test_link_not_evaluated_with_too_few_packets():
+    m = started()
+    assert link_run(m, 0.5, rate=1) == []  # 10 packets in 10 s < min_packets
