@@ -5,10 +5,12 @@ The document is derived, never edited by hand: ``tests/test_mavlink_codec.py`` r
 
 from __future__ import annotations
 
+import inspect
 import sys
 from pathlib import Path
 
 from .generate import XML
+from .links import describe_links
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
 
@@ -19,6 +21,14 @@ def _cell(text: str) -> str:
 
 def _type(f) -> str:
     return "%s[%d]" % (f.type, f.array_length) if f.array_length else f.type
+
+
+def _docstring_body() -> str:
+    """The accounting rules from ``decoders.mavlink``'s docstring (everything after its first paragraph)."""
+    from . import mavlink
+
+    text = inspect.cleandoc(mavlink.__doc__)
+    return text.split("\n\n", 2)[2].strip()
 
 
 def protocol_markdown() -> str:
@@ -63,6 +73,8 @@ def protocol_markdown() -> str:
             if entry.end_marker:
                 continue
             out.append("| %d | %s | %s |" % (entry.value, entry.name, _cell(entry.description)))
+    out += ["", "### Decoder accounting (decoders.mavlink)", "", _docstring_body(), "",
+            "### Connection strings (decoders.links.open_source)", "", "```", describe_links(), "```"]
     out += [
         "",
         "## CAN",

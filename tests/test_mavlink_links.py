@@ -8,6 +8,7 @@ import socket
 import time
 
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from decoders.links import describe_links, open_source
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
@@ -265,3 +266,36 @@ def test_tlog_larger_than_the_read_block_with_garbage_everywhere(tmp_path):
     assert st.bytes_decoded == 60 * sum(map(len, packets))
     assert n + sum(st.rejected.values()) == records  # repeats go back in payload time: rejected, counted
     assert st.rejected["time_backwards"] > 0
+
+
+_RECORDS = None
+
+
+def _some_records() -> list:
+    global _RECORDS
+    if _RECORDS is None:
+        import struct
+
+        enc = MavlinkEncoder(SYS, 1)
+        _RECORDS = [struct.pack(">Q", 1_765_000_000_000_000 + 1000 * k) + enc.encode(s)
+                    for k, s in enumerate(downlink(3))]
+    return _RECORDS
+
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.one_of(st.binary(max_size=80), st.integers(0, 11)), max_size=20), st.integers(0, 50))
+def test_tlog_reader_survives_arbitrary_files(parts, cut):
+    import tempfile
+
+    data = b"".join(p if isinstance(p, bytes) else _some_records()[p] for p in parts)
+    data = data[:max(0, len(data) - cut)]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "x.tlog")
+        with open(path, "wb") as f:
+            f.write(data)
+        with TlogSource(path) as src:
+            list(src)
+    s = src.stats
+    assert 8 * src.records + s.bytes_in == len(data)
+    assert s.bytes_in == s.bytes_decoded + s.bytes_skipped and s.bytes_pending == 0
