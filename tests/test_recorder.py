@@ -431,3 +431,12 @@ def test_pose_fast_format_equals_json(tmp_path):
                 "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": o}}
         assert json.loads(data) == want
         assert data == json.dumps(want, separators=(",", ":")).encode()
+
+
+def test_metadata_added_during_the_run_is_read_back(tmp_path):
+    path = tmp_path / "run.mcap"
+    with Recorder(path, transport="mavlink") as rec:
+        rec.raw(Received(T0, "mavlink", b"\x01", []))
+        rec.add_metadata("gse.result", {"verdict": "pass", "flags": 0})
+    assert logread.read_metadata(path)["gse.result"] == {"verdict": "pass", "flags": "0"}
+    assert logread.read_info(path).metadata["gse.result"]["verdict"] == "pass"
