@@ -698,26 +698,31 @@ def _has(p: PayloadData, name: str) -> bool:
 
 
 def _plot_flags(p: PayloadData, fail_on: set[str]) -> str | None:
-    names = sorted(p.flags)
-    if not names:
+    t_end = p.t_last
+    rows = [(_t(name), p.flags[name].spans(t_end), "C3" if name in fail_on else "C1", True)
+            for name in sorted(p.flags)]
+    susp = p.suspended.spans(t_end)
+    if susp:
+        rows.insert(0, ("(comparison suspended)", susp, "0.55", False))
+    if not rows:
         return None
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(10, 0.9 + 0.45 * len(names)))
-    t_end = p.t_last
-    for row, name in enumerate(names):
-        color = "C3" if name in fail_on else "C1"
-        for a, b, still_open in p.flags[name].spans(t_end):
+    fig, ax = plt.subplots(figsize=(10, 0.9 + 0.45 * len(rows)))
+    for row, (_, spans, color, mark_open) in enumerate(rows):
+        for a, b, still_open in spans:
             w = b - a
+            hatch = mark_open and still_open
             ax.barh(row, w if w > 0 else 1e-3, left=a, height=0.6, color=color, alpha=0.85,
-                    hatch="//" if still_open else None, edgecolor="k" if still_open else color)
+                    hatch="//" if hatch else None, edgecolor="k" if hatch else color)
             if w <= 0:
                 ax.plot([a], [row], marker="|", color=color, ms=12)
     if p.t_first is not None and p.t_last is not None and p.t_last > p.t_first:
         ax.set_xlim(p.t_first, p.t_last)
-    ax.set_yticks(range(len(names)))
-    ax.set_yticklabels([_t(n) for n in names], fontsize=8)
-    ax.set_ylim(-0.6, len(names) - 0.4)
-    ax.set_xlabel("payload time [s]  (red: fails the verdict, hatched: still raised at the end)")
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels([r[0] for r in rows], fontsize=8)
+    ax.set_ylim(-0.6, len(rows) - 0.4)
+    ax.set_xlabel("payload time [s]  (red: fails the verdict, orange: other flags, hatched: still raised at the "
+                  "end, grey: comparison suspended)", fontsize=9)
     ax.grid(alpha=0.3, axis="x")
     _layout(fig, left=0.2)
     return _png(fig)
