@@ -26,6 +26,7 @@ Accounting rules of ``MavlinkDecoder`` (``stats`` is a ``LinkStats``):
 5. The payload is zero-extended (MAVLink 2 truncation) or cut to the message's wire size (newer extensions) and
    unpacked. Payload messages become samples; each is checked by ``Validator``: a failure counts
    ``rejected[reason]``, a pass counts ``counts[type name]`` and is returned. HEARTBEAT frames yield no sample.
+   (``malformed`` stays 0: every CRC-valid payload of a known id unpacks after rule 5.)
 
 Invariant at every return: ``bytes_in == bytes_decoded + bytes_skipped + bytes_pending``; after ``flush()``
 ``bytes_pending == 0``.

@@ -91,10 +91,11 @@ def test_tcp_loopback():
         assert not station.exhausted
 
 
-def test_serial_over_pty_pair():
+@pytest.mark.parametrize("form", ["%s,115200", "serial:%s:57600"])
+def test_serial_over_pty_pair(form):
     master, slave = os.openpty()
     try:
-        with open_source("%s,115200" % os.ttyname(slave)) as station:
+        with open_source(form % os.ttyname(slave)) as station:
             assert isinstance(station, SerialSource)
             sim, gnd = MavlinkEncoder(SYS, 1), MavlinkEncoder(255, 190)
             down = downlink()
@@ -123,7 +124,7 @@ def write_tlog(path, samples, t0_us: int = 1_765_000_000_000_000):
     return packets
 
 
-def test_tlog_round_trip_with_pymavlink_reader(tmp_path):
+def test_tlog_round_trip_with_pymavlink_reader(tmp_path, monkeypatch):
     from pymavlink import mavutil
 
     path = tmp_path / "run.tlog"
@@ -136,7 +137,7 @@ def test_tlog_round_trip_with_pymavlink_reader(tmp_path):
     assert items[1].rx_time_ns - items[0].rx_time_ns == 25_000_000
     assert src.records == len(want) and src.stats.bytes_skipped == 0
     # pymavlink's own tlog reader sees the same messages and time stamps
-    os.environ["MAVLINK20"] = "1"
+    monkeypatch.setenv("MAVLINK20", "1")
     mlog = mavutil.mavlink_connection(str(path), dialect="minimal")
     mlog.mav = __import__("decoders.mavlink_dialect", fromlist=["MAVLink"]).MAVLink(mlog)
     first = mlog.recv_match(blocking=False)
