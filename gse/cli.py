@@ -209,12 +209,131 @@ def _cmd_live(args) -> int:
     except SourceError as e:
         raise UsageError(str(e)) from None
     display = LiveDisplay(f"gse live {args.link}", enabled=not args.quiet)
-    with display:
-        res = run_station(source, args.out, config, force=True, source_desc=args.link, duration_s=args.duration,
-                          on_item=display.update, on_event=display.event, write_report=not args.no_report)
+    on_item = display.update
+    stim = None
+    if args.stimulus:
+        stim, on_item = _hil_stimulus(args, source, display.update)
+    try:
+        with display:
+            res = run_station(source, args.out, config, force=True, source_desc=args.link,
+                              duration_s=args.duration, on_item=on_item, on_event=display.event,
+                              write_report=not args.no_report)
+    finally:
+        if stim is not None:
+            stim.stop_event.set()
+            stim.join(timeout=2)
     if not args.quiet:
         _print_run(res.summary)
     return res.exit_code
+
+
+def _speed(text: str) -> float:
+    import math
+
+    if text.lower() == "max":
+        return math.inf
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'max', got {text!r}") from None
+    if not v > 0 or v != v:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'max', got {text!r}")
+    return v
+
+
+def _print_expectation(summary: dict) -> None:
+    from rich.console import Console
+
+    e = summary.get("expectation")
+    if not e:
+        return
+    c = Console()
+    ok = "[bold green]matched[/]" if e["matched"] else "[bold red]did NOT match[/]"
+    c.print(f"expectation {ok}: expected {e['expected_verdict']} with {e['expected_flags'] or 'no flags'}; "
+            f"got {e['verdict']} with {e['raised_flags'] or 'no flags'}")
+    for k in ("missing", "unexpected", "too_late"):
+        if e[k]:
+            c.print(f"  {k}: {e[k]}")
+
+
+def _print_replay_check(summary: dict) -> None:
+    from rich.console import Console
+
+    r = summary.get("replay_check")
+    if not r:
+        return
+    ok = "[bold green]reproduced[/]" if r["reproduced"] else "[bold red]NOT reproduced[/]"
+    Console().print(f"log replay {ok}: recorded verdict {r['recorded_verdict']}, now {r['verdict']}; "
+                    f"{r['compared']} reference estimates compared, largest attitude difference "
+                    f"{r['max_attitude_diff_rad']:.3e} rad (tolerance {r['tolerance_rad']:.0e}), bias "
+                    f"{r['max_bias_diff_rad_s']:.3e} rad/s, unmatched {r['unmatched']}")
+
+
+def _cmd_replay(args) -> int:
+    from decoders.source import SourceError
+    from replay.scenario import ScenarioError, load_scenario
+
+    from .outputs import OutputExistsError
+
+    target = args.target
+    key = _signing_key(args)
+    if target.lower().endswith(".mcap"):
+        from replay.logreplay import replay_log
+
+        config = _station_config(args) if args.config else None
+        try:
+            res = replay_log(target, args.out, force=args.force, config=config, signing_key=key,
+                             write_report=not args.no_report)
+        except (OutputExistsError, SourceError) as e:
+            raise UsageError(str(e)) from None
+        if not args.quiet:
+            _print_run(res.summary)
+            _print_replay_check(res.summary)
+        return res.exit_code
+    from replay.session import replay_scenario
+
+    try:
+        scn = load_scenario(target)
+        res = replay_scenario(scn, args.out, link=args.link, speed=args.speed, seed=args.seed, force=args.force,
+                              signing_key=key, write_report=not args.no_report)
+    except (ScenarioError, OutputExistsError, SourceError, OSError) as e:
+        raise UsageError(str(e)) from None
+    if not args.quiet:
+        _print_run(res.summary)
+        _print_expectation(res.summary)
+    return res.exit_code
+
+
+DEFAULT_SCENARIO = "spin_40rpm"
+
+
+def _hil_stimulus(args, source, on_item):
+    """HIL: a Stimulator sending the scenario's ACS attitudes in real time, time-tagged in the payload's clock
+    (the offset is learned from the payload's first telemetry)."""
+    from replay.runner import Pacer, Stimulator, _has_peer
+    from replay.scenario import ScenarioError, load_scenario
+
+    try:
+        scn = load_scenario(args.stimulus)
+    except (ScenarioError, OSError) as e:
+        raise UsageError(str(e)) from None
+    pacer = Pacer(1.0)
+    offset = [None]
+
+    def learn(station, item):
+        if offset[0] is None and item is not None:
+            for s in item.samples:
+                t = getattr(s, "time_us", None)
+                if t is not None:
+                    offset[0] = t - pacer.now_us()
+                    break
+        on_item(station, item)
+
+    stim = Stimulator(scn, source.send, source.transport, seed=args.seed if args.seed is not None else scn.seed,
+                      pacer=pacer, signing_key=_signing_key(args), offset_us=lambda: offset[0],
+                      can_send=_has_peer(source))
+    stim.start()
+    return stim, learn
 
 
 def _add_common(p, config=True):
@@ -281,9 +400,43 @@ def build_parser() -> argparse.ArgumentParser:
     )
     lv.add_argument("link", help="connection string (see below)")
     lv.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
+    lv.add_argument("--stimulus", metavar="SCENARIO",
+                    help="HIL: play the ACS and send this scenario's attitude stimulus to the payload over the link")
+    lv.add_argument("--seed", type=int, default=None, help="seed of the stimulus' ACS noise (default: scenario's)")
     _add_common(lv)
     lv.set_defaults(func=_cmd_live)
+
+    rp = sub.add_parser(
+        "replay",
+        help="run a scenario against a simulated payload over a real link, or re-run a recorded MCAP log",
+        description="SCENARIO (a path or a bundled name): a simulated payload speaks the chosen real link (UDP or "
+        "TCP on 127.0.0.1, a pty serial pair, python-can's virtual CAN bus) while the station plays the ACS, "
+        "decodes, monitors and records; exit 0 when the verdict and flags match the scenario's [expect], 1 when "
+        "not. LOG.mcap: decode the log's raw packets again, re-run reference and monitor with the recorded "
+        "configuration, and compare with the recorded verdict and reference estimates; exit 0 when it passes and "
+        "reproduces the log, 1 otherwise.",
+        epilog=f"Bundled scenarios: {', '.join(_bundled())}.\nExamples: gse replay --out out/demo   |   "
+        "gse replay gyro_stuck --link can --out out/stuck   |   gse replay out/demo/run.mcap --out out/check",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    rp.add_argument("target", nargs="?", default=DEFAULT_SCENARIO,
+                    help=f"scenario (path or bundled name) or a .mcap log (default: {DEFAULT_SCENARIO})")
+    rp.add_argument("--link", choices=("udp", "tcp", "serial", "can"), default="udp", help="link (default udp)")
+    rp.add_argument("--speed", type=_speed, default=_speed("max"),
+                    help="payload time per wall time: a number (1 = real time) or 'max' (default)")
+    rp.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    _add_common(rp)
+    rp.set_defaults(func=_cmd_replay)
     return p
+
+
+def _bundled() -> list[str]:
+    try:
+        from replay.scenario import bundled_scenarios
+
+        return bundled_scenarios()
+    except Exception:  # noqa: BLE001 - help text only
+        return []
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -116,6 +116,7 @@ def run_station(
     interrupted = False
     started = time.time()
     deadline = None if duration_s is None else time.monotonic() + duration_s
+    last_flush = time.monotonic()
     try:
         try:
             while True:
@@ -128,6 +129,9 @@ def run_station(
                 if item is None:
                     if source.exhausted:
                         break
+                    if time.monotonic() - last_flush > 1.0:  # a quiet live link: close the open chunk anyway
+                        rec.flush()
+                        last_flush = time.monotonic()
                     if on_item is not None:
                         on_item(station, None)
                     continue
