@@ -453,12 +453,13 @@ class _Collector:
 
     def _event(self, d: dict) -> None:
         self.events_total += 1
-        kind = str(d.get("kind", ""))
-        self.events_by_kind[kind] = self.events_by_kind.get(kind, 0) + 1
+        kind = str(d.get("kind", ""))[:40]
+        key = kind if kind in self.events_by_kind or len(self.events_by_kind) < 16 else "(other)"
+        self.events_by_kind[key] = self.events_by_kind.get(key, 0) + 1
         if len(self.events) < MAX_EVENTS_SHOWN:
             ev = d.get("evidence")
             self.events.append({
-                "time_s": _time_s(d), "flag": str(d.get("flag", d.get("name", ""))), "kind": kind,
+                "time_s": _time_s(d), "flag": str(d.get("flag", d.get("name", "")))[:100], "kind": kind,
                 "message": str(d.get("message", ""))[:500], "system_id": _sid(d),
                 "evidence": _short_json(ev, 300) if ev is not None else "",
             })
@@ -470,11 +471,12 @@ class _Collector:
         if p is None:
             return
         p.time(t)
-        iv = p.flags.get(str(flag))
+        flag = str(flag)[:100]
+        iv = p.flags.get(flag)
         if iv is None:
             if len(p.flags) >= 64:  # a hostile log inventing flag names: bounded
                 return
-            iv = p.flags[str(flag)] = Intervals()
+            iv = p.flags[flag] = Intervals()
         (iv.on if kind == "raise" else iv.off)(t)
 
     def _link(self, log_ns: int, d: dict) -> None:
