@@ -20,6 +20,7 @@ estimate part arrived without its partner (the lost frame itself shows up as a s
 
 from __future__ import annotations
 
+from functools import lru_cache
 from operator import itemgetter
 from pathlib import Path
 
@@ -42,8 +43,9 @@ _rates = itemgetter("rate_0", "rate_1", "rate_2", "rate_3")
 _bias = itemgetter("bias_x", "bias_y", "bias_z")
 
 
+@lru_cache(maxsize=8)
 def load_database(path: str | Path = DBC_PATH) -> cantools.database.can.Database:
-    """The payload CAN database (cantools), loaded from the DBC."""
+    """The payload CAN database (cantools), loaded once per path from the DBC. Treat it as read-only."""
     return cantools.database.load_file(str(path))
 
 
