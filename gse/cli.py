@@ -213,11 +213,16 @@ def _cmd_live(args) -> int:
     stim = None
     if args.stimulus:
         stim, on_item = _hil_stimulus(args, source, display.update)
+    def post(summary, paths):
+        if stim is not None:
+            summary["stimulus"] = {"scenario": args.stimulus, "sent": stim.sent, "scheduled": stim.scheduled,
+                                   "error": repr(stim.error) if stim.error else None}
+
     try:
         with display:
             res = run_station(source, args.out, config, force=True, source_desc=args.link,
                               duration_s=args.duration, on_item=on_item, on_event=display.event,
-                              write_report=not args.no_report)
+                              write_report=not args.no_report, post=post)
     finally:
         if stim is not None:
             stim.stop_event.set()
@@ -310,6 +315,8 @@ DEFAULT_SCENARIO = "spin_40rpm"
 def _hil_stimulus(args, source, on_item):
     """HIL: a Stimulator sending the scenario's ACS attitudes in real time, time-tagged in the payload's clock
     (the offset is learned from the payload's first telemetry)."""
+    import time
+
     from replay.runner import Pacer, Stimulator, _has_peer
     from replay.scenario import ScenarioError, load_scenario
 
@@ -321,11 +328,13 @@ def _hil_stimulus(args, source, on_item):
     offset = [None]
 
     def learn(station, item):
+        # scenario time 0 is the payload time of the first telemetry heard; it then runs in real time
         if offset[0] is None and item is not None:
             for s in item.samples:
                 t = getattr(s, "time_us", None)
                 if t is not None:
-                    offset[0] = t - pacer.now_us()
+                    pacer.start = time.monotonic()
+                    offset[0] = t
                     break
         on_item(station, item)
 

@@ -221,6 +221,7 @@ class PayloadRunner(threading.Thread):
         self.stimuli_received = 0
         self.stimuli_late = 0
         self.packets_out = 0
+        self.hellos = 0  # HEARTBEATs sent so a listening station learns the payload's address
         self._queue: list = []  # (tag_us, seq, stimulus)
         self._seq = 0
 
@@ -267,6 +268,7 @@ class PayloadRunner(threading.Thread):
         # Say hello so that a listening station learns where to send the stimulus (MAVLink HEARTBEAT).
         if self._hello is not None:
             self.endpoint.send(self._hello())
+            self.hellos += 1
         if not self.pacer.paced and self.expected_stimuli:
             quiet_until = time.monotonic() + 5.0
             while self.stimuli_received < self.expected_stimuli and time.monotonic() < quiet_until:
@@ -274,6 +276,7 @@ class PayloadRunner(threading.Thread):
                 self._take_uplink()
                 if self._hello is not None and self.stimuli_received == 0:
                     self.endpoint.send(self._hello())
+                    self.hellos += 1
                 if self.stimuli_received == before:
                     time.sleep(0.01)
                 else:

@@ -130,6 +130,7 @@ def replay_scenario(
             "speed": "max" if not math.isfinite(speed) else speed,
             "seed": seed,
             "payload_packets_sent": payload.packets_out,
+            "payload_heartbeats_sent": payload.hellos,
             "link_conditions": payload.link.as_dict(),
             "stimuli_scheduled": stim.scheduled,
             "stimuli_sent": stim.sent,
