@@ -58,26 +58,27 @@ def ours(frames) -> int:
     return dec.stats.frames_in
 
 
-def best_rate(fn, frames, repeat: int) -> float:
-    best = math.inf
+def best_rates(fns, frames, repeat: int) -> list[float]:
+    """Frames/s of each function: best of ``repeat`` runs, interleaved so machine load hits both alike."""
+    best = [math.inf] * len(fns)
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn(frames)
-        best = min(best, time.perf_counter() - t0)
-    return len(frames) / best
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn(frames)
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return [len(frames) / b for b in best]
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1_000_000)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     frames = make_frames(args.frames)
     print(f"encoded {len(frames):,} frames in {time.perf_counter() - t0:.1f} s")
     db = load_database()
-    bare = best_rate(lambda fr: bare_cantools(fr, db), frames, args.repeat)
-    mine = best_rate(ours, frames, args.repeat)
+    bare, mine = best_rates([lambda fr: bare_cantools(fr, db), ours], frames, args.repeat)
     print(f"cantools decode_message loop: {bare:12,.0f} frames/s")
     print(f"gse CanDecoder (with stats):  {mine:12,.0f} frames/s")
     print(f"ratio ours / bare:            {mine / bare:12.2f}")

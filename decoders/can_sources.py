@@ -5,7 +5,8 @@ Specs (``open_can_source``):
 - ``can:<interface>:<channel>[:<bitrate>]`` — a live python-can bus, e.g. ``can:virtual:chan0``,
   ``can:socketcan:can0``, ``can:pcan:PCAN_USBBUS1:500000``. The bus is opened with CAN FD on (``fd=True``);
   further keyword arguments go to ``can.Bus`` (``data_bitrate=...``). A bus source can ``send`` (the uplink, or a
-  simulated payload on the other end of the same bus).
+  simulated payload on the other end of the same bus). ``rx_time_ns`` is the interface's receive time stamp
+  when it is wall-clock time (within a day of the host clock), else the host clock at ``read``.
 - ``path.log`` / ``path.asc`` / ``path.blf`` (optionally prefixed ``can:``) — a recorded file, read with
   python-can's readers; ``rx_time_ns`` is the file's time stamp (``.asc``: the header date plus the offset).
 
@@ -24,6 +25,7 @@ from .can import CanDecoder
 from .source import CanFrame, Received, Source, SourceError
 
 FILE_SUFFIXES = (".log", ".asc", ".blf")
+_DAY_NS = 86_400 * 10**9
 
 _READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": can.BLFReader}
 _WRITERS = {".log": can.CanutilsLogWriter, ".asc": can.ASCWriter, ".blf": can.BLFWriter}
@@ -87,7 +89,10 @@ class CanBusSource(_CanSource):
                 raise SourceError(f"CAN bus {self.name}: read failed: {e}") from None
             if msg is None:
                 continue
-            rx = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
+            now = time.time_ns()
+            rx = int(msg.timestamp * 1e9) if msg.timestamp else now
+            if abs(rx - now) > _DAY_NS:  # an interface clock that is not the host's wall clock
+                rx = now
             item = self._decode(msg, rx)
             if item is not None:
                 return item
@@ -162,7 +167,7 @@ class CanFileSource(_CanSource):
 
 def parse_bus_spec(spec: str) -> tuple[str, str, int | None]:
     """``can:<interface>:<channel>[:<bitrate>]`` -> (interface, channel, bitrate or None)."""
-    body = spec[4:] if spec.startswith("can:") else spec
+    body = _strip_scheme(spec)
     interface, _, rest = body.partition(":")
     bitrate = None
     head, sep, tail = rest.rpartition(":")
@@ -186,6 +191,10 @@ def open_can_bus(spec: str, *, fd: bool = True, receive_own_messages: bool = Fal
         raise SourceError(f"cannot open CAN bus {spec}: {msg}") from None
 
 
+def _strip_scheme(spec: str) -> str:
+    return spec[4:] if spec[:4].lower() == "can:" else spec
+
+
 def is_can_file(spec: str) -> bool:
     """True if ``spec`` names a CAN log file by its suffix."""
     return spec.lower().endswith(FILE_SUFFIXES)
@@ -193,12 +202,13 @@ def is_can_file(spec: str) -> bool:
 
 def open_can_source(spec: str, *, limits=None, **kw) -> Source:
     """A CAN Source for ``spec`` (see the module docstring). Raises SourceError with a one-line message."""
+    spec = spec.strip()
     if is_can_file(spec):
-        path = spec[4:] if spec.startswith("can:") else spec
+        path = _strip_scheme(spec)
         if kw:
             raise SourceError(f"{path}: unexpected options for a CAN file: {', '.join(sorted(kw))}")
         return CanFileSource(path, limits)
-    if not spec.startswith("can:"):
+    if spec[:4].lower() != "can:":
         raise SourceError(f"bad CAN spec {spec!r}: expected can:<interface>:<channel> or a .log/.asc/.blf file")
     return CanBusSource(open_can_bus(spec, **kw), limits, name=spec)
 
