@@ -241,6 +241,9 @@ class Monitor:
         self._gap_events = 0
         self._suspended_us = 0
         self._suspensions = 0
+        self._min_gap = {"gyro": config.min_gap_gyro, "acs": config.min_gap_acs}
+        self._gap_totals: dict[str, int] = {}  # missing inputs per stream over the run
+        self._gaps_ignored = 0  # gaps too short to suspend (or suspension off)
 
     # ---------------------------------------------------------------------------------------------------- flags
     def _step(self, name: str, t_us: int, r: int, evidence: dict, message: str) -> Event:
@@ -420,16 +423,17 @@ class Monitor:
         covariance tests until ``settle_updates`` reference updates have been applied after the (last) gap.
 
         An info event is emitted when the comparison goes from running to suspended; further gaps while suspended
-        restart the settle count silently and are tallied in the resume event's evidence.
+        restart the settle count silently and are tallied in the resume event's evidence. Gaps shorter than
+        ``min_gap_gyro`` / ``min_gap_acs`` inputs do not suspend; they are counted in ``summary()``.
         """
         self._tick(time_us)
-        if what in self._gaps:
-            self._gaps[what] += int(count)
-        else:
-            self._gaps[what] = int(count)
-        self._gap_events += 1
-        if self._settle <= 0:
+        count = int(count)
+        self._gap_totals[what] = self._gap_totals.get(what, 0) + count
+        if self._settle <= 0 or count < self._min_gap.get(what, 1):
+            self._gaps_ignored += 1
             return []
+        self._gaps[what] = self._gaps.get(what, 0) + count
+        self._gap_events += 1
         self._settled = 0
         if self._suspended:
             return []
@@ -680,6 +684,7 @@ class Monitor:
     def summary(self) -> dict:
         """JSON-ready monitor totals for summary.json (beyond ``flags`` and ``verdict``)."""
         return {"suspensions": self._suspensions, "suspended_s": self._suspended_us * 1e-6,
+                "missing_inputs": dict(sorted(self._gap_totals.items())), "gaps_not_suspending": self._gaps_ignored,
                 "parity_offset_dps": float(self._offset) * _R2D, "raised": self._raised_list(),
                 "verdict": self.verdict()}
 

@@ -195,6 +195,9 @@ class MonitorConfig:
     settle_updates: int = 3
     #: suspend the comparison at start until ``settle_updates`` reference updates have been applied
     settle_at_start: bool = True
+    #: shortest input gap (missing samples) that suspends the comparison, per stream
+    min_gap_gyro: int = 1
+    min_gap_acs: int = 1
     #: per-sample, per-sensor gyro noise σ (rad/s), for the parity test
     gyro_noise: float = _rate(3.0 * _DEG)
     gyro_rate_hz: float = 10.0
@@ -257,7 +260,7 @@ _FLAG_CLASSES = {
 
 # Fields that must be > 0 (others that are numbers must be ≥ 0).
 _POSITIVE = {"gyro_rate_hz", "acs_rate_hz", "estimate_rate_hz", "offset_tau_s", "window", "window_s",
-             "gyro_noise"}
+             "gyro_noise", "min_gap_gyro", "min_gap_acs"}
 
 
 def _parse(spec: dict, d: dict, where: str) -> dict:

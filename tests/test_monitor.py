@@ -514,3 +514,14 @@ def test_saturated_samples_are_not_parity_tested_and_settle_zero_never_suspends(
 def test_link_not_evaluated_with_too_few_packets():
     m = started()
     assert link_run(m, 0.5, rate=1) == []  # 10 packets in 10 s < min_packets
+
+
+def test_gaps_shorter_than_min_gap_do_not_suspend_and_are_counted():
+    m = started(MonitorConfig.from_dict({"min_gap_gyro": 3}))
+    assert m.on_input_gap(0, "gyro", 2) == [] and not m.suspended
+    (ev,) = m.on_input_gap(DT_US, "gyro", 3)
+    assert ev.kind == "info" and m.suspended
+    assert m.on_input_gap(2 * DT_US, "acs", 1) == []  # already suspended: tallied silently
+    s = m.summary()
+    assert s["missing_inputs"] == {"acs": 1, "gyro": 5} and s["gaps_not_suspending"] == 1
+    json.dumps(s, allow_nan=False)
