@@ -8,7 +8,9 @@ Builds a tlog of ``--messages`` packets (default 1,000,000) in a temporary direc
 - ``ours (tlog)``: ``TlogSource`` over the file: reading, record framing, CRC, samples, validation, LinkStats;
 - ``ours (stream)``: ``MavlinkDecoder.feed`` over the same packet bytes as pymavlink, 4 KiB at a time.
 
-Usage: ``python bench/decode_mavlink.py [--messages N]``.
+Each is run ``--rounds`` times, interleaved, and the best round is reported (the machine may be shared).
+
+Usage: ``python bench/decode_mavlink.py [--messages N] [--rounds R]``.
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ def bench_stream(data: bytes) -> tuple[float, int, object]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--messages", type=int, default=1_000_000)
+    ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "bench.tlog")
@@ -108,16 +111,21 @@ def main(argv=None) -> int:
         data = build(path, args.messages)
         print("built %s: %d messages, %.1f MB, in %.1f s" % (os.path.basename(path), args.messages,
                                                              os.path.getsize(path) / 1e6, time.perf_counter() - t0))
-        tp, np_ = bench_pymavlink(data)
-        tt, nt, st_t = bench_tlog(path)
-        ts, ns, st_s = bench_stream(data)
-    assert np_ == nt == ns == args.messages, (np_, nt, ns)
-    assert st_t.bytes_skipped == 0 and st_t.lost_packets == 0 and not st_t.rejected
-    rp = np_ / tp
-    print("%-40s %12s %8s" % ("decoder", "msgs/s", "ratio"))
+        best = {"p": 0.0, "t": 0.0, "s": 0.0}
+        for _ in range(args.rounds):
+            tp, np_ = bench_pymavlink(data)
+            tt, nt, st_t = bench_tlog(path)
+            ts, ns, st_s = bench_stream(data)
+            assert np_ == nt == ns == args.messages, (np_, nt, ns)
+            assert st_t.bytes_skipped == 0 and st_t.lost_packets == 0 and not st_t.rejected
+            for k, rate in (("p", np_ / tp), ("t", nt / tt), ("s", ns / ts)):
+                best[k] = max(best[k], rate)
+            print("round: pymavlink %.0f, tlog %.0f, stream %.0f msgs/s" % (np_ / tp, nt / tt, ns / ts))
+    rp = best["p"]
+    print("%-40s %12s %8s" % ("decoder (best of %d rounds)" % args.rounds, "msgs/s", "ratio"))
     print("%-40s %12.0f %8.2f" % ("pymavlink parse_buffer (bare loop)", rp, 1.0))
-    print("%-40s %12.0f %8.2f" % ("ours: TlogSource file path + stats", nt / tt, nt / tt / rp))
-    print("%-40s %12.0f %8.2f" % ("ours: MavlinkDecoder.feed + stats", ns / ts, ns / ts / rp))
+    print("%-40s %12.0f %8.2f" % ("ours: TlogSource file path + stats", best["t"], best["t"] / rp))
+    print("%-40s %12.0f %8.2f" % ("ours: MavlinkDecoder.feed + stats", best["s"], best["s"] / rp))
     print("stats (tlog): " + ", ".join("%s=%s" % kv for kv in st_t.as_dict().items() if kv[1]))
     return 0
 

@@ -156,8 +156,8 @@ def _converters() -> dict:
 
 
 _CONVERT = _converters()
-#: Message id -> (crc_extra byte, struct unpacker, wire size, converter or None), from the generated dialect.
-MESSAGES = {mid: (bytes([cls.crc_extra]), cls.unpacker, cls.unpacker.size, _CONVERT.get(mid))
+#: Message id -> (bit-reversed crc_extra byte, struct unpacker, wire size, converter or None), from the dialect.
+MESSAGES = {mid: (bytes([_REV8[cls.crc_extra]]), cls.unpacker, cls.unpacker.size, _CONVERT.get(mid))
             for mid, cls in dialect.mavlink_map.items()}
 #: Sample type -> MAVLink message name.
 MESSAGE_OF = {GyroSample: "GSE_GYRO_RAW", AcsAttitude: "GSE_ACS_ATTITUDE", OnboardEstimate: "GSE_ONBOARD_ESTIMATE",
@@ -215,6 +215,8 @@ class MavlinkDecoder:
         skipped = decoded = 0
         search = _MARKER.search
         messages = MESSAGES
+        crc_hqx = binascii.crc_hqx
+        rbuf = None  # buf with every byte bit-reversed, made on the first CRC check
         try:
             while pos < n:
                 m = search(buf, pos)
@@ -269,9 +271,12 @@ class MavlinkDecoder:
                     skipped += 1
                     pos += 1
                     continue
-                crc_extra, unpacker, size, convert = info
+                rextra, unpacker, size, convert = info
                 end = i + hlen + plen
-                if x25crc(buf[i + 1:end] + crc_extra) != buf[end] | buf[end + 1] << 8:
+                if rbuf is None:
+                    rbuf = buf.translate(_REV8)
+                # x25crc in the bit-reversed domain (see x25crc): compare with the stored CRC, reversed
+                if crc_hqx(rbuf[i + 1:end] + rextra, 0xFFFF) != (rbuf[end] << 8 | rbuf[end + 1]):
                     st.crc_failures += 1
                     skipped += 1
                     pos += 1

@@ -279,9 +279,26 @@ class TlogSource(MavlinkSource):
     def read(self, timeout: float | None = None) -> Received | None:
         if self._stopped:
             return None
-        self._fill()
         buf, p = self._buf, self._pos
-        if p >= len(buf):
+        n = len(buf)
+        if n - p < 8 + 280 + 8 and not self._eof:
+            self._fill()
+            buf, p = self._buf, self._pos
+            n = len(buf)
+        if p + 18 <= n and buf[p + 8] == STX_V2 and buf[p + 10] in (0, IFLAG_SIGNED):  # fast path, MAVLink 2
+            end = p + 20 + buf[p + 9] + (SIGNATURE_LEN if buf[p + 10] else 0)
+            t_us = int.from_bytes(buf[p:p + 8], "big")
+            last = self._last_us
+            if end <= n and (last is None or last - 3_600_000_000 <= t_us <= last + self._max_step_us):
+                self._last_us = t_us
+                self._pos = end
+                self.records += 1
+                dec = self.decoder
+                item = Received(t_us * 1000, "mavlink", buf[p + 8:end], dec.feed(buf[p + 8:end]))
+                if dec.pending:
+                    item.samples += dec.flush()
+                return item
+        if p >= n:
             self._stopped = True
             tail = self.decoder.flush()
             return Received(self._rx_ns(), self.transport, b"", tail) if tail else None
@@ -310,6 +327,12 @@ class TlogSource(MavlinkSource):
         item = self._received(garbage, self._rx_ns())
         item.samples += self.decoder.flush()
         return item
+
+    def __iter__(self):
+        while not self._stopped:
+            item = self.read()
+            if item is not None:
+                yield item
 
     def _rx_ns(self) -> int:
         return (self._last_us or 0) * 1000
