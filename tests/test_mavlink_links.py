@@ -128,7 +128,7 @@ def test_tlog_round_trip_with_pymavlink_reader(tmp_path, monkeypatch):
     from pymavlink import mavutil
 
     path = tmp_path / "run.tlog"
-    want = downlink()
+    want = [s for i in range(N) for s in every_sample(i)]  # every message, uplink ones too
     write_tlog(path, want)
     with open_source(str(path)) as src:
         assert isinstance(src, TlogSource) and src.is_file
