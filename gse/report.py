@@ -254,8 +254,8 @@ class Intervals:
     """On/off intervals of one row (a flag, the suspension), bounded: beyond ``cap`` closed intervals the two
     closest neighbours are merged into one span (``merged`` counts it), so memory stays bounded."""
 
-    def __init__(self, cap: int = MAX_INTERVALS) -> None:
-        self.cap = cap
+    def __init__(self, cap: int | None = None) -> None:
+        self.cap = MAX_INTERVALS if cap is None else cap
         self.closed: list[list[float]] = []
         self.open_at: float | None = None
         self.raises = 0

@@ -312,3 +312,36 @@ def test_malformed_fields_do_not_break_the_report(tmp_path):
                           tmp_path / "r.html").read_text()
     assert "plot failed" not in text
     assert "Payload system_id 2" in text
+
+
+def test_collector_memory_does_not_grow_with_log_length(monkeypatch):
+    """The whole accumulator (every series, flags, events, link), not just one decimator. The caps on kept events
+    and intervals are lowered so that both runs are past them."""
+    import tracemalloc
+
+    monkeypatch.setattr(R, "MAX_EVENTS_SHOWN", 20)
+    monkeypatch.setattr(R, "MAX_INTERVALS", 16)
+
+    def held(n):
+        tracemalloc.start()
+        c = R._Collector(max_points=100)
+        cov = list(_cov(1e-3, 1e-4))
+        for i in range(n):
+            tu = i * 100_000
+            c.take("/payload/estimate", T0 + tu, {"system_id": 1, "time_us": tu, "q": [0, 0, 0, 1],
+                                                  "bias": [1e-4, 0.0, -1e-4], "cov": cov})
+            c.take("/monitor/metrics", T0 + tu, {"system_id": 1, "time_us": tu, "diff_angle_deg": 0.01 * (i % 7),
+                                                 "att_d2": 1.0 + i % 5, "suspended": i % 20 < 5,
+                                                 "sigma_ratio": [1.0] * 6})
+            if i % 10 == 0:
+                c.take("/monitor/events", T0 + tu, {"time_us": tu, "flag": "LINK_DEGRADED", "system_id": 1,
+                                                    "kind": "raise" if i % 20 == 0 else "clear", "message": "m"})
+                c.take("/link/stats", T0 + tu, {"lost_packets": i, "crc_failures": 0, "rejected": {"r": i}})
+        for d in [*c.payloads[1].series.values(), *c.link.values()]:
+            d.buckets()  # flush the pending blocks (bounded by ``block`` anyway)
+        size, _ = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        return size
+
+    small, big = held(1_200), held(12_000)
+    assert big < 1.1 * small + 20_000, (small, big)
