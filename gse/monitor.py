@@ -281,9 +281,10 @@ class Monitor:
         Parity residual ``e = v·s − offset`` (rad/s), normalised ``e²/σ²`` with ``σ = gyro_noise·|v|`` (χ²(1) when
         healthy). The offset tracks ``v·b_s`` (the sensor biases' parity component): a running mean over the first
         ``offset_tau_s·gyro_rate_hz`` samples, then an exponential average with that time constant, updated only
-        with samples that pass the test while GYRO_FAULT is not raised, so a fault is never learned as an offset.
-        A gyro whose raw reading repeats exactly for ``stuck_samples`` consecutive samples is stuck (a noisy
-        quantised MEMS gyro never repeats that often). Samples with a saturation bit set are not parity-tested.
+        with samples that pass the test, follow a passing sample and arrive while GYRO_FAULT is not raised, so a
+        fault is never learned as an offset. A gyro whose raw reading repeats exactly for ``stuck_samples``
+        consecutive samples is stuck (a noisy quantised MEMS gyro never repeats that often). Samples with a
+        saturation bit set are not parity-tested, and a saturated gyro's repeats do not count as stuck.
 
         ``predicted_rate`` (optional, rad/s, body): the rate the gyros should read, ``ω̂ + b̂``, from a source
         independent of this sample (e.g. the reference before the fault); used to isolate the faulty gyro in the
@@ -310,6 +311,10 @@ class Monitor:
                 runs[2] = runs[2] + 1 if r2 == last[2] else 1
                 runs[3] = runs[3] + 1 if r3 == last[3] else 1
             self._last_rates = rates
+            if s.status & 0x0F:  # a clipped (saturated) reading repeats legitimately
+                for i in range(4):
+                    if s.status & (1 << i):
+                        runs[i] = 0
             stuck = max(runs) >= n
         v = self._v
         e = v[0] * r0 + v[1] * r1 + v[2] * r2 + v[3] * r3 - self._offset
@@ -321,7 +326,7 @@ class Monitor:
             bad = True if stuck else None
         else:
             bad = stuck or chi2 > self._g_thr
-            if not bad and not p.raised:
+            if not bad and not p.raised and p.run_bad is not True:
                 k = self._off_n + 1
                 if k <= self._off_nmax:
                     self._off_n = k
