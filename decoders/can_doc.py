@@ -69,7 +69,9 @@ For every frame fed to the decoder exactly one of `frames_in` (decoded by the DB
 id, or an id whose base is not in the DBC), `malformed` (a data length other than the DBC's, or a multiplexer
 value the DBC does not define) and `crc_failures` (an error frame reported by the bus or a log file) goes up;
 remote frames count as `malformed`. Data bytes: `bytes_in == bytes_decoded + bytes_skipped`. Every decoded sample
-passes `decoders.validate` and counts as `counts[type]`, or as `rejected[reason]` and is not emitted.
+passes `decoders.validate` and counts as `counts[type]`, or as `rejected[reason]` and is not emitted. A frame that
+arrives damaged in place of a good one counts where it failed (`malformed`) and, since its `seq` cannot be trusted,
+also as a gap of one in its stream; an extra damaged frame between good ones counts only where it failed.
 
 ## Files and buses
 

@@ -165,3 +165,12 @@ def test_gyro_round_trip_property(node, t, counter, rates, status, temp):
     s = GyroSample(node, t, counter, tuple(rates), status, temp)
     out = CanDecoder().feed(CanEncoder().encode(s)[0], 0)
     assert out == [s]
+
+
+def test_frame_damaged_in_place_is_malformed_and_a_gap():
+    frames = encode_all(downlink(10, system_id=6))
+    i = 5  # the gyro frame of step 1 (step 0: gyro, estimate x2, ACS attitude, status)
+    frames[i] = dataclasses.replace(frames[i], data=frames[i].data[:20])
+    dec = CanDecoder()
+    feed_all(dec, frames)
+    assert (dec.stats.malformed, dec.stats.lost_packets, dec.stats.counts["GyroSample"]) == (1, 1, 9)
