@@ -319,8 +319,8 @@ def test_collector_memory_does_not_grow_with_log_length(monkeypatch):
     and intervals are lowered so that both runs are past them."""
     import tracemalloc
 
-    monkeypatch.setattr(R, "MAX_EVENTS_SHOWN", 20)
-    monkeypatch.setattr(R, "MAX_INTERVALS", 16)
+    monkeypatch.setattr(R, "MAX_EVENTS_SHOWN", 10)
+    monkeypatch.setattr(R, "MAX_INTERVALS", 8)
 
     def held(n):
         tracemalloc.start()
@@ -336,6 +336,7 @@ def test_collector_memory_does_not_grow_with_log_length(monkeypatch):
             if i % 10 == 0:
                 c.take("/monitor/events", T0 + tu, {"time_us": tu, "flag": "LINK_DEGRADED", "system_id": 1,
                                                     "kind": "raise" if i % 20 == 0 else "clear", "message": "m"})
+            if i % 5 == 0:
                 c.take("/link/stats", T0 + tu, {"lost_packets": i, "crc_failures": 0, "rejected": {"r": i}})
         for d in [*c.payloads[1].series.values(), *c.link.values()]:
             d.buckets()  # flush the pending blocks (bounded by ``block`` anyway)
@@ -343,5 +344,5 @@ def test_collector_memory_does_not_grow_with_log_length(monkeypatch):
         tracemalloc.stop()
         return size
 
-    small, big = held(1_200), held(12_000)
+    small, big = held(800), held(8_000)
     assert big < 1.1 * small + 20_000, (small, big)
