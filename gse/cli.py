@@ -436,6 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     _add_common(rp)
     rp.set_defaults(func=_cmd_replay)
+    from .recover import add_parser as _add_recover; _add_recover(sub)
     return p
 
 
