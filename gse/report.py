@@ -552,6 +552,21 @@ def _png(fig) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
+def _gapped(t: np.ndarray, *vs: np.ndarray, factor: float = 10.0) -> tuple[np.ndarray, ...]:
+    """``(t, *vs)`` with a NaN inserted wherever consecutive times are more than ``factor`` × the median spacing
+    apart, so a data gap (a stopped stream, a lost stretch of log) shows as a break, not as a straight line."""
+    if len(t) < 3:
+        return (t, *vs)
+    dt = np.diff(t)
+    pos = dt[dt > 0]
+    if not len(pos):
+        return (t, *vs)
+    gaps = np.nonzero(dt > factor * float(np.median(pos)))[0] + 1
+    if not len(gaps):
+        return (t, *vs)
+    return tuple(np.insert(np.asarray(a, dtype=float), gaps, np.nan) for a in (t, *vs))
+
+
 def _flag_cfg(thresholds: Any, name: str) -> dict:
     if not isinstance(thresholds, dict):
         return {}
@@ -582,7 +597,7 @@ def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
     susp = p.suspended.spans(p.t_last)
     if da is not None and da.count:
         t, v = da.series()
-        a1.plot(t, v, lw=0.8, color="C0", label="difference angle")
+        a1.plot(*_gapped(t, v), lw=0.8, color="C0", label="difference angle")
     cfg = _flag_cfg(thresholds, "ATTITUDE_DIVERGENCE")
     floor = _num(cfg.get("min_diff_deg"))
     if floor is None and _num(cfg.get("min_diff_rad")) is not None:
@@ -596,7 +611,7 @@ def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
     if d2 is not None and d2.count:
         t, v = d2.series()
         pos = v > 0
-        a2.plot(t[pos], v[pos], lw=0.8, color="C1", label="attitude D² (χ², 3 dof)")
+        a2.plot(*_gapped(t[pos], v[pos]), lw=0.8, color="C1", label="attitude D² (χ², 3 dof)")
     thr = _threshold(thresholds, "ATTITUDE_DIVERGENCE")
     if thr and thr > 0:
         a2.axhline(thr, color="C3", ls="--", lw=1, label=f"threshold {thr:.4g}")
@@ -623,11 +638,12 @@ def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
                 tl, vlo, _ = lo.envelope()
                 th, _, vhi = hi.envelope()
                 n = min(len(tl), len(th))
-                ax.fill_between(tl[:n], vlo[:n], vhi[:n], color=color, alpha=0.18, lw=0, label=f"{label} ±3σ")
+                ax.fill_between(*_gapped(tl[:n], vlo[:n], vhi[:n]), color=color, alpha=0.18, lw=0,
+                                label=f"{label} ±3σ")
             s = p.series.get(f"{who}_b{k}")
             if s is not None and s.count:
                 t, v = s.series()
-                ax.plot(t, v, lw=0.8, color=color, label=label)
+                ax.plot(*_gapped(t, v), lw=0.8, color=color, label=label)
         ax.set_ylabel(f"bias {'xyz'[k]} [deg/s]")
         ax.grid(alpha=0.3)
         _legend(ax, loc="upper right", fontsize=8, ncol=2)
@@ -636,7 +652,7 @@ def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
     if d2 is not None and d2.count:
         t, v = d2.series()
         pos = v > 0
-        ax.plot(t[pos], v[pos], lw=0.8, color="C1", label="bias D² (χ², 3 dof)")
+        ax.plot(*_gapped(t[pos], v[pos]), lw=0.8, color="C1", label="bias D² (χ², 3 dof)")
         ax.set_yscale("log")
     thr = _threshold(thresholds, "BIAS_DIVERGENCE")
     if thr and thr > 0:
@@ -670,7 +686,7 @@ def _plot_health(p: PayloadData, thresholds: Any) -> str | None:
             if _has(p, name):
                 t, v = p.series[name].series()
                 pos = v > 0
-                ax.plot(t[pos], v[pos], lw=0.8, color=f"C{k}",
+                ax.plot(*_gapped(t[pos], v[pos]), lw=0.8, color=f"C{k}",
                         label={"sigma_ratio_max": "largest of 6", "sigma_ratio_min": "smallest of 6"}.get(name, label))
         thr = _threshold(thresholds, flag)
         if thr and thr > 0:

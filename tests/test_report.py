@@ -346,3 +346,13 @@ def test_collector_memory_does_not_grow_with_log_length(monkeypatch):
 
     small, big = held(800), held(8_000)
     assert big < 1.1 * small + 20_000, (small, big)
+
+
+def test_gaps_break_the_line():
+    t = np.array([0.0, 0.1, 0.2, 0.3, 10.0, 10.1, 10.2])
+    v = np.arange(7.0)
+    tg, vg = R._gapped(t, v)
+    assert len(tg) == 8 and np.isnan(tg[4]) and np.isnan(vg[4])
+    np.testing.assert_array_equal(tg[~np.isnan(tg)], t)
+    t2, v2 = R._gapped(t[:4], v[:4])
+    assert len(t2) == 4
