@@ -195,9 +195,11 @@ class MonitorConfig:
     settle_updates: int = 3
     #: suspend the comparison at start until ``settle_updates`` reference updates have been applied
     settle_at_start: bool = True
-    #: shortest input gap (missing samples) that suspends the comparison, per stream
-    min_gap_gyro: int = 1
-    min_gap_acs: int = 1
+    #: shortest input gap (missing samples) that suspends the comparison, per stream. Shorter gaps are covered by
+    #: the reference's own widened covariance (held rate across lost gyro samples; a missed ACS update leaves its
+    #: covariance at the larger pre-update value), so the covariance-aware tests stay valid across them.
+    min_gap_gyro: int = 5
+    min_gap_acs: int = 2
     #: per-sample, per-sensor gyro noise σ (rad/s), for the parity test
     gyro_noise: float = _rate(3.0 * _DEG)
     gyro_rate_hz: float = 10.0

@@ -212,11 +212,12 @@ class Station:
         t = s.time_us
         cls = type(s)
         if cls is GyroSample:
+            predicted = ref.held_rate if ref.initialised else None  # from the previous sample, not this one
             gap = ref.on_gyro(s)
             if gap is not None:
                 ch.gaps["gyro"] += gap.count
                 events += mon.on_input_gap(gap.time_us, gap.what, gap.count)
-            events += mon.on_gyro(s)
+            events += mon.on_gyro(s, predicted)
         elif cls is AcsAttitude:
             nis, accepted, gap = ref.on_acs(s)
             if gap is not None:

@@ -85,6 +85,12 @@ class ReferenceFilter:
         self._period_us = int(round(1e6 / settings.gyro_rate_hz))
 
     @property
+    def held_rate(self) -> np.ndarray:
+        """The body rate held from the last gyro sample (rad/s): ``ω̂ + b̂`` as the reference predicts it until the
+        next sample, for isolating a faulty gyro (``Geometry.isolate``)."""
+        return self._u
+
+    @property
     def initialised(self) -> bool:
         return self.filter is not None
 

@@ -247,7 +247,7 @@ def test_a_bad_run_keeps_its_credit_across_a_suspension_but_not_the_suspended_ti
     big = lambda t: np.array([1.0 * DEG, 0, 0])
     events, _ = run_compare(m, 0, 2 * US + 1, b_fn=big)  # bad 0.0 … 2.0 s: 2 s held
     assert events == []
-    m.on_input_gap(2 * US + 50_000, "gyro", 1)
+    m.on_input_gap(2 * US + 50_000, "gyro", 5)
     assert run_compare(m, 2 * US + DT_US, 10 * US, b_fn=big)[0] == []
     for k in range(3):
         m.on_reference_update(10 * US + k, 3.0, True)
@@ -517,7 +517,7 @@ def test_link_not_evaluated_with_too_few_packets():
 
 
 def test_gaps_shorter_than_min_gap_do_not_suspend_and_are_counted():
-    m = started(MonitorConfig.from_dict({"min_gap_gyro": 3}))
+    m = started(MonitorConfig.from_dict({"min_gap_gyro": 3, "min_gap_acs": 1}))
     assert m.on_input_gap(0, "gyro", 2) == [] and not m.suspended
     (ev,) = m.on_input_gap(DT_US, "gyro", 3)
     assert ev.kind == "info" and m.suspended
