@@ -8,7 +8,8 @@ Builds a tlog of ``--messages`` packets (default 1,000,000) in a temporary direc
 - ``ours (tlog)``: ``TlogSource`` over the file: reading, record framing, CRC, samples, validation, LinkStats;
 - ``ours (stream)``: ``MavlinkDecoder.feed`` over the same packet bytes as pymavlink, 4 KiB at a time.
 
-Each is run ``--rounds`` times, interleaved, and the best round is reported (the machine may be shared).
+Times are process CPU times (robust on a shared machine); each is run ``--rounds`` times, interleaved, and the
+best round is reported.
 
 Usage: ``python bench/decode_mavlink.py [--messages N] [--rounds R]``.
 """
@@ -73,31 +74,31 @@ def build(path: str, n: int) -> bytes:
 def bench_pymavlink(data: bytes) -> tuple[float, int]:
     mav = dialect.MAVLink(None)
     n = 0
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for i in range(0, len(data), CHUNK):
         msgs = mav.parse_buffer(data[i:i + CHUNK])
         if msgs:
             n += len(msgs)
-    return time.perf_counter() - t0, n
+    return time.process_time() - t0, n
 
 
 def bench_tlog(path: str) -> tuple[float, int, object]:
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     n = 0
     with TlogSource(path) as src:
         for item in src:
             n += len(item.samples)
-    return time.perf_counter() - t0, n, src.stats
+    return time.process_time() - t0, n, src.stats
 
 
 def bench_stream(data: bytes) -> tuple[float, int, object]:
     dec = MavlinkDecoder()
     n = 0
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for i in range(0, len(data), CHUNK):
         n += len(dec.feed(data[i:i + CHUNK], 0))
     n += len(dec.flush())
-    return time.perf_counter() - t0, n, dec.stats
+    return time.process_time() - t0, n, dec.stats
 
 
 def main(argv=None) -> int:
@@ -107,10 +108,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "bench.tlog")
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         data = build(path, args.messages)
         print("built %s: %d messages, %.1f MB, in %.1f s" % (os.path.basename(path), args.messages,
-                                                             os.path.getsize(path) / 1e6, time.perf_counter() - t0))
+                                                             os.path.getsize(path) / 1e6, time.process_time() - t0))
         best = {"p": 0.0, "t": 0.0, "s": 0.0}
         for _ in range(args.rounds):
             tp, np_ = bench_pymavlink(data)

@@ -156,12 +156,14 @@ def _converters() -> dict:
 
 
 _CONVERT = _converters()
-#: Message id -> (bit-reversed crc_extra byte, struct unpacker, wire size, converter or None), from the dialect.
-MESSAGES = {mid: (bytes([_REV8[cls.crc_extra]]), cls.unpacker, cls.unpacker.size, _CONVERT.get(mid))
-            for mid, cls in dialect.mavlink_map.items()}
 #: Sample type -> MAVLink message name.
 MESSAGE_OF = {GyroSample: "GSE_GYRO_RAW", AcsAttitude: "GSE_ACS_ATTITUDE", OnboardEstimate: "GSE_ONBOARD_ESTIMATE",
               PayloadStatus: "GSE_PAYLOAD_STATUS", AcsStimulus: "GSE_ACS_STIMULUS", FilterReset: "GSE_FILTER_RESET"}
+_SAMPLE_OF = {getattr(dialect, "MAVLINK_MSG_ID_" + name): t.__name__ for t, name in MESSAGE_OF.items()}
+#: Message id -> (bit-reversed crc_extra byte, struct unpacker, wire size, converter or None, sample type name),
+#: all from the generated dialect.
+MESSAGES = {mid: (bytes([_REV8[cls.crc_extra]]), cls.unpacker, cls.unpacker.size, _CONVERT.get(mid),
+                  _SAMPLE_OF.get(mid)) for mid, cls in dialect.mavlink_map.items()}
 
 
 class MavlinkDecoder:
@@ -187,7 +189,9 @@ class MavlinkDecoder:
         """Decode ``data`` (any bytes, any split); returns the accepted samples. Never raises on bad bytes."""
         st = self.stats
         st.bytes_in += len(data)
-        buf = self._buf + bytes(data) if self._buf else bytes(data)
+        if type(data) is not bytes:
+            data = bytes(data)
+        buf = self._buf + data if self._buf else data
         out: list = []
         pos = self._scan(buf, out, False)
         self._buf = buf[pos:]
@@ -217,16 +221,21 @@ class MavlinkDecoder:
         messages = MESSAGES
         crc_hqx = binascii.crc_hqx
         rbuf = None  # buf with every byte bit-reversed, made on the first CRC check
+        check = self.validator.check
+        counts, rejected = st.counts, st.rejected
         try:
             while pos < n:
-                m = search(buf, pos)
-                if m is None:
-                    skipped += n - pos
-                    pos = n
-                    break
-                i = m.start()
-                skipped += i - pos
-                pos = i
+                if buf[pos] == STX_V2 or buf[pos] == STX_V1:
+                    i = pos
+                else:
+                    m = search(buf, pos)
+                    if m is None:
+                        skipped += n - pos
+                        pos = n
+                        break
+                    i = m.start()
+                    skipped += i - pos
+                    pos = i
                 if buf[i] == STX_V2:
                     if n - i < 10:
                         if final:
@@ -271,7 +280,7 @@ class MavlinkDecoder:
                     skipped += 1
                     pos += 1
                     continue
-                rextra, unpacker, size, convert = info
+                rextra, unpacker, size, convert, name = info
                 end = i + hlen + plen
                 if rbuf is None:
                     rbuf = buf.translate(_REV8)
@@ -307,12 +316,12 @@ class MavlinkDecoder:
                 if plen != size:
                     payload = payload[:size] if plen > size else payload + bytes(size - plen)
                 sample = convert(sysid, unpacker.unpack(payload))
-                reason = self.validator.check(sample)
+                reason = check(sample)
                 if reason is None:
-                    st.counts[type(sample).__name__] += 1
+                    counts[name] += 1
                     out.append(sample)
                 else:
-                    st.rejected[reason] += 1
+                    rejected[reason] += 1
         finally:
             st.bytes_skipped += skipped
             st.bytes_decoded += decoded

@@ -294,7 +294,8 @@ class TlogSource(MavlinkSource):
                 self._pos = end
                 self.records += 1
                 dec = self.decoder
-                item = Received(t_us * 1000, "mavlink", buf[p + 8:end], dec.feed(buf[p + 8:end]))
+                pkt = buf[p + 8:end]
+                item = Received(t_us * 1000, "mavlink", pkt, dec.feed(pkt))
                 if dec.pending:
                     item.samples += dec.flush()
                 return item
