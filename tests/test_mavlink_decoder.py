@@ -262,3 +262,21 @@ def test_validation_rejections_are_counted_with_reason():
     assert dec.stats.counts["GyroSample"] == 1
     assert dec.stats.bytes_decoded == dec.stats.bytes_in  # the frames were fine, only the values were not
     assert isinstance(ok[0], GyroSample)
+
+
+_f32 = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2**64 - 1), st.tuples(_f32, _f32, _f32, _f32), st.tuples(*[_f32] * 21), _f32,
+       st.integers(0, 255), st.integers(0, 2**32 - 1))
+def test_any_field_values_decode_or_are_rejected_never_raise(t, q, cov, temp, bits, counter):
+    from decoders.samples import OnboardEstimate
+
+    enc = MavlinkEncoder(SYS, 1)
+    samples = [GyroSample(SYS, t, counter, q, bits, temp), OnboardEstimate(SYS, t, q, cov[:3], cov, bits, bits)]
+    dec = MavlinkDecoder()
+    got = dec.feed(b"".join(enc.encode(s) for s in samples), 0)
+    s = dec.stats
+    assert len(got) + sum(s.rejected.values()) == 2
+    assert s.bytes_decoded == s.bytes_in
