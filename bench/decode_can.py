@@ -1,7 +1,8 @@
 """CAN decode throughput: cantools' bare ``decode_message`` loop against our CanDecoder, side by side.
 
 A recorded-like stream of a payload (10 Hz gyro + 10 Hz two-frame estimate, 1 Hz ACS attitude and status) is
-encoded once into in-memory CanFrames; both loops decode the same frames in this process.
+encoded once into in-memory CanFrames (frozen out of the cyclic GC's reach, as a streaming source holds one frame
+at a time); both loops decode the same frames in this process, interleaved, best of ``--repeat`` runs.
 
     python bench/decode_can.py [--frames 1000000] [--repeat 3]
 """
@@ -9,6 +10,7 @@ encoded once into in-memory CanFrames; both loops decode the same frames in this
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import time
 
@@ -77,6 +79,10 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     frames = make_frames(args.frames)
     print(f"encoded {len(frames):,} frames in {time.perf_counter() - t0:.1f} s")
+    # The recorded stream is static input: keep the cyclic GC from re-scanning its million frame objects on every
+    # collection that the samples we create trigger (a file or bus source holds one frame at a time).
+    gc.collect()
+    gc.freeze()
     db = load_database()
     bare, mine = best_rates([lambda fr: bare_cantools(fr, db), ours], frames, args.repeat)
     print(f"cantools decode_message loop: {bare:12,.0f} frames/s")

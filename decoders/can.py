@@ -20,6 +20,7 @@ estimate part arrived without its partner (the lost frame itself shows up as a s
 
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 from operator import itemgetter
 from pathlib import Path
@@ -49,6 +50,25 @@ def load_database(path: str | Path = DBC_PATH) -> cantools.database.can.Database
     return cantools.database.load_file(str(path))
 
 
+def _maker(cls):
+    """A constructor for the frozen, slotted sample dataclass ``cls`` that sets the slots directly.
+
+    It builds the same object as ``cls(...)`` (equal, same hash) in about half the time: a frozen dataclass's
+    ``__init__`` goes through ``object.__setattr__`` once per field, this calls each slot's setter. Generated like
+    the dataclass ``__init__`` itself. Classes with ``__post_init__`` or without slots get ``cls`` itself.
+    """
+    names = [f.name for f in dataclasses.fields(cls)]
+    if hasattr(cls, "__post_init__") or not all(n in getattr(cls, "__slots__", ()) for n in names):
+        return cls
+    env = {"new": object.__new__, "cls": cls, **{f"set_{n}": cls.__dict__[n].__set__ for n in names}}
+    body = "".join(f"    set_{n}(o, {n})\n" for n in names)
+    exec(f"def make({', '.join(names)}):\n    o = new(cls)\n{body}    return o\n", env)  # noqa: S102
+    return env["make"]
+
+
+_Gyro, _Acs, _Est, _Status, _Stim = map(_maker, (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus, AcsStimulus))
+
+
 # --- sample <-> signal dict (names only; bit layouts live in the DBC) -------------------------------------------
 
 def _gyro_signals(s: GyroSample) -> dict:
@@ -58,7 +78,7 @@ def _gyro_signals(s: GyroSample) -> dict:
 
 
 def _gyro(node: int, d: dict) -> GyroSample:
-    return GyroSample(node, d["time_us"], d["counter"], _rates(d), d["status"], d["temperature_c"])
+    return _Gyro(node, d["time_us"], d["counter"], _rates(d), d["status"], d["temperature_c"])
 
 
 def _quat_cov_signals(q, cov) -> dict:
@@ -73,7 +93,7 @@ def _acs_signals(s: AcsAttitude) -> dict:
 
 
 def _acs(node: int, d: dict) -> AcsAttitude:
-    return AcsAttitude(node, d["time_us"], d["acs_time_us"], _quat(d), _cov3(d), d["counter"])
+    return _Acs(node, d["time_us"], d["acs_time_us"], _quat(d), _cov3(d), d["counter"])
 
 
 def _stimulus_signals(s: AcsStimulus) -> dict:
@@ -81,7 +101,7 @@ def _stimulus_signals(s: AcsStimulus) -> dict:
 
 
 def _stimulus(node: int, d: dict) -> AcsStimulus:
-    return AcsStimulus(node, d["acs_time_us"], _quat(d), _cov3(d), d["counter"])
+    return _Stim(node, d["acs_time_us"], _quat(d), _cov3(d), d["counter"])
 
 
 def _estimate_signals(s: OnboardEstimate) -> list[dict]:
@@ -95,7 +115,7 @@ def _estimate_signals(s: OnboardEstimate) -> list[dict]:
 
 
 def _estimate(node: int, d: dict) -> OnboardEstimate:
-    return OnboardEstimate(node, d["time_us"], _quat(d), _bias(d), _cov6(d), d["gyros_in_use"], d["status"])
+    return _Est(node, d["time_us"], _quat(d), _bias(d), _cov6(d), d["gyros_in_use"], d["status"])
 
 
 def _status_signals(s: PayloadStatus) -> dict:
@@ -105,7 +125,7 @@ def _status_signals(s: PayloadStatus) -> dict:
 
 
 def _status(node: int, d: dict) -> PayloadStatus:
-    return PayloadStatus(node, d["time_us"], d["mode"], d["gyro_count"], d["acs_accepted"], d["acs_rejected"],
+    return _Status(node, d["time_us"], d["mode"], d["gyro_count"], d["acs_accepted"], d["acs_rejected"],
                          d["resets"], d["cpu_load"])
 
 
@@ -195,6 +215,7 @@ class CanDecoder:
         self.db = database or load_database()
         self.stats = LinkStats()
         self.validator = Validator(limits or Limits())
+        self._check = self.validator.check
         self._base = {m.frame_id: m for m in self.db.messages if m.name in _DECODE}
         self._streams: dict = {}  # arbitration id (standard ids: negative) -> _Stream, or None if unknown
 
@@ -252,7 +273,7 @@ class CanDecoder:
             d.update(pending[1])
             build = _estimate
         sample = build(s.node, d)
-        reason = self.validator.check(sample)
+        reason = self._check(sample)
         if reason is not None:
             st.rejected[reason] += 1
             return []

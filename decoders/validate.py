@@ -95,7 +95,7 @@ class Validator:
             if not _finite(s.rates) or not math.isfinite(s.temperature_c):
                 return "non_finite"
             fs = lim.gyro_full_scale_rad_s * (1.0 + 1e-6)
-            if any(abs(r) > fs for r in s.rates):
+            if max(map(abs, s.rates), default=0.0) > fs:  # the rates are finite here
                 return "rate_beyond_full_scale"
             return None
         if isinstance(s, (AcsAttitude, AcsStimulus)):

@@ -130,3 +130,14 @@ def test_standard_id_with_same_number_is_unknown():
     dec = CanDecoder()
     assert dec.feed(CanFrame(f.arbitration_id & 0x7FF, f.data, is_extended_id=False, is_fd=True)) == []
     assert dec.stats.unknown_ids == 1
+
+
+def test_fast_sample_constructor_builds_equal_objects():
+    from decoders.can import _maker
+    for s in one_of_each():
+        make = _maker(type(s))
+        values = [getattr(s, f) for f in type(s).__dataclass_fields__]
+        built = make(*values)
+        assert type(built) is type(s) and built == s and hash(built) == hash(s)
+        with pytest.raises(AttributeError):
+            built.system_id = 1  # still frozen
