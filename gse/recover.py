@@ -189,7 +189,7 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *, force: bool = Fal
         writer = Writer(out, compression=CompressionType.ZSTD)
         profile, library = "", "gse.recover"
         copier = None
-        ended = False
+        ended = footer = False
         with open(src, "rb") as f:
             if head != MCAP_MAGIC:
                 res.truncated, res.error = True, "file ends inside the MCAP magic"
@@ -230,14 +230,18 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike, *, force: bool = Fal
                     res.chunks += 1
                     for r in inner:
                         copier.record(r)
-                elif isinstance(record, (DataEnd, Footer)):
-                    ended = True  # the rest is the summary section, rebuilt by the writer
+                elif isinstance(record, Footer):
+                    footer = True
                     break
+                elif isinstance(record, DataEnd) or ended:
+                    ended = True  # the rest is the summary section, rebuilt by the writer: only read to its end
                 else:
                     copier.record(record)
-        if not ended and not res.truncated:
+        if not footer and not res.truncated:
             res.truncated = True
-            res.error = res.error or "no data end record"
+            res.error = res.error or "no footer record"
+        if ended and res.truncated and res.error and res.error.startswith("unreadable"):
+            res.error = "summary section cut (data section complete): " + res.error
         if copier is None:
             writer.start(profile=profile, library=library)
         writer.add_metadata("gse.recover", {
