@@ -80,6 +80,9 @@ FD on) or a candump `.log`, Vector `.asc` or `.blf` file (python-can readers; re
 `.log` and `.blf` to the microsecond, `.asc` relative offsets to the microsecond on top of the header date,
 which has millisecond resolution). `CanFileWriter` / `write_can_file` write the same formats.
 
+In code: `CanDecoder(limits).feed(frame, rx_time_ns) -> [samples]`, `flush()` at the end of a stream, `stats`;
+`CanEncoder(system_id).encode(sample) -> [CanFrame]` for every sample type (two frames for an estimate).
+
 ## Frames
 """
 
