@@ -59,20 +59,25 @@ class Motion:
             return cls.piecewise([s[0] for s in cfg.segments], [s[1] for s in cfg.segments])
         raise ValueError(f"unknown motion kind {cfg.kind!r}")
 
-    def _segment(self, t: float) -> int:
-        if t < 0:
+    def _segment(self, t):
+        t = np.asarray(t, dtype=float)
+        if np.any(t < 0):
             raise ValueError(f"time must be ≥ 0 s, got {t}")
-        return int(np.searchsorted(self.starts, t, side="right") - 1)
+        return np.searchsorted(self.starts, t, side="right") - 1
 
     def body_rate(self, t: float) -> np.ndarray:
-        """True body rate (3,) (rad/s, body frame) at time ``t`` (s); at a segment boundary the new segment's."""
+        """True body rate (3,) (rad/s, body frame) at time ``t`` (s); at a segment boundary the new segment's.
+        An array of times (N,) gives (N, 3)."""
         return self.rates[self._segment(t)].copy()
 
     def rotation(self, t: float) -> np.ndarray:
-        """Quaternion ``R(t)`` (4,) with ``q_true(t) = R(t) ⊗ q0``; exact for the piecewise-constant rate."""
+        """Quaternion ``R(t)`` (4,) with ``q_true(t) = R(t) ⊗ q0``; exact for the piecewise-constant rate.
+        An array of times (N,) gives (N, 4)."""
         k = self._segment(t)
-        return quat.multiply(quat.rotation_quaternion(self.rates[k] * (t - self.starts[k])), self.rot_starts[k])
+        dt = (np.asarray(t, dtype=float) - self.starts[k])[..., None]
+        return quat.multiply(quat.rotation_quaternion(self.rates[k] * dt), self.rot_starts[k])
 
     def attitude(self, t: float, q0: np.ndarray) -> np.ndarray:
-        """True attitude ``R(t) ⊗ q0``: ``q0`` (4,) or (B, 4) → same shape."""
+        """True attitude ``R(t) ⊗ q0``: ``q0`` (4,) or (B, 4) → same shape (for an array of times (N,) and q0 (4,):
+        (N, 4))."""
         return quat.multiply(self.rotation(t), q0)

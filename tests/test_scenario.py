@@ -97,8 +97,21 @@ def test_unknown_key_and_section(tmp_path):
     assert "[gyros]" in msg and "did you mean [gyro]" in msg
 
 
+def _without_reserved(text):
+    """The file's text with the reserved sections (added by later issues) removed."""
+    out, skip = [], False
+    for line in text.splitlines():
+        if line.startswith("["):
+            skip = line.strip("[] ").split(".")[0] in sc.RESERVED_SECTIONS
+        if not skip:
+            out.append(line)
+    return "\n".join(out) + "\n"
+
+
 def test_reserved_sections_are_kept_raw(tmp_path):
-    p = _write(tmp_path, STATIC.read_text() + '\n[monitor]\nanything = 3\n[expect]\nverdict = "pass"\n')
+    base = _without_reserved(STATIC.read_text())
+    assert load_scenario(_write(tmp_path, base)).sections == {k: {} for k in sc.RESERVED_SECTIONS}
+    p = _write(tmp_path, base + '\n[monitor]\nanything = 3\n[expect]\nverdict = "pass"\n')
     s = load_scenario(p)
     assert s.sections["monitor"] == {"anything": 3} and s.sections["expect"] == {"verdict": "pass"}
     assert s.sections["link"] == {}

@@ -94,3 +94,12 @@ def test_batched_attitude_and_bad_input():
         Motion.piecewise([1.0], [[0, 0, 0]])
     with pytest.raises(ValueError):
         m.rotation(-1.0)
+
+
+def test_vectorised_over_time():
+    rng = np.random.default_rng(6)
+    m = Motion.piecewise([0.0, 1.0, 2.5], rng.standard_normal((3, 3)))
+    t = np.array([0.0, 0.5, 1.0, 2.0, 2.5, 7.0])
+    assert np.allclose(m.rotation(t), np.array([m.rotation(float(x)) for x in t]))
+    assert np.allclose(m.body_rate(t), np.array([m.body_rate(float(x)) for x in t]))
+    assert m.rotation(1.5).shape == (4,) and m.body_rate(1.5).shape == (3,)
