@@ -41,8 +41,8 @@ def triad(b1: np.ndarray, b2: np.ndarray, r1: np.ndarray, r2: np.ndarray) -> np.
 def triad_covariance(b1: np.ndarray, b2: np.ndarray, sigma1, sigma2) -> np.ndarray:
     """Attitude-error covariance (..., 3, 3) of :func:`triad` (rad², full angle, body frame).
 
-    ``P = σ1² I + (1/|b1×b2|²)[(σ2² − σ1²) b1b1ᵀ + σ1² (b1·b2)(b1b2ᵀ + b2b1ᵀ)]`` (Shuster & Oh 1981, eq. for the
-    anchor-first TRIAD), with ``b1, b2`` normalised here; ``σ1, σ2`` (rad, per transverse axis) of the anchor and
+    ``P = σ1² I + (1/|b1×b2|²)[(σ2² − σ1²) b1b1ᵀ + σ1² (b1·b2)(b1b2ᵀ + b2b1ᵀ)]`` (Shuster & Oh 1981, J. Guidance
+    Control 4(1), for TRIAD with b1 the anchor), with ``b1, b2`` normalised here; ``σ1, σ2`` (rad, per transverse axis) of the anchor and
     the second vector, scalars or arrays broadcasting against the batch shape. Derivation check (first order):
     the anchor fixes the error across ``b1`` (covariance ``σ1²(I − b1b1ᵀ)``); the error about ``b1`` is
     ``α = [|c| δb2·n + (b1·b2) δθ⊥·b2]/|c|²`` with ``c = b1×b2``, ``n = c/|c|``, giving the terms above. The sign

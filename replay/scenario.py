@@ -516,10 +516,12 @@ def bundled_scenarios() -> list[str]:
 
 
 def load_scenario(path_or_name: str | Path) -> Scenario:
-    """Load a scenario from a TOML file path, or by the name of a bundled scenario (``"static"``)."""
+    """Load a scenario from a TOML file path, or by the name of a bundled scenario (``"static"`` or
+    ``"static.toml"``, used when no such file exists). Raises :class:`ScenarioError`."""
     p = Path(path_or_name)
-    if not p.exists() and isinstance(path_or_name, str) and "/" not in path_or_name and not path_or_name.endswith(".toml"):
-        res = importlib.resources.files("replay.scenarios") / f"{path_or_name}.toml"
+    if not p.exists() and isinstance(path_or_name, str) and "/" not in path_or_name:
+        stem = path_or_name[:-5] if path_or_name.endswith(".toml") else path_or_name
+        res = importlib.resources.files("replay.scenarios") / f"{stem}.toml"
         if not res.is_file():
             raise ScenarioError(
                 f"{path_or_name}: no such file and no bundled scenario of that name; bundled: "

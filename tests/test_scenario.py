@@ -70,6 +70,7 @@ def test_load_by_path_str_and_path(tmp_path):
     p = _write(tmp_path, STATIC.read_text())
     assert load_scenario(p).name == "static"
     assert load_scenario(str(p)).path == p
+    assert load_scenario("static.toml").name == "static"  # no such file here: the bundled one
 
 
 def test_minimal_file_uses_defaults(tmp_path):
