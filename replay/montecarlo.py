@@ -17,7 +17,9 @@ import numpy as np
 from scipy import stats as sps
 
 from gse import quaternion as quat
-from gse.mekf import Mekf, initial_covariance, quadratic_forms
+from gse import kernel
+from gse.kernel import BatchKernelMekf
+from gse.mekf import initial_covariance
 from gse.steady_state import dlqe_steady_state, farrenkopf
 
 from .acs import AcsModel
@@ -73,6 +75,7 @@ def run_study(
     gyro = GyroArray(scn.gyro, rng, runs)
     acs = AcsModel(scn.acs, rng, runs)
     W_pinv = gyro.nominal.pinv
+    W_pinv_T = np.ascontiguousarray(W_pinv.T)
     sigma_v, sigma_u = body_noise(scn, gyro)
 
     dt_us = int(round(1e6 / scn.gyro.rate_hz))
@@ -83,7 +86,7 @@ def run_study(
     P0 = initial_covariance(scn.filter.initial_attitude_sigma, scn.filter.initial_bias_sigma)
     e0 = rng.standard_normal((runs, 3)) * scn.filter.initial_attitude_sigma
     qhat0 = quat.multiply(quat.conjugate(quat.rotation_quaternion(e0)), q0)  # q_true = δq(e0) ⊗ q̂
-    filt = Mekf(qhat0, np.zeros(3), P0, sigma_v, sigma_u, nis_gate=scn.filter.nis_gate)
+    filt = BatchKernelMekf(qhat0, np.zeros(3), P0, sigma_v, sigma_u, nis_gate=scn.filter.nis_gate)
 
     K = n_steps + 1
     M = min(runs, KEEP_RUNS)
@@ -98,6 +101,10 @@ def run_study(
     kept_att = np.zeros((M, K, 3))
     kept_bias = np.zeros((M, K, 3))
     kept_dq = np.zeros((M, K, 4))
+    # time-major buffers for the fused statistics kernel, returned run-major as before
+    kept_att_k = np.zeros((K, M, 3))
+    kept_bias_k = np.zeros((K, M, 3))
+    kept_dq_k = np.zeros((K, M, 4))
     r_diag_sum = np.zeros(3)
     n_updates = 0
     nis_sum = 0.0
@@ -128,30 +135,25 @@ def run_study(
             acs_mask[k] = True
             j += 1
 
-        q_true = motion.attitude(t_us * 1e-6, q0)
-        b_true = gyro.body_bias()
-        e_att = quat.error_angle_vector(q_true, filt.q)
-        e_bias = b_true - filt.b
-        ss_att[k] = np.sum(e_att * e_att, axis=0)
-        ss_bias[k] = np.sum(e_bias * e_bias, axis=0)
-        pd = np.diagonal(filt.P, axis1=1, axis2=2)
-        ms_patt[k] = np.sum(pd[:, :3], axis=0)
-        ms_pbias[k] = np.sum(pd[:, 3:], axis=0)
-        n6, n3 = quadratic_forms(filt.P, np.concatenate([e_att, e_bias], axis=1))
-        nees[k] = np.mean(n6)
-        nees_att[k] = np.mean(n3)
-        kept_att[:, k] = e_att[:M]
-        kept_bias[:, k] = e_bias[:M]
-        kept_dq[:, k] = quat.positive(quat.multiply(q_true[:M], quat.conjugate(filt.q[:M])))
+        q_true = np.ascontiguousarray(motion.attitude(t_us * 1e-6, q0))
+        b_true = gyro.sensor_bias() @ W_pinv_T  # = gyro.body_bias(), without recomputing W⁺ each step
+        # Σ over runs of the squared errors and of diag(P), the kept runs' errors and the mean NEES, fused
+        # (kernel.study_stats; the numpy form it replaces is kept in tests/test_performance_paths.py).
+        nees[k], nees_att[k] = kernel.study_stats(q_true, filt.q, b_true, filt.b, filt.P, ss_att[k], ss_bias[k],
+                                                  ms_patt[k], ms_pbias[k], kept_att_k[k], kept_bias_k[k],
+                                                  kept_dq_k[k])
 
         if k == K - 1:
             break
         s, _status = gyro.sample(t_us * 1e-6, motion.body_rate(t_us * 1e-6))
-        u = s @ W_pinv.T
+        u = s @ W_pinv_T
         if progress is not None and k % 50 == 0:
             progress(k, K)
     if progress is not None:
         progress(K, K)
+    kept_att[:] = kept_att_k.transpose(1, 0, 2)
+    kept_bias[:] = kept_bias_k.transpose(1, 0, 2)
+    kept_dq[:] = kept_dq_k.transpose(1, 0, 2)
 
     res = StudyResult(
         t=t,

@@ -1,0 +1,163 @@
+"""Correctness of the fast paths (issue 7): every one agrees with the readable reference it replaces.
+
+No timings here (benchmarks live in bench/ and docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gse import kernel
+from gse import quaternion as quat
+from gse.mekf import Mekf, quadratic_forms
+
+TOL = 1e-12
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compiled():
+    kernel.warm_up()
+
+
+def _mixed_inputs(rng, n):
+    """A long mixed run: 10 Hz gyro with spin changes, gaps (long steps), ACS at ~1 Hz with sign flips, outliers
+    (gate rejections) and a non-finite covariance (not attempted)."""
+    out = []
+    w = np.zeros(3)
+    for i in range(n):
+        if i % 400 == 0:
+            w = rng.standard_normal(3) * 0.5
+        dt = 0.1 if i % 131 else rng.uniform(0.3, 2.5)  # gaps: several sub-steps
+        out.append(("p", w + rng.standard_normal(3) * 1e-3 + 0.01, dt))
+        if i % 10 == 7:
+            kind = "ok"
+            if i % 170 == 7:
+                kind = "outlier"
+            if i % 990 == 7:
+                kind = "nan"
+            out.append(("u", kind, rng.standard_normal(4), rng.uniform(1e-5, 1e-4, 3), rng.integers(2)))
+    return out
+
+
+def _run_pair(a, b, inputs):
+    worst = 0.0
+    for item in inputs:
+        if item[0] == "p":
+            _, u, dt = item
+            a.propagate(u, dt)
+            b.propagate(u, dt)
+        else:
+            _, kind, noise, rdiag, flip = item
+            scale = {"ok": 0.005, "outlier": 0.5, "nan": 0.005}[kind]
+            qm = quat.normalize(a.q[0] + noise * scale)
+            if flip:
+                qm = -qm
+            R = np.diag(rdiag)
+            if kind == "nan":
+                R = R * np.nan
+            n1 = a.update(qm, R)
+            n2 = b.update(qm, R)
+            assert np.isnan(n1[0]) == np.isnan(n2[0])
+            if not np.isnan(n1[0]):
+                assert abs(n1[0] - n2[0]) <= 1e-9 * max(1.0, abs(n1[0]))
+        worst = max(worst, float(np.max(np.abs(a.q - b.q))), float(np.max(np.abs(a.b - b.b))),
+                    float(np.max(np.abs(a.P - b.P)) / np.max(np.abs(a.P))))
+    return worst
+
+
+def test_single_run_kernel_matches_numpy_mekf_over_long_mixed_run():
+    rng = np.random.default_rng(7)
+    q0 = quat.normalize(rng.standard_normal(4))
+    P0 = np.diag([1e-3] * 3 + [1e-5] * 3)
+    args = (q0, np.zeros(3), P0, np.array([1e-3, 2e-3, 1.5e-3]), np.array([1e-5, 3e-5, 2e-5]))
+    a = Mekf(*args, nis_gate=16.27, max_step_s=0.15)
+    b = kernel.KernelMekf(*args, nis_gate=16.27, max_step_s=0.15)
+    worst = _run_pair(a, b, _mixed_inputs(rng, 6000))
+    assert worst <= TOL, worst
+    assert a.updates[0] == b.updates[0] and a.rejected[0] == b.rejected[0]
+    assert a.rejected[0] > 0 and a.updates[0] > 100  # the run exercised both branches
+
+
+def test_single_run_kernel_without_gate():
+    rng = np.random.default_rng(8)
+    q0 = quat.normalize(rng.standard_normal(4))
+    P0 = np.diag([1e-3] * 3 + [1e-5] * 3)
+    a = Mekf(q0, np.zeros(3), P0, 1e-3, 1e-5, nis_gate=None)
+    b = kernel.KernelMekf(q0, np.zeros(3), P0, 1e-3, 1e-5, nis_gate=None)
+    assert _run_pair(a, b, _mixed_inputs(rng, 1500)) <= TOL
+    assert a.rejected[0] == b.rejected[0] == 0
+
+
+def test_batch_kernel_matches_numpy_mekf():
+    rng = np.random.default_rng(9)
+    B = 40
+    q0 = quat.normalize(rng.standard_normal((B, 4)))
+    P0 = np.diag([1e-3] * 3 + [1e-5] * 3)
+    a = Mekf(q0, np.zeros(3), P0, 1e-3, 1e-5, nis_gate=16.27)
+    b = kernel.BatchKernelMekf(q0, np.zeros(3), P0, 1e-3, 1e-5, nis_gate=16.27)
+    worst = 0.0
+    for i in range(600):
+        u = rng.standard_normal((B, 3)) * 0.3
+        dt = 0.1 if i % 97 else 0.9
+        a.propagate(u, dt)
+        b.propagate(u, dt)
+        if i % 10 == 3:
+            qm = quat.normalize(a.q + rng.standard_normal((B, 4)) * rng.choice([0.003, 0.3], size=(B, 1)))
+            R = np.broadcast_to(np.eye(3) * 4e-5, (B, 3, 3))
+            active = rng.random(B) < 0.8
+            n1 = a.update(qm, R, active)
+            n2 = b.update(qm, R, active)
+            assert np.array_equal(np.isnan(n1), np.isnan(n2))
+            m = ~np.isnan(n1)
+            assert np.allclose(n1[m], n2[m], rtol=1e-9, atol=0)
+        worst = max(worst, np.max(np.abs(a.q - b.q)), np.max(np.abs(a.b - b.b)),
+                    np.max(np.abs(a.P - b.P)) / np.max(np.abs(a.P)))
+    assert worst <= TOL
+    assert np.array_equal(a.updates, b.updates) and np.array_equal(a.rejected, b.rejected)
+    assert a.rejected.sum() > 0
+
+
+def _study_stats_numpy(q_true, q_hat, b_true, b_hat, P, M):
+    """The numpy statistics that ``kernel.study_stats`` replaced in ``replay.montecarlo.run_study``."""
+    e_att = quat.error_angle_vector(q_true, q_hat)
+    e_bias = b_true - b_hat
+    pd = np.diagonal(P, axis1=1, axis2=2)
+    n6, n3 = quadratic_forms(P, np.concatenate([e_att, e_bias], axis=1))
+    return dict(
+        ss_att=np.sum(e_att * e_att, axis=0), ss_bias=np.sum(e_bias * e_bias, axis=0),
+        ms_patt=np.sum(pd[:, :3], axis=0), ms_pbias=np.sum(pd[:, 3:], axis=0),
+        nees=np.mean(n6), nees_att=np.mean(n3), kept_att=e_att[:M], kept_bias=e_bias[:M],
+        kept_dq=quat.positive(quat.multiply(q_true[:M], quat.conjugate(q_hat[:M]))),
+    )
+
+
+def test_study_stats_kernel_matches_numpy():
+    rng = np.random.default_rng(10)
+    B, M = 300, 50
+    q_true = quat.normalize(rng.standard_normal((B, 4)))
+    q_hat = quat.normalize(q_true + rng.standard_normal((B, 4)) * 0.01)
+    q_hat[::3] *= -1.0  # both signs of δq4
+    b_true = rng.standard_normal((B, 3)) * 1e-2
+    b_hat = b_true + rng.standard_normal((B, 3)) * 1e-3
+    L = rng.standard_normal((B, 6, 6)) * 1e-2
+    P = L @ np.swapaxes(L, 1, 2) + np.eye(6) * 1e-6
+    ref = _study_stats_numpy(q_true, q_hat, b_true, b_hat, P, M)
+    got = {k: np.zeros(3) for k in ("ss_att", "ss_bias", "ms_patt", "ms_pbias")}
+    got["kept_att"], got["kept_bias"], got["kept_dq"] = np.zeros((M, 3)), np.zeros((M, 3)), np.zeros((M, 4))
+    got["nees"], got["nees_att"] = kernel.study_stats(
+        q_true, q_hat, b_true, b_hat, P, got["ss_att"], got["ss_bias"], got["ms_patt"], got["ms_pbias"],
+        got["kept_att"], got["kept_bias"], got["kept_dq"])
+    for k, v in ref.items():
+        np.testing.assert_allclose(got[k], v, rtol=1e-10, atol=TOL, err_msg=k)
+
+
+def test_kernel_rotation_quaternion_series_branch():
+    """The small-angle branch (|Δθ| < 1e-6) is taken the same way as gse.quaternion.rotation_quaternion."""
+    for d in ([1e-9, -2e-9, 3e-10], [0.0, 0.0, 0.0], [0.3, -0.1, 0.2]):
+        r = np.empty(4)
+        kernel._rotq(d[0], d[1], d[2], r)
+        np.testing.assert_allclose(r, quat.rotation_quaternion(np.array(d)), rtol=0, atol=1e-16)
+    assert math.isfinite(r[3])
