@@ -1,5 +1,8 @@
 """The station's reference filter: the reference MEKF (batch of one) fed with exactly the payload's inputs.
 
+The filter runs on the compiled kernel (:class:`gse.kernel.KernelMekf`, the same equations as
+:class:`gse.mekf.Mekf`, checked against it to 1e-12 in tests/test_performance_paths.py).
+
 Rules, stated once (docs/architecture.md):
 
 - Time is the payload clock (int µs). A gyro sample holds its body rate ``u = W⁺ s`` from its time until the next
@@ -23,6 +26,8 @@ import numpy as np
 from decoders.samples import AcsAttitude, GyroSample
 
 from .geometry import Geometry
+from . import kernel
+from .kernel import KernelMekf
 from .mekf import Mekf
 
 _TRIU3 = np.triu_indices(3)
@@ -71,7 +76,8 @@ class ReferenceFilter:
         self.settings = settings
         self.geometry = settings.geometry
         self._pinv = settings.geometry.pinv
-        self.filter: Mekf | None = None
+        self.filter: KernelMekf | Mekf | None = None  # the compiled kernel; same interface as a Mekf of one
+        kernel.warm_up()  # compile or load the kernel now, not at the first telemetry sample
         self.time_us: int | None = None  # filter time
         self._u = np.zeros(3)  # held body rate, rad/s
         self._have_rate = False
@@ -154,8 +160,8 @@ class ReferenceFilter:
             P0 = np.zeros((6, 6))
             P0[:3, :3] = R
             P0[3:, 3:] = np.eye(3) * st.initial_bias_sigma**2
-            self.filter = Mekf(q, np.zeros(3), P0, st.sigma_v, st.sigma_u, nis_gate=st.nis_gate,
-                               max_step_s=1.5 / st.gyro_rate_hz)
+            self.filter = KernelMekf(q, np.zeros(3), P0, st.sigma_v, st.sigma_u, nis_gate=st.nis_gate,
+                                     max_step_s=1.5 / st.gyro_rate_hz)
             self.time_us = a.time_us
             self.acs_used += 1
             self.last_nis, self.last_accepted = None, True
@@ -171,7 +177,7 @@ class ReferenceFilter:
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Current (q (4,), b (3,) rad/s, P (6, 6)); only valid once initialised."""
         f = self.filter
-        return f.q[0], f.b[0], f.P[0]
+        return f.q[0].copy(), f.b[0].copy(), f.P[0].copy()  # snapshots: the kernel updates its arrays in place
 
     def as_dict(self, system_id: int) -> dict:
         """JSON-ready estimate for the recorder's ``/reference/estimate`` topic."""

@@ -161,3 +161,51 @@ def test_kernel_rotation_quaternion_series_branch():
         kernel._rotq(d[0], d[1], d[2], r)
         np.testing.assert_allclose(r, quat.rotation_quaternion(np.array(d)), rtol=0, atol=1e-16)
     assert math.isfinite(r[3])
+
+
+def _strip_volatile(d):
+    """Summary without wall-clock and path fields."""
+    if isinstance(d, dict):
+        return {k: _strip_volatile(v) for k, v in d.items()
+                if k not in ("outputs", "wall_time_s", "started", "finished", "elapsed_s", "wall_clock", "source",
+                             "processing_s", "rate_msgs_s")}
+    if isinstance(d, list):
+        return [_strip_volatile(v) for v in d]
+    return d
+
+
+def _close(a, b, path=""):
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        for k in a:
+            _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-12), path
+    else:
+        assert a == b, path
+
+
+def test_station_summary_same_with_kernel_and_numpy_reference(tmp_path, monkeypatch):
+    """`gse analyze` of one log: the reference on the kernel gives the summary of the numpy Mekf reference."""
+    import json
+
+    from gse import reference
+    from gse.cli import main as gse_main
+    from replay.payload import simulate
+    from replay.recordings import write_tlog
+    from replay.scenario import load_scenario
+
+    log = tmp_path / "x.tlog"
+    samples = list(simulate(load_scenario("static")))
+    write_tlog(log, [x for i, x in enumerate(samples) if i % 37 != 5])  # with gaps in both streams
+    outs = []
+    for name, cls in (("kernel", reference.KernelMekf), ("numpy", Mekf)):
+        monkeypatch.setattr(reference, "KernelMekf", cls)
+        out = tmp_path / name
+        gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report"])
+        outs.append(_strip_volatile(json.loads((out / "summary.json").read_text())))
+    _close(outs[0], outs[1])
