@@ -62,9 +62,10 @@ class GyroSample:
 class AcsAttitude:
     """An ACS attitude the payload received and used in its filter update.
 
-    The payload applies the update at ``time_us`` (payload clock, the receive time); ``acs_time_us`` is the ACS's
-    own time stamp of the measurement, kept for latency analysis. ``cov`` is the 3×3 attitude-error covariance
-    (rad², full angle, body frame), upper triangle.
+    ``time_us`` is the payload time at which the payload applied the update (the time the reference applies it
+    too): the stimulus' tag when it arrived in time, else the payload's first tick after it arrived.
+    ``acs_time_us`` is the ACS's own time stamp (the tag) of the measurement, kept for latency analysis. ``cov`` is
+    the 3×3 attitude-error covariance (rad², full angle, body frame), upper triangle.
     """
 
     system_id: int
@@ -125,7 +126,8 @@ class PayloadStatus:
 class AcsStimulus:
     """Ground → payload (HIL): an ACS attitude for the payload's filter update.
 
-    ``acs_time_us`` is the ACS (here: the station's) time stamp of the measurement; ``cov`` as in AcsAttitude.
+    ``acs_time_us`` is the time the measurement is valid at, in the payload's clock (a time tag: the station sends
+    the stimulus ahead of it and the payload applies it when its clock reaches the tag); ``cov`` as in AcsAttitude.
     """
 
     system_id: int  # target payload
