@@ -178,6 +178,12 @@ def load_config(path: str | Path | None) -> StationConfig:
         raise ConfigError(f"{p}: no such file") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML ({e})") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML (not UTF-8 text, byte {e.start})") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory") from None
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read: {e.strerror or e}") from None
     return config_from_dict(d, where=str(p))
 
 

@@ -534,6 +534,8 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
             text = p.read_text(encoding="utf-8")
         except OSError as e:
             raise ScenarioError(f"{p}: cannot read scenario file: {e.strerror or e}") from None
+        except UnicodeDecodeError as e:
+            raise ScenarioError(f"{p}: not valid TOML: not UTF-8 text (byte {e.start})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
