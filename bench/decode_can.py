@@ -84,11 +84,15 @@ def main(argv=None) -> None:
     gc.collect()
     gc.freeze()
     db = load_database()
-    bare, mine = best_rates([lambda fr: bare_cantools(fr, db), ours], frames, args.repeat)
-    print(f"cantools decode_message loop: {bare:12,.0f} frames/s")
-    print(f"gse CanDecoder (with stats):  {mine:12,.0f} frames/s")
-    print(f"ratio ours / bare:            {mine / bare:12.2f}")
-
+    loops = [lambda fr: bare_cantools(fr, db), ours]
+    bare, mine = best_rates(loops, frames, args.repeat)
+    gc.disable()  # as timeit does: the pure decode cost without the cyclic GC (ours allocates more objects)
+    bare_nogc, mine_nogc = best_rates(loops, frames, args.repeat)
+    gc.enable()
+    print(f"{'':30s}{'GC on':>14s}{'GC off':>14s}")
+    print(f"{'cantools decode_message loop':30s}{bare:14,.0f}{bare_nogc:14,.0f}  frames/s")
+    print(f"{'gse CanDecoder (with stats)':30s}{mine:14,.0f}{mine_nogc:14,.0f}  frames/s")
+    print(f"{'ratio ours / bare':30s}{mine / bare:14.2f}{mine_nogc / bare_nogc:14.2f}")
 
 if __name__ == "__main__":
     main()
