@@ -16,7 +16,8 @@ Allowed outcomes: the documented one-line errors when a file is opened (``Source
 ``RecoverError``). Everything else is a crash: it is recorded (type, message, place, the input saved under
 ``crashes/``) and fuzzing goes on, so the final count is the true count. Byte accounting is checked too
 (``bytes_in == bytes_decoded + bytes_skipped + bytes_pending`` after every feed; pending 0 after flush); a
-violation counts as a crash.
+violation counts as a crash. A hang of python-can's BLF reader (a known loop on an object of size 0, see
+docs/reliability.md) is detected by a guard on its log warnings, recorded under ``hangs`` and kept apart.
 
 Engines: ``atheris`` (libFuzzer's coverage-guided mutator over instrumented gse code; ``pip install .[fuzz]``) or
 ``random`` (our own loop: byte flips, random bytes, inserts, deletes, duplications, splices between corpus files,
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import logging
 import os
 import random
 import sys
@@ -100,6 +102,27 @@ def build_corpus(d: Path) -> dict[int, list[bytes]]:
     return corpus
 
 
+class Hang(Exception):
+    """A reader stuck in a loop (detected by the BLF guard below)."""
+
+
+class _BlfLoopGuard(logging.Filter):
+    """python-can's BLFReader loops for ever on an object of unknown header version and size 0 (it logs
+    "Unknown object header version" and sets ``pos = pos + obj_size``). This filter on its logger counts those
+    warnings per input and raises ``Hang`` after 10,000, so the fuzzer records the hang and goes on; it also keeps
+    python-can's warnings about broken files out of the output."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def filter(self, record) -> bool:
+        self.count += 1
+        if self.count > 10_000:
+            raise Hang("python-can BLFReader: no progress (%s)" % record.getMessage())
+        return False
+
+
 class Harness:
     """Runs one input on one target; counts outcomes and records crashes."""
 
@@ -119,6 +142,10 @@ class Harness:
         self.crash_sigs: set = set()
         self.samples_out = 0
         self.bytes_skipped = 0
+        self.hangs: list[dict] = []
+        self.guard = _BlfLoopGuard()
+        for name in ("can", "can.io.blf", "can.io.asc", "can.io.canutils"):
+            logging.getLogger(name).addFilter(self.guard)
 
     # -- targets ----------------------------------------------------------------------------------------------
     def _check(self, st) -> None:
@@ -235,6 +262,7 @@ class Harness:
         data = bytes(buf[1:])
         self.inputs += 1
         self.per_target[t] += 1
+        self.guard.count = 0
         try:
             if t == 0:
                 self.t_mavlink(data)
@@ -250,6 +278,11 @@ class Harness:
                 self.t_mcap_read(data)
             else:
                 self.t_mcap_recover(data)
+        except Hang as e:  # a third-party reader that stopped making progress: recorded apart from crashes
+            name = hashlib.sha1(buf).hexdigest()[:16]
+            self.crash_dir.mkdir(parents=True, exist_ok=True)
+            (self.crash_dir / ("hang-" + name)).write_bytes(buf)
+            self.hangs.append({"target": TARGETS[t], "message": str(e)[:200], "input": "hang-" + name})
         except Exception as e:  # noqa: BLE001 - a crash: record it and go on
             tb = traceback.extract_tb(e.__traceback__)[-1]
             sig = (TARGETS[t], type(e).__name__, tb.filename, tb.lineno)
@@ -385,6 +418,8 @@ def main() -> int:
             "inputs": h.inputs,
             "crashes": sum(c["count"] for c in h.crashes),
             "distinct_crashes": h.crashes,
+            "hangs": len(h.hangs),
+            "hang_inputs": h.hangs[:20],
             "per_target": dict(zip(TARGETS, h.per_target)),
             "rejected_at_open": dict(zip(TARGETS, h.rejected_at_open)),
             "samples_decoded": h.samples_out,
