@@ -396,14 +396,18 @@ class KernelMekf:
         """As ``Mekf.propagate`` (``u`` (3,) or (1, 3) rad/s, ``dt`` s)."""
         if dt <= 0.0:
             return
-        uu = self._u
-        uu[:] = np.reshape(u, 3)
-        propagate(self._q0, self._b0, self._P0, uu, float(dt), self._qdiag, self.max_step_s)
+        if not (u.__class__ is np.ndarray and u.shape == (3,) and u.dtype == np.float64):
+            uu = self._u
+            uu[:] = np.reshape(u, 3)
+            u = uu
+        propagate(self._q0, self._b0, self._P0, u, float(dt), self._qdiag, self.max_step_s)
 
     def update(self, q_m, R, active=None) -> np.ndarray:
         """As ``Mekf.update`` for the one run; returns the NIS (1,) (NaN when not attempted)."""
-        qm = np.asarray(q_m, dtype=float).reshape(4)
-        RR = np.asarray(R, dtype=float).reshape(3, 3)
+        qm = q_m if (q_m.__class__ is np.ndarray and q_m.shape == (4,) and q_m.dtype == np.float64) \
+            else np.asarray(q_m, dtype=float).reshape(4)
+        RR = R if (R.__class__ is np.ndarray and R.shape == (3, 3) and R.dtype == np.float64) \
+            else np.asarray(R, dtype=float).reshape(3, 3)
         act = True if active is None else bool(np.asarray(active).reshape(-1)[0])
         nis, code = update(self._q0, self._b0, self._P0, qm, RR, self._gate, act)
         if code == 1:
