@@ -452,3 +452,29 @@ def test_fixtures_are_genuine(corpus):
     info = read_info(corpus["dir"] / "m" / "run" / "run.mcap")
     assert not info.truncated and info.counts["/raw/mavlink"] > 0
     assert struct.unpack(">Q", corpus["tlog"][:8])[0] > 0
+
+
+def _hanging_blf(path: Path, good: bytes) -> None:
+    """A BLF file whose container holds one object of unknown header version (3) and size 0."""
+    inner = struct.pack("<4sHHLL", b"LOBJ", 16, 3, 0, 86) + b"\0" * 16
+    container = struct.pack("<H6xL4x", 0, len(inner)) + inner
+    obj = struct.pack("<4sHHLL", b"LOBJ", 16, 1, 16 + len(container), 10) + container
+    path.write_bytes(good[:144] + obj)
+
+
+@pytest.mark.xfail(strict=True, reason="python-can BLFReader._parse_data loops for ever on an object of unknown "
+                   "header version with obj_size 0 (pos = pos + 0); CanFileSource needs a guard "
+                   "(docs/reliability.md, 'Known problems')")
+def test_blf_object_of_size_zero_does_not_hang(corpus):
+    import subprocess
+
+    p = corpus["dir"] / "hang.blf"
+    _hanging_blf(p, corpus["blf"])
+    code = ("import logging, sys; logging.disable(logging.CRITICAL)\n"
+            "from decoders.can_sources import CanFileSource\n"
+            f"s = CanFileSource({str(p)!r}); list(s); print(s.error)\n")
+    try:
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=8)
+    except subprocess.TimeoutExpired:
+        pytest.fail("CanFileSource did not finish a 208-byte .blf in 8 s")
+    assert r.returncode == 0, r.stderr
