@@ -16,10 +16,12 @@ count as ``malformed`` (the payload protocol uses none). Both are otherwise skip
 
 from __future__ import annotations
 
+import struct
 import time
 from pathlib import Path
 
 import can
+from can.io.blf import BLFParseError
 
 from .can import CanDecoder
 from .source import CanFrame, Received, Source, SourceError
@@ -27,7 +29,43 @@ from .source import CanFrame, Received, Source, SourceError
 FILE_SUFFIXES = (".log", ".asc", ".blf")
 _DAY_NS = 86_400 * 10**9
 
-_READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": can.BLFReader}
+
+
+def _undersized_object(data: bytes) -> int | None:
+    """Offset of the first BLF object in ``data`` whose size is below its 16-byte base header, else ``None``.
+
+    Walks the object chain as python-can's ``BLFReader._parse_data`` does (next ``LOBJ`` within 8 bytes of padding).
+    """
+    pos, end = 0, len(data)
+    while True:
+        i = data.find(b"LOBJ", pos, pos + 8)
+        if i < 0 or i + 16 > end:
+            return None  # the end of the container (or a parse error python-can reports itself)
+        size = struct.unpack_from("<L", data, i + 8)[0]
+        if size < 16:
+            return i
+        pos = i + size
+        if pos > end:
+            return None  # continues in the next container
+
+
+class _GuardedBLFReader(can.BLFReader):
+    """python-can's BLFReader that stops with BLFParseError at an object smaller than its header.
+
+    python-can 4.x loops for ever on such an object when its header version is unknown (``pos = pos + 0``); a
+    corrupt file must end the file, not hang the station.
+    """
+
+    def _parse_data(self, data: bytes):
+        bad = _undersized_object(data)
+        if bad is None:
+            yield from super()._parse_data(data)
+            return
+        yield from super()._parse_data(data[:bad])
+        raise BLFParseError(f"BLF object of size < 16 bytes at container offset {bad}")
+
+
+_READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": _GuardedBLFReader}
 _WRITERS = {".log": can.CanutilsLogWriter, ".asc": can.ASCWriter, ".blf": can.BLFWriter}
 
 

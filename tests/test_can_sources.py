@@ -156,3 +156,31 @@ def test_parse_bus_spec():
     assert parse_bus_spec("can:virtual:chan0") == ("virtual", "chan0", None)
     assert parse_bus_spec("can:socketcan:can0:500000") == ("socketcan", "can0", 500000)
     assert parse_bus_spec("can:slcan:/dev/ttyACM0@115200") == ("slcan", "/dev/ttyACM0@115200", None)
+
+
+def test_blf_object_smaller_than_its_header_ends_the_file(tmp_path):
+    """python-can's BLFReader loops for ever on an object of size 0 (unknown header version): ours stops there."""
+    import struct
+
+    good = tmp_path / "good.blf"
+    frames = encode_all(downlink(5))
+    write_can_file(good, [(f, T0_NS + i * 1000) for i, f in enumerate(frames)])
+    inner = struct.pack("<4sHHLL", b"LOBJ", 16, 3, 0, 86) + b"\0" * 16
+    container = struct.pack("<H6xL4x", 0, len(inner)) + inner
+    obj = struct.pack("<4sHHLL", b"LOBJ", 16, 1, 16 + len(container), 10) + container
+    bad = tmp_path / "bad.blf"
+    bad.write_bytes(good.read_bytes() + obj)
+    result = {}
+
+    def run():
+        with open_can_source(str(bad)) as src:
+            result["items"] = list(src)
+            result["src"] = src
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    th.join(10.0)
+    assert not th.is_alive(), "BLF reader hung"
+    assert [it.raw for it in result["items"]] == frames
+    assert result["src"].error and "size < 16" in result["src"].error
+    assert result["src"].stats.malformed == 1

@@ -462,10 +462,8 @@ def _hanging_blf(path: Path, good: bytes) -> None:
     path.write_bytes(good[:144] + obj)
 
 
-@pytest.mark.xfail(strict=True, reason="python-can BLFReader._parse_data loops for ever on an object of unknown "
-                   "header version with obj_size 0 (pos = pos + 0); CanFileSource needs a guard "
-                   "(docs/reliability.md, 'Known problems')")
 def test_blf_object_of_size_zero_does_not_hang(corpus):
+    """python-can's BLFReader loops for ever on this object; CanFileSource's guarded reader ends the file."""
     import subprocess
 
     p = corpus["dir"] / "hang.blf"
