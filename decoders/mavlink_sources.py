@@ -23,6 +23,8 @@ from .source import Received, Source, SourceError
 
 DEFAULT_HOST = "127.0.0.1"
 _CHUNK = 65536
+#: Requested receive buffer of a UDP socket, bytes.
+UDP_RCVBUF = 8 << 20
 
 
 class MavlinkSource(Source):
@@ -63,6 +65,10 @@ class UdpSource(MavlinkSource):
         self.listen = listen
         self.peer = None if listen else (host, port)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:  # room for bursts: the kernel caps this at net.core.rmem_max (the default buffer holds ~250 packets)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF)
+        except OSError:
+            pass
         try:
             if listen:
                 self.sock.bind((host, port))

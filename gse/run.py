@@ -113,6 +113,9 @@ def run_station(
     rec = Recorder(mcap_path, transport=transport, metadata=metadata, attachments=protocol_attachments(),
                    force=force)
     station = Station(config, recorder=rec, link_stats=source.stats, on_event=on_event)
+    from . import kernel
+
+    kernel.warm_up()  # load (or compile) the reference kernel before reading: a live link must not wait for it
     interrupted = False
     started = time.time()
     deadline = None if duration_s is None else time.monotonic() + duration_s

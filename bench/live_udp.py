@@ -1,0 +1,125 @@
+"""Live UDP loopback (issue 7): messages sent vs recorded by ``gse live udpin:…`` at increasing rates.
+
+For each rate, a fresh ``gse live udpin:127.0.0.1:PORT --no-report --quiet`` subprocess (the whole station:
+decoder, reference, monitor, MCAP) is started; once its socket is bound, this process sends the payload's telemetry
+mix (bench/decode_mavlink.py's stream: 10 Hz gyro + 10 Hz estimate + 1 Hz ACS + 1 Hz status, one MAVLink 2 packet
+per datagram) paced at the rate for ``--seconds`` seconds (at most ``--max-messages``), waits ``--drain`` seconds,
+then stops the station with SIGINT (a clean finish). Received = the station's ``/raw/mavlink`` count (datagrams it
+processed); lost = sent − received (dropped by the kernel when the socket buffer overflowed, or still unread).
+Bounded in count and in time. The highest rate without loss is reported.
+
+Usage: ``python bench/live_udp.py [--rates 1000 2000 5000 10000 20000 50000] [--seconds 3] [--drain 3]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+sys.path.insert(0, HERE)
+
+from decode_mavlink import payload_stream  # noqa: E402
+from decoders.mavlink import MavlinkEncoder  # noqa: E402
+
+TARGET = 50_000
+
+
+def free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def wait_bound(port: int, proc, timeout: float = 60.0) -> bool:
+    """True once someone (the station) has bound ``port``: our own bind then fails."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            return False
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+        finally:
+            s.close()
+        time.sleep(0.05)
+    return False
+
+
+def one_rate(rate: float, packets: list[bytes], seconds: float, drain: float) -> dict:
+    port = free_port()
+    n = min(len(packets), int(rate * seconds))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "run")
+        proc = subprocess.Popen([sys.executable, "-m", "gse.cli", "live", f"udpin:127.0.0.1:{port}", "--out", out,
+                                 "--no-report", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            if not wait_bound(port, proc):
+                raise RuntimeError("station did not start: " + (proc.stderr.read().decode() if proc.poll() else ""))
+            time.sleep(0.3)  # past the bind: the receive loop is running
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            dest = ("127.0.0.1", port)
+            t0 = time.perf_counter()
+            period = 1.0 / rate
+            for i in range(n):
+                target = t0 + i * period
+                while True:  # pace: sleep when well ahead, spin otherwise
+                    ahead = target - time.perf_counter()
+                    if ahead <= 0:
+                        break
+                    if ahead > 0.002:
+                        time.sleep(ahead - 0.001)
+                tx.sendto(packets[i], dest)
+            send_s = time.perf_counter() - t0
+            tx.close()
+            time.sleep(drain)
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        with open(os.path.join(out, "summary.json")) as f:
+            summary = json.load(f)
+    received = int(summary.get("recorded", {}).get("/raw/mavlink", 0))
+    return {"rate": rate, "sent": n, "send_s": send_s, "received": received, "lost": n - received,
+            "lost_packets_seen": summary.get("link", {}).get("lost_packets")}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rates", type=float, nargs="+", default=[1000, 2000, 5000, 10000, 20000, 50000])
+    ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--drain", type=float, default=3.0)
+    ap.add_argument("--max-messages", type=int, default=150_000)
+    args = ap.parse_args()
+    n = min(args.max_messages, int(max(args.rates) * args.seconds))
+    enc = MavlinkEncoder(1, 191)
+    packets = [enc.encode(s) for s in payload_stream(n)]
+    print(f"gse live on UDP loopback; {args.seconds:g} s of sending per rate (≤ {args.max_messages:,} messages), "
+          f"{args.drain:g} s drain")
+    print(f"{'rate msg/s':>11} {'sent':>8} {'achieved':>9} {'received':>9} {'lost':>7} {'seq gaps':>9}")
+    best = 0.0
+    for rate in args.rates:
+        r = one_rate(rate, packets, args.seconds, args.drain)
+        print(f"{rate:>11,.0f} {r['sent']:>8,} {r['sent'] / r['send_s']:>9,.0f} {r['received']:>9,} {r['lost']:>7,} "
+              f"{r['lost_packets_seen']!s:>9}", flush=True)
+        if r["lost"] == 0:
+            best = max(best, rate)
+    print(f"highest rate without loss: {best:,.0f} msg/s (target ≥ {TARGET:,} → {'met' if best >= TARGET else 'NOT met'})")
+
+
+if __name__ == "__main__":
+    main()
