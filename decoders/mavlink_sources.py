@@ -23,6 +23,7 @@ from .source import Received, Source, SourceError
 
 DEFAULT_HOST = "127.0.0.1"
 _CHUNK = 65536
+_LOOKAHEAD = 8 + 280 + 8 + 10 + 14  # a record, the next record's header: what a record decision looks at
 #: Requested receive buffer of a UDP socket, bytes.
 UDP_RCVBUF = 8 << 20
 
@@ -255,7 +256,7 @@ class TlogSource(MavlinkSource):
         self.records = 0
 
     def _fill(self) -> None:
-        if not self._eof and len(self._buf) - self._pos < 8 + 280 + 8:
+        if not self._eof and len(self._buf) - self._pos < _LOOKAHEAD:
             more = self._f.read(1 << 20)
             self._buf = self._buf[self._pos:] + more
             self._pos = 0
@@ -287,7 +288,7 @@ class TlogSource(MavlinkSource):
             return None
         buf, p = self._buf, self._pos
         n = len(buf)
-        if n - p < 8 + 280 + 8 and not self._eof:
+        if n - p < _LOOKAHEAD and not self._eof:
             self._fill()
             buf, p = self._buf, self._pos
             n = len(buf)
@@ -321,7 +322,7 @@ class TlogSource(MavlinkSource):
             return item
         q = p + 1  # garbage run: up to the next plausible record (refilling as needed)
         while True:
-            if q + 8 + 280 > len(self._buf) and not self._eof:
+            if q + _LOOKAHEAD > len(self._buf) and not self._eof:
                 self._buf, self._pos, p, q = self._buf[p:], 0, 0, q - p
                 more = self._f.read(1 << 20)
                 self._eof = len(more) < (1 << 20)
