@@ -105,7 +105,10 @@ class _FastChunkBuilder(ChunkBuilder):
     """
 
     def add_message(self, message) -> None:
-        t = message.log_time
+        self.add(message.channel_id, message.log_time, message.data, message.publish_time, message.sequence)
+
+    def add(self, channel_id: int, t: int, data: bytes, publish_time: int, sequence: int) -> None:
+        """``add_message`` without the ``Message`` record object."""
         if self.num_messages == 0:
             self.message_start_time = t
             self.message_end_time = t
@@ -114,15 +117,12 @@ class _FastChunkBuilder(ChunkBuilder):
                 self.message_start_time = t
             if t > self.message_end_time:
                 self.message_end_time = t
-        index = self.message_indices.get(message.channel_id)
+        index = self.message_indices.get(channel_id)
         if index is None:
-            index = self.message_indices[message.channel_id] = _FastMessageIndex(channel_id=message.channel_id,
-                                                                                 records=[])
+            index = self.message_indices[channel_id] = _FastMessageIndex(channel_id=channel_id, records=[])
         rw = self.record_writer
         index.records.append((t, rw.count))
-        data = message.data
-        rw.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), message.channel_id, message.sequence, t,
-                                    message.publish_time))
+        rw.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, t, publish_time))
         rw.write(data)
         self.num_messages += 1
 
@@ -134,6 +134,36 @@ def _install_fast_builder(writer: Writer) -> bool:
         setattr(writer, slot, _FastChunkBuilder())
         return True
     return False
+
+
+def _fast_adder(writer: Writer, chunk_size: int):
+    """``add(channel_id, log_time, data, publish_time, sequence)``: what ``Writer.add_message`` does with a chunk
+    builder installed (file statistics, the message into the open chunk, the chunk closed when it is over
+    ``chunk_size``), without building a ``Message`` object per message; None if mcap's private layout differs
+    (then ``Writer.add_message`` is used)."""
+    stats = getattr(writer, "_Writer__statistics", None)
+    builder = getattr(writer, "_Writer__chunk_builder", None)
+    finalize = getattr(writer, "_Writer__finalize_chunk", None)
+    if (type(builder) is not _FastChunkBuilder or finalize is None or stats is None
+            or getattr(writer, "_Writer__chunk_size", None) != chunk_size):
+        return None
+    counts = stats.channel_message_counts
+    add_to_chunk = builder.add
+
+    def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        if stats.message_count == 0:
+            stats.message_start_time = log_time
+        elif log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        counts[channel_id] += 1
+        stats.message_count += 1
+        add_to_chunk(channel_id, log_time, data, publish_time, sequence)
+        if builder.count > chunk_size:
+            finalize()
+
+    return add
 
 
 def _chunk_closer(writer: Writer, stream):
@@ -215,6 +245,7 @@ class Recorder:
         transport = self.transport
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.fast_path = _install_fast_builder(self._writer) if fast else False
+        self._add = (_fast_adder(self._writer, chunk_size) if self.fast_path else None) or self._add_message
         self._close_chunk = _chunk_closer(self._writer, self._stream)
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
@@ -274,9 +305,12 @@ class Recorder:
         if publish_time_ns < 0:  # a payload clock before its epoch: MCAP times are unsigned
             publish_time_ns = 0
         n = self._counts[topic]
-        self._writer.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
-                                 sequence=n & 0xFFFFFFFF)
+        self._add(cid, log_time_ns, data, publish_time_ns, n & 0xFFFFFFFF)
         self._counts[topic] = n + 1
+
+    def _add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
+                                 sequence=sequence)
 
     def _pose(self, topic: str, q, log_time_ns: int, publish_time_ns: int) -> None:
         """A ``foxglove.PoseInFrame`` of the body in ``inertial`` (orientation: ``mcap_schemas.foxglove_orientation``)."""
@@ -300,6 +334,10 @@ class Recorder:
                    "is_fd": raw.is_fd, "bitrate_switch": raw.bitrate_switch,
                    "data": base64.b64encode(raw.data).decode("ascii")}
             topic = "/raw/can"
+        elif type(t) is int:  # the common case, formatted directly (same bytes as the JSON encoder: base64
+            # text needs no escaping, an int prints as %d)
+            self._write("/raw/mavlink", t, b'{"rx_time_ns":%d,"data":"%s"}' % (t, base64.b64encode(raw)), t)
+            return
         else:
             msg = {"rx_time_ns": t, "data": base64.b64encode(raw).decode("ascii")}
             topic = "/raw/mavlink"

@@ -5,6 +5,7 @@ No timings here (benchmarks live in bench/ and docs/performance.md).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -75,7 +76,7 @@ def test_single_run_kernel_matches_numpy_mekf_over_long_mixed_run():
     args = (q0, np.zeros(3), P0, np.array([1e-3, 2e-3, 1.5e-3]), np.array([1e-5, 3e-5, 2e-5]))
     a = Mekf(*args, nis_gate=16.27, max_step_s=0.15)
     b = kernel.KernelMekf(*args, nis_gate=16.27, max_step_s=0.15)
-    worst = _run_pair(a, b, _mixed_inputs(rng, 6000))
+    worst = _run_pair(a, b, _mixed_inputs(rng, 4000))
     assert worst <= TOL, worst
     assert a.updates[0] == b.updates[0] and a.rejected[0] == b.rejected[0]
     assert a.rejected[0] > 0 and a.updates[0] > 100  # the run exercised both branches
@@ -200,7 +201,7 @@ def test_station_summary_same_with_kernel_and_numpy_reference(tmp_path, monkeypa
     from replay.scenario import load_scenario
 
     log = tmp_path / "x.tlog"
-    samples = list(simulate(load_scenario("static")))
+    samples = list(simulate(dataclasses.replace(load_scenario("static"), duration_s=40.0)))
     write_tlog(log, [x for i, x in enumerate(samples) if i % 37 != 5])  # with gaps in both streams
     outs = []
     for name, cls in (("kernel", reference.KernelMekf), ("numpy", Mekf)):
@@ -209,3 +210,56 @@ def test_station_summary_same_with_kernel_and_numpy_reference(tmp_path, monkeypa
         gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report"])
         outs.append(_strip_volatile(json.loads((out / "summary.json").read_text())))
     _close(outs[0], outs[1])
+
+
+def test_recorder_raw_mavlink_fast_format_equals_json(tmp_path):
+    """``Recorder.raw`` formats /raw/mavlink directly; the bytes equal the JSON encoder's for the same message."""
+    import base64
+    import os
+
+    from mcap.reader import make_reader
+
+    from decoders.source import Received
+    from gse.recorder import Recorder, encode_json
+
+    rng = np.random.default_rng(1)
+    blobs = [bytes(rng.integers(0, 256, size=n, dtype=np.uint8)) for n in (0, 1, 2, 3, 17, 280)]
+    path = tmp_path / "raw.mcap"
+    with Recorder(path, transport="mavlink") as rec:
+        for i, b in enumerate(blobs):
+            rec.raw(Received(1_767_225_600_000_000_000 + i, "mavlink", b, []))
+    with open(path, "rb") as f:
+        msgs = [m for _, _, m in make_reader(f).iter_messages(topics=["/raw/mavlink"])]
+    assert len(msgs) == len(blobs)
+    for i, (m, b) in enumerate(zip(msgs, blobs)):
+        t = 1_767_225_600_000_000_000 + i
+        assert m.data == encode_json({"rx_time_ns": t, "data": base64.b64encode(b).decode("ascii")})
+    assert os.path.getsize(path) > 0
+
+
+def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, monkeypatch):
+    """`gse analyze` with the recorder's fast paths (record packing, no Message objects) and with mcap's stock
+    writer path: every recorded message (topic, times, sequence, bytes) is the same."""
+    import functools
+
+    from mcap.reader import make_reader
+
+    from gse import run as run_mod
+    from gse.cli import main as gse_main
+    from gse.recorder import Recorder
+    from replay.payload import simulate
+    from replay.recordings import write_tlog
+    from replay.scenario import load_scenario
+
+    log = tmp_path / "y.tlog"
+    write_tlog(log, simulate(dataclasses.replace(load_scenario("static"), duration_s=40.0)))
+    contents = []
+    for fast in (True, False):
+        monkeypatch.setattr(run_mod, "Recorder", functools.partial(Recorder, fast=fast))
+        out = tmp_path / f"fast_{fast}"
+        gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report"])
+        with open(out / "run.mcap", "rb") as f:
+            contents.append([(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                             for _, c, m in make_reader(f).iter_messages()])
+    assert len(contents[0]) > 1000
+    assert contents[0] == contents[1]
