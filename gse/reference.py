@@ -69,6 +69,15 @@ class Gap:
     time_us: int
 
 
+def _gap(what: str, counter: int, last: int | None, bits: int, time_us: int) -> Gap | None:
+    """The samples missing between a ``bits``-wide wrapping counter's last value and this one (None if none; a
+    step backwards — a repeat or a counter reset — is not a gap)."""
+    if last is None:
+        return None
+    missing = (counter - last - 1) & ((1 << bits) - 1)
+    return Gap(what, missing, time_us) if 0 < missing < (1 << (bits - 1)) else None
+
+
 class ReferenceFilter:
     """One payload's reference estimate, advanced sample by sample in payload time."""
 
@@ -120,11 +129,7 @@ class ReferenceFilter:
 
     def on_gyro(self, s: GyroSample) -> Gap | None:
         """Take a gyro sample: propagate to its time, then hold its rate. Returns a Gap if samples were missing."""
-        gap = None
-        if self._last_gyro_counter is not None:
-            missing = (s.counter - self._last_gyro_counter - 1) & 0xFFFFFFFF
-            if 0 < missing < 0x80000000:
-                gap = Gap("gyro", missing, s.time_us)
+        gap = _gap("gyro", s.counter, self._last_gyro_counter, 32, s.time_us)
         self._last_gyro_counter = s.counter
         self.propagate_to(s.time_us)
         if gap is not None and self.filter is not None:
@@ -147,11 +152,7 @@ class ReferenceFilter:
 
     def on_acs(self, a: AcsAttitude) -> tuple[float | None, bool, Gap | None]:
         """Apply an ACS attitude at its time. Returns (NIS or None at start-up, accepted, gap)."""
-        gap = None
-        if self._last_acs_counter is not None:
-            missing = (a.counter - self._last_acs_counter - 1) & 0xFFFF
-            if 0 < missing < 0x8000:
-                gap = Gap("acs", missing, a.time_us)
+        gap = _gap("acs", a.counter, self._last_acs_counter, 16, a.time_us)
         self._last_acs_counter = a.counter
         R = sym_from_upper(a.cov, 3)
         q = np.asarray(a.q, dtype=float)
