@@ -280,3 +280,20 @@ def test_any_field_values_decode_or_are_rejected_never_raise(t, q, cov, temp, bi
     s = dec.stats
     assert len(got) + sum(s.rejected.values()) == 2
     assert s.bytes_decoded == s.bytes_in
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.one_of(st.binary(max_size=40), st.integers(0, 11)), max_size=25),
+       st.lists(st.integers(1, 120), max_size=25))
+def test_decoding_does_not_depend_on_how_the_stream_is_split(parts, cuts):
+    """What a recorder stored as raw units re-decodes to the same samples and the same counters."""
+    data = b"".join(p if isinstance(p, bytes) else _PAIRS[p][1] for p in parts)
+    whole = MavlinkDecoder()
+    want = whole.feed(data, 0) + whole.flush()
+    split, got, i = MavlinkDecoder(), [], 0
+    for c in cuts + [len(data)]:
+        got += split.feed(data[i:i + c], 0)
+        i += c
+    got += split.flush()
+    assert got == want
+    assert split.stats.as_dict() == whole.stats.as_dict()
