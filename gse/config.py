@@ -97,16 +97,28 @@ class StationConfig:
         parts = {}
         for name, klass in (("payload", PayloadModel), ("station", StationSettings)):
             sub = d.get(name, {})
+            if not isinstance(sub, dict):
+                raise ConfigError(f"{where}.{name}: expected an object")
             known = {f.name for f in dataclass_fields(klass)}
             bad = [k for k in sub if k not in known]
             if bad:
                 raise ConfigError(f"{where}.{name}.{bad[0]}: unknown key")
+            for k, v in sub.items():  # every setting but the layout is a positive finite number
+                if k != "gyro_layout" and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                           or not math.isfinite(v) or v <= 0):
+                    raise ConfigError(f"{where}.{name}.{k}: expected a positive number, got {v!r:.60}")
             parts[name] = klass(**sub)
         try:
             monitor = MonitorConfig.from_dict(d.get("monitor", {}), where=f"{where}.monitor")
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        return cls(payload=parts["payload"], station=parts["station"], monitor=monitor)
+        except (ValueError, TypeError, AttributeError) as e:
+            raise ConfigError(" ".join(str(e).split())) from None
+        cfg = cls(payload=parts["payload"], station=parts["station"], monitor=monitor)
+        try:  # a recorded layout or model that does not make a filter is refused here, not at the first sample
+            cfg.reference_settings()
+            cfg.limits()
+        except (ValueError, TypeError, ArithmeticError, IndexError) as e:
+            raise ConfigError(f"{where}: {' '.join(str(e).split())[:200]}") from None
+        return cfg
 
 
 # Key in the file → (field name, factor to SI).

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from decoders.source import SourceError
 from gse import quaternion as quat
 from gse.config import StationConfig
 from gse.logread import read_messages, read_metadata
@@ -30,8 +31,14 @@ def recorded_result(path) -> dict | None:
     r = meta.get("gse.result")
     if not r:
         return None
-    return {"verdict": r.get("verdict"), "flags": json.loads(r.get("flags", "[]")),
-            "interrupted": r.get("interrupted") == "true"}
+    try:
+        flags = json.loads(r.get("flags", "[]"))
+        if not isinstance(flags, list) or not all(isinstance(f, dict) and {"name", "system_id", "raised_s"} <= set(f)
+                                                  for f in flags):
+            raise ValueError("not a list of flags")
+    except ValueError:  # a damaged or foreign log: the recorded result cannot be compared with
+        raise SourceError(f"{path}: gse.result metadata: flags are not a JSON list of flags") from None
+    return {"verdict": r.get("verdict"), "flags": flags, "interrupted": r.get("interrupted") == "true"}
 
 
 def compare_references(old_path, new_path) -> dict:
@@ -70,7 +77,11 @@ def replay_log(path, out_dir, *, force: bool = False, config: StationConfig | No
     if config is None:
         meta = read_metadata(path)
         js = meta.get("gse.config", {}).get("json")
-        config = StationConfig.from_json(json.loads(js), where=f"{path} metadata") if js else StationConfig()
+        try:
+            config = StationConfig.from_json(json.loads(js), where=f"{path} metadata") if js else StationConfig()
+        except ValueError as e:  # not JSON (json.JSONDecodeError) or not a configuration (ConfigError)
+            raise SourceError(f"{path}: gse.config metadata is not a valid configuration: "
+                              f"{' '.join(str(e).split())}") from None
     recorded = recorded_result(path)
     source = McapRawSource(path, limits=config.limits(), signing_key=signing_key)
 
