@@ -276,6 +276,8 @@ class CanDecoder:
         reason = self._check(sample)
         if reason is not None:
             st.rejected[reason] += 1
+            st.rejected_by_source[f"{s.type_name}/{sample.system_id}"] += 1
+            st.rejected_log.append((s.type_name, sample.system_id, getattr(sample, "time_us", None), reason))
             return []
         st.counts[s.type_name] += 1
         return [sample]

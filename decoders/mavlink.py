@@ -322,6 +322,8 @@ class MavlinkDecoder:
                     out.append(sample)
                 else:
                     rejected[reason] += 1
+                    st.rejected_by_source["%s/%d" % (name, sysid)] += 1
+                    st.rejected_log.append((name, sysid, getattr(sample, "time_us", None), reason))
         finally:
             st.bytes_skipped += skipped
             st.bytes_decoded += decoded

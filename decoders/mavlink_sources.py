@@ -94,7 +94,9 @@ class UdpSource(MavlinkSource):
             return None
         if self.listen:
             self.peer = addr
-        return self._received(data, time.time_ns(), datagram=True)
+        # Datagrams are decoded as one stream, exactly as re-decoding the recorded raw channel does, so a live run
+        # and its re-analysis count the same link errors.
+        return self._received(data, time.time_ns())
 
     def send(self, data: bytes) -> None:
         if self.peer is None:

@@ -7,7 +7,7 @@ of a frame); ``flush()`` at the end of a stream moves pending bytes to skipped.
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 
@@ -27,6 +27,10 @@ class LinkStats:
     lost_by_stream: Counter = field(default_factory=Counter)  # "sysid/compid" or "can:0x123" -> lost
     counts: Counter = field(default_factory=Counter)  # sample type name -> samples accepted
     rejected: Counter = field(default_factory=Counter)  # reason -> samples rejected by validation
+    rejected_by_source: Counter = field(default_factory=Counter)  # "TypeName/system_id" -> samples rejected
+    #: the latest rejections as (type name, system_id, time_us, reason), for the station to act on in payload-time
+    #: order (bounded; not part of ``as_dict``)
+    rejected_log: deque = field(default_factory=lambda: deque(maxlen=4096), repr=False, compare=False)
     signing: Counter = field(default_factory=Counter)  # unsigned / bad_signature / replayed / accepted
     dropped: int = 0  # samples the station could not take (queue full); never silent
 
@@ -45,6 +49,7 @@ class LinkStats:
             "lost_by_stream": dict(sorted(self.lost_by_stream.items())),
             "counts": dict(sorted(self.counts.items())),
             "rejected": dict(sorted(self.rejected.items())),
+            "rejected_by_source": dict(sorted(self.rejected_by_source.items())),
             "signing": dict(sorted(self.signing.items())),
             "dropped": self.dropped,
         }
@@ -54,7 +59,7 @@ class LinkStats:
         for name in ("bytes_in", "bytes_decoded", "bytes_skipped", "bytes_pending", "frames_in", "crc_failures",
                      "unknown_ids", "malformed", "lost_packets", "dropped"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
-        for name in ("lost_by_stream", "counts", "rejected", "signing"):
+        for name in ("lost_by_stream", "counts", "rejected", "rejected_by_source", "signing"):
             getattr(self, name).update(getattr(other, name))
 
     @property

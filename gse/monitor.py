@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate
+from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate
 from decoders.stats import LinkStats
 
 from .geometry import Geometry
@@ -474,6 +474,20 @@ class Monitor:
         self._settled = 0
         return Event(time_us, COMPARISON, "info", msg, ev, self.system_id)
 
+    def on_invalid_estimates(self, time_us: int, count: int, reasons: dict | None = None) -> list[Event]:
+        """The decoder rejected ``count`` onboard estimates of this payload stamped ``time_us`` (NaN/inf state,
+        non-unit quaternion, negative variance): the onboard filter's output is unusable, which is a bad evaluation
+        of ATTITUDE_DIVERGENCE (held for its persistence like any other), never a silent stop of the stream."""
+        ac = self._ac
+        if not ac.enabled or count <= 0:
+            return []
+        r = self._p["ATTITUDE_DIVERGENCE"].update(time_us, True, float(count))
+        if not r:
+            return []
+        return [self._step("ATTITUDE_DIVERGENCE", time_us, r,
+                           {"invalid_estimate": True, "reasons": dict(reasons or {}), "threshold": ac.threshold},
+                           "onboard estimates rejected as invalid (non-finite or non-unit state)")]
+
     # ---------------------------------------------------------------------------------------------------- compare
     def on_compare(self, onb: OnboardEstimate, ref_q, ref_b, ref_P) -> tuple[dict, list[Event]]:
         """Compare an onboard estimate with the reference state at the same payload time.
@@ -516,15 +530,18 @@ class Monitor:
         P = self._p
         ac, bc, cc = self._ac, self._bc, self._cc
         if ac.enabled:
-            bad = None if susp or att_d2 is None else (att_d2 > ac.threshold and angle > ac.min_diff)
+            diverged = bool(onb.status & EST_DIVERGED)  # the payload says its own filter has diverged
+            bad = True if diverged else \
+                None if susp or att_d2 is None else (att_d2 > ac.threshold and angle > ac.min_diff)
             r = P["ATTITUDE_DIVERGENCE"].update(t, bad, att_d2 or 0.0)
             if r:
                 events.append(self._step(
                     "ATTITUDE_DIVERGENCE", t, r,
                     {"att_d2": att_d2, "threshold": ac.threshold, "diff_angle_deg": angle * _R2D,
                      "min_diff_deg": ac.min_diff * _R2D, "peak_att_d2": P["ATTITUDE_DIVERGENCE"].peak,
-                     "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D]},
-                    f"attitude D2 {att_d2:.2f} vs {ac.threshold:g}, difference {angle * _R2D:.3f} deg"))
+                     "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D], "payload_reports_diverged": diverged},
+                    f"attitude D2 {att_d2 if att_d2 is not None else float('nan'):.2f} vs {ac.threshold:g}, "
+                    f"difference {angle * _R2D:.3f} deg" + ("; payload reports EST_DIVERGED" if diverged else "")))
         if bc.enabled:
             bad = None if susp or bias_d2 is None else (bias_d2 > bc.threshold and bnorm > bc.min_diff)
             r = P["BIAS_DIVERGENCE"].update(t, bad, bias_d2 or 0.0)

@@ -31,8 +31,22 @@ from .config import StationConfig
 from .monitor import Event, Monitor
 from .reference import ReferenceFilter
 
+@dataclass(frozen=True, slots=True)
+class InvalidEstimate:
+    """An onboard estimate the decoder rejected for its values (NaN/inf, non-unit quaternion, negative variance):
+    put in payload-time order with the samples, so the monitor sees the payload's unusable output exactly when the
+    payload produced it, however the link was read."""
+
+    system_id: int
+    time_us: int
+    reason: str
+
+
+#: Rejection reasons that say the payload's values are bad (its time stamp is then still trusted).
+_VALUE_REASONS = frozenset({"non_finite", "quaternion_norm", "covariance_negative"})
+
 #: Processing order of samples stamped with the same payload time.
-_RANK = {GyroSample: 0, AcsAttitude: 1, OnboardEstimate: 2, PayloadStatus: 3}
+_RANK = {GyroSample: 0, AcsAttitude: 1, OnboardEstimate: 2, InvalidEstimate: 2, PayloadStatus: 3}
 #: summary.json ``counts`` names per sample type.
 COUNT_NAMES = {GyroSample: "gyro", AcsAttitude: "acs_attitude", OnboardEstimate: "estimate",
                PayloadStatus: "status", AcsStimulus: "stimulus", FilterReset: "reset"}
@@ -101,19 +115,27 @@ class ReorderBuffer:
         return (type(s), s.time_us, getattr(s, "counter", None))
 
     def push(self, s, log_time_ns: int) -> list:
+        self.add(s, log_time_ns)
+        return self.release()
+
+    def add(self, s, log_time_ns: int) -> None:
+        """Take a sample without releasing anything yet (``release`` after a whole raw unit)."""
         t = s.time_us
         if t < self.released_until:
             self.late += 1
-            return []
+            return
         key = self._key(s)
         if key in self._seen:
             self.duplicate += 1
-            return []
+            return
         self._seen[key] = t
         heapq.heappush(self._heap, (t, _RANK.get(type(s), 9), self._seq, s, log_time_ns))
         self._seq += 1
         if t > self._newest:
             self._newest = t
+
+    def release(self) -> list:
+        """Samples older than the newest by more than the window, in order."""
         return self._release(self._newest - self.window_us)
 
     def flush(self) -> list:
@@ -146,6 +168,7 @@ class PayloadChannel:
     last_time_us: int | None = None
     next_link_us: int | None = None
     last_metrics: dict | None = None
+    invalid_estimates: int = 0  # onboard estimates the decoder rejected for their values
 
 
 class Station:
@@ -183,14 +206,26 @@ class Station:
             rx = self._last_rx_ns
         if rec is not None and item.raw:
             rec.raw(item)
+        touched: dict[int, PayloadChannel] = {}  # insertion-ordered: deterministic across payloads
         for s in item.samples:
             self.counts[COUNT_NAMES.get(type(s), type(s).__name__)] += 1
             if rec is not None:
                 rec.sample(s, rx)
             if type(s) in _RANK:
                 ch = self._channel(s.system_id)
-                for sample, lt in ch.reorder.push(s, rx):
-                    self._handle(ch, sample, lt)
+                ch.reorder.add(s, rx)
+                touched[s.system_id] = ch
+        log = self.link_stats.rejected_log
+        while log:
+            name, sid, t_us, reason = log.popleft()
+            if name == "OnboardEstimate" and reason in _VALUE_REASONS and isinstance(t_us, int):
+                ch = self._channel(sid)
+                ch.reorder.add(InvalidEstimate(sid, t_us, reason), rx)
+                touched[sid] = ch
+        # Release once per raw unit, so everything one unit carried is ordered together however the link was read.
+        for ch in touched.values():
+            for sample, lt in ch.reorder.release():
+                self._handle(ch, sample, lt)
 
     def _channel(self, system_id: int) -> PayloadChannel:
         ch = self.channels.get(system_id)
@@ -239,6 +274,9 @@ class Station:
                 if self.recorder is not None:
                     self.recorder.reference(ref.as_dict(ch.system_id), log_time_ns)
                     self.recorder.metrics(metrics, log_time_ns)
+        elif cls is InvalidEstimate:
+            ch.invalid_estimates += 1
+            events += mon.on_invalid_estimates(t, 1, {s.reason: 1})
         # PayloadStatus: counted and recorded only.
         if ch.last_time_us is None or t > ch.last_time_us:
             ch.last_time_us = t
@@ -320,6 +358,7 @@ class Station:
                 },
                 "late": ch.reorder.late,
                 "duplicate": ch.reorder.duplicate,
+                "invalid_estimates": ch.invalid_estimates,
             }
         flags.sort(key=lambda f: (f["raised_s"], f["name"], f["system_id"]))
         counts = dict(sorted(self.counts.items()))

@@ -38,7 +38,7 @@ DIVERGENCE = ("ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH")
 SCENARIOS = (
     "static", "spin_40rpm", "gyro_stuck", "onboard_bias_sign", "link_loss", "acs_outage",
     "onboard_skip_acs", "onboard_wrong_dt", "link_corruption", "gyro_bias_step", "covariance_blowup",
-    "onboard_bit_flip",
+    "onboard_bit_flip", "onboard_state_nan",
 )
 FAULTS = tuple(n for n in SCENARIOS if first_fault_s(load_scenario(n)) is not None)
 #: scenarios without link conditions: the link must make no difference at all
@@ -286,8 +286,6 @@ def test_link_replay_equals_analysis_of_its_recording(replay, tmp_path, name, li
         assert again["link"] == live["link"]
 
 
-@pytest.mark.xfail(strict=True, reason="known issue (docs/replay.md): re-decoding a recorded UDP link with corrupted "
-                   "datagrams counts more CRC failures and unknown ids than the live decoder did")
 def test_reanalysis_counts_the_same_link_errors(replay, tmp_path):
     res = replay("link_corruption", "udp", 1)
     out = tmp_path / "analyze"

@@ -17,7 +17,7 @@ from gse.config import StationConfig
 from gse.logread import read_info
 from gse.mcap_source import McapRawSource
 from decoders.mavlink_sources import TlogSource
-from decoders.samples import OnboardEstimate
+from decoders.samples import EST_DIVERGED, OnboardEstimate
 from replay.payload import simulate
 from replay.recordings import write_can, write_tlog
 from replay.scenario import load_scenario
@@ -176,3 +176,35 @@ def test_usage_errors_exit_2_with_one_line(tmp_path, capsys, static_samples):
     bad = tmp_path / "bad.toml"
     bad.write_text("[monitor]\nbias_divergense = {}\n")
     assert gse_main(["analyze", str(log), "--out", str(tmp_path / "o3"), "--config", str(bad)]) == 2
+
+
+def test_invalid_onboard_estimates_fail_instead_of_going_stale(tmp_path, static_samples):
+    """A payload whose filter state turned to NaN sends estimates the decoder must reject; the station must not
+    read that as a merely stale stream and pass."""
+    t0 = 40.0
+
+    def corrupt(s):
+        if isinstance(s, OnboardEstimate) and s.time_us * 1e-6 >= t0:
+            return dataclasses.replace(s, q=(float("nan"),) * 4, status=s.status | EST_DIVERGED)
+        return s
+
+    log = tmp_path / "nan.tlog"
+    write_tlog(log, (corrupt(s) for s in static_samples))
+    code, s, _ = _analyze(tmp_path, "nan", log)
+    assert s["link"]["rejected"].get("non_finite", 0) >= 590 and s["payloads"]["1"]["invalid_estimates"] >= 590
+    att = [f for f in s["flags"] if f["name"] == "ATTITUDE_DIVERGENCE"]
+    assert code == 1 and att and att[0]["raised_s"] == pytest.approx(t0 + 3.0, abs=0.1 + 1e-9)  # after its persistence
+
+
+def test_payload_reporting_diverged_fails(tmp_path, static_samples):
+    def flag(s):
+        if isinstance(s, OnboardEstimate) and s.time_us * 1e-6 >= 50.0:
+            return dataclasses.replace(s, status=s.status | EST_DIVERGED)
+        return s
+
+    log = tmp_path / "div.tlog"
+    write_tlog(log, (flag(s) for s in static_samples))
+    code, s, _ = _analyze(tmp_path, "div", log)
+    att = [f for f in s["flags"] if f["name"] == "ATTITUDE_DIVERGENCE"]
+    assert code == 1 and att[0]["raised_s"] == pytest.approx(53.0, abs=0.1 + 1e-9)
+    assert att[0]["evidence"]["payload_reports_diverged"] is True
