@@ -1,0 +1,212 @@
+"""Load: the station on UDP loopback fed by a raw sender of pre-encoded telemetry (a separate process).
+
+- The station's capacity is measured first (packets/s the whole station — decode, record, reference, monitor —
+  sustains on this machine, from a .tlog of the same stream).
+- Below capacity (0.4 ×) nothing is lost: packets sent == frames decoded == raw units recorded, no sequence gap.
+  Default 5 s; with ``GSE_SOAK=1`` the same test runs 60 s (``GSE_SOAK_S`` sets another duration).
+- Above capacity (the sender as fast as it can) packets are lost in the kernel's socket buffer; every loss is
+  counted: the MAVLink sequence gaps (``lost_packets``, 8-bit, so exact up to 255 in a row) and, exactly, the
+  gyro counter gaps of the reference (32-bit).
+- Many payloads: three simulated payloads with different system ids (one of them faulty) interleaved on one link,
+  each decoded and monitored apart (``payloads`` has one entry per system id with its own verdict).
+
+Figures are printed at the end of the module (``pytest -s``) and quoted in docs/reliability.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from decoders.links import open_source
+from decoders.mavlink import MavlinkEncoder
+from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+from gse.config import StationConfig
+from gse.run import StopFlag, run_station
+from replay.payload import simulate
+from replay.recordings import PAYLOAD_COMPONENT, write_tlog
+
+sys.path.insert(0, str(Path(__file__).parent))
+from reliability_helpers import short_scenario  # noqa: E402
+
+SENDER = Path(__file__).parent / "load_sender.py"
+SOAK_S = float(os.environ.get("GSE_SOAK_S", "60")) if os.environ.get("GSE_SOAK") == "1" else 5.0
+FIGURES: dict = {}
+_BLOCK_CACHE: dict = {}
+
+
+def _block(name: str, duration_s: float, system_id: int, seed: int) -> list:
+    key = (name, duration_s, system_id, seed)
+    if key not in _BLOCK_CACHE:
+        _BLOCK_CACHE[key] = list(simulate(short_scenario(name, duration_s), seed=seed, system_id=system_id))
+    return _BLOCK_CACHE[key]
+
+
+def stream(n_samples: int, system_id: int = 1, name: str = "static", block_s: float = 300.0) -> list:
+    """``n_samples`` telemetry samples: a simulated block repeated with time and counters running on."""
+    block = _block(name, block_s, system_id, system_id)
+    n_gyro = sum(1 for s in block if isinstance(s, GyroSample))
+    n_acs = sum(1 for s in block if isinstance(s, AcsAttitude))
+    span_us = int(block_s * 1e6) + 100_000
+    out = []
+    k = 0
+    while len(out) < n_samples:
+        dt = k * span_us
+        for s in block:
+            if isinstance(s, GyroSample):
+                s = dataclasses.replace(s, time_us=s.time_us + dt, counter=(s.counter + k * n_gyro) & 0xFFFFFFFF)
+            elif isinstance(s, AcsAttitude):
+                s = dataclasses.replace(s, time_us=s.time_us + dt, acs_time_us=s.acs_time_us + dt,
+                                        counter=(s.counter + k * n_acs) & 0xFFFF)
+            elif isinstance(s, PayloadStatus):
+                s = dataclasses.replace(s, time_us=s.time_us + dt, gyro_count=s.gyro_count + k * n_gyro)
+            elif isinstance(s, OnboardEstimate):
+                s = dataclasses.replace(s, time_us=s.time_us + dt)
+            out.append(s)
+            if len(out) == n_samples:
+                break
+        k += 1
+    return out
+
+
+def encode(samples) -> list[bytes]:
+    encs: dict[int, MavlinkEncoder] = {}
+    out = []
+    for s in samples:
+        e = encs.get(s.system_id)
+        if e is None:
+            e = encs[s.system_id] = MavlinkEncoder(s.system_id, PAYLOAD_COMPONENT)
+        out.append(e.encode(s))
+    return out
+
+
+def write_packets(path: Path, packets: list[bytes]) -> None:
+    path.write_bytes(b"".join(len(p).to_bytes(2, "little") + p for p in packets))
+
+
+def run_live(tmp_path: Path, packets: list[bytes], rate: float, *, tail: int = 0, head: int = 0, name="run"):
+    """The station on udpin:127.0.0.1:<ephemeral>, the sender in a subprocess; returns (summary, sender report)."""
+    pk = tmp_path / f"{name}.bin"
+    write_packets(pk, packets)
+    cfg = StationConfig()
+    src = open_source("udpin:127.0.0.1:0", limits=cfg.limits())
+    host, port = src.address
+    stop = StopFlag()
+    state = {"proc": None, "last": time.monotonic()}
+
+    def watch(station, item):
+        now = time.monotonic()
+        if state["proc"] is None:  # the station is reading: start the sender
+            state["proc"] = subprocess.Popen([sys.executable, str(SENDER), str(pk), host, str(port), str(rate),
+                                              str(tail), str(head)], stdout=subprocess.PIPE, text=True)
+            state["last"] = now
+        if item is not None:
+            state["last"] = now
+        elif state["proc"].poll() is not None and now - state["last"] > 1.5:
+            stop.set(interrupted=False)
+
+    res = run_station(src, tmp_path / name, cfg, source_desc="udp load", stop=stop, on_item=watch,
+                      duration_s=SOAK_S * 4 + 120, write_report=False)
+    out, _ = state["proc"].communicate(timeout=60)
+    return res.summary, json.loads(out)
+
+
+@pytest.fixture(scope="module")
+def capacity(tmp_path_factory):
+    """Packets/s the whole station sustains here (best of two passes over a 8,000-packet .tlog)."""
+    d = tmp_path_factory.mktemp("cap")
+    smp = stream(8000)
+    write_tlog(d / "cap.tlog", smp)
+    cfg = StationConfig()
+    best = 0.0
+    for i in range(2):
+        t = time.perf_counter()
+        r = run_station(open_source(str(d / "cap.tlog"), limits=cfg.limits()), d / f"o{i}", cfg,
+                        write_report=False)
+        best = max(best, r.summary["raw_units"] / (time.perf_counter() - t))
+    FIGURES["capacity_pkt_s"] = round(best)
+    return best
+
+
+def test_below_capacity_nothing_is_lost(tmp_path, capacity):
+    rate = 0.4 * capacity
+    n = int(rate * SOAK_S)
+    packets = encode(stream(n))
+    s, snd = run_live(tmp_path, packets, rate)
+    link = s["link"]
+    assert snd["sent"] == n
+    assert link["frames_in"] == n and s["raw_units"] == n and s["recorded"]["/raw/mavlink"] == n
+    assert link["lost_packets"] == 0 and link["crc_failures"] == 0 and link["bytes_skipped"] == 0
+    assert sum(s["counts"].values()) == n and not link["rejected"] and link["dropped"] == 0
+    assert s["ordering"] == {"late": 0, "duplicate": 0}
+    FIGURES.setdefault("below", []).append({"target_rate": round(rate), "achieved_rate": round(snd["rate"]),
+                                            "seconds": round(snd["seconds"], 1), "sent": n,
+                                            "recorded": s["raw_units"], "lost_packets": link["lost_packets"]})
+
+
+@pytest.mark.parametrize("factor", [3.0, 0.0], ids=["3x_capacity", "sender_max"])
+def test_above_capacity_every_drop_is_counted(tmp_path, capacity, factor):
+    n = int(3 * capacity * 4) if factor else 20_000  # 4 s of sustained overload, or one burst at full speed
+    packets = encode(stream(n))
+    s, snd = run_live(tmp_path, packets, factor * capacity, tail=40, head=40)  # factor 0: as fast as it goes
+    link = s["link"]
+    got = link["frames_in"]
+    lost_seq = link["lost_packets"]
+    assert snd["sent"] == n
+    assert got < n and lost_seq > 0, "the station kept up: no overload reached"
+    # MAVLink sequence numbers are 8-bit: a run of 256+ losses is counted modulo 256, never more
+    assert (n - got - lost_seq) % 256 == 0 and got + lost_seq <= n
+    # the gyro counter (32-bit) counts every lost gyro sample exactly
+    gyro_sent = sum(1 for p in packets if p[7] | p[8] << 8 | p[9] << 16 == GYRO_ID)
+    gaps = s["payloads"]["1"]["reference"]["gaps"].get("gyro", 0)
+    assert s["counts"]["gyro"] + gaps == gyro_sent
+    assert s["raw_units"] == got == s["recorded"]["/raw/mavlink"]  # what arrived was recorded, all of it
+    FIGURES.setdefault("above", []).append({"offered_rate": round(snd["rate"]), "sent": n, "received": got,
+                        "lost_by_sequence": lost_seq, "unaccounted_by_sequence": n - got - lost_seq,
+                        "gyro_sent": gyro_sent, "gyro_received": s["counts"]["gyro"], "gyro_gaps": gaps,
+                        "seconds": round(snd["seconds"], 2)})
+
+
+GYRO_ID = None
+
+
+def setup_module(module):
+    from decoders import mavlink_dialect as dialect
+
+    module.GYRO_ID = dialect.MAVLINK_MSG_ID_GSE_GYRO_RAW  # the 24-bit id in bytes 7-9 of a MAVLink 2 frame
+
+
+def test_many_payloads_on_one_link(tmp_path, capacity):
+    """Three payloads at once (system ids 1, 2, 3): a healthy static one, a stuck gyro, a healthy spin."""
+    a = [s for s in _block("static", 70.0, 1, 1)]
+    b = [s for s in _block("gyro_stuck", 70.0, 2, 2)]
+    c = [s for s in _block("spin_40rpm", 70.0, 3, 3)]
+    merged = sorted(a + b + c, key=lambda s: (s.time_us, s.system_id))
+    packets = encode(merged)
+    s, snd = run_live(tmp_path, packets, min(0.4 * capacity, 3000))
+    assert s["link"]["frames_in"] == len(packets) and s["link"]["lost_packets"] == 0
+    p = s["payloads"]
+    assert set(p) == {"1", "2", "3"}
+    assert p["1"]["verdict"] == "pass" and p["3"]["verdict"] == "pass"
+    assert p["2"]["verdict"] == "fail"
+    assert {f["name"] for f in p["2"]["flags"]} >= {"GYRO_FAULT"}
+    assert not p["1"]["flags"] and not p["3"]["flags"]
+    assert all(f["system_id"] == 2 for f in s["flags"])
+    assert s["verdict"] == "fail"
+    for sid, src in (("1", a), ("2", b), ("3", c)):
+        assert p[sid]["reference"]["gyro_used"] == sum(1 for x in src if isinstance(x, GyroSample))
+    assert set(s["link"]["lost_by_stream"]) <= {"1/191", "2/191", "3/191"}
+    FIGURES["many_payloads"] = {"payloads": 3, "packets": len(packets), "rate": round(snd["rate"]),
+                                "verdicts": {k: v["verdict"] for k, v in p.items()}}
+
+
+def test_zz_print_figures():
+    FIGURES["soak_seconds"] = SOAK_S
+    print("\nLOAD FIGURES", json.dumps(FIGURES, sort_keys=True))
