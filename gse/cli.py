@@ -333,7 +333,9 @@ def _hil_stimulus(args, source, on_item):
             for s in item.samples:
                 t = getattr(s, "time_us", None)
                 if t is not None:
-                    pacer.start = time.monotonic()
+                    # anchor at the time the unit was received, not after the station has processed it
+                    waited = max(0.0, (time.time_ns() - item.rx_time_ns) * 1e-9) if item.rx_time_ns else 0.0
+                    pacer.start = time.monotonic() - waited
                     offset[0] = t
                     break
         on_item(station, item)

@@ -42,6 +42,18 @@ class InvalidEstimate:
     reason: str
 
 
+@dataclass(frozen=True, slots=True)
+class LinkSnapshot:
+    """The link counters right after one raw unit was decoded: what the monitor's link check sees for the samples
+    of that unit, so LINK_DEGRADED follows the data in payload-time order rather than how far the decoder has read
+    ahead (exact for datagram and frame links; within one read chunk for byte streams)."""
+
+    frames_in: int
+    lost_packets: int
+    crc_failures: int
+    malformed: int
+
+
 #: Rejection reasons that say the payload's values are bad (its time stamp is then still trusted).
 _VALUE_REASONS = frozenset({"non_finite", "quaternion_norm", "covariance_negative"})
 
@@ -96,7 +108,7 @@ class Histogram:
 class ReorderBuffer:
     """Puts samples of one payload in payload-time order within ``window_us`` of payload time.
 
-    ``push`` returns the samples that can be released (in order); ``flush`` the rest. A sample older than the last
+    ``push`` returns the ``(sample, tag)`` pairs that can be released (in order); ``flush`` the rest. A sample older than the last
     released one is ``late``; a repeat of one already seen (same type, time and counter) is a ``duplicate``.
     """
 
@@ -114,12 +126,13 @@ class ReorderBuffer:
     def _key(s):
         return (type(s), s.time_us, getattr(s, "counter", None))
 
-    def push(self, s, log_time_ns: int) -> list:
-        self.add(s, log_time_ns)
+    def push(self, s, tag) -> list:
+        self.add(s, tag)
         return self.release()
 
-    def add(self, s, log_time_ns: int) -> None:
-        """Take a sample without releasing anything yet (``release`` after a whole raw unit)."""
+    def add(self, s, tag) -> None:
+        """Take a sample without releasing anything yet (``release`` after a whole raw unit). ``tag`` travels with
+        it (the station's: receive time and link snapshot)."""
         t = s.time_us
         if t < self.released_until:
             self.late += 1
@@ -129,7 +142,7 @@ class ReorderBuffer:
             self.duplicate += 1
             return
         self._seen[key] = t
-        heapq.heappush(self._heap, (t, _RANK.get(type(s), 9), self._seq, s, log_time_ns))
+        heapq.heappush(self._heap, (t, _RANK.get(type(s), 9), self._seq, s, tag))
         self._seq += 1
         if t > self._newest:
             self._newest = t
@@ -207,20 +220,22 @@ class Station:
         if rec is not None and item.raw:
             rec.raw(item)
         touched: dict[int, PayloadChannel] = {}  # insertion-ordered: deterministic across payloads
+        st = self.link_stats
+        tag = (rx, LinkSnapshot(st.frames_in, st.lost_packets, st.crc_failures, st.malformed))
         for s in item.samples:
             self.counts[COUNT_NAMES.get(type(s), type(s).__name__)] += 1
             if rec is not None:
                 rec.sample(s, rx)
             if type(s) in _RANK:
                 ch = self._channel(s.system_id)
-                ch.reorder.add(s, rx)
+                ch.reorder.add(s, tag)
                 touched[s.system_id] = ch
         log = self.link_stats.rejected_log
         while log:
             name, sid, t_us, reason = log.popleft()
             if name == "OnboardEstimate" and reason in _VALUE_REASONS and isinstance(t_us, int):
                 ch = self._channel(sid)
-                ch.reorder.add(InvalidEstimate(sid, t_us, reason), rx)
+                ch.reorder.add(InvalidEstimate(sid, t_us, reason), tag)
                 touched[sid] = ch
         # Release once per raw unit, so everything one unit carried is ordered together however the link was read.
         for ch in touched.values():
@@ -240,7 +255,8 @@ class Station:
         return ch
 
     # ------------------------------------------------------------------ per sample, in payload-time order
-    def _handle(self, ch: PayloadChannel, s, log_time_ns: int) -> None:
+    def _handle(self, ch: PayloadChannel, s, tag) -> None:
+        log_time_ns, link = tag
         mon = ch.monitor
         ref = ch.reference
         events: list[Event] = []
@@ -285,7 +301,7 @@ class Station:
             ch.next_link_us = t + self._link_period_us
         elif t >= ch.next_link_us:
             ch.next_link_us = t + self._link_period_us
-            events += mon.on_link(t, self.link_stats)
+            events += mon.on_link(t, link)
             if self.recorder is not None:
                 d = self.link_stats.as_dict()
                 d["time_us"] = t
@@ -311,8 +327,8 @@ class Station:
     def finish(self) -> dict:
         """Flush the reorder windows, close the monitors, and return the summary (without outputs)."""
         for ch in self.channels.values():
-            for sample, lt in ch.reorder.flush():
-                self._handle(ch, sample, lt)
+            for sample, tag in ch.reorder.flush():
+                self._handle(ch, sample, tag)
             if ch.last_time_us is not None:
                 events = ch.monitor.on_link(ch.last_time_us, self.link_stats)
                 events += ch.monitor.finish(ch.last_time_us)
