@@ -132,7 +132,13 @@ def recorded_config(path: str) -> dict | None:
     except Exception:  # noqa: BLE001 - a damaged log has no usable metadata; decoding still proceeds
         return None
     js = meta.get("gse.config", {}).get("json")
-    return json.loads(js) if js else None
+    if not js:
+        return None
+    try:
+        return json.loads(js)
+    except ValueError:
+        raise UsageError(f"{path}: the recorded station configuration (gse.config) is not valid JSON; "
+                         "give --config to analyse it with an explicit configuration") from None
 
 
 def _print_run(summary: dict) -> None:
@@ -161,7 +167,7 @@ def _cmd_analyze(args) -> int:
     from .run import run_station
 
     path = args.file
-    recorded = recorded_config(path) if path.lower().endswith(".mcap") else None
+    recorded = recorded_config(path) if path.lower().endswith(".mcap") and not args.config else None
     config = _station_config(args, recorded)
     source = open_input(path, config, _signing_key(args))
     import os
