@@ -328,9 +328,6 @@ def test_code_in_a_log_or_scenario_is_only_data(tmp_path):
     assert not marker.exists()
 
 
-@pytest.mark.xfail(strict=True, reason="gse/cli.py recorded_config(): json.loads of the log's gse.config metadata "
-                   "is not guarded, so a log whose gse.config is not JSON ends `gse analyze` with a traceback "
-                   "(docs/reliability.md, 'Known problems')")
 def test_analyze_log_with_non_json_config_is_a_usage_error(tmp_path, capsys):
     from gse.recorder import Recorder
 
