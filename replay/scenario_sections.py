@@ -68,9 +68,14 @@ def onboard_settings(scn: Scenario) -> OnboardSettings:
             raise ScenarioError(f"{w}.kind: expected one of {', '.join(ONBOARD_FAULT_KINDS)}, got {kind!r}")
         if "start_s" not in f:
             raise ScenarioError(f"{w}.start_s: required")
-        faults.append(OnboardFault(kind=kind, start_s=_number(w, "start_s", f["start_s"]),
-                                   magnitude=_number(w, "magnitude", f.get("magnitude", 0.0), -math.inf),
-                                   target=str(f.get("target", ""))))
+        try:
+            faults.append(OnboardFault(kind=kind, start_s=_number(w, "start_s", f["start_s"]),
+                                       magnitude=_number(w, "magnitude", f.get("magnitude", 0.0), -math.inf),
+                                       target=str(f.get("target", ""))))
+        except ValueError as e:
+            if isinstance(e, ScenarioError):
+                raise
+            raise ScenarioError(f"{w}: {e}") from None
     return OnboardSettings(steady_gain=steady, stuck_after=stuck, faults=tuple(faults))
 
 

@@ -17,7 +17,8 @@ from gse.run import RunResult, StopFlag, run_station
 
 from .runner import Pacer, PayloadRunner, Stimulator, _has_peer, open_link_pair
 from .scenario import Scenario
-from .scenario_sections import Expectation, expectation, first_fault_s, link_settings, monitor_config
+from .scenario_sections import (Expectation, expectation, first_fault_s, link_settings, monitor_config,
+                                onboard_settings)
 
 
 def station_config_for(scn: Scenario) -> StationConfig:
@@ -94,7 +95,8 @@ def replay_scenario(
     prepare_out_dir(out_dir, force)  # refuse a non-empty directory before anything starts
     config = station_config_for(scn)
     exp = expectation(scn)
-    link_settings(scn)  # validate now: a bad [link] section is a usage error before anything runs
+    link_settings(scn)  # validate now: a bad [link] or [onboard] section is a usage error before anything runs
+    onboard_settings(scn)
     pair = open_link_pair(link, limits=config.limits(), signing_key=signing_key)
     stop = StopFlag()
     pacer = Pacer(speed)
