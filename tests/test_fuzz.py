@@ -476,3 +476,17 @@ def test_blf_object_of_size_zero_does_not_hang(corpus):
     except subprocess.TimeoutExpired:
         pytest.fail("CanFileSource did not finish a 208-byte .blf in 8 s")
     assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.xfail(strict=True, raises=(OverflowError, ValueError),
+                   reason="decoders/can_sources.py CanFileSource.read: int(round(msg.timestamp * 1e9)) raises on a "
+                   "candump line whose time stamp parses to inf or nan, e.g. '(1767225600E800000) ...' "
+                   "(found by bench/fuzz_mutation.py; docs/reliability.md, 'Known problems')")
+@pytest.mark.parametrize("stamp", ["1767225600E800000", "nan", "inf"])
+def test_candump_non_finite_time_stamp_is_counted_not_raised(tmp_path, stamp):
+    p = tmp_path / "t.log"
+    p.write_text(f"(1767225600.000000) vcan0 123#00\n({stamp}) vcan0 00A52001##10800000008000000\n")
+    src = CanFileSource(p)
+    list(src)
+    src.close()
+    assert src.stats.malformed + src.stats.unknown_ids >= 1
