@@ -31,7 +31,8 @@ from typing import Any
 
 from mcap._chunk_builder import ChunkBuilder
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
+from mcap.data_stream import RecordBuilder
+from mcap.records import ChunkIndex, MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from decoders.source import CanFrame, Received
@@ -136,7 +137,47 @@ def _install_fast_builder(writer: Writer) -> bool:
     return False
 
 
-def _fast_adder(writer: Writer, chunk_size: int):
+class _PackedChunkIndexes:
+    """The Chunk Index records of every closed chunk so far, already serialised (the bytes ``ChunkIndex.write``
+    gives), standing in the writer's chunk-index list for all of them: about 190 bytes per chunk instead of a
+    ``ChunkIndex`` object with its dict (~1.2 kB), so a day of one-second chunks keeps ~16 MB, not ~100 MB.
+    ``Writer.finish`` only calls ``write`` on the list's items, in order."""
+
+    __slots__ = ("data",)
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+
+    def write(self, stream) -> None:
+        stream.write(bytes(self.data))
+
+
+def _compactor(writer: Writer):
+    """A function that folds the writer's ``ChunkIndex`` objects into one ``_PackedChunkIndexes`` (same bytes at
+    ``finish``); None if mcap's private layout differs (nothing is compacted then)."""
+    lst = getattr(writer, "_Writer__chunk_indices", None)
+    if not isinstance(lst, list):
+        return None
+
+    def compact() -> None:
+        if not lst or (len(lst) == 1 and type(lst[0]) is _PackedChunkIndexes):
+            return
+        if type(lst[0]) is _PackedChunkIndexes:
+            head, rest = lst[0], lst[1:]
+        else:
+            head, rest = _PackedChunkIndexes(), lst[:]
+        if not all(type(ci) is ChunkIndex for ci in rest):
+            return
+        rb = RecordBuilder()
+        for ci in rest:
+            ci.write(rb)
+        head.data += rb.end()
+        lst[:] = [head]
+
+    return compact
+
+
+def _fast_adder(writer: Writer, chunk_size: int, after_chunk=None):
     """``add(channel_id, log_time, data, publish_time, sequence)``: what ``Writer.add_message`` does with a chunk
     builder installed (file statistics, the message into the open chunk, the chunk closed when it is over
     ``chunk_size``), without building a ``Message`` object per message; None if mcap's private layout differs
@@ -162,23 +203,33 @@ def _fast_adder(writer: Writer, chunk_size: int):
         add_to_chunk(channel_id, log_time, data, publish_time, sequence)
         if builder.count > chunk_size:
             finalize()
+            if after_chunk is not None:
+                after_chunk()
 
     return add
 
 
-def _chunk_closer(writer: Writer, stream):
+def _chunk_closer(writer: Writer, stream, after_chunk=None):
     """A function that closes the writer's open chunk and flushes the stream to the OS.
 
     mcap's public ``Writer.flush()`` (mcap 1.6) does exactly this; older releases only finalise a chunk by size,
     so fall back to their private ``__finalize_chunk`` then.
     """
     if hasattr(writer, "flush"):
-        return writer.flush
-    finalize = getattr(writer, "_Writer__finalize_chunk")
+        flush = writer.flush
+    else:
+        finalize = getattr(writer, "_Writer__finalize_chunk")
+
+        def flush() -> None:
+            finalize()
+            stream.flush()
+
+    if after_chunk is None:
+        return flush
 
     def close_chunk() -> None:
-        finalize()
-        stream.flush()
+        flush()
+        after_chunk()
 
     return close_chunk
 
@@ -245,8 +296,9 @@ class Recorder:
         transport = self.transport
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.fast_path = _install_fast_builder(self._writer) if fast else False
-        self._add = (_fast_adder(self._writer, chunk_size) if self.fast_path else None) or self._add_message
-        self._close_chunk = _chunk_closer(self._writer, self._stream)
+        compact = _compactor(self._writer) if self.fast_path else None
+        self._add = (_fast_adder(self._writer, chunk_size, compact) if self.fast_path else None) or self._add_message
+        self._close_chunk = _chunk_closer(self._writer, self._stream, compact)
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
         self._chunk_t0: int | None = None  # log time of the first message of the open chunk

@@ -259,7 +259,11 @@ def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, 
         out = tmp_path / f"fast_{fast}"
         gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report"])
         with open(out / "run.mcap", "rb") as f:
-            contents.append([(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
-                             for _, c, m in make_reader(f).iter_messages()])
-    assert len(contents[0]) > 1000
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            contents.append(([(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                              for _, c, m in reader.iter_messages()],
+                             summary.chunk_indexes, summary.statistics))
+    assert len(contents[0][0]) > 1000
+    assert len(contents[0][1]) > 30  # one-second chunks, their indexes packed as they close on the fast path
     assert contents[0] == contents[1]
