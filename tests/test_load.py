@@ -174,6 +174,36 @@ def test_above_capacity_every_drop_is_counted(tmp_path, capacity, factor):
                         "seconds": round(snd["seconds"], 2)})
 
 
+def test_garbage_mixed_with_frames_at_rate_every_intact_frame_decoded(tmp_path, capacity):
+    """A noisy link at 0.4 × capacity: half the frames have 1–40 random bytes before them, and one datagram in
+    five is garbage alone. The station keeps running, decodes every intact frame and skips exactly the garbage."""
+    import random
+
+    rng = random.Random(5)
+    frames = encode(stream(int(0.4 * capacity * 3)))
+    datagrams, garbage_bytes = [], 0
+    for f in frames:
+        if rng.random() < 0.2:
+            g = bytes(rng.randrange(256) for _ in range(rng.randint(1, 60)))
+            datagrams.append(g)
+            garbage_bytes += len(g)
+        if rng.random() < 0.5:
+            g = bytes(rng.randrange(256) for _ in range(rng.randint(1, 40)))
+            datagrams.append(g + f)
+            garbage_bytes += len(g)
+        else:
+            datagrams.append(f)
+    s, snd = run_live(tmp_path, datagrams, 0.4 * capacity)
+    link = s["link"]
+    assert snd["sent"] == len(datagrams) == s["raw_units"]
+    assert link["frames_in"] == len(frames) and sum(s["counts"].values()) == len(frames)
+    assert link["bytes_skipped"] == garbage_bytes and link["lost_packets"] == 0
+    assert link["bytes_in"] == garbage_bytes + sum(len(f) for f in frames)
+    FIGURES["garbage"] = {"datagrams": len(datagrams), "frames": len(frames), "decoded": link["frames_in"],
+                          "garbage_bytes": garbage_bytes, "skipped": link["bytes_skipped"],
+                          "crc_failures": link["crc_failures"], "unknown_ids": link["unknown_ids"]}
+
+
 GYRO_ID = None
 
 
