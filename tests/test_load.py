@@ -204,6 +204,42 @@ def test_garbage_mixed_with_frames_at_rate_every_intact_frame_decoded(tmp_path, 
                           "crc_failures": link["crc_failures"], "unknown_ids": link["unknown_ids"]}
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_RXQ_OVFL is Linux only")
+def test_kernel_drop_counter_would_count_every_overflow(tmp_path):
+    """Evidence for the fix proposed in docs/reliability.md (open problem 2): with ``SO_RXQ_OVFL`` the kernel
+    reports, on each ``recvmsg``, how many datagrams it dropped on the socket — exactly, whatever the run length."""
+    import socket
+    import struct
+
+    SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+    rx.bind(("127.0.0.1", 0))
+    packets = encode(stream(20_000))
+    pk = tmp_path / "p.bin"
+    write_packets(pk, packets)
+    host, port = rx.getsockname()
+    proc = subprocess.Popen([sys.executable, str(SENDER), str(pk), host, str(port), "0", "40"],
+                            stdout=subprocess.PIPE, text=True)
+    got, dropped = 0, 0
+    rx.settimeout(3.0)
+    time.sleep(0.3)  # let the burst overflow the socket buffer before reading
+    try:
+        while True:
+            data, anc, _flags, _addr = rx.recvmsg(65536, socket.CMSG_SPACE(4))
+            got += 1
+            for level, kind, value in anc:
+                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL:
+                    dropped = struct.unpack("I", value[:4])[0]
+    except socket.timeout:
+        pass
+    out, _ = proc.communicate(timeout=30)
+    rx.close()
+    sent = json.loads(out)["sent"]
+    assert dropped > 0 and got + dropped == sent
+    FIGURES["so_rxq_ovfl"] = {"sent": sent, "received": got, "kernel_dropped": dropped}
+
+
 GYRO_ID = None
 
 
