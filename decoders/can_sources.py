@@ -17,6 +17,7 @@ count as ``malformed`` (the payload protocol uses none). Both are otherwise skip
 from __future__ import annotations
 
 import struct
+import math
 import time
 from pathlib import Path
 
@@ -187,7 +188,11 @@ class CanFileSource(_CanSource):
                 self.stats.malformed += 1
                 self._finish()
                 return None
-            item = self._decode(msg, int(round(msg.timestamp * 1e9)))
+            ts = msg.timestamp
+            if not (isinstance(ts, (int, float)) and math.isfinite(ts) and abs(ts) < 1e11):
+                self.stats.malformed += 1  # a record whose time stamp is not a time: counted, skipped
+                continue
+            item = self._decode(msg, int(round(ts * 1e9)))
             if item is not None:
                 return item
         return None

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import select
 import socket
+import sys
 import struct
 import time
 
@@ -57,6 +58,10 @@ def _wait_readable(fileobj, timeout: float | None) -> bool:
     return bool(r)
 
 
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+_OVFL_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
+
+
 class UdpSource(MavlinkSource):
     """``udpin:HOST:PORT`` (``listen=True``: bind, reply to the last peer heard from) or ``udpout:HOST:PORT``
     (send to the target, receive its replies on an ephemeral port)."""
@@ -69,6 +74,14 @@ class UdpSource(MavlinkSource):
         try:  # room for bursts: the kernel caps this at net.core.rmem_max (the default buffer holds ~250 packets)
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF)
         except OSError:
+            pass
+        # Linux: the kernel tells, with every datagram, how many it dropped on this socket (buffer full) — so an
+        # overload is counted exactly in stats.dropped, never silent, whatever the 8-bit sequence numbers say.
+        self._ovfl = False
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+            self._ovfl = True
+        except (OSError, AttributeError, TypeError):  # not Linux: no such option
             pass
         try:
             if listen:
@@ -89,7 +102,13 @@ class UdpSource(MavlinkSource):
         if self._stopped or not _wait_readable(self.sock, timeout):
             return None
         try:
-            data, addr = self.sock.recvfrom(_CHUNK)
+            if self._ovfl:
+                data, anc, _flags, addr = self.sock.recvmsg(_CHUNK, _OVFL_SPACE)
+                for level, kind, value in anc:
+                    if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+                        self.stats.dropped = int.from_bytes(value[:4], sys.byteorder)
+            else:
+                data, addr = self.sock.recvfrom(_CHUNK)
         except OSError:  # e.g. ICMP port unreachable reported on the next recv
             return None
         if self.listen:

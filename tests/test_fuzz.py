@@ -478,10 +478,6 @@ def test_blf_object_of_size_zero_does_not_hang(corpus):
     assert r.returncode == 0, r.stderr
 
 
-@pytest.mark.xfail(strict=True, raises=(OverflowError, ValueError),
-                   reason="decoders/can_sources.py CanFileSource.read: int(round(msg.timestamp * 1e9)) raises on a "
-                   "candump line whose time stamp parses to inf or nan, e.g. '(1767225600E800000) ...' "
-                   "(found by bench/fuzz_mutation.py; docs/reliability.md, 'Known problems')")
 @pytest.mark.parametrize("stamp", ["1767225600E800000", "nan", "inf"])
 def test_candump_non_finite_time_stamp_is_counted_not_raised(tmp_path, stamp):
     p = tmp_path / "t.log"
