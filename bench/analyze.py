@@ -92,8 +92,10 @@ def child_station(path: str) -> dict:
 
 
 def run_child(kind: str, path: str) -> dict:
-    r = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", kind, path], check=True,
+    r = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", kind, path],
                        capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"{kind} on {path} failed ({r.returncode}):\n{r.stderr[-3000:]}")
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 

@@ -149,7 +149,7 @@ class _PackedChunkIndexes:
         self.data = bytearray()
 
     def write(self, stream) -> None:
-        stream.write(bytes(self.data))
+        stream.write(self.data)  # no copy: the summary builder's BytesIO takes the bytearray as it is
 
 
 def _compactor(writer: Writer):
