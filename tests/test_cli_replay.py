@@ -78,6 +78,20 @@ def _free_udp_port():
     return port
 
 
+def _wait_bound(port, proc, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return  # taken: the station is listening
+        finally:
+            probe.close()
+        time.sleep(0.05)
+    raise AssertionError("the station did not bind its port")
+
+
 def _start_payload(scn_name, port, speed, stop):
     scn = load_scenario(scn_name)
     ep = SourceEndpoint(UdpSource("127.0.0.1", port, listen=False))
@@ -93,7 +107,7 @@ def test_live_udp_ctrl_c_closes_the_mcap_cleanly(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stop = threading.Event()
     try:
-        time.sleep(2.0)  # let the station bind and start its stimulator
+        _wait_bound(port, proc)  # the station has bound its port (however slowly it started)
         runner, ep = _start_payload("static", port, 1.0, stop)  # hardware runs in real time
         runner.start()
         time.sleep(4.5)
