@@ -461,6 +461,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.command in ("analyze", "live", "replay"):
+            from . import kernel
+
+            # load (or compile) the reference kernel before any link opens or a stimulus clock starts
+            kernel.warm_up()
         return args.func(args)
     except UsageError as e:
         print(f"gse {args.command}: error: {e}", file=sys.stderr)
