@@ -75,8 +75,31 @@ def _sanitize(o: Any):
     return o
 
 
+try:  # orjson formats floats (shortest round-trip form) about 7× faster than the standard library
+    import orjson as _orjson
+
+    _ORJSON_OPTS = _orjson.OPT_SERIALIZE_NUMPY
+
+    def _orjson_default(o):
+        if isinstance(o, (set, frozenset)):
+            return sorted(o)
+        if isinstance(o, (bytes, bytearray)):
+            return base64.b64encode(o).decode("ascii")
+        if hasattr(o, "tolist"):
+            return o.tolist()
+        raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+except ImportError:  # pragma: no cover - orjson is a declared dependency
+    _orjson = None
+
+
 def encode_json(obj: Any) -> bytes:
-    """Compact JSON bytes; non-finite floats become ``null``; numpy values become plain numbers/lists."""
+    """Compact JSON bytes; non-finite floats become ``null``; numpy values become plain numbers/lists. The same
+    values whichever encoder writes them (orjson, or the standard library's C encoder as a fallback)."""
+    if _orjson is not None:
+        try:
+            return _orjson.dumps(obj, default=_orjson_default, option=_ORJSON_OPTS)  # NaN/inf → null
+        except TypeError:  # e.g. an integer beyond 64 bits: the standard library takes it
+            pass
     try:
         return _encode_fast(obj).encode()
     except ValueError:  # NaN / inf somewhere: take the slow path only then
