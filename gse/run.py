@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.metadata as md
 import json
 import platform
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -75,6 +76,35 @@ class StopFlag:
         return self.event.is_set()
 
 
+def _defer_sigint():
+    """While a run records, Ctrl-C (SIGINT) sets a flag the loop checks between items instead of raising
+    ``KeyboardInterrupt`` wherever the interpreter happens to be (in the middle of a sample's bookkeeping, or of the
+    MCAP writer closing a chunk, which could leave a count without its message or a chunk without its index). A
+    second Ctrl-C raises as usual. Only in the main thread (elsewhere signals cannot be handled); returns the flag
+    and the previous handler."""
+    flag = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        return flag, None
+
+    def on_sigint(signum, frame):
+        if flag.is_set():
+            raise KeyboardInterrupt
+        flag.set()
+
+    try:
+        return flag, signal.signal(signal.SIGINT, on_sigint)
+    except (ValueError, OSError):
+        return flag, None
+
+
+def _restore_sigint(old_handler) -> None:
+    if old_handler is not None:
+        try:
+            signal.signal(signal.SIGINT, old_handler)
+        except (ValueError, OSError):
+            pass
+
+
 def run_station(
     source: Source,
     out_dir: str | Path,
@@ -120,9 +150,13 @@ def run_station(
     started = time.time()
     deadline = None if duration_s is None else time.monotonic() + duration_s
     last_flush = time.monotonic()
+    sigint, old_handler = _defer_sigint()
     try:
         try:
             while True:
+                if sigint.is_set():  # Ctrl-C, taken between two items: nothing is left half-recorded
+                    interrupted = True
+                    break
                 if stop is not None and stop.is_set():
                     interrupted = stop.interrupted and not source.is_file
                     break
@@ -149,8 +183,11 @@ def run_station(
         rec.add_metadata("gse.result", {"verdict": summary["verdict"], "interrupted": str(interrupted).lower(),
                                         "flags": json.dumps(summary["flags"], sort_keys=True)})
     finally:
-        source.close()
-        rec.close()
+        try:
+            source.close()
+            rec.close()
+        finally:
+            _restore_sigint(old_handler)
     summary["interrupted"] = interrupted
     summary["source"] = {"spec": source_desc, "transport": transport}
     summary["recorded"] = rec.counts
