@@ -10,6 +10,7 @@ result and the same statistics.
 from __future__ import annotations
 
 import abc
+import time
 from dataclasses import dataclass, field
 from typing import Iterator
 
@@ -69,6 +70,16 @@ class Source(abc.ABC):
     def exhausted(self) -> bool:
         """True once a file has been read to its end or the source was stopped/closed."""
         return self._stopped
+
+    def drain(self) -> Received | None:
+        """End of a live run: what the decoder still holds (an incomplete frame is counted as skipped, a frame held
+        back by a false start is decoded), as one last item without raw bytes; None if nothing. Files do this
+        themselves at their end."""
+        dec = getattr(self, "decoder", None)
+        if dec is None or self.is_file:
+            return None
+        samples = dec.flush()
+        return Received(time.time_ns(), self.transport, b"", samples) if samples else None
 
     def stop(self) -> None:
         """Ask a blocking ``read`` / the iterator to finish (safe from another thread or a signal handler)."""

@@ -179,6 +179,9 @@ def run_station(
                     on_item(station, item)
         except KeyboardInterrupt:
             interrupted = True
+        tail = source.drain()
+        if tail is not None:
+            station.process(tail)
         summary = station.finish()
         rec.add_metadata("gse.result", {"verdict": summary["verdict"], "interrupted": str(interrupted).lower(),
                                         "flags": json.dumps(summary["flags"], sort_keys=True)})
