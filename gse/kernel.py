@@ -189,29 +189,12 @@ def update(q, b, P, qm, R, gate, apply):
     z0 = 2.0 * s * (q4 * m1 - m4 * q1 - (q2 * m3 - q3 * m2))
     z1 = 2.0 * s * (q4 * m2 - m4 * q2 - (q3 * m1 - q1 * m3))
     z2 = 2.0 * s * (q4 * m3 - m4 * q3 - (q1 * m2 - q2 * m1))
-    a = P[0, 0] + R[0, 0]
-    bb = P[0, 1] + R[0, 1]
-    cc = P[0, 2] + R[0, 2]
-    d = P[1, 0] + R[1, 0]
-    e = P[1, 1] + R[1, 1]
-    f = P[1, 2] + R[1, 2]
-    g = P[2, 0] + R[2, 0]
-    hh = P[2, 1] + R[2, 1]
-    ii = P[2, 2] + R[2, 2]
-    Si = np.empty((3, 3))
-    Si[0, 0] = e * ii - f * hh
-    Si[0, 1] = cc * hh - bb * ii
-    Si[0, 2] = bb * f - cc * e
-    Si[1, 0] = f * g - d * ii
-    Si[1, 1] = a * ii - cc * g
-    Si[1, 2] = cc * d - a * f
-    Si[2, 0] = d * hh - e * g
-    Si[2, 1] = bb * g - a * hh
-    Si[2, 2] = a * e - bb * d
-    det = a * Si[0, 0] + bb * Si[1, 0] + cc * Si[2, 0]
+    S = np.empty((3, 3))  # innovation covariance H P Hᵀ + R
     for i in range(3):
         for j in range(3):
-            Si[i, j] /= det
+            S[i, j] = P[i, j] + R[i, j]
+    Si = np.empty((3, 3))
+    _inv3_into(S, Si)
     z = np.empty(3)
     z[0], z[1], z[2] = z0, z1, z2
     nis = 0.0
