@@ -9,7 +9,6 @@ sections and keys are rejected with the key path named.
 
 from __future__ import annotations
 
-import difflib
 import math
 import tomllib
 from dataclasses import asdict, dataclass, field, replace
@@ -21,6 +20,7 @@ import numpy as np
 from decoders.validate import Limits
 
 from .geometry import LAYOUTS, Geometry
+from .keys import unknown_keys
 from .monitor_config import MonitorConfig
 from .reference import ReferenceSettings
 
@@ -143,13 +143,11 @@ _STATION_KEYS = {
 def _parse(where: str, raw: dict, keys: dict, base):
     if not isinstance(raw, dict):
         raise ConfigError(f"{where}: expected a table")
+    bad = unknown_keys(where, raw, keys)
+    if bad:
+        raise ConfigError(bad)
     out = {}
     for k, v in raw.items():
-        if k not in keys:
-            near = difflib.get_close_matches(k, list(keys), n=1)
-            hint = f"; did you mean {near[0]!r}? (units are part of the key name)" if near else \
-                f"; known keys: {', '.join(keys)}"
-            raise ConfigError(f"{where}.{k}: unknown key{hint}")
         name, factor = keys[k]
         if factor is None:
             if not isinstance(v, str) or v not in LAYOUTS:

@@ -6,10 +6,10 @@ are rejected with the key path; key names carry units. Every key is listed in do
 
 from __future__ import annotations
 
-import difflib
 import math
 from dataclasses import dataclass
 
+from gse.keys import unknown_keys
 from gse.monitor_config import FLAG_NAMES, MonitorConfig
 
 from .onboard import FAULT_KINDS as ONBOARD_FAULT_KINDS
@@ -24,12 +24,9 @@ def _where(scn: Scenario, section: str) -> str:
 def _check_keys(where: str, d: dict, known: dict) -> None:
     if not isinstance(d, dict):
         raise ScenarioError(f"{where}: expected a table")
-    for k in d:
-        if k not in known:
-            near = difflib.get_close_matches(k, list(known), n=1)
-            hint = f"; did you mean {near[0]!r}? (units are part of the key name)" if near else \
-                f"; known keys: {', '.join(known)}"
-            raise ScenarioError(f"{where}.{k}: unknown key{hint}")
+    bad = unknown_keys(where, d, known)
+    if bad:
+        raise ScenarioError(bad)
 
 
 def _number(where: str, key: str, v, lo: float = 0.0, hi: float = math.inf) -> float:
