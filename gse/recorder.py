@@ -436,9 +436,15 @@ class Recorder:
             g = (MS.SAMPLE_TOPICS[cls][0], names, getter, pose.get(cls.__name__), tfield)
             self._getters[cls] = g
         topic, names, getter, pose_topic, tfield = g
-        d = dict(zip(names, getter(sample)))
-        pub = d[tfield] * 1000 if tfield else log_time_ns
-        self._write(topic, log_time_ns, encode_json(d), pub)
+        pub = getattr(sample, tfield) * 1000 if tfield else log_time_ns
+        if _orjson is not None:  # orjson writes a dataclass as the object of its fields, in field order
+            try:
+                data = _orjson.dumps(sample, option=_ORJSON_OPTS)
+            except TypeError:
+                data = encode_json(dict(zip(names, getter(sample))))
+        else:
+            data = encode_json(dict(zip(names, getter(sample))))
+        self._write(topic, log_time_ns, data, pub)
         if pose_topic:
             self._pose(pose_topic, sample.q, log_time_ns, pub)
 
@@ -448,7 +454,7 @@ class Recorder:
         self._write("/reference/estimate", log_time_ns, encode_json(d), pub)
         q = d.get("q")
         if q is not None:
-            self._pose("/reference/estimate/pose", [float(x) for x in q], log_time_ns, pub)
+            self._pose("/reference/estimate/pose", q, log_time_ns, pub)
 
     def metrics(self, d: dict, log_time_ns: int) -> None:
         """Record one set of monitor metrics on ``/monitor/metrics``."""

@@ -181,14 +181,15 @@ class ReferenceFilter:
         return f.q[0].copy(), f.b[0].copy(), f.P[0].copy()  # snapshots: the kernel updates its arrays in place
 
     def as_dict(self, system_id: int) -> dict:
-        """JSON-ready estimate for the recorder's ``/reference/estimate`` topic."""
-        q, b, P = self.state()
+        """The estimate for the recorder's ``/reference/estimate`` topic (numpy arrays for q, bias and the cov upper
+        triangle, which the recorder's encoder writes as JSON arrays without a per-float Python conversion)."""
+        f = self.filter
         return {
             "system_id": system_id,
             "time_us": int(self.time_us),
-            "q": [float(x) for x in q],
-            "bias": [float(x) for x in b],
-            "cov": upper_from_sym(P),
+            "q": f.q[0].copy(),
+            "bias": f.b[0].copy(),
+            "cov": f.P[0][_TRIU6],
             "nis": self.last_nis,
             "updates": int(self.filter.updates[0]),
             "rejected": int(self.filter.rejected[0]),
