@@ -54,14 +54,6 @@ class LinkStats:
             "dropped": self.dropped,
         }
 
-    def merge(self, other: "LinkStats") -> None:
-        """Add another decoder's counts into this one (several links feeding one station)."""
-        for name in ("bytes_in", "bytes_decoded", "bytes_skipped", "bytes_pending", "frames_in", "crc_failures",
-                     "unknown_ids", "malformed", "lost_packets", "dropped"):
-            setattr(self, name, getattr(self, name) + getattr(other, name))
-        for name in ("lost_by_stream", "counts", "rejected", "rejected_by_source", "signing"):
-            getattr(self, name).update(getattr(other, name))
-
     @property
     def bad_frames(self) -> int:
         """Frames lost to a check: CRC failures, unknown ids and malformed frames."""

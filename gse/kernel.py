@@ -158,12 +158,18 @@ def step(q, b, P, u, h, qdiag, w):
 
 
 @njit(**_JIT)
+def _substeps(dt, max_step_s):
+    """The gap rule of ``Mekf.propagate``: ``ceil(dt / max_step_s − 1e-9)`` equal sub-steps (count, length)."""
+    n = max(1, math.ceil(dt / max_step_s - 1e-9))
+    return n, dt / n
+
+
+@njit(**_JIT)
 def propagate(q, b, P, u, dt, qdiag, max_step_s):
     """``Mekf.propagate`` for one run: ``dt`` split into ``ceil(dt / max_step_s − 1e-9)`` equal sub-steps."""
     if dt <= 0.0:
         return
-    n = max(1, math.ceil(dt / max_step_s - 1e-9))
-    h = dt / n
+    n, h = _substeps(dt, max_step_s)
     w = np.empty((10, 3, 3))
     for _ in range(n):
         step(q, b, P, u, h, qdiag, w)
@@ -244,8 +250,7 @@ def propagate_batch(q, b, P, u, dt, qdiag, max_step_s):
     """``propagate`` for every run of a batch: ``q`` (B, 4), ``b`` (B, 3), ``P`` (B, 6, 6), ``u`` (B, 3)."""
     if dt <= 0.0:
         return
-    n = max(1, math.ceil(dt / max_step_s - 1e-9))
-    h = dt / n
+    n, h = _substeps(dt, max_step_s)
     w = np.empty((10, 3, 3))
     for k in range(q.shape[0]):
         for _ in range(n):

@@ -204,7 +204,6 @@ class Station:
         self._ref_settings = config.reference_settings()
         self._window_us = int(config.station.reorder_window_s * 1e6)
         self._link_period_us = int(config.station.link_stats_period_s * 1e6)
-        self._started = time.time()
         self._last_rx_ns = 0
 
     # ------------------------------------------------------------------ input

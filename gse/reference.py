@@ -89,7 +89,6 @@ class ReferenceFilter:
         kernel.warm_up()  # compile or load the kernel now, not at the first telemetry sample
         self.time_us: int | None = None  # filter time
         self._u = np.zeros(3)  # held body rate, rad/s
-        self._have_rate = False
         self._last_gyro_counter: int | None = None
         self._last_acs_counter: int | None = None
         self.excluded_gyro: int | None = None
@@ -137,7 +136,6 @@ class ReferenceFilter:
         if self.filter is None:
             self.time_us = s.time_us
         self._u = self.body_rate(s.rates)
-        self._have_rate = True
         self.gyro_used += 1
         return gap
 

@@ -588,6 +588,23 @@ def _shade(ax, spans, label: str) -> None:
         first = False
 
 
+def _d2_panel(ax, d2, what: str, thr, spans) -> None:
+    """A covariance-aware distance (χ², 3 dof) over payload time on a log axis, with its flag's threshold and the
+    spans where the comparison was suspended."""
+    if d2 is not None and d2.count:
+        t, v = d2.series()
+        pos = v > 0
+        ax.plot(*_gapped(t[pos], v[pos]), lw=0.8, color="C1", label=f"{what} D² (χ², 3 dof)")
+    if thr and thr > 0:
+        ax.axhline(thr, color="C3", ls="--", lw=1, label=f"threshold {thr:.4g}")
+    _shade(ax, spans, "comparison suspended")
+    ax.set_yscale("log")
+    ax.set_ylabel(f"{what} D²")
+    ax.set_xlabel("payload time [s]")
+    ax.grid(alpha=0.3, which="both")
+    _legend(ax, loc="upper right", fontsize=8)
+
+
 def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
     da, d2 = p.series.get("diff_angle_deg"), p.series.get("att_d2")
     if (da is None or da.count == 0) and (d2 is None or d2.count == 0):
@@ -608,19 +625,7 @@ def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
     a1.set_ylabel("difference angle [deg]")
     a1.grid(alpha=0.3)
     _legend(a1, loc="upper right", fontsize=8)
-    if d2 is not None and d2.count:
-        t, v = d2.series()
-        pos = v > 0
-        a2.plot(*_gapped(t[pos], v[pos]), lw=0.8, color="C1", label="attitude D² (χ², 3 dof)")
-    thr = _threshold(thresholds, "ATTITUDE_DIVERGENCE")
-    if thr and thr > 0:
-        a2.axhline(thr, color="C3", ls="--", lw=1, label=f"threshold {thr:.4g}")
-    _shade(a2, susp, "comparison suspended")
-    a2.set_yscale("log")
-    a2.set_ylabel("attitude D²")
-    a2.set_xlabel("payload time [s]")
-    a2.grid(alpha=0.3, which="both")
-    _legend(a2, loc="upper right", fontsize=8)
+    _d2_panel(a2, d2, "attitude", _threshold(thresholds, "ATTITUDE_DIVERGENCE"), susp)
     _layout(fig)
     return _png(fig)
 
@@ -647,22 +652,8 @@ def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
         ax.set_ylabel(f"bias {'xyz'[k]} [deg/s]")
         ax.grid(alpha=0.3)
         _legend(ax, loc="upper right", fontsize=8, ncol=2)
-    ax = axes[3]
-    d2 = p.series.get("bias_d2")
-    if d2 is not None and d2.count:
-        t, v = d2.series()
-        pos = v > 0
-        ax.plot(*_gapped(t[pos], v[pos]), lw=0.8, color="C1", label="bias D² (χ², 3 dof)")
-        ax.set_yscale("log")
-    thr = _threshold(thresholds, "BIAS_DIVERGENCE")
-    if thr and thr > 0:
-        ax.axhline(thr, color="C3", ls="--", lw=1, label=f"threshold {thr:.4g}")
-        ax.set_yscale("log")
-    _shade(ax, p.suspended.spans(p.t_last), "comparison suspended")
-    ax.set_ylabel("bias D²")
-    ax.set_xlabel("payload time [s]")
-    ax.grid(alpha=0.3, which="both")
-    _legend(ax, loc="upper right", fontsize=8)
+    _d2_panel(axes[3], p.series.get("bias_d2"), "bias", _threshold(thresholds, "BIAS_DIVERGENCE"),
+              p.suspended.spans(p.t_last))
     _layout(fig)
     return _png(fig)
 
