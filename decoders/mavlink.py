@@ -38,7 +38,6 @@ import binascii
 import hashlib
 import os
 import re
-import struct
 import time
 
 from . import mavlink_dialect as dialect

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import heapq
 import math
-import time
 from collections import Counter
 from dataclasses import dataclass, field
 

@@ -24,7 +24,6 @@ The output is written to ``FIXED.mcap.partial`` and renamed when complete; an ex
 
 from __future__ import annotations
 
-import io
 import os
 import sys
 from dataclasses import asdict, dataclass, field
