@@ -29,15 +29,18 @@ import struct
 import time
 from typing import Any
 
+import numpy as np
+
 from mcap._chunk_builder import ChunkBuilder
 from mcap.opcode import Opcode
 from mcap.data_stream import RecordBuilder
-from mcap.records import ChunkIndex, MessageIndex
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
 from decoders.source import CanFrame, Received
 
 from . import mcap_schemas as MS
+from .chunk_builder import MESSAGE_HEAD, BatchChunkBuilder
 
 
 def _default(o: Any):
@@ -106,58 +109,16 @@ def encode_json(obj: Any) -> bytes:
         return _encode_fast(_sanitize(obj)).encode()
 
 
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
-_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, byte length of the (time, offset) array
-
-
-class _FastMessageIndex(MessageIndex):
-    """``MessageIndex`` written with one ``struct`` call (same bytes as ``MessageIndex.write``)."""
-
-    def write(self, stream) -> None:
-        n = len(self.records)
-        flat = [v for pair in self.records for v in pair]
-        stream.write(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n))
-        stream.write(struct.pack(f"<{2 * n}Q", *flat))
-
-
-class _FastChunkBuilder(ChunkBuilder):
-    """``ChunkBuilder`` whose ``add_message`` packs the Message record in one ``struct`` call.
-
-    Same bytes as ``Message.write`` (MCAP spec: opcode 0x05, u64 length, u16 channel, u32 sequence, u64 log time,
-    u64 publish time, data), about three times faster; everything else is inherited. Installed by the recorder
-    when the writer has the expected private slot, else the stock builder is kept (see ``_install_fast_builder``).
-    """
-
-    def add_message(self, message) -> None:
-        self.add(message.channel_id, message.log_time, message.data, message.publish_time, message.sequence)
-
-    def add(self, channel_id: int, t: int, data: bytes, publish_time: int, sequence: int) -> None:
-        """``add_message`` without the ``Message`` record object."""
-        if self.num_messages == 0:
-            self.message_start_time = t
-            self.message_end_time = t
-        else:
-            if t < self.message_start_time:
-                self.message_start_time = t
-            if t > self.message_end_time:
-                self.message_end_time = t
-        index = self.message_indices.get(channel_id)
-        if index is None:
-            index = self.message_indices[channel_id] = _FastMessageIndex(channel_id=channel_id, records=[])
-        rw = self.record_writer
-        index.records.append((t, rw.count))
-        rw.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, t, publish_time))
-        rw.write(data)
-        self.num_messages += 1
-
-
-def _install_fast_builder(writer: Writer) -> bool:
-    """Swap the writer's (empty, fresh) chunk builder for ``_FastChunkBuilder``; False if mcap's layout differs."""
+def _install_fast_builder(writer: Writer) -> BatchChunkBuilder | None:
+    """Swap the writer's (empty, fresh) chunk builder for a ``BatchChunkBuilder``; None if mcap's layout differs."""
     slot = "_Writer__chunk_builder"
-    if type(getattr(writer, slot, None)) is ChunkBuilder:
-        setattr(writer, slot, _FastChunkBuilder())
-        return True
-    return False
+    stats = getattr(writer, "_Writer__statistics", None)
+    if (type(getattr(writer, slot, None)) is ChunkBuilder and stats is not None
+            and callable(getattr(writer, "_Writer__finalize_chunk", None))):
+        builder = BatchChunkBuilder(stats)
+        setattr(writer, slot, builder)
+        return builder
+    return None
 
 
 class _PackedChunkIndexes:
@@ -183,7 +144,7 @@ def _compactor(writer: Writer):
         return None
 
     def compact() -> None:
-        if not lst or (len(lst) == 1 and type(lst[0]) is _PackedChunkIndexes):
+        if len(lst) < 64:  # fold 64 chunks' indexes at a time: bounded memory, a small cost per chunk
             return
         if type(lst[0]) is _PackedChunkIndexes:
             head, rest = lst[0], lst[1:]
@@ -198,38 +159,6 @@ def _compactor(writer: Writer):
         lst[:] = [head]
 
     return compact
-
-
-def _fast_adder(writer: Writer, chunk_size: int, after_chunk=None):
-    """``add(channel_id, log_time, data, publish_time, sequence)``: what ``Writer.add_message`` does with a chunk
-    builder installed (file statistics, the message into the open chunk, the chunk closed when it is over
-    ``chunk_size``), without building a ``Message`` object per message; None if mcap's private layout differs
-    (then ``Writer.add_message`` is used)."""
-    stats = getattr(writer, "_Writer__statistics", None)
-    builder = getattr(writer, "_Writer__chunk_builder", None)
-    finalize = getattr(writer, "_Writer__finalize_chunk", None)
-    if (type(builder) is not _FastChunkBuilder or finalize is None or stats is None
-            or getattr(writer, "_Writer__chunk_size", None) != chunk_size):
-        return None
-    counts = stats.channel_message_counts
-    add_to_chunk = builder.add
-
-    def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
-        if stats.message_count == 0:
-            stats.message_start_time = log_time
-        elif log_time < stats.message_start_time:
-            stats.message_start_time = log_time
-        if log_time > stats.message_end_time:
-            stats.message_end_time = log_time
-        counts[channel_id] += 1
-        stats.message_count += 1
-        add_to_chunk(channel_id, log_time, data, publish_time, sequence)
-        if builder.count > chunk_size:
-            finalize()
-            if after_chunk is not None:
-                after_chunk()
-
-    return add
 
 
 def _chunk_closer(writer: Writer, stream, after_chunk=None):
@@ -318,12 +247,20 @@ class Recorder:
     def _setup(self, metadata, attachments, chunk_size: int, chunk_interval_s: float, fast: bool) -> None:
         transport = self.transport
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self.fast_path = _install_fast_builder(self._writer) if fast else False
+        builder = _install_fast_builder(self._writer) if fast else None
+        self.fast_path = builder is not None
         compact = _compactor(self._writer) if self.fast_path else None
-        self._add = (_fast_adder(self._writer, chunk_size, compact) if self.fast_path else None) or self._add_message
+        self._chunk_size = chunk_size
+        if builder is not None:
+            self._queue = builder.queue
+            self._finalize = self._writer._Writer__finalize_chunk  # what Writer.add_message does past chunk_size
+            self._after_chunk = compact
+        else:
+            self._queue = None
         self._close_chunk = _chunk_closer(self._writer, self._stream, compact)
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
+        self._queued = 0  # bytes of Message records queued in the open chunk (fast path)
         self._chunk_t0: int | None = None  # log time of the first message of the open chunk
         self._closed = False
         self._schema_ids: dict[str, int] = {}
@@ -376,24 +313,36 @@ class Recorder:
             self._chunk_t0 = log_time_ns
         elif log_time_ns - t0 >= self._interval_ns:
             self._close_chunk()
+            self._queued = 0
             self._chunk_t0 = log_time_ns
         if publish_time_ns < 0:  # a payload clock before its epoch: MCAP times are unsigned
             publish_time_ns = 0
         n = self._counts[topic]
-        self._add(cid, log_time_ns, data, publish_time_ns, n & 0xFFFFFFFF)
         self._counts[topic] = n + 1
+        q = self._queue
+        if q is None:
+            self._add_message(cid, log_time_ns, data, publish_time_ns, n & 0xFFFFFFFF)
+            return
+        q.append((cid, n & 0xFFFFFFFF, log_time_ns, publish_time_ns, data))
+        self._queued += MESSAGE_HEAD + len(data)
+        if self._queued > self._chunk_size:  # as Writer.add_message: close a chunk once it is over chunk_size
+            self._finalize()
+            self._queued = 0
+            if self._after_chunk is not None:
+                self._after_chunk()
 
     def _add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
         self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
                                  sequence=sequence)
 
     def _pose(self, topic: str, q, log_time_ns: int, publish_time_ns: int) -> None:
-        """A ``foxglove.PoseInFrame`` of the body in ``inertial`` (orientation: ``mcap_schemas.foxglove_orientation``)."""
-        o = MS.foxglove_orientation([float(x) for x in q])
-        x, y, z, w = o["x"], o["y"], o["z"], o["w"]
-        if math.isfinite(x + y + z + w):  # the common case, formatted directly (same bytes as encode_json)
+        """A ``foxglove.PoseInFrame`` of the body in ``inertial`` (orientation: ``mcap_schemas.foxglove_orientation``,
+        whose x, y, z, w are q1..q4 as they are — the fast path formats them directly)."""
+        x, y, z, w = q.tolist() if type(q) is np.ndarray else q
+        if math.isfinite(x + y + z + w):  # the common case (same bytes as encode_json: %r is float's shortest repr)
             data = _POSE % (log_time_ns // 1_000_000_000, log_time_ns % 1_000_000_000, x, y, z, w)
         else:
+            o = MS.foxglove_orientation([float(v) for v in (x, y, z, w)])
             data = encode_json({"timestamp": _stamp(log_time_ns), "frame_id": "inertial",
                                 "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": o}})
         self._write(topic, log_time_ns, data, publish_time_ns)
@@ -498,6 +447,7 @@ class Recorder:
         """Close the open chunk now and flush to the OS (e.g. from a live display timer when data is sparse)."""
         if not self._closed:
             self._close_chunk()
+            self._queued = 0
             self._chunk_t0 = None
 
     @property

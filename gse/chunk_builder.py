@@ -1,0 +1,214 @@
+"""A batch MCAP chunk builder: messages are queued as Python tuples and packed into the chunk's records in one
+compiled pass when the chunk closes.
+
+``BatchChunkBuilder`` stands in for ``mcap._chunk_builder.ChunkBuilder`` inside an ``mcap.writer.Writer``: the
+writer's own ``__finalize_chunk`` still compresses the chunk, writes the Chunk record, the Message Index records
+and the Chunk Index, so the file is the one mcap writes message by message — byte for byte
+(``tests/test_recorder.py::test_fast_record_packing_gives_the_same_bytes``). What changes is the cost per message:
+one ``list.append`` instead of a ``Message`` object, a ``struct`` call and two buffer writes.
+
+Records (MCAP spec): Message = opcode 0x05, u64 record length, u16 channel id, u32 sequence, u64 log time,
+u64 publish time, data; Message Index = opcode 0x07, u64 record length, u16 channel id, u32 byte length of the
+(u64 log time, u64 offset) pairs, the pairs in the order the messages were added. All integers little-endian.
+The builder also keeps the writer's file statistics (message count, start/end time, per-channel counts), which
+``Writer.add_message`` would otherwise update per message.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from mcap._chunk_builder import ChunkBuilder
+from mcap.records import MessageIndex
+from numba import njit
+
+MESSAGE_HEAD = 31  # bytes of a Message record before its data
+_EMPTY = np.zeros(0, dtype=np.uint8)
+
+
+@njit(cache=True, inline="always")
+def _put(out, p, value, nbytes):
+    for k in range(nbytes):
+        out[p + k] = (value >> (8 * k)) & 0xFF
+
+
+@njit(cache=True)
+def pack_messages(cids, seqs, logs, pubs, lens, data, base):
+    """Message records (u8) and each one's offset (``base`` + position), from ``cids`` u16 channel ids,
+    ``seqs`` sequence numbers, ``logs``/``pubs`` times (ns, ≥ 0), ``lens`` data lengths and ``data`` the
+    messages' data concatenated (u8)."""
+    n = cids.shape[0]
+    total = 0
+    for i in range(n):
+        total += MESSAGE_HEAD + lens[i]
+    out = np.empty(total, dtype=np.uint8)
+    offsets = np.empty(n, dtype=np.int64)
+    p = 0
+    q = 0
+    for i in range(n):
+        ln = lens[i]
+        offsets[i] = base + p
+        out[p] = 0x05
+        _put(out, p + 1, np.int64(22) + ln, 8)
+        _put(out, p + 9, np.int64(cids[i]), 2)
+        _put(out, p + 11, np.int64(seqs[i]), 4)
+        _put(out, p + 15, np.int64(logs[i]), 8)
+        _put(out, p + 23, np.int64(pubs[i]), 8)
+        out[p + MESSAGE_HEAD:p + MESSAGE_HEAD + ln] = data[q:q + ln]
+        p += MESSAGE_HEAD + ln
+        q += ln
+    return out, offsets
+
+
+@njit(cache=True)
+def pack_index(cids, logs, offsets):
+    """The Message Index records of a chunk's messages: ``(index, order, starts)`` — the records of every channel
+    in order of first appearance (u8), those channel ids, and where each channel's record starts in ``index``
+    (one more entry: the end)."""
+    n = cids.shape[0]
+    top = 0
+    for i in range(n):
+        if cids[i] > top:
+            top = cids[i]
+    count = np.zeros(top + 1, dtype=np.int64)
+    order = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        c = cids[i]
+        if count[c] == 0:
+            order[m] = c
+            m += 1
+        count[c] += 1
+    starts = np.empty(m + 1, dtype=np.int64)
+    size = 0
+    for j in range(m):
+        starts[j] = size
+        size += 15 + 16 * count[order[j]]
+    starts[m] = size
+    index = np.empty(size, dtype=np.uint8)
+    fill = np.empty(top + 1, dtype=np.int64)  # next pair position per channel
+    for j in range(m):
+        c = order[j]
+        s = starts[j]
+        k = count[c]
+        index[s] = 0x07
+        _put(index, s + 1, np.int64(6) + 16 * k, 8)
+        _put(index, s + 9, c, 2)
+        _put(index, s + 11, 16 * k, 4)
+        fill[c] = s + 15
+    for i in range(n):
+        c = cids[i]
+        f = fill[c]
+        _put(index, f, np.int64(logs[i]), 8)
+        _put(index, f + 8, offsets[i], 8)
+        fill[c] = f + 16
+    return index, order[:m].copy(), starts
+
+
+class _PackedIndex(MessageIndex):
+    """One channel's Message Index record, already packed (what ``MessageIndex.write`` would write)."""
+
+    def __init__(self, channel_id: int, data: memoryview) -> None:
+        self.channel_id = channel_id
+        self.records = ()  # not kept: the packed bytes are the index
+        self._data = data
+
+    def write(self, stream) -> None:
+        stream.write(self._data)
+
+
+class BatchChunkBuilder(ChunkBuilder):
+    """``ChunkBuilder`` that queues messages (``add``) and packs them with ``pack_chunk`` at ``end()``.
+
+    ``statistics``: the writer's ``Statistics`` record, kept up to date at each chunk's end (``Writer.finish``
+    closes the open chunk before it writes the statistics, so the summary is complete).
+    """
+
+    def __init__(self, statistics) -> None:
+        super().__init__()
+        self._stats = statistics
+        #: queued ``(channel id, sequence, log time, publish time, data)`` tuples; callers may append directly
+        self.queue: list = []
+        self._packed: list = []  # (channel ids, log times, offsets) of the messages packed so far in this chunk
+        self._n_packed = 0
+
+    # -- what the recorder calls -----------------------------------------------------------------------------------
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        """Queue one message (times in ns, ≥ 0)."""
+        self.queue.append((channel_id, sequence, log_time, publish_time, data))
+
+    def add_message(self, message) -> None:
+        self.add(message.channel_id, message.log_time, message.data, message.publish_time, message.sequence)
+
+    # -- what the writer reads ---------------------------------------------------------------------------------------
+    @property
+    def count(self) -> int:
+        """Bytes of the chunk's records so far."""
+        return self.record_writer.count + sum(MESSAGE_HEAD + len(m[4]) for m in self.queue)
+
+    @property
+    def num_messages(self) -> int:
+        return self._n_packed + len(self.queue)
+
+    @num_messages.setter
+    def num_messages(self, value) -> None:  # ChunkBuilder.__init__/reset assign it; the queue is the count
+        pass
+
+    def _pack_queue(self) -> None:
+        """Pack the queued messages onto the chunk's records (before a Schema or Channel record, and at the end)."""
+        q = self.queue
+        if not q:
+            return
+        cids, seqs, logs, pubs, datas = zip(*q)
+        cid = np.array(cids, dtype=np.uint16)
+        log = np.array(logs, dtype=np.uint64)
+        lens = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
+        data = np.frombuffer(b"".join(datas), dtype=np.uint8) if lens.sum() else _EMPTY
+        records, offsets = pack_messages(cid, np.array(seqs, dtype=np.uint32), log, np.array(pubs, dtype=np.uint64),
+                                         lens, data, self.record_writer.count)
+        self.record_writer.write(records)
+        self._packed.append((cid, log, offsets))
+        t0, t1 = min(logs), max(logs)
+        if self._n_packed == 0 or t0 < self.message_start_time:
+            self.message_start_time = t0
+        if self._n_packed == 0 or t1 > self.message_end_time:
+            self.message_end_time = t1
+        self._n_packed += len(q)
+        q.clear()
+
+    def add_schema(self, schema) -> None:
+        self._pack_queue()
+        super().add_schema(schema)
+
+    def add_channel(self, channel) -> None:
+        self._pack_queue()
+        super().add_channel(channel)
+
+    def end(self) -> bytes:
+        self._pack_queue()
+        self.message_indices = {}
+        if self._packed:
+            parts = self._packed
+            cid, log, offsets = (np.concatenate(x) for x in zip(*parts)) if len(parts) > 1 else parts[0]
+            index, order, starts = pack_index(cid, log, offsets)
+            view = memoryview(index)
+            order = order.tolist()
+            self.message_indices = {c: _PackedIndex(c, view[starts[j]:starts[j + 1]]) for j, c in enumerate(order)}
+            st = self._stats
+            t0, t1 = self.message_start_time, self.message_end_time
+            if st.message_count == 0 or t0 < st.message_start_time:
+                st.message_start_time = t0
+            if t1 > st.message_end_time:
+                st.message_end_time = t1
+            st.message_count += self._n_packed
+            counts = st.channel_message_counts
+            for c, k in zip(order, np.bincount(cid)[order].tolist()):
+                counts[c] += k
+        return self.record_writer.end()
+
+    def reset(self) -> None:
+        self.queue.clear()  # in place: the recorder holds this list
+        self._packed = []
+        self._n_packed = 0
+        self.message_indices = {}
+        self.message_start_time = 0
+        self.message_end_time = 0
