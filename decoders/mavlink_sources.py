@@ -88,6 +88,7 @@ class UdpSource(MavlinkSource):
                 self.sock.bind((host, port))
             else:
                 self.sock.bind((DEFAULT_HOST if host in ("127.0.0.1", "localhost") else "", 0))
+            self.sock.setblocking(False)
         except OSError as e:
             self.sock.close()
             raise SourceError("cannot open udp%s:%s:%d: %s" % ("in" if listen else "out", host, port,
@@ -99,16 +100,17 @@ class UdpSource(MavlinkSource):
         return self.sock.getsockname()
 
     def read(self, timeout: float | None = None) -> Received | None:
-        if self._stopped or not _wait_readable(self.sock, timeout):
+        if self._stopped:
             return None
-        try:
-            if self._ovfl:
-                data, anc, _flags, addr = self.sock.recvmsg(_CHUNK, _OVFL_SPACE)
-                for level, kind, value in anc:
-                    if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
-                        self.stats.dropped = int.from_bytes(value[:4], sys.byteorder)
-            else:
-                data, addr = self.sock.recvfrom(_CHUNK)
+        try:  # the socket is non-blocking: a datagram already queued costs no select() call
+            data, addr = self._recv()
+        except BlockingIOError:
+            if not _wait_readable(self.sock, timeout):
+                return None
+            try:
+                data, addr = self._recv()
+            except OSError:
+                return None
         except OSError:  # e.g. ICMP port unreachable reported on the next recv
             return None
         if self.listen:
@@ -117,11 +119,25 @@ class UdpSource(MavlinkSource):
         # and its re-analysis count the same link errors.
         return self._received(data, time.time_ns())
 
+    def _recv(self) -> tuple[bytes, tuple]:
+        """One datagram and its sender; with SO_RXQ_OVFL, the kernel's drop count goes to ``stats.dropped``."""
+        if self._ovfl:
+            data, anc, _flags, addr = self.sock.recvmsg(_CHUNK, _OVFL_SPACE)
+            for level, kind, value in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+                    self.stats.dropped = int.from_bytes(value[:4], sys.byteorder)
+            return data, addr
+        return self.sock.recvfrom(_CHUNK)
+
     def send(self, data: bytes) -> None:
         if self.peer is None:
             raise SourceError("udpin: no peer heard from yet, nowhere to send")
         try:
-            self.sock.sendto(data, self.peer)
+            try:
+                self.sock.sendto(data, self.peer)
+            except BlockingIOError:  # the (non-blocking) socket's send buffer is full: wait for room once
+                select.select([], [self.sock], [], 1.0)
+                self.sock.sendto(data, self.peer)
         except OSError as e:
             raise SourceError("udp send to %s:%d failed: %s" % (self.peer[0], self.peer[1], e.strerror or e)) from None
 
