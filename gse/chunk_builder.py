@@ -16,6 +16,8 @@ The builder also keeps the writer's file statistics (message count, start/end ti
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 from mcap._chunk_builder import ChunkBuilder
 from mcap.records import MessageIndex
@@ -212,3 +214,87 @@ class BatchChunkBuilder(ChunkBuilder):
         self.message_indices = {}
         self.message_start_time = 0
         self.message_end_time = 0
+
+
+#: zstd level of the chunks: level 1 compresses this JSON as well as the default level 3 (ratio 3.25 vs 3.24 on a
+#: station run) in about 55 % of the time (bench/analyze.py); any level decodes with any zstd reader.
+ZSTD_LEVEL = 1
+
+_CHUNK_HEAD = struct.Struct("<BQQQQII4sQ")  # opcode, length, start, end, uncompressed size, crc, "zstd", data length
+_INDEX_HEAD = struct.Struct("<BQQQQQI")  # opcode, length, start, end, chunk offset, chunk length, offsets' length
+_INDEX_TAIL = struct.Struct("<QI4sQQ")  # message index length, "zstd", compressed size, uncompressed size
+
+
+class PackedChunkIndexes:
+    """The Chunk Index records of every closed chunk, already packed (the bytes ``ChunkIndex.write`` gives), as
+    the single item of the writer's chunk-index list: ``Writer.finish`` only calls ``write`` on its items. About
+    190 bytes per chunk instead of a ``ChunkIndex`` object with its dict (~1.2 kB): a day of one-second chunks
+    keeps ~16 MB, not ~100 MB."""
+
+    __slots__ = ("data",)
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+
+    def write(self, stream) -> None:
+        stream.write(self.data)  # no copy: the summary builder's BytesIO takes the bytearray as it is
+
+
+def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = None):
+    """Replace ``writer``'s private ``__finalize_chunk`` (used by ``add_message``, ``flush`` and ``finish``) with the
+    same steps and the same records — Chunk, Message Indexes, Chunk Index, file statistics — but the Chunk and
+    Chunk Index records packed with one ``struct`` call each, the Chunk Index kept packed (``PackedChunkIndexes``),
+    and one reused ``zstandard.ZstdCompressor`` at ``level`` (default ``ZSTD_LEVEL``) instead of a new compressor at
+    zstd's default level 3 per chunk. Returns the function, or None (nothing changed) if the writer's private
+    layout is not the expected one or it does not write zstd chunks with message indexes and CRCs."""
+    import zlib
+
+    import zstandard
+    from mcap.writer import CompressionType, IndexType
+
+    w = "_Writer__"
+    names = ("statistics", "stream", "record_builder", "chunk_indices", "flush", "enable_crcs", "index_types",
+             "compression", "chunk_builder", "finalize_chunk")
+    if not all(hasattr(writer, w + n) for n in names):
+        return None
+    if (getattr(writer, w + "compression") != CompressionType.ZSTD or getattr(writer, w + "chunk_builder") is not builder
+            or not getattr(writer, w + "enable_crcs") or getattr(writer, w + "index_types") != IndexType.ALL
+            or getattr(writer, w + "chunk_indices")):
+        return None
+    stats = getattr(writer, w + "statistics")
+    stream = getattr(writer, w + "stream")
+    rb = getattr(writer, w + "record_builder")
+    flush = getattr(writer, w + "flush")
+    packed_indexes = PackedChunkIndexes()
+    getattr(writer, w + "chunk_indices").append(packed_indexes)
+    compress = zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
+    crc32 = zlib.crc32
+
+    def finalize_chunk() -> None:
+        if builder.num_messages == 0:
+            return
+        stats.chunk_count += 1
+        data = builder.end()
+        packed = compress(data)
+        t0, t1 = builder.message_start_time, builder.message_end_time
+        flush()
+        start = stream.tell()
+        chunk_length = 53 + len(packed)
+        rb.write(_CHUNK_HEAD.pack(0x06, chunk_length - 9, t0, t1, len(data), crc32(data), 4, b"zstd", len(packed)))
+        rb.write(packed)
+        flush()
+        base = stream.tell()
+        offsets = []
+        for cid, mi in builder.message_indices.items():
+            offsets.append(struct.pack("<HQ", cid, base + rb.count))
+            mi.write(rb)
+        index_length = rb.count
+        flush()
+        k = 10 * len(offsets)
+        packed_indexes.data += _INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k)
+        packed_indexes.data += b"".join(offsets)
+        packed_indexes.data += _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data))
+        builder.reset()
+
+    setattr(writer, w + "finalize_chunk", finalize_chunk)
+    return finalize_chunk

@@ -25,22 +25,18 @@ import math
 from json.encoder import c_make_encoder, encode_basestring_ascii
 import operator
 import os
-import struct
 import time
 from typing import Any
 
 import numpy as np
 
 from mcap._chunk_builder import ChunkBuilder
-from mcap.opcode import Opcode
-from mcap.data_stream import RecordBuilder
-from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, Writer
 
 from decoders.source import CanFrame, Received
 
 from . import mcap_schemas as MS
-from .chunk_builder import MESSAGE_HEAD, BatchChunkBuilder
+from .chunk_builder import MESSAGE_HEAD, BatchChunkBuilder, install_finalizer
 
 
 def _default(o: Any):
@@ -121,69 +117,21 @@ def _install_fast_builder(writer: Writer) -> BatchChunkBuilder | None:
     return None
 
 
-class _PackedChunkIndexes:
-    """The Chunk Index records of every closed chunk so far, already serialised (the bytes ``ChunkIndex.write``
-    gives), standing in the writer's chunk-index list for all of them: about 190 bytes per chunk instead of a
-    ``ChunkIndex`` object with its dict (~1.2 kB), so a day of one-second chunks keeps ~16 MB, not ~100 MB.
-    ``Writer.finish`` only calls ``write`` on the list's items, in order."""
-
-    __slots__ = ("data",)
-
-    def __init__(self) -> None:
-        self.data = bytearray()
-
-    def write(self, stream) -> None:
-        stream.write(self.data)  # no copy: the summary builder's BytesIO takes the bytearray as it is
-
-
-def _compactor(writer: Writer):
-    """A function that folds the writer's ``ChunkIndex`` objects into one ``_PackedChunkIndexes`` (same bytes at
-    ``finish``); None if mcap's private layout differs (nothing is compacted then)."""
-    lst = getattr(writer, "_Writer__chunk_indices", None)
-    if not isinstance(lst, list):
-        return None
-
-    def compact() -> None:
-        if len(lst) < 64:  # fold 64 chunks' indexes at a time: bounded memory, a small cost per chunk
-            return
-        if type(lst[0]) is _PackedChunkIndexes:
-            head, rest = lst[0], lst[1:]
-        else:
-            head, rest = _PackedChunkIndexes(), lst[:]
-        if not all(type(ci) is ChunkIndex for ci in rest):
-            return
-        rb = RecordBuilder()
-        for ci in rest:
-            ci.write(rb)
-        head.data += rb.end()
-        lst[:] = [head]
-
-    return compact
-
-
-def _chunk_closer(writer: Writer, stream, after_chunk=None):
+def _chunk_closer(writer: Writer, stream):
     """A function that closes the writer's open chunk and flushes the stream to the OS.
 
     mcap's public ``Writer.flush()`` (mcap 1.6) does exactly this; older releases only finalise a chunk by size,
     so fall back to their private ``__finalize_chunk`` then.
     """
     if hasattr(writer, "flush"):
-        flush = writer.flush
-    else:
-        finalize = getattr(writer, "_Writer__finalize_chunk")
+        return writer.flush
+    finalize = getattr(writer, "_Writer__finalize_chunk")
 
-        def flush() -> None:
-            finalize()
-            stream.flush()
+    def flush() -> None:
+        finalize()
+        stream.flush()
 
-    if after_chunk is None:
-        return flush
-
-    def close_chunk() -> None:
-        flush()
-        after_chunk()
-
-    return close_chunk
+    return flush
 
 
 _POSE = (b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"inertial",'
@@ -248,16 +196,13 @@ class Recorder:
         transport = self.transport
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         builder = _install_fast_builder(self._writer) if fast else None
-        self.fast_path = builder is not None
-        compact = _compactor(self._writer) if self.fast_path else None
+        finalize = install_finalizer(self._writer, builder) if builder is not None else None
+        self.fast_path = finalize is not None
         self._chunk_size = chunk_size
-        if builder is not None:
-            self._queue = builder.queue
-            self._finalize = self._writer._Writer__finalize_chunk  # what Writer.add_message does past chunk_size
-            self._after_chunk = compact
-        else:
-            self._queue = None
-        self._close_chunk = _chunk_closer(self._writer, self._stream, compact)
+        self._queue = builder.queue if builder is not None else None
+        # what Writer.add_message does past chunk_size; the writer's own flush() and finish() call it too
+        self._finalize = finalize or getattr(self._writer, "_Writer__finalize_chunk", None)
+        self._close_chunk = _chunk_closer(self._writer, self._stream)
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
         self._queued = 0  # bytes of Message records queued in the open chunk (fast path)
@@ -328,8 +273,6 @@ class Recorder:
         if self._queued > self._chunk_size:  # as Writer.add_message: close a chunk once it is over chunk_size
             self._finalize()
             self._queued = 0
-            if self._after_chunk is not None:
-                self._after_chunk()
 
     def _add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
         self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,

@@ -238,8 +238,9 @@ def test_recorder_raw_mavlink_fast_format_equals_json(tmp_path):
 
 
 def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, monkeypatch):
-    """`gse analyze` with the recorder's fast paths (record packing, no Message objects) and with mcap's stock
-    writer path: every recorded message (topic, times, sequence, bytes) is the same."""
+    """`gse analyze` with the recorder's fast paths (batch chunk packing, its own chunk finaliser) and with mcap's
+    stock writer path: every recorded message (topic, times, sequence, bytes), the statistics and the chunking are
+    the same."""
     import functools
 
     from mcap.reader import make_reader
@@ -266,4 +267,10 @@ def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, 
                              summary.chunk_indexes, summary.statistics))
     assert len(contents[0][0]) > 1000
     assert len(contents[0][1]) > 30  # one-second chunks, their indexes packed as they close on the fast path
-    assert contents[0] == contents[1]
+    assert contents[0][0] == contents[1][0]  # every message
+    assert contents[0][2] == contents[1][2]  # the statistics record
+    # the chunks hold the same messages (the zstd level differs: compressed sizes and file offsets do too)
+    def chunk_view(indexes):
+        return [(ci.message_start_time, ci.message_end_time, ci.uncompressed_size, ci.compression,
+                 sorted(ci.message_index_offsets)) for ci in indexes]
+    assert chunk_view(contents[0][1]) == chunk_view(contents[1][1])

@@ -347,8 +347,11 @@ def test_schemas_follow_the_dataclasses():
     assert est["q"]["minItems"] == 4 and est["bias"]["maxItems"] == 3 and est["time_us"]["type"] == "integer"
 
 
-def test_fast_record_packing_gives_the_same_bytes(tmp_path):
-    """The recorder's one-struct message and index packing equals mcap's own record writers, byte for byte."""
+def test_fast_record_packing_gives_the_same_bytes(tmp_path, monkeypatch):
+    """The recorder's batch chunk packing (gse.chunk_builder) equals mcap's own record writers byte for byte, at
+    the same zstd level (mcap's default, 3; the recorder's own level only changes the compressed bytes)."""
+    from gse import chunk_builder
+    monkeypatch.setattr(chunk_builder, "ZSTD_LEVEL", 3)
     files = []
     for fast in (True, False):
         path = tmp_path / f"fast_{fast}.mcap"
@@ -366,6 +369,33 @@ def test_fast_record_packing_gives_the_same_bytes(tmp_path):
             continue
         assert x == y, type(x).__name__
     assert len(a) == len(b)
+
+
+def test_recorder_zstd_level_changes_only_the_compression(tmp_path):
+    """At the recorder's own zstd level the chunks hold exactly the records mcap's writer would write (same
+    decompressed chunks, same message indexes and counts); only the compressed bytes and what points into the
+    file after them differ."""
+    from mcap.stream_reader import StreamReader
+    import zstandard
+    from gse import chunk_builder
+    assert chunk_builder.ZSTD_LEVEL != 3
+    recs = []
+    for fast in (True, False):
+        path = tmp_path / f"lvl_{fast}.mcap"
+        rec, _ = write_run(path, seconds=3.0, fast=fast)
+        rec.close()
+        recs.append(list(StreamReader(str(path), emit_chunks=True).records))
+    chunks = [[zstandard.ZstdDecompressor().decompress(r.data, max_output_size=r.uncompressed_size)
+               for r in rs if type(r).__name__ == "Chunk"] for rs in recs]
+    assert len(chunks[0]) >= 3 and chunks[0] == chunks[1]
+    for kind in ("MessageIndex", "Schema", "Channel", "Statistics"):
+        got = [[r for r in rs if type(r).__name__ == kind] for rs in recs]
+        if kind == "MessageIndex":  # offsets are within the chunk: equal
+            assert got[0] == got[1] and got[0]
+        else:
+            assert got[0] == got[1], kind
+    sizes = [sum(len(r.data) for r in rs if type(r).__name__ == "Chunk") for rs in recs]
+    assert sizes[0] != sizes[1]  # a different level really was used
 
 
 def test_foxglove_layout_uses_recorded_topics_and_fields():
