@@ -22,6 +22,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate
 from decoders.stats import LinkStats
@@ -131,43 +132,97 @@ class Persistence:
         return 0
 
 
-def _quad3(s, x, y, z) -> float | None:
-    """``dᵀ S⁻¹ d`` for a symmetric 3×3 ``S = (xx, xy, xz, yy, yz, zz)`` by cofactors; None if S is not positive
-    definite."""
-    a, b, c, d, e, f = s
+@njit(cache=True)
+def _quad3(a, b, c, d, e, f, x, y, z):
+    """``(dᵀ S⁻¹ d, True)`` for a symmetric 3×3 ``S = (xx=a, xy=b, xz=c, yy=d, yz=e, zz=f)`` and ``d = (x, y, z)``
+    by cofactors; ``(0.0, False)`` if S is not positive definite."""
     ca = d * f - e * e
     cb = c * e - b * f
     cc = b * e - c * d
     det = a * ca + b * cb + c * cc
     if not (a > 0.0 and a * d - b * b > 0.0 and det > 0.0):
-        return None
+        return 0.0, False
     cd = a * f - c * c
     ce = b * c - a * e
     cf = a * d - b * b
-    return (ca * x * x + cd * y * y + cf * z * z + 2.0 * (cb * x * y + cc * x * z + ce * y * z)) / det
+    return (ca * x * x + cd * y * y + cf * z * z + 2.0 * (cb * x * y + cc * x * z + ce * y * z)) / det, True
 
 
-# The 12 entries the comparison needs: attitude block (xx, xy, xz, yy, yz, zz), then the bias block.
-_PICK_TRI = (0, 1, 2, 6, 7, 11, 15, 16, 17, 18, 19, 20)  # in the 21-number upper triangle
-_PICK_RC = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2), (3, 3), (3, 4), (3, 5), (4, 4), (4, 5), (5, 5))
-_PICK_FLAT = np.array([6 * i + j for i, j in _PICK_RC])  # in a flattened 6×6
-_PICK_DIAG = (0, 3, 5, 6, 9, 11)  # positions of the six variances among the 12
+#: Upper-triangle (row-major, 21 numbers) positions of the six variances of a 6×6 covariance.
+_TRI_DIAG = (0, 6, 11, 15, 18, 20)
 
 
-def _pick_tri(c) -> list[float]:
-    return [c[i] for i in _PICK_TRI]
+@njit(cache=True)
+def _compare_numbers(oq, ob, oc, rq, rb, rP, out):
+    """The numbers of one onboard/reference comparison, into ``out`` (float64, 24).
+
+    ``oq`` onboard quaternion (4, scalar-last), ``ob`` onboard bias (3, rad/s), ``oc`` onboard covariance as its
+    21-number upper triangle; ``rq``, ``rb``, ``rP`` the reference's (4,), (3,), (6, 6). ``out``: [0] difference
+    angle (rad), [1:4] full-angle error vector δθ (rad, body) of δq = q_onb ⊗ q_ref⁻¹, [4] attitude D² with [5] 1.0
+    if computable, [6:9] bias difference (rad/s), [9] its norm, [10] bias D² with [11] its flag, [12:18] onboard /
+    reference σ per axis (att x y z, bias x y z) with [18:24] their flags (0.0: a variance is negative, NaN or
+    zero). Compiled; ``_compare_numbers.py_func`` is the same code in Python.
+    """
+    q1, q2, q3, q4 = oq[0], oq[1], oq[2], oq[3]
+    r1, r2, r3, r4 = rq[0], rq[1], rq[2], rq[3]
+    # δq = q_onb ⊗ q_ref⁻¹ (Shuster product, A(p ⊗ q) = A(p) A(q)); q_ref⁻¹ = (−r, r4).
+    x = r4 * q1 - q4 * r1 + q2 * r3 - q3 * r2
+    y = r4 * q2 - q4 * r2 + q3 * r1 - q1 * r3
+    z = r4 * q3 - q4 * r3 + q1 * r2 - q2 * r1
+    w = q4 * r4 + q1 * r1 + q2 * r2 + q3 * r3
+    vn = math.sqrt(x * x + y * y + z * z)
+    out[0] = 2.0 * math.atan2(vn, abs(w))
+    k = 2.0 / math.sqrt(vn * vn + w * w)
+    if w < 0.0:
+        k = -k
+    dx, dy, dz = k * x, k * y, k * z  # full-angle error vector, rad, body
+    out[1], out[2], out[3] = dx, dy, dz
+    d2, ok = _quad3(oc[0] + rP[0, 0], oc[1] + rP[0, 1], oc[2] + rP[0, 2], oc[6] + rP[1, 1], oc[7] + rP[1, 2],
+                    oc[11] + rP[2, 2], dx, dy, dz)
+    out[4], out[5] = d2, 1.0 if ok else 0.0
+    bx, by, bz = ob[0] - rb[0], ob[1] - rb[1], ob[2] - rb[2]
+    out[6], out[7], out[8] = bx, by, bz
+    out[9] = math.sqrt(bx * bx + by * by + bz * bz)
+    d2, ok = _quad3(oc[15] + rP[3, 3], oc[16] + rP[3, 4], oc[17] + rP[3, 5], oc[18] + rP[4, 4], oc[19] + rP[4, 5],
+                    oc[20] + rP[5, 5], bx, by, bz)
+    out[10], out[11] = d2, 1.0 if ok else 0.0
+    for i in range(6):
+        o = oc[_TRI_DIAG[i]]
+        p = rP[i, i]
+        if o >= 0.0 and p > 0.0:
+            out[12 + i], out[18 + i] = math.sqrt(o / p), 1.0
+        else:
+            out[12 + i], out[18 + i] = 0.0, 0.0
+    return out
 
 
-def _pick_ref(P) -> list[float]:
-    """The 12 needed entries of a 6×6 covariance given as a numpy array, nested sequences or a 21-number upper
-    triangle."""
-    if isinstance(P, np.ndarray):
-        if P.shape == (6, 6):
-            return P.take(_PICK_FLAT).tolist()
-        P = P.tolist()
-    if len(P) == 21:
-        return _pick_tri(P)
-    return [float(P[i][j]) for i, j in _PICK_RC]
+_COMPARE_OUT = np.zeros(24)
+
+
+def compare_numbers(onb: OnboardEstimate, ref_q, ref_b, ref_P) -> list[float]:
+    """``_compare_numbers`` of an onboard estimate and a reference state (q (4,), b (3,) rad/s, P as a 6×6 array,
+    nested lists or its 21-number upper triangle), as a list of 24 floats. The compiled function when the values
+    have its types (float tuples from the decoders, float64 arrays from the reference), else the same code in
+    Python."""
+    if not (ref_P.__class__ is np.ndarray and ref_P.shape == (6, 6)):
+        ref_P = _as_6x6(ref_P)
+    try:
+        return _compare_numbers(onb.q, onb.bias, onb.cov, ref_q, ref_b, ref_P, _COMPARE_OUT).tolist()
+    except (TypeError, ValueError):  # e.g. ints or lists in a hand-made sample: no new compilation at run time
+        out = np.zeros(24)
+        _compare_numbers.py_func(tuple(map(float, onb.q)), tuple(map(float, onb.bias)), tuple(map(float, onb.cov)),
+                                 np.asarray(ref_q, dtype=float), np.asarray(ref_b, dtype=float), ref_P, out)
+        return out.tolist()
+
+
+def _as_6x6(P) -> np.ndarray:
+    """A 6×6 float array from a 6×6 array-like or a 21-number upper triangle."""
+    a = np.asarray(P, dtype=float)
+    if a.shape == (21,):
+        m = np.zeros((6, 6))
+        m[np.triu_indices(6)] = a
+        return m + np.triu(m, 1).T
+    return np.ascontiguousarray(a.reshape(6, 6))
 
 
 def _flt(v):
@@ -500,30 +555,14 @@ class Monitor:
         self._seen_est = t
         if self._t0 is None:
             self._t0 = t
-        q1, q2, q3, q4 = _flt(onb.q)
-        r1, r2, r3, r4 = _flt(ref_q)
-        # δq = q_onb ⊗ q_ref⁻¹ (Shuster product, A(p ⊗ q) = A(p) A(q)); q_ref⁻¹ = (−r, r4).
-        x = r4 * q1 - q4 * r1 + q2 * r3 - q3 * r2
-        y = r4 * q2 - q4 * r2 + q3 * r1 - q1 * r3
-        z = r4 * q3 - q4 * r3 + q1 * r2 - q2 * r1
-        w = q4 * r4 + q1 * r1 + q2 * r2 + q3 * r3
-        vn = math.sqrt(x * x + y * y + z * z)
-        angle = 2.0 * math.atan2(vn, abs(w))
-        k = 2.0 / math.sqrt(vn * vn + w * w)
-        if w < 0.0:
-            k = -k
-        dx, dy, dz = k * x, k * y, k * z  # full-angle error vector, rad, body
-
-        o = _pick_tri(onb.cov)
-        p = _pick_ref(ref_P)
-        att_d2 = _quad3((o[0] + p[0], o[1] + p[1], o[2] + p[2], o[3] + p[3], o[4] + p[4], o[5] + p[5]), dx, dy, dz)
-        b1, b2, b3 = _flt(ref_b)
-        o1, o2, o3 = _flt(onb.bias)
-        bx, by, bz = o1 - b1, o2 - b2, o3 - b3
-        bias_d2 = _quad3((o[6] + p[6], o[7] + p[7], o[8] + p[8], o[9] + p[9], o[10] + p[10], o[11] + p[11]),
-                         bx, by, bz)
-        bnorm = math.sqrt(bx * bx + by * by + bz * bz)
-        ratios = [math.sqrt(o[i] / p[i]) if o[i] >= 0.0 and p[i] > 0.0 else None for i in _PICK_DIAG]
+        (angle, dx, dy, dz, att_d2, att_ok, bx, by, bz, bnorm, bias_d2, bias_ok,
+         *sr) = compare_numbers(onb, ref_q, ref_b, ref_P)
+        if not att_ok:
+            att_d2 = None
+        if not bias_ok:
+            bias_d2 = None
+        ratios = [sr[i] if sr[6 + i] else None for i in range(6)]
+        o = onb.cov
 
         events: list[Event] = []
         susp = self._suspended
@@ -558,7 +597,7 @@ class Monitor:
             if susp:
                 bad, worst = None, 0.0
             elif None in ratios:  # a negative/NaN onboard variance is a mismatch; a bad reference one is not
-                bad = any(not o[i] >= 0.0 for i in _PICK_DIAG) or None
+                bad = any(not o[i] >= 0.0 for i in _TRI_DIAG) or None
                 worst = math.inf if bad else 0.0
             else:
                 rmax, rmin = max(ratios), min(ratios)

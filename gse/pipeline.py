@@ -19,6 +19,7 @@ import heapq
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -41,11 +42,11 @@ class InvalidEstimate:
     reason: str
 
 
-@dataclass(frozen=True, slots=True)
-class LinkSnapshot:
+class LinkSnapshot(NamedTuple):
     """The link counters right after one raw unit was decoded: what the monitor's link check sees for the samples
     of that unit, so LINK_DEGRADED follows the data in payload-time order rather than how far the decoder has read
-    ahead (exact for datagram and frame links; within one read chunk for byte streams)."""
+    ahead (exact for datagram and frame links; within one read chunk for byte streams). A named tuple: one is made
+    per raw unit, and a tuple is made in a third of a frozen dataclass's time."""
 
     frames_in: int
     lost_packets: int
@@ -278,7 +279,7 @@ class Station:
         elif cls is OnboardEstimate:
             if ref.initialised:
                 ref.propagate_to(t)
-                q, b, P = ref.state()
+                q, b, P = ref.state_views()  # read at once by on_compare, before the filter moves on
                 metrics, ev = mon.on_compare(s, q, b, P)
                 events += ev
                 ch.last_metrics = metrics

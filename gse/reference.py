@@ -178,6 +178,11 @@ class ReferenceFilter:
         f = self.filter
         return f.q[0].copy(), f.b[0].copy(), f.P[0].copy()  # snapshots: the kernel updates its arrays in place
 
+    def state_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As ``state()`` but the filter's own arrays, not copies: valid until the next propagate or update."""
+        f = self.filter
+        return f.q[0], f.b[0], f.P[0]
+
     def as_dict(self, system_id: int) -> dict:
         """The estimate for the recorder's ``/reference/estimate`` topic (numpy arrays for q, bias and the cov upper
         triangle, which the recorder's encoder writes as JSON arrays without a per-float Python conversion)."""

@@ -274,3 +274,39 @@ def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, 
         return [(ci.message_start_time, ci.message_end_time, ci.uncompressed_size, ci.compression,
                  sorted(ci.message_index_offsets)) for ci in indexes]
     assert chunk_view(contents[0][1]) == chunk_view(contents[1][1])
+
+
+def test_compiled_comparison_equals_its_python_code_bit_for_bit():
+    """The monitor's compiled comparison (gse.monitor._compare_numbers) gives exactly the numbers of the same code
+    run by Python, on random states and on the edge cases: negative, zero and NaN variances, a covariance that is
+    not positive definite, a quaternion with a negative scalar part."""
+    from gse.monitor import _compare_numbers
+
+    rng = np.random.default_rng(7)
+    cases = []
+    for k in range(300):
+        oq = rng.normal(size=4)
+        oq /= np.linalg.norm(oq)
+        rq = oq + rng.normal(scale=10.0 ** rng.uniform(-8, 0), size=4)
+        rq /= np.linalg.norm(rq)
+        L = rng.normal(size=(6, 6)) * 10.0 ** rng.uniform(-5, -2)
+        P = L @ L.T
+        C = rng.normal(size=(6, 6)) * 10.0 ** rng.uniform(-5, -2)
+        oc = list((C @ C.T)[np.triu_indices(6)])
+        if k % 7 == 0:
+            oc[0] = -abs(oc[0])  # negative variance
+        if k % 11 == 0:
+            oc[18] = float("nan")
+        if k % 13 == 0:
+            P[3, 3] = 0.0  # zero reference variance
+        if k % 5 == 0:
+            oq = -oq  # same rotation, other sign: the error vector must not flip
+        cases.append((tuple(oq.tolist()), tuple(rng.normal(scale=1e-3, size=3).tolist()), tuple(oc), rq,
+                      rng.normal(scale=1e-3, size=3), np.ascontiguousarray(P)))
+    for oq, ob, oc, rq, rb, P in cases:
+        a, b = np.zeros(24), np.zeros(24)
+        _compare_numbers(oq, ob, oc, rq, rb, P, a)
+        _compare_numbers.py_func(oq, ob, oc, rq, rb, P, b)
+        assert a.tobytes() == b.tobytes()  # bit for bit, NaNs included
+    flags = np.array([[_compare_numbers(*c, np.zeros(24))[i] for i in (5, 11, 18, 21)] for c in cases])
+    assert flags.min() == 0.0 and flags.max() == 1.0  # the edge cases were really exercised
