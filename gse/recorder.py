@@ -135,7 +135,7 @@ def _chunk_closer(writer: Writer, stream):
 
 
 _POSE = (b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"inertial",'
-         b'"pose":{"position":{"x":0.0,"y":0.0,"z":0.0},"orientation":{"x":%r,"y":%r,"z":%r,"w":%r}}}')
+         b'"pose":{"position":{"x":0.0,"y":0.0,"z":0.0},"orientation":{"x":%s,"y":%s,"z":%s,"w":%s}}}')
 
 
 def _stamp(ns: int) -> dict:
@@ -280,14 +280,20 @@ class Recorder:
 
     def _pose(self, topic: str, q, log_time_ns: int, publish_time_ns: int) -> None:
         """A ``foxglove.PoseInFrame`` of the body in ``inertial`` (orientation: ``mcap_schemas.foxglove_orientation``,
-        whose x, y, z, w are q1..q4 as they are — the fast path formats them directly)."""
-        x, y, z, w = q.tolist() if type(q) is np.ndarray else q
-        if math.isfinite(x + y + z + w):  # the common case (same bytes as encode_json: %r is float's shortest repr)
-            data = _POSE % (log_time_ns // 1_000_000_000, log_time_ns % 1_000_000_000, x, y, z, w)
-        else:
-            o = MS.foxglove_orientation([float(v) for v in (x, y, z, w)])
-            data = encode_json({"timestamp": _stamp(log_time_ns), "frame_id": "inertial",
-                                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": o}})
+        whose x, y, z, w are q1..q4 as they are). The four numbers are formatted by the JSON encoder in one call and
+        put in the template: the same bytes as ``encode_json`` of the whole message (tests/test_recorder.py)."""
+        if _orjson is not None:
+            try:
+                x, y, z, w = _orjson.dumps(q, option=_ORJSON_OPTS)[1:-1].split(b",")
+            except (TypeError, ValueError):
+                pass
+            else:
+                self._write(topic, log_time_ns, _POSE % (log_time_ns // 1_000_000_000, log_time_ns % 1_000_000_000,
+                                                         x, y, z, w), publish_time_ns)
+                return
+        o = MS.foxglove_orientation([float(v) for v in q])
+        data = encode_json({"timestamp": _stamp(log_time_ns), "frame_id": "inertial",
+                            "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": o}})
         self._write(topic, log_time_ns, data, publish_time_ns)
 
     # -- public API -----------------------------------------------------------------------------------------------

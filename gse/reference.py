@@ -32,6 +32,7 @@ from .mekf import Mekf
 
 _TRIU3 = np.triu_indices(3)
 _TRIU6 = np.triu_indices(6)
+_TRIU6_FLAT = _TRIU6[0] * 6 + _TRIU6[1]  # the same 21 entries of a flattened 6×6
 
 
 def sym_from_upper(values, n: int) -> np.ndarray:
@@ -192,7 +193,7 @@ class ReferenceFilter:
             "time_us": int(self.time_us),
             "q": f.q[0].copy(),
             "bias": f.b[0].copy(),
-            "cov": f.P[0][_TRIU6],
+            "cov": f.P[0].take(_TRIU6_FLAT),
             "nis": self.last_nis,
             "updates": int(self.filter.updates[0]),
             "rejected": int(self.filter.rejected[0]),

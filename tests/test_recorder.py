@@ -447,11 +447,15 @@ def test_flush_closes_the_open_chunk(tmp_path):
 
 
 def test_pose_fast_format_equals_json(tmp_path):
+    """Poses are put together from a template and the encoder's numbers: the bytes are those of encode_json of
+    the whole message (the encoder of every other message), for arrays and tuples, tiny, negative-zero, NaN."""
+    from gse.recorder import encode_json
     path = tmp_path / "run.mcap"
-    qs = [(0.1, -0.2, 0.3, 0.927), (1e-300, -0.0, 5e-324, 1.0), (float("nan"), 0.0, 0.0, 1.0)]
+    qs = [(0.1, -0.2, 0.3, 0.927), (1e-300, -0.0, 5e-324, 1.0), (float("nan"), 0.0, 0.0, 1.0),
+          (3.2e-05, 1e16, -1.5e-7, 0.5)]
     with Recorder(path, transport="mavlink") as rec:
         for i, q in enumerate(qs):
-            rec.reference({"time_us": i, "q": np.array(q)}, T0 + 1_000_000_007 * i)
+            rec.reference({"time_us": i, "q": np.array(q) if i % 2 else q}, T0 + 1_000_000_007 * i)
     with open(path, "rb") as f:
         got = [m.data for _, c, m in make_reader(f).iter_messages(topics=["/reference/estimate/pose"])]
     for i, (q, data) in enumerate(zip(qs, got)):
@@ -460,7 +464,7 @@ def test_pose_fast_format_equals_json(tmp_path):
         want = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "frame_id": "inertial",
                 "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": o}}
         assert json.loads(data) == want
-        assert data == json.dumps(want, separators=(",", ":")).encode()
+        assert data == encode_json(want)
 
 
 def test_metadata_added_during_the_run_is_read_back(tmp_path):
