@@ -6,7 +6,14 @@ Builds a tlog of ``--messages`` packets (default 1,000,000) in a temporary direc
 - ``pymavlink``: ``MAVLink.parse_buffer`` of the generated dialect over the packet bytes (the tlog's time stamps
   stripped beforehand, untimed), 4 KiB at a time: the bare library loop, no statistics, no sample objects;
 - ``ours (tlog)``: ``TlogSource`` over the file: reading, record framing, CRC, samples, validation, LinkStats;
-- ``ours (stream)``: ``MavlinkDecoder.feed`` over the same packet bytes as pymavlink, 4 KiB at a time.
+- ``ours (stream)``: ``MavlinkDecoder.feed`` over the same packet bytes as pymavlink, 4 KiB at a time;
+- ``bulk (tlog items)``: ``BulkTlogSource`` over the file: the same ``Received`` items and per-item stats as
+  ``TlogSource``, decoded a block (256 KiB) at a time by the compiled scanner and per-message-type numpy payload decode;
+- ``bulk (tlog samples)``: ``BulkTlogSource.sample_batches``: the same file decoded to samples (validated, stats
+  counted), a block at a time, without ``Received`` items;
+- ``bulk (stream)``: ``BulkMavlinkDecoder.feed`` over the packet bytes, 4 MiB at a time.
+
+Every path must produce the same number of samples; the bulk tlog paths must end with ``TlogSource``'s stats.
 
 Times are process CPU times (robust on a shared machine); each is run ``--rounds`` times, interleaved, and the
 best round is reported.
@@ -26,6 +33,8 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from decoders import mavlink_dialect as dialect  # noqa: E402
+from decoders.bulk_mavlink import BulkMavlinkDecoder, warm_up  # noqa: E402
+from decoders.bulk_sources import BulkTlogSource  # noqa: E402
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder  # noqa: E402
 from decoders.mavlink_sources import TlogSource, TlogWriter  # noqa: E402
 from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus  # noqa: E402
@@ -33,6 +42,7 @@ from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadSt
 SYS = 1
 T0_US = 1_765_000_000_000_000
 CHUNK = 4096
+BULK_CHUNK = 4 << 20
 
 
 def payload_stream(n: int):
@@ -101,6 +111,34 @@ def bench_stream(data: bytes) -> tuple[float, int, object]:
     return time.process_time() - t0, n, dec.stats
 
 
+def bench_bulk_items(path: str) -> tuple[float, int, object]:
+    t0 = time.process_time()
+    n = 0
+    with BulkTlogSource(path) as src:
+        for item in src:
+            n += len(item.samples)
+    return time.process_time() - t0, n, src.stats
+
+
+def bench_bulk_samples(path: str) -> tuple[float, int, object]:
+    t0 = time.process_time()
+    n = 0
+    with BulkTlogSource(path) as src:
+        for batch in src.sample_batches():
+            n += len(batch)
+    return time.process_time() - t0, n, src.stats
+
+
+def bench_bulk_stream(data: bytes) -> tuple[float, int, object]:
+    dec = BulkMavlinkDecoder()
+    n = 0
+    t0 = time.process_time()
+    for i in range(0, len(data), BULK_CHUNK):
+        n += len(dec.feed(data[i:i + BULK_CHUNK], 0))
+    n += len(dec.flush())
+    return time.process_time() - t0, n, dec.stats
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--messages", type=int, default=1_000_000)
@@ -112,21 +150,33 @@ def main(argv=None) -> int:
         data = build(path, args.messages)
         print("built %s: %d messages, %.1f MB, in %.1f s" % (os.path.basename(path), args.messages,
                                                              os.path.getsize(path) / 1e6, time.process_time() - t0))
-        best = {"p": 0.0, "t": 0.0, "s": 0.0}
+        warm_up()  # compile (or load) the bulk kernels before timing
+        best = {"p": 0.0, "t": 0.0, "s": 0.0, "bi": 0.0, "bs": 0.0, "bst": 0.0}
         for _ in range(args.rounds):
             tp, np_ = bench_pymavlink(data)
             tt, nt, st_t = bench_tlog(path)
             ts, ns, st_s = bench_stream(data)
-            assert np_ == nt == ns == args.messages, (np_, nt, ns)
+            tbi, nbi, st_bi = bench_bulk_items(path)
+            tbs, nbs, st_bs = bench_bulk_samples(path)
+            tbst, nbst, st_bst = bench_bulk_stream(data)
+            assert np_ == nt == ns == nbi == nbs == nbst == args.messages, (np_, nt, ns, nbi, nbs, nbst)
             assert st_t.bytes_skipped == 0 and st_t.lost_packets == 0 and not st_t.rejected
-            for k, rate in (("p", np_ / tp), ("t", nt / tt), ("s", ns / ts)):
+            assert st_bi == st_t and st_bs == st_t and st_bst == st_s, "bulk stats differ from the reference's"
+            rates = {"p": np_ / tp, "t": nt / tt, "s": ns / ts, "bi": nbi / tbi, "bs": nbs / tbs, "bst": nbst / tbst}
+            for k, rate in rates.items():
                 best[k] = max(best[k], rate)
-            print("round: pymavlink %.0f, tlog %.0f, stream %.0f msgs/s" % (np_ / tp, nt / tt, ns / ts))
+            print("round: pymavlink %(p).0f, tlog %(t).0f, stream %(s).0f, bulk tlog items %(bi).0f, "
+                  "bulk tlog samples %(bs).0f, bulk stream %(bst).0f msgs/s" % rates)
     rp = best["p"]
-    print("%-40s %12s %8s" % ("decoder (best of %d rounds)" % args.rounds, "msgs/s", "ratio"))
-    print("%-40s %12.0f %8.2f" % ("pymavlink parse_buffer (bare loop)", rp, 1.0))
-    print("%-40s %12.0f %8.2f" % ("ours: TlogSource file path + stats", best["t"], best["t"] / rp))
-    print("%-40s %12.0f %8.2f" % ("ours: MavlinkDecoder.feed + stats", best["s"], best["s"] / rp))
+    print("%-48s %12s %8s %8s" % ("decoder (best of %d rounds, CPU time)" % args.rounds, "msgs/s", "ratio",
+                                  "vs tlog"))
+    for label, k in (("peer: pymavlink parse_buffer (bare loop)", "p"),
+                     ("ours: TlogSource file path + stats", "t"),
+                     ("ours: MavlinkDecoder.feed + stats", "s"),
+                     ("ours: BulkTlogSource items + stats", "bi"),
+                     ("ours: BulkTlogSource.sample_batches + stats", "bs"),
+                     ("ours: BulkMavlinkDecoder.feed (4 MiB) + stats", "bst")):
+        print("%-48s %12.0f %8.2f %8.2f" % (label, best[k], best[k] / rp, best[k] / best["t"]))
     print("stats (tlog): " + ", ".join("%s=%s" % kv for kv in st_t.as_dict().items() if kv[1]))
     return 0
 

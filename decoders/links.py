@@ -79,8 +79,10 @@ def open_source(spec: str, *, limits=None, signing_key=None, **kw) -> Source:
     if scheme == "serial":
         device, baud = _serial(rest, spec)
         return ms.SerialSource(device, baud, limits=limits, signing_key=signing_key, **kw)
-    if spec.lower().endswith(".tlog"):
-        return ms.TlogSource(spec, limits=limits, signing_key=signing_key, **kw)
+    if spec.lower().endswith(".tlog"):  # read in blocks; item for item what ms.TlogSource (the reference) yields
+        from .bulk_sources import BulkTlogSource
+
+        return BulkTlogSource(spec, limits=limits, signing_key=signing_key, **kw)
     if spec.startswith("/dev/") or spec.upper().startswith("COM"):
         device, baud = _serial(spec, spec)
         return ms.SerialSource(device, baud, limits=limits, signing_key=signing_key, **kw)

@@ -15,6 +15,23 @@ from .links import describe_links
 DOC = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
 
 
+#: The bulk path's section: what it is and how it is checked.
+BULK_PATH = (
+    "Recorded `.tlog` files are decoded by a bulk path that follows the same rules. `decoders/bulk_mavlink.py`"
+    " reads the message layouts from this XML with pymavlink's own parser (`mavparse`): per message a numpy"
+    " structured dtype of the wire payload (wire order, little-endian) and its crc_extra, checked against the"
+    " generated codec. A compiled scanner (numba) frames whole buffers with rules 1-5 above (signatures are"
+    " verified by `MavlinkDecoder`'s own check), the payloads of each message type are zero-extended or cut to the"
+    " wire size and decoded in one numpy operation, and every sample passes the same `Validator`."
+    " `decoders.bulk_sources.BulkTlogSource`, what `open_source` opens for `.tlog`, reads the file in blocks and yields"
+    " the same items with the same statistics after each one as `TlogSource`, the per-record reference."
+    " `tests/test_bulk_mavlink.py` checks the bulk path frame for frame (msgid, sysid, compid, seq, every field)"
+    " against pymavlink's `parse_buffer`, sample for sample and counter for counter against `MavlinkDecoder` on"
+    " clean, corrupted, MAVLink 1 and signed streams (right key, wrong key, unsigned, replayed), and item for item"
+    " against `TlogSource` (including a whole station run with the same summary and log)."
+)
+
+
 def _cell(text: str) -> str:
     return " ".join(str(text).split()).replace("|", "\\|")
 
@@ -74,6 +91,7 @@ def protocol_markdown() -> str:
                 continue
             out.append("| %d | %s | %s |" % (entry.value, entry.name, _cell(entry.description)))
     out += ["", "### Decoder accounting (decoders.mavlink)", "", _docstring_body(), "",
+            "### Bulk decode path (decoders.bulk_mavlink)", "", BULK_PATH, "",
             "### Connection strings (decoders.links.open_source)", "", "```", describe_links(), "```"]
     out += [
         "",

@@ -1,0 +1,692 @@
+"""Bulk MAVLink decode path: whole buffers of a recorded file framed by a compiled scanner, payloads decoded per
+message type with numpy, the same samples and the same ``LinkStats`` as ``decoders.mavlink.MavlinkDecoder``.
+
+Layouts come from the dialect XML (``gse_payload.xml`` and its includes) through pymavlink's own parser
+(``mavparse.MAVXML``): per message id a little-endian numpy structured dtype of the wire payload (fields in wire
+order, arrays as sub-arrays) and crc_extra; ``tests/test_bulk_mavlink.py`` checks both against the mavgen-generated
+``decoders.mavlink_dialect``.
+
+The bulk path is the fast twin of ``MavlinkDecoder`` (the readable reference) and follows its accounting rules 1-5
+exactly (see ``decoders.mavlink``):
+
+- ``_scan_segments`` (numba, compiled once and cached) walks a uint8 buffer: marker search, candidate checks in the
+  reference's order (incompat flags, completeness, known id, X.25 CRC with crc_extra), MAVLink 1 frames too, a
+  failed candidate gives up its marker byte only. It returns per CRC-valid frame offset, length, msgid, sysid,
+  compid, seq, flags, and per segment the cumulative frame, CRC-failure and unknown-id counts.
+- With a signing key each CRC-valid frame is verified in Python by ``MavlinkDecoder._check_signature`` itself
+  (same reasons, same replay rules); without one every CRC-valid frame is accepted.
+- ``_seq_gaps`` (numba) counts the sequence gaps per (sysid, compid) over the accepted frames.
+- Per message id the accepted frames' payloads are gathered into one zero-extended / cut ``(N, size)`` uint8 block
+  (one compiled copy), viewed as the structured dtype, and turned into samples column by column (``tolist`` for a
+  scalar field, one ``struct.iter_unpack`` of the contiguous column for an array field: the same Python ints and
+  floats the reference's ``struct`` unpack gives), with the field mapping of ``decoders.mavlink._converters``;
+  every sample then goes through the same ``Validator`` in frame order.
+
+Positions and lengths are in bytes; tlog time stamps are µs since the Unix epoch (uint64).
+
+``BulkMavlinkDecoder`` is a drop-in for ``MavlinkDecoder.feed``/``flush`` (same samples, same stats for any split
+of a stream); ``decoders.bulk_sources.BulkTlogSource`` reads ``.tlog`` files with it, item for item like
+``TlogSource``.
+"""
+
+from __future__ import annotations
+
+import gc
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .mavlink import MavlinkDecoder
+from .samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
+from .stats import LinkStats
+from .validate import Limits, Validator
+
+try:  # pragma: no cover - exercised by whichever environment runs it
+    from numba import njit
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+    def njit(*args, **kwargs):
+        if args and callable(args[0]):
+            return args[0]
+        return lambda f: f
+
+
+_JIT = dict(cache=True, nogil=True)
+XML = Path(__file__).with_name("gse_payload.xml")
+STX_V2 = 0xFD
+STX_V1 = 0xFE
+#: tlog look-ahead (bytes): a record (8 + at most 280) and the next record's header, what a record decision reads;
+#: the same as ``decoders.mavlink_sources._LOOKAHEAD``.
+TLOG_LOOKAHEAD = 8 + 280 + 8 + 10 + 14
+_UMAX = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+_NUMPY_TYPE = {"int8_t": "i1", "uint8_t": "u1", "int16_t": "<i2", "uint16_t": "<u2", "int32_t": "<i4",
+               "uint32_t": "<u4", "int64_t": "<i8", "uint64_t": "<u8", "float": "<f4", "double": "<f8",
+               "char": "S1"}
+
+
+# ------------------------------------------------------------------------------------------------ layouts
+@dataclass(frozen=True)
+class Layout:
+    """The wire payload of one message: ``dtype`` (structured, little-endian, fields in wire order; itemsize = wire
+    size in bytes, extensions included) and ``crc_extra``, both from the dialect XML."""
+
+    msgid: int
+    name: str
+    dtype: np.dtype
+    crc_extra: int
+    fieldnames: tuple  # wire order
+    lengths: tuple  # array length per field, 1 for a scalar
+
+
+def _xml_files(path: Path) -> list:
+    """``path`` and the files it includes (recursively, relative to the including file), each once."""
+    from pymavlink.generator import mavparse
+
+    out, seen, todo = [], set(), [Path(path).resolve()]
+    while todo:
+        p = todo.pop(0)
+        if p in seen:
+            continue
+        seen.add(p)
+        x = mavparse.MAVXML(str(p), mavparse.PROTOCOL_2_0)
+        out.append(x)
+        todo += [(p.parent / inc).resolve() for inc in x.include]
+    return out
+
+
+def load_layouts(path=XML) -> dict:
+    """Message id -> ``Layout`` for every message of the dialect XML ``path`` and its includes."""
+    layouts = {}
+    for x in _xml_files(path):
+        for m in x.message:
+            fields, names, lengths = [], [], []
+            for f in m.ordered_fields:
+                base = _NUMPY_TYPE[f.type]
+                n = f.array_length
+                if f.type == "char":
+                    fields.append((f.name, "S%d" % max(n, 1)))
+                elif n:
+                    fields.append((f.name, base, (n,)))
+                else:
+                    fields.append((f.name, base))
+                names.append(f.name)
+                lengths.append(max(n, 1) if f.type != "char" else 1)
+            dt = np.dtype(fields)
+            if dt.itemsize != m.wire_length:
+                raise ValueError("%s: dtype of %d bytes, wire length %d" % (m.name, dt.itemsize, m.wire_length))
+            layouts[m.id] = Layout(m.id, m.name, dt, m.crc_extra, tuple(names), tuple(lengths))
+    return layouts
+
+
+LAYOUTS = load_layouts()
+_IDS = np.array(sorted(LAYOUTS), dtype=np.int64)
+_EXTRAS = np.array([LAYOUTS[i].crc_extra for i in sorted(LAYOUTS)], dtype=np.int64)
+
+
+def _crc_table() -> np.ndarray:
+    """X.25 (CRC-16/MCRF4XX) byte table: ``crc' = (crc >> 8) ^ T[(crc ^ b) & 0xFF]`` is one step of MAVLink's
+    ``crc_accumulate`` (tmp = b ^ crc_lo; tmp ^= tmp << 4; crc = crc >> 8 ^ tmp << 8 ^ tmp << 3 ^ tmp >> 4)."""
+    t = np.arange(256, dtype=np.int64)
+    u = (t ^ (t << 4)) & 0xFF
+    return (((u << 8) ^ (u << 3) ^ (u >> 4)) & 0xFFFF).astype(np.int64)
+
+
+_CRC_TABLE = _crc_table()
+
+
+# ------------------------------------------------------------------------------------------------ compiled parts
+@njit(**_JIT)
+def _scan_segments(buf, seg_start, seg_end, final, ids, extras, table,
+                   f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags, seg_frames, seg_crc, seg_unknown):
+    """Frame every segment ``buf[seg_start[k]:seg_end[k]]`` as one ``MavlinkDecoder`` scan of those bytes (rules 1-2
+    of decoders.mavlink; ``final``: an incomplete candidate fails instead of being held). CRC-valid frames go to the
+    ``f_*`` arrays (offsets into ``buf``); ``seg_frames``/``seg_crc``/``seg_unknown`` get the running totals at each
+    segment's end. Returns ``(frames, held)``: ``held`` is where an incomplete frame starts in the last segment
+    (not final), else -1."""
+    nf = 0
+    crc_fail = 0
+    unknown = 0
+    held = -1
+    nids = ids.shape[0]
+    for k in range(seg_start.shape[0]):
+        pos = seg_start[k]
+        e = seg_end[k]
+        while pos < e:
+            b = buf[pos]
+            if b != STX_V2 and b != STX_V1:
+                pos += 1
+                continue
+            i = pos
+            if b == STX_V2:
+                if e - i < 10:
+                    if final:
+                        pos += 1
+                        continue
+                    held = i
+                    break
+                plen = np.int64(buf[i + 1])
+                flags = np.int64(buf[i + 2])
+                if flags & 0xFE:
+                    pos += 1
+                    continue
+                hlen = 10
+                flen = 12 + plen + (13 if flags else 0)
+                msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+                seq = buf[i + 4]
+                sysid = buf[i + 5]
+                compid = buf[i + 6]
+            else:
+                if e - i < 6:
+                    if final:
+                        pos += 1
+                        continue
+                    held = i
+                    break
+                plen = np.int64(buf[i + 1])
+                flags = np.int64(0)
+                hlen = 6
+                flen = 8 + plen
+                msgid = np.int64(buf[i + 5])
+                seq = buf[i + 2]
+                sysid = buf[i + 3]
+                compid = buf[i + 4]
+            if e - i < flen:
+                if final:
+                    pos += 1
+                    continue
+                held = i
+                break
+            x = -1
+            for j in range(nids):
+                if ids[j] == msgid:
+                    x = j
+                    break
+            if x < 0:
+                unknown += 1
+                pos += 1
+                continue
+            end = i + hlen + plen
+            crc = np.int64(0xFFFF)
+            for j in range(i + 1, end):
+                crc = (crc >> 8) ^ table[(crc ^ buf[j]) & 0xFF]
+            crc = (crc >> 8) ^ table[(crc ^ extras[x]) & 0xFF]
+            if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+                crc_fail += 1
+                pos += 1
+                continue
+            f_off[nf] = i
+            f_len[nf] = flen
+            f_msgid[nf] = msgid
+            f_sys[nf] = sysid
+            f_comp[nf] = compid
+            f_seq[nf] = seq
+            f_flags[nf] = flags
+            nf += 1
+            pos = i + flen
+        seg_frames[k] = nf
+        seg_crc[k] = crc_fail
+        seg_unknown[k] = unknown
+    return nf, held
+
+
+@njit(**_JIT)
+def _seq_gaps(f_sys, f_comp, f_seq, accepted, last_seq, gaps):
+    """Rule 4: ``gaps[f] = (seq - last - 1) mod 256`` per accepted frame against the last accepted seq of its
+    (sysid, compid) (``last_seq[sysid << 8 | compid]``, -1 for none, updated); 0 for the others."""
+    for f in range(f_sys.shape[0]):
+        if not accepted[f]:
+            gaps[f] = 0
+            continue
+        key = (np.int64(f_sys[f]) << 8) | np.int64(f_comp[f])
+        s = np.int64(f_seq[f])
+        last = last_seq[key]
+        gaps[f] = ((s - last - 1) & 0xFF) if last >= 0 else 0
+        last_seq[key] = s
+
+
+@njit(**_JIT)
+def _gather(buf, off, size):
+    """``(N, size)`` uint8: the payload of the frame at each ``off``, zero-extended or cut to ``size`` bytes."""
+    n = off.shape[0]
+    out = np.zeros((n, size), np.uint8)
+    for r in range(n):
+        o = off[r]
+        plen = np.int64(buf[o + 1])
+        h = o + (10 if buf[o] == STX_V2 else 6)
+        m = plen if plen < size else size
+        for j in range(m):
+            out[r, j] = buf[h + j]
+    return out
+
+
+@njit(**_JIT)
+def _be64(buf, p):
+    t = np.uint64(0)
+    for j in range(8):
+        t = (t << np.uint64(8)) | np.uint64(buf[p + j])
+    return t
+
+
+@njit(**_JIT)
+def _record_len(buf, p, n, eof, has_last, last_us, step_mag, step_neg):
+    """``TlogSource._record_at``: the frame length of a plausible tlog record at ``p``, else 0. Time stamps are
+    uint64 µs; plausible is ``last - 3600 s <= t <= last + step`` (step = ±``step_mag``), or the next record
+    follows right behind (a clock reset)."""
+    if p + 9 > n:
+        return 0
+    stx = buf[p + 8]
+    if stx == STX_V2:
+        if p + 18 > n:
+            return 0
+        flags = np.int64(buf[p + 10])
+        if flags & 0xFE:
+            return 0
+        flen = 12 + np.int64(buf[p + 9]) + (13 if flags else 0)
+    elif stx == STX_V1:
+        if p + 14 > n:
+            return 0
+        flen = 8 + np.int64(buf[p + 9])
+    else:
+        return 0
+    if p + 8 + flen > n:
+        return 0
+    if has_last:
+        t = _be64(buf, p)
+        hour = np.uint64(3_600_000_000)
+        lo = last_us - hour if last_us >= hour else np.uint64(0)
+        hi = np.uint64(0)
+        ok = True
+        if step_neg:
+            if last_us < step_mag:
+                ok = False
+            else:
+                hi = last_us - step_mag
+        else:
+            hi = last_us + step_mag if last_us <= _UMAX - step_mag else _UMAX
+        if ok:
+            ok = lo <= t and t <= hi
+        if not ok:
+            q = p + 8 + flen
+            if not ((q == n and eof) or (q + 8 < n and (buf[q + 8] == STX_V2 or buf[q + 8] == STX_V1))):
+                return 0
+    return flen
+
+
+@njit(**_JIT)
+def _segment_tlog(buf, eof, pos, gq, has_last, last_us, step_mag, step_neg, s_start, s_end, s_time, s_kind):
+    """Cut ``buf`` from ``pos`` into the items ``TlogSource.read`` yields: a record (kind 1: its packet, time = its
+    time stamp) or a garbage run up to the next plausible record (kind 0, time = the last record's or 0). ``gq >= 0``:
+    a garbage run starts at ``pos`` and its record search resumes at ``gq``. Stops where a decision would need bytes
+    beyond ``buf`` (unless ``eof``) or when the item arrays are full. Returns
+    ``(items, pos, gq, has_last, last_us, done)``."""
+    n = buf.shape[0]
+    cap = s_start.shape[0]
+    ni = 0
+    while ni < cap:
+        if gq >= 0:
+            q = gq
+            found = False
+            while True:
+                if q + TLOG_LOOKAHEAD > n and not eof:
+                    break
+                if q >= n or _record_len(buf, q, n, eof, has_last, last_us, step_mag, step_neg) > 0:
+                    found = True
+                    break
+                q += 1
+            if not found:
+                return ni, pos, q, has_last, last_us, False
+            s_start[ni] = pos
+            s_end[ni] = q
+            s_time[ni] = last_us if has_last else np.uint64(0)
+            s_kind[ni] = 0
+            ni += 1
+            pos = q
+            gq = -1
+            continue
+        if pos + TLOG_LOOKAHEAD > n and not eof:
+            return ni, pos, -1, has_last, last_us, False
+        if pos >= n:
+            return ni, pos, -1, has_last, last_us, True
+        flen = _record_len(buf, pos, n, eof, has_last, last_us, step_mag, step_neg)
+        if flen > 0:
+            t = _be64(buf, pos)
+            s_start[ni] = pos + 8
+            s_end[ni] = pos + 8 + flen
+            s_time[ni] = t
+            s_kind[ni] = 1
+            ni += 1
+            has_last = True
+            last_us = t
+            pos += 8 + flen
+        else:
+            gq = pos + 1
+    return ni, pos, gq, has_last, last_us, False
+
+
+# ------------------------------------------------------------------------------------------------ frames
+@dataclass
+class FrameTable:
+    """CRC-valid frames of a scan (offsets into the scanned buffer, bytes) and the scan's counters."""
+
+    offset: np.ndarray  # int64, position of the marker
+    length: np.ndarray  # int64, frame length in bytes (header, payload, CRC, signature)
+    msgid: np.ndarray  # int64
+    sysid: np.ndarray  # uint8
+    compid: np.ndarray  # uint8
+    seq: np.ndarray  # uint8
+    flags: np.ndarray  # uint8, MAVLink 2 incompat flags (0x01 signed); 0 for MAVLink 1
+    crc_failures: int = 0
+    unknown_ids: int = 0
+    held: int = -1  # where an incomplete frame starts (scan not final), else -1
+
+    def __len__(self) -> int:
+        return len(self.offset)
+
+
+def _frame_arrays(cap: int) -> tuple:
+    return (np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.uint8),
+            np.empty(cap, np.uint8), np.empty(cap, np.uint8), np.empty(cap, np.uint8))
+
+
+def scan_segments(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, final: bool = True):
+    """Frame the segments ``arr[starts[k]:ends[k]]`` (each scanned as a whole, like one ``feed`` + ``flush`` when
+    ``final``); returns the ``FrameTable`` and the per-segment running totals (frames, CRC failures, unknown ids)."""
+    k = len(starts)
+    total = int((ends - starts).sum()) if k else 0
+    cap = total // 8 + 2  # accepted frames are disjoint and at least 8 bytes long
+    fa = _frame_arrays(cap)
+    sf, sc, su = np.empty(k, np.int64), np.empty(k, np.int64), np.empty(k, np.int64)
+    nf, held = _scan_segments(arr, starts, ends, final, _IDS, _EXTRAS, _CRC_TABLE, *fa, sf, sc, su)
+    tab = FrameTable(*(a[:nf] for a in fa), crc_failures=int(sc[-1]) if k else 0,
+                     unknown_ids=int(su[-1]) if k else 0, held=int(held))
+    return tab, sf, sc, su
+
+
+def scan_frames(data: bytes, final: bool = True) -> FrameTable:
+    """The CRC-valid frames of the byte stream ``data`` (one ``MavlinkDecoder`` scan; ``final``: as after
+    ``flush()``) and its CRC-failure / unknown-id counts. Without a signing key these are the accepted frames."""
+    arr = np.frombuffer(data, np.uint8)
+    tab, _, _, _ = scan_segments(arr, np.zeros(1, np.int64), np.full(1, len(arr), np.int64), final)
+    return tab
+
+
+def payload_records(data: bytes, table: FrameTable, msgid: int, select: np.ndarray | None = None) -> np.ndarray:
+    """The payloads of ``table``'s frames of ``msgid`` (optionally only where ``select``) as one structured array
+    of the message's ``Layout.dtype``: zero-extended (MAVLink 2 truncation) or cut to the wire size."""
+    arr = data if isinstance(data, np.ndarray) else np.frombuffer(data, np.uint8)
+    mask = table.msgid == msgid
+    if select is not None:
+        mask &= select
+    lay = LAYOUTS[msgid]
+    block = _gather(arr, table.offset[mask], lay.dtype.itemsize)
+    return block.view(lay.dtype).reshape(len(block))
+
+
+# ------------------------------------------------------------------------------------------------ samples
+def _maker(cls, names):
+    """A constructor for the frozen, slotted sample dataclass ``cls`` that sets its slots directly (the same object
+    as ``cls(...)``, about twice as fast), one closure per field count, no generated code."""
+    new = object.__new__
+    s = [cls.__dict__[n].__set__ for n in names]
+    if len(s) == 2:
+        s0, s1 = s
+
+        def make(a0, a1):
+            o = new(cls)
+            s0(o, a0)
+            s1(o, a1)
+            return o
+    elif len(s) == 5:
+        s0, s1, s2, s3, s4 = s
+
+        def make(a0, a1, a2, a3, a4):
+            o = new(cls)
+            s0(o, a0)
+            s1(o, a1)
+            s2(o, a2)
+            s3(o, a3)
+            s4(o, a4)
+            return o
+    elif len(s) == 6:
+        s0, s1, s2, s3, s4, s5 = s
+
+        def make(a0, a1, a2, a3, a4, a5):
+            o = new(cls)
+            s0(o, a0)
+            s1(o, a1)
+            s2(o, a2)
+            s3(o, a3)
+            s4(o, a4)
+            s5(o, a5)
+            return o
+    elif len(s) == 7:
+        s0, s1, s2, s3, s4, s5, s6 = s
+
+        def make(a0, a1, a2, a3, a4, a5, a6):
+            o = new(cls)
+            s0(o, a0)
+            s1(o, a1)
+            s2(o, a2)
+            s3(o, a3)
+            s4(o, a4)
+            s5(o, a5)
+            s6(o, a6)
+            return o
+    elif len(s) == 8:
+        s0, s1, s2, s3, s4, s5, s6, s7 = s
+
+        def make(a0, a1, a2, a3, a4, a5, a6, a7):
+            o = new(cls)
+            s0(o, a0)
+            s1(o, a1)
+            s2(o, a2)
+            s3(o, a3)
+            s4(o, a4)
+            s5(o, a5)
+            s6(o, a6)
+            s7(o, a7)
+            return o
+    else:
+        return cls
+    return make
+
+
+#: Sample type -> (message name, message field per sample field; "@sysid" = the frame's system id): the mapping
+#: of ``decoders.mavlink._converters``.
+SAMPLE_FIELDS = {
+    GyroSample: ("GSE_GYRO_RAW", ("@sysid", "time_usec", "counter", "rates", "status", "temperature")),
+    AcsAttitude: ("GSE_ACS_ATTITUDE", ("@sysid", "time_usec", "acs_time_usec", "q", "cov", "counter")),
+    OnboardEstimate: ("GSE_ONBOARD_ESTIMATE",
+                      ("@sysid", "time_usec", "q", "bias", "cov", "gyros_in_use", "status")),
+    PayloadStatus: ("GSE_PAYLOAD_STATUS", ("@sysid", "time_usec", "mode", "gyro_count", "acs_accepted",
+                                           "acs_rejected", "resets", "cpu_load")),
+    AcsStimulus: ("GSE_ACS_STIMULUS", ("target_system", "acs_time_usec", "q", "cov", "counter")),
+    FilterReset: ("GSE_FILTER_RESET", ("target_system", "what")),
+}
+_STRUCT_CODE = {"i1": "b", "u1": "B", "<i2": "h", "<u2": "H", "<i4": "i", "<u4": "I", "<i8": "q", "<u8": "Q",
+                "<f4": "f", "<f8": "d"}
+
+
+def _column_reader(dtype: np.dtype, name: str):
+    """Structured array -> list of Python values of field ``name``: ``tolist`` for a scalar field; for an array
+    field the contiguous column read by one ``struct.iter_unpack`` (tuples of the values ``struct`` gives the
+    reference decoder, without a list per row)."""
+    sub = dtype.fields[name][0]
+    if not sub.shape:
+        return lambda rec: rec[name].tolist()
+    code = _STRUCT_CODE.get(sub.base.str.replace("|", ""))
+    if code is None:  # not in any dialect message we decode to samples
+        return lambda rec: list(map(tuple, rec[name].tolist()))
+    unpacker = struct.Struct("<%d%s" % (int(np.prod(sub.shape)), code))
+    return lambda rec: list(unpacker.iter_unpack(np.ascontiguousarray(rec[name]).data.cast("B")))
+
+
+def _columns(rec: np.ndarray, sysids: list, readers: tuple) -> list:
+    return [sysids if r is None else r(rec) for r in readers]
+
+
+def _sample_makers() -> dict:
+    """Message id -> (sample type, fast constructor, one column reader per sample field, None = frame sysid)."""
+    id_of = {lay.name: mid for mid, lay in LAYOUTS.items()}
+    out = {}
+    for cls, (name, cols) in SAMPLE_FIELDS.items():
+        dt = LAYOUTS[id_of[name]].dtype
+        out[id_of[name]] = (cls, _maker(cls, list(cls.__dataclass_fields__)),
+                            tuple(None if c == "@sysid" else _column_reader(dt, c) for c in cols))
+    return out
+
+
+_SAMPLE_OF = _sample_makers()
+
+
+def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
+    """One entry per frame of ``tab``: its sample (accepted frames of the payload messages), else None. One gather
+    and one structured view per message type; values are the Python ints/floats ``struct`` would give."""
+    out = [None] * len(tab)
+    paused = gc.isenabled()
+    if paused:  # no cycles are made here; a collection every 700 new tuples would cost ~40 % of the conversion
+        gc.disable()
+    try:
+        for mid, (cls, make, readers) in _SAMPLE_OF.items():
+            idx = np.flatnonzero((tab.msgid == mid) & accepted)
+            if not len(idx):
+                continue
+            block = _gather(arr, tab.offset[idx], LAYOUTS[mid].dtype.itemsize)
+            rec = block.view(LAYOUTS[mid].dtype).reshape(len(idx))
+            made = list(map(make, *_columns(rec, tab.sysid[idx].tolist(), readers)))
+            for i, s in zip(idx.tolist(), made):
+                out[i] = s
+    finally:
+        if paused:
+            gc.enable()
+    return out
+
+
+class _FrameState:
+    """What carries from one buffer to the next: signing state (a ``MavlinkDecoder``, whose ``_check_signature``
+    decides), the last sequence number per (sysid, compid), the validator."""
+
+    def __init__(self, decoder: MavlinkDecoder) -> None:
+        self.decoder = decoder
+        self.last_seq = np.full(1 << 16, -1, np.int64)
+
+    def accept(self, data: bytes, tab: FrameTable):
+        """Rules 3-4 for the frames of ``tab`` (offsets into ``data``): (accepted mask, signing reason per frame or
+        None without a key, sequence gap per frame)."""
+        n = len(tab)
+        dec = self.decoder
+        if dec._key is None:
+            accepted = np.ones(n, np.bool_)
+            reasons = None
+        else:
+            check = dec._check_signature
+            reasons = [check(data, i, i + ln, fl, s, c) for i, ln, fl, s, c in
+                       zip(tab.offset.tolist(), tab.length.tolist(), tab.flags.tolist(), tab.sysid.tolist(),
+                           tab.compid.tolist())]
+            accepted = np.fromiter((r == "accepted" for r in reasons), np.bool_, n)
+        gaps = np.empty(n, np.int64)
+        _seq_gaps(tab.sysid, tab.compid, tab.seq, accepted, self.last_seq, gaps)
+        return accepted, reasons, gaps
+
+
+def _validate(st: LinkStats, check, fs: list, sysids: list, lo: int, hi: int, out: list) -> None:
+    """Rule 5's validation for frames ``lo..hi-1`` in order, exactly as ``MavlinkDecoder._scan`` counts it."""
+    counts = st.counts
+    for f in range(lo, hi):
+        s = fs[f]
+        if s is None:
+            continue
+        reason = check(s)
+        name = type(s).__name__
+        if reason is None:
+            counts[name] += 1
+            out.append(s)
+        else:
+            _reject(st, name, sysids[f], s, reason)
+
+
+def _reject(st: LinkStats, name: str, sysid: int, s, reason: str) -> None:
+    """Count a sample the validator rejected, as ``MavlinkDecoder._scan`` does (``sysid``: the frame's)."""
+    st.rejected[reason] += 1
+    st.rejected_by_source["%s/%d" % (name, sysid)] += 1
+    st.rejected_log.append((name, sysid, getattr(s, "time_us", None), reason))
+
+
+class BulkMavlinkDecoder:
+    """``MavlinkDecoder`` with the bulk path: ``feed``/``flush`` give the same samples and the same ``stats`` for
+    any split of a stream; each call frames and decodes its whole buffer at once."""
+
+    def __init__(self, limits: Limits | None = None, signing_key=None, *, validator: Validator | None = None):
+        self._ref = MavlinkDecoder(limits, signing_key, validator=validator)  # signing state and the validator
+        self.stats = self._ref.stats
+        self.validator = self._ref.validator
+        self._state = _FrameState(self._ref)
+        self._buf = b""
+
+    def __repr__(self) -> str:  # never show the key
+        return "BulkMavlinkDecoder(signing=%s)" % ("on" if self._ref._key else "off")
+
+    @property
+    def pending(self) -> int:
+        """Bytes held for an incomplete frame."""
+        return len(self._buf)
+
+    def feed(self, data: bytes, rx_time_ns: int = 0) -> list:
+        """Decode ``data``; returns the accepted samples. An incomplete frame at the end is held."""
+        self.stats.bytes_in += len(data)
+        if type(data) is not bytes:
+            data = bytes(data)
+        return self._decode(self._buf + data if self._buf else data, False)
+
+    def flush(self) -> list:
+        """End of stream: decode what can be decoded from held bytes, count the rest as skipped."""
+        return self._decode(self._buf, True)
+
+    def _decode(self, buf: bytes, final: bool) -> list:
+        st = self.stats
+        arr = np.frombuffer(buf, np.uint8)
+        tab, _, _, _ = scan_segments(arr, np.zeros(1, np.int64), np.full(1, len(arr), np.int64), final)
+        pos = len(buf) if tab.held < 0 else tab.held
+        accepted, reasons, gaps = self._state.accept(buf, tab)
+        decoded = int(tab.length[accepted].sum())
+        st.crc_failures += tab.crc_failures
+        st.unknown_ids += tab.unknown_ids
+        st.frames_in += len(tab)
+        st.bytes_decoded += decoded
+        st.bytes_skipped += pos - decoded
+        if reasons is not None:
+            st.signing.update(reasons)
+        _count_gaps(st, tab, gaps)
+        out: list = []
+        _validate(st, self.validator.check, samples_of(arr, tab, accepted), tab.sysid.tolist(), 0, len(tab), out)
+        self._buf = buf[pos:]
+        st.bytes_pending = len(self._buf)
+        return out
+
+
+def _count_gaps(st: LinkStats, tab: FrameTable, gaps: np.ndarray, lo: int = 0, hi: int | None = None) -> None:
+    idx = np.flatnonzero(gaps[lo:hi]) + lo
+    for f, g in zip(idx.tolist(), gaps[idx].tolist()):
+        st.lost_packets += g
+        st.lost_by_stream["%d/%d" % (int(tab.sysid[f]), int(tab.compid[f]))] += g
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the scanner, the tlog segmenter and the gather now, on a tiny buffer."""
+    from .mavlink import MavlinkEncoder
+
+    pkt = MavlinkEncoder(1, 1).heartbeat()
+    dec = BulkMavlinkDecoder()
+    dec.feed(pkt + pkt[:5])
+    dec.flush()
+    rec = np.frombuffer(b"\0" * 7 + b"\1" + pkt, np.uint8)
+    one = np.zeros(4, np.int64)
+    _segment_tlog(rec, True, 0, -1, False, np.uint64(0), np.uint64(1), False, one, one.copy(),
+                  np.zeros(4, np.uint64), np.zeros(4, np.uint8))
+    samples_of(np.frombuffer(pkt, np.uint8), scan_frames(pkt), np.ones(1, np.bool_))
