@@ -218,10 +218,24 @@ class Station:
             rx = self._last_rx_ns
         if rec is not None and item.raw:
             rec.raw(item)
-        touched: dict[int, PayloadChannel] = {}  # insertion-ordered: deterministic across payloads
         st = self.link_stats
         tag = (rx, LinkSnapshot(st.frames_in, st.lost_packets, st.crc_failures, st.malformed))
-        for s in item.samples:
+        samples = item.samples
+        log = st.rejected_log
+        if len(samples) == 1 and not log:  # the common case: one sample per raw unit, nothing rejected
+            s = samples[0]
+            cls = type(s)
+            self.counts[COUNT_NAMES.get(cls, cls.__name__)] += 1
+            if rec is not None:
+                rec.sample(s, rx)
+            if cls in _RANK:
+                ch = self.channels.get(s.system_id) or self._channel(s.system_id)
+                ch.reorder.add(s, tag)
+                for sample, lt in ch.reorder.release():
+                    self._handle(ch, sample, lt)
+            return
+        touched: dict[int, PayloadChannel] = {}  # insertion-ordered: deterministic across payloads
+        for s in samples:
             self.counts[COUNT_NAMES.get(type(s), type(s).__name__)] += 1
             if rec is not None:
                 rec.sample(s, rx)
@@ -229,7 +243,6 @@ class Station:
                 ch = self._channel(s.system_id)
                 ch.reorder.add(s, tag)
                 touched[s.system_id] = ch
-        log = self.link_stats.rejected_log
         while log:
             name, sid, t_us, reason = log.popleft()
             if name == "OnboardEstimate" and reason in _VALUE_REASONS and isinstance(t_us, int):
