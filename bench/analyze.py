@@ -6,7 +6,8 @@ simulated payload (``replay.payload.simulate`` with the duration replaced; ~1.9 
 
 - ``pymavlink``: ``MAVLink.parse_buffer`` of the generated dialect over the log's packet bytes (the tlog time
   stamps stripped beforehand, untimed), 4 KiB at a time — decoding only, no statistics, no station;
-- ``gse analyze``: ``gse.run.run_station`` on a ``TlogSource`` — the full pipeline (decoder with link statistics,
+- ``gse analyze``: ``gse.run.run_station`` on the source ``gse analyze`` opens (``decoders.links.open_source``:
+  the bulk tlog source) — the full pipeline (decoder with link statistics,
   reorder window, reference MEKF, monitor, zstd-chunked MCAP recorder), report off.
 
 Input messages/s over wall clock, and the peak RSS of each subprocess (``ru_maxrss``, which includes the
@@ -76,12 +77,12 @@ def child_pymavlink(path: str) -> dict:
 
 
 def child_station(path: str) -> dict:
-    from decoders.mavlink_sources import TlogSource
+    from decoders.links import open_source
     from gse.config import StationConfig
     from gse.run import run_station
 
     with tempfile.TemporaryDirectory() as out:
-        src = TlogSource(path)
+        src = open_source(path)  # what `gse analyze` opens: the bulk tlog source
         t0, c0 = time.perf_counter(), time.process_time()
         res = run_station(src, os.path.join(out, "run"), StationConfig(), source_desc=path, write_report=False)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
