@@ -1,10 +1,15 @@
-"""CAN decode throughput: cantools' bare ``decode_message`` loop against our CanDecoder, side by side.
+"""CAN decode throughput: cantools' bare ``decode_message`` loop, our CanDecoder and the bulk decoder, side by side;
+then the candump ``.log`` file sources (CanFileSource, BulkCanFileSource).
 
 A recorded-like stream of a payload (10 Hz gyro + 10 Hz two-frame estimate, 1 Hz ACS attitude and status) is
 encoded once into in-memory CanFrames (frozen out of the cyclic GC's reach, as a streaming source holds one frame
-at a time); both loops decode the same frames in this process, interleaved, best of ``--repeat`` runs.
+at a time); every loop decodes the same frames in this process, interleaved, best of ``--repeat`` runs. The bulk
+decoder (``decoders.bulk_can``) takes them ``--block`` frames at a time (``FrameBlock.from_frames`` included in its
+time) and gives the same samples and statistics as CanDecoder (checked here before timing). The file part writes
+the first ``--file-frames`` frames to a candump ``.log`` and reads it with both sources (items not kept), checking
+that both give the same items and statistics first. Rates are per process CPU second.
 
-    python bench/decode_can.py [--frames 1000000] [--repeat 3]
+    python bench/decode_can.py [--frames 1000000] [--repeat 5] [--file-frames 200000]
 """
 
 from __future__ import annotations
@@ -12,9 +17,13 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
+import tempfile
 import time
 
+from decoders.bulk_can import BulkCanDecoder, BulkCanFileSource, FrameBlock
 from decoders.can import NODE_MASK, CanDecoder, CanEncoder, load_database
+from decoders.can_sources import CanFileSource, write_can_file
 from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 
 
@@ -60,39 +69,102 @@ def ours(frames) -> int:
     return dec.stats.frames_in
 
 
-def best_rates(fns, frames, repeat: int) -> list[float]:
-    """Frames/s of each function: best of ``repeat`` runs, interleaved so machine load hits both alike."""
+def bulk(frames, block: int = 8192) -> int:
+    """The bulk path: BulkCanDecoder over blocks of ``block`` frames (same samples and stats as CanDecoder)."""
+    dec = BulkCanDecoder()
+    n = 0
+    for i in range(0, len(frames), block):
+        result = dec.decode(FrameBlock.from_frames(frames[i:i + block], dec.width))
+        result.apply_all(dec.stats)
+        n += sum(s is not None for s in result.samples)
+    dec.flush()
+    assert dec.stats.malformed == dec.stats.unknown_ids == dec.stats.lost_packets == 0, dec.stats.as_dict()
+    return dec.stats.frames_in
+
+
+def check_bulk(frames, block: int) -> None:
+    """The bulk decoder's samples and statistics equal CanDecoder's on these frames (before anything is timed)."""
+    ref, dec = CanDecoder(), BulkCanDecoder()
+    want = [ref.feed(f) for f in frames]
+    got = []
+    for i in range(0, len(frames), block):
+        got += dec.feed_many(frames[i:i + block])
+    assert got == want and ref.flush() == dec.flush() == [] and ref.stats.as_dict() == dec.stats.as_dict()
+
+
+def read_all(cls):
+    def run(path) -> int:
+        n = 0
+        for item in cls(path):
+            n += len(item.samples)
+        return n
+    run.__name__ = cls.__name__
+    return run
+
+
+def best_rates(fns, frames, repeat: int, n: int | None = None) -> list[float]:
+    """Frames/s of each function (process CPU time, as the other decoder benches: the machine is shared): best of
+    ``repeat`` runs, interleaved so machine load hits all alike."""
     best = [math.inf] * len(fns)
     for _ in range(repeat):
         for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             fn(frames)
-            best[i] = min(best[i], time.perf_counter() - t0)
-    return [len(frames) / b for b in best]
+            best[i] = min(best[i], time.process_time() - t0)
+    return [(len(frames) if n is None else n) / b for b in best]
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--block", type=int, default=8192, help="frames per bulk decode")
+    ap.add_argument("--file-frames", type=int, default=200_000, help="frames in the .log of the file part (0: none)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     frames = make_frames(args.frames)
     print(f"encoded {len(frames):,} frames in {time.perf_counter() - t0:.1f} s")
+    check_bulk(frames[:50_000], args.block)
     # The recorded stream is static input: keep the cyclic GC from re-scanning its million frame objects on every
     # collection that the samples we create trigger (a file or bus source holds one frame at a time).
     gc.collect()
     gc.freeze()
     db = load_database()
-    loops = [lambda fr: bare_cantools(fr, db), ours]
-    bare, mine = best_rates(loops, frames, args.repeat)
+    loops = [lambda fr: bare_cantools(fr, db), ours, lambda fr: bulk(fr, args.block)]
+    rates = best_rates(loops, frames, args.repeat)
     gc.disable()  # as timeit does: the pure decode cost without the cyclic GC (ours allocates more objects)
-    bare_nogc, mine_nogc = best_rates(loops, frames, args.repeat)
+    rates_nogc = best_rates(loops, frames, args.repeat)
     gc.enable()
-    print(f"{'':30s}{'GC on':>14s}{'GC off':>14s}")
-    print(f"{'cantools decode_message loop':30s}{bare:14,.0f}{bare_nogc:14,.0f}  frames/s")
-    print(f"{'gse CanDecoder (with stats)':30s}{mine:14,.0f}{mine_nogc:14,.0f}  frames/s")
-    print(f"{'ratio ours / bare':30s}{mine / bare:14.2f}{mine_nogc / bare_nogc:14.2f}")
+    (bare, mine, blk), (bare_nogc, mine_nogc, blk_nogc) = rates, rates_nogc
+    print(f"{'':34s}{'GC on':>14s}{'GC off':>14s}")
+    print(f"{'cantools decode_message loop':34s}{bare:14,.0f}{bare_nogc:14,.0f}  frames/s")
+    print(f"{'gse CanDecoder (with stats)':34s}{mine:14,.0f}{mine_nogc:14,.0f}  frames/s")
+    print(f"{'gse BulkCanDecoder (with stats)':34s}{blk:14,.0f}{blk_nogc:14,.0f}  frames/s")
+    print(f"{'ratio CanDecoder / cantools':34s}{mine / bare:14.2f}{mine_nogc / bare_nogc:14.2f}")
+    print(f"{'ratio bulk / cantools':34s}{blk / bare:14.2f}{blk_nogc / bare_nogc:14.2f}")
+    print(f"{'ratio bulk / CanDecoder':34s}{blk / mine:14.2f}{blk_nogc / mine_nogc:14.2f}")
+    if args.file_frames <= 0:
+        return
+    gc.unfreeze()
+    n = min(args.file_frames, len(frames))
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "bench.log")
+        write_can_file(path, ((f, 1_767_225_600_000_000_000 + i * 3_125_000) for i, f in enumerate(frames[:n])))
+        del frames
+        gc.collect()
+        a, b = CanFileSource(path), BulkCanFileSource(path)
+        assert list(a) == list(b) and a.stats.as_dict() == b.stats.as_dict() and a.error == b.error is None
+        print(f"\ncandump .log of {n:,} frames ({os.path.getsize(path) / 2**20:.1f} MiB), items not kept")
+        loops = [read_all(CanFileSource), read_all(BulkCanFileSource)]
+        ref, mine = best_rates(loops, path, args.repeat, n)
+        gc.disable()
+        ref_nogc, mine_nogc = best_rates(loops, path, args.repeat, n)
+        gc.enable()
+        print(f"{'':34s}{'GC on':>14s}{'GC off':>14s}")
+        print(f"{'gse CanFileSource (python-can)':34s}{ref:14,.0f}{ref_nogc:14,.0f}  frames/s")
+        print(f"{'gse BulkCanFileSource':34s}{mine:14,.0f}{mine_nogc:14,.0f}  frames/s")
+        print(f"{'ratio bulk / CanFileSource':34s}{mine / ref:14.2f}{mine_nogc / ref_nogc:14.2f}")
+
 
 if __name__ == "__main__":
     main()

@@ -83,6 +83,21 @@ which has millisecond resolution). `CanFileWriter` / `write_can_file` write the 
 In code: `CanDecoder(limits).feed(frame, rx_time_ns) -> [samples]`, `flush()` at the end of a stream, `stats`;
 `CanEncoder(system_id).encode(sample) -> [CanFrame]` for every sample type (two frames for an estimate).
 
+## Bulk decode
+
+Recorded files are decoded a block at a time by `decoders/bulk_can.py`; `CanDecoder` stays the readable reference.
+`MessageLayout` turns an `(N, L)` array of payloads into one numpy column per signal from the layouts cantools
+holds for the DBC (start bit, length, Intel or Motorola order, sign, IEEE float, scale, offset, multiplexer).
+`BulkCanDecoder` checks values vectorised and runs the sequential rules (`seq` gaps, estimate pairing, the
+validator's time line) in one compiled pass. `BulkCanFileSource` parses candump lines in a compiled pass; any line
+it does not recognise, and any file with non-ASCII bytes or carriage returns, is read by python-can's own reader.
+`open_can_source` uses it for `.log` files. `tests/test_bulk_can.py` checks it against the reference: every signal
+of every message against cantools' `decode_message` (same Python type, same float bits), on random payloads and on
+Motorola, unaligned, scaled and multiplexed layouts that our DBC does not use; samples and every `LinkStats`
+counter after each frame against `CanDecoder` on clean, lossy, corrupted and arbitrary streams cut into blocks
+anywhere; and items and counters after each `read()` against `CanFileSource` on clean, odd, broken and fuzzed
+files.
+
 ## Frames
 """
 

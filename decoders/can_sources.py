@@ -250,6 +250,10 @@ def open_can_source(spec: str, *, limits=None, **kw) -> Source:
         path = _strip_scheme(spec)
         if kw:
             raise SourceError(f"{path}: unexpected options for a CAN file: {', '.join(sorted(kw))}")
+        if path.lower().endswith(".log"):  # CanFileSource's bulk twin: same items and stats (test_bulk_can.py)
+            from .bulk_can import open_bulk_can_file
+
+            return open_bulk_can_file(path, limits)
         return CanFileSource(path, limits)
     if spec[:4].lower() != "can:":
         raise SourceError(f"bad CAN spec {spec!r}: expected can:<interface>:<channel> or a .log/.asc/.blf file")
