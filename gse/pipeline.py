@@ -54,6 +54,10 @@ class LinkSnapshot(NamedTuple):
     malformed: int
 
 
+#: Receive times (ns since the Unix epoch) from 2^63 on cannot be MCAP log times (u64, and int64 in numpy): a raw
+#: unit stamped outside [0, 2^63) — a corrupt file time stamp — is counted and recorded at the last good time.
+RX_TIME_LIMIT_NS = 1 << 63
+
 #: Rejection reasons that say the payload's values are bad (its time stamp is then still trusted).
 _VALUE_REASONS = frozenset({"non_finite", "quaternion_norm", "covariance_negative"})
 
@@ -200,6 +204,7 @@ class Station:
         self.channels: dict[int, PayloadChannel] = {}
         self.counts: Counter = Counter()
         self.raw_units = 0
+        self.bad_receive_times = 0  # raw units whose receive time was out of range: the last good one used
         self.events: list[dict] = []  # bounded by the number of flag changes, not by the log length
         self._ref_settings = config.reference_settings()
         self._window_us = int(config.station.reorder_window_s * 1e6)
@@ -212,12 +217,18 @@ class Station:
         rec = self.recorder
         self.raw_units += 1
         rx = item.rx_time_ns
-        if rx:
-            self._last_rx_ns = rx
-        else:
+        if not 0 <= rx < RX_TIME_LIMIT_NS:  # a file's time stamp that is no time (MCAP times are u64 ns)
+            self.bad_receive_times += 1
             rx = self._last_rx_ns
-        if rec is not None and item.raw:
-            rec.raw(item)
+            if rec is not None and item.raw:
+                rec.raw(item, rx)
+        else:
+            if rx:
+                self._last_rx_ns = rx
+            else:
+                rx = self._last_rx_ns
+            if rec is not None and item.raw:
+                rec.raw(item)
         st = self.link_stats
         tag = (rx, LinkSnapshot(st.frames_in, st.lost_packets, st.crc_failures, st.malformed))
         samples = item.samples
@@ -394,7 +405,7 @@ class Station:
             "verdict": self.verdict(),
             "counts": counts,
             "raw_units": self.raw_units,
-            "ordering": {"late": late, "duplicate": dup},
+            "ordering": {"late": late, "duplicate": dup, "bad_receive_times": self.bad_receive_times},
             "link": {
                 "crc_failures": st["crc_failures"],
                 "bytes_skipped": st["bytes_skipped"],

@@ -298,10 +298,13 @@ class Recorder:
 
     # -- public API -----------------------------------------------------------------------------------------------
 
-    def raw(self, received: Received) -> None:
-        """Record one raw unit on ``/raw/mavlink`` or ``/raw/can`` at its receive time (byte-exact, base64)."""
+    def raw(self, received: Received, log_time_ns: int | None = None) -> None:
+        """Record one raw unit on ``/raw/mavlink`` or ``/raw/can`` at its receive time (byte-exact, base64), or at
+        ``log_time_ns`` when given (the station's, for a receive time out of MCAP's range; the message keeps the
+        unit's own ``rx_time_ns``)."""
         raw = received.raw
         t = received.rx_time_ns
+        at = t if log_time_ns is None else log_time_ns
         if isinstance(raw, CanFrame):
             msg = {"rx_time_ns": t, "arbitration_id": raw.arbitration_id, "is_extended_id": raw.is_extended_id,
                    "is_fd": raw.is_fd, "bitrate_switch": raw.bitrate_switch,
@@ -309,12 +312,12 @@ class Recorder:
             topic = "/raw/can"
         elif type(t) is int:  # the common case, formatted directly (same bytes as the JSON encoder: base64
             # text needs no escaping, an int prints as %d)
-            self._write("/raw/mavlink", t, b'{"rx_time_ns":%d,"data":"%s"}' % (t, base64.b64encode(raw)), t)
+            self._write("/raw/mavlink", at, b'{"rx_time_ns":%d,"data":"%s"}' % (t, base64.b64encode(raw)), at)
             return
         else:
             msg = {"rx_time_ns": t, "data": base64.b64encode(raw).decode("ascii")}
             topic = "/raw/mavlink"
-        self._write(topic, t, _encode_fast(msg).encode(), t)
+        self._write(topic, at, _encode_fast(msg).encode(), at)
 
     def sample(self, sample, log_time_ns: int) -> None:
         """Record a typed sample on its topic (``mcap_schemas.SAMPLE_TOPICS``); attitudes also as PoseInFrame.

@@ -208,3 +208,28 @@ def test_payload_reporting_diverged_fails(tmp_path, static_samples):
     att = [f for f in s["flags"] if f["name"] == "ATTITUDE_DIVERGENCE"]
     assert code == 1 and att[0]["raised_s"] == pytest.approx(53.0, abs=0.1 + 1e-9)
     assert att[0]["evidence"]["payload_reports_diverged"] is True
+
+
+def test_receive_times_beyond_mcap_range_are_counted_not_fatal(tmp_path, static_samples):
+    """A tlog whose time stamps were corrupted to values no MCAP log time can hold (≥ 2^63 ns): the run completes,
+    every sample is decoded and recorded at the last good receive time, the bad stamps are counted."""
+    from mcap.reader import make_reader
+    log = tmp_path / "nominal.tlog"
+    write_tlog(log, static_samples[:200])
+    records = list(_tlog_records(log))
+    bad = {3, 4, 50}  # the first good stamp is record 0; 3 in a row, and one alone
+    with open(tmp_path / "bad.tlog", "wb") as f:
+        for i, (t, pkt) in enumerate(records):
+            f.write(((1 << 64) - 1 - i if i in bad else t).to_bytes(8, "big") + pkt)
+    code, s, out = _analyze(tmp_path, "bad", tmp_path / "bad.tlog", "--no-report")
+    _, ref, _ = _analyze(tmp_path, "good", log, "--no-report")
+    assert code == 0 and s["ordering"]["bad_receive_times"] == len(bad)
+    assert ref["ordering"]["bad_receive_times"] == 0
+    assert s["counts"] == ref["counts"] and s["link"]["frames_in"] == len(records)
+    with open(out / "run.mcap", "rb") as f:
+        raws = [(m.log_time, json.loads(m.data)["rx_time_ns"]) for _, _, m in
+                make_reader(f).iter_messages(topics=["/raw/mavlink"])]
+    assert len(raws) == len(records)
+    stamps = {rx for _, rx in raws if rx >= (1 << 63)}
+    assert len(stamps) == len(bad)  # the raw channel keeps the file's own stamps (nothing lost for re-decoding)
+    assert max(t for t, _ in raws) < (1 << 63)  # but every log time is a time
