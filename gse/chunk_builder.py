@@ -17,6 +17,7 @@ The builder also keeps the writer's file statistics (message count, start/end ti
 from __future__ import annotations
 
 import struct
+import zlib
 
 import numpy as np
 from mcap._chunk_builder import ChunkBuilder
@@ -240,16 +241,66 @@ class PackedChunkIndexes:
         stream.write(self.data)  # no copy: the summary builder's BytesIO takes the bytearray as it is
 
 
-def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = None):
-    """Replace ``writer``'s private ``__finalize_chunk`` (used by ``add_message``, ``flush`` and ``finish``) with the
-    same steps and the same records — Chunk, Message Indexes, Chunk Index, file statistics — but the Chunk and
+class ChunkFinalizer:
+    """Stands in for ``writer``'s private ``__finalize_chunk`` (used by ``add_message``, ``flush`` and ``finish``):
+    the same steps and the same records — Chunk, Message Indexes, Chunk Index, file statistics — but the Chunk and
     Chunk Index records packed with one ``struct`` call each, the Chunk Index kept packed (``PackedChunkIndexes``),
     and one reused ``zstandard.ZstdCompressor`` at ``level`` (default ``ZSTD_LEVEL``) instead of a new compressor at
-    zstd's default level 3 per chunk. Returns the function, or None (nothing changed) if the writer's private
-    layout is not the expected one or it does not write zstd chunks with message indexes and CRCs."""
-    import zlib
+    zstd's default level 3 per chunk. Use ``install_finalizer``, which checks the writer's private layout first.
 
-    import zstandard
+    (Compressing and writing on a second thread was tried: zstd releases the GIL, but handing each chunk over cost
+    more than it saved — 18.7k against 20.2k msg/s end to end, bench/analyze.py.)
+    """
+
+    def __init__(self, writer, builder: BatchChunkBuilder, level: int | None) -> None:
+        import zstandard
+
+        w = "_Writer__"
+        self._builder = builder
+        self._stats = getattr(writer, w + "statistics")
+        self._stream = getattr(writer, w + "stream")
+        self._rb = getattr(writer, w + "record_builder")
+        self._flush = getattr(writer, w + "flush")
+        self._indexes = PackedChunkIndexes()
+        getattr(writer, w + "chunk_indices").append(self._indexes)
+        self._compress = zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
+        setattr(writer, w + "finalize_chunk", self)
+
+    def __call__(self) -> None:
+        """Close the open chunk (nothing if it is empty)."""
+        b = self._builder
+        if b.num_messages == 0:
+            return
+        self._stats.chunk_count += 1
+        data = b.end()
+        t0, t1 = b.message_start_time, b.message_end_time
+        rb, stream, flush = self._rb, self._stream, self._flush
+        packed = self._compress(data)
+        flush()
+        start = stream.tell()
+        chunk_length = 53 + len(packed)
+        rb.write(_CHUNK_HEAD.pack(0x06, chunk_length - 9, t0, t1, len(data), zlib.crc32(data), 4, b"zstd",
+                                  len(packed)))
+        rb.write(packed)
+        flush()
+        base = stream.tell()
+        offsets = []
+        for cid, mi in b.message_indices.items():
+            offsets.append(struct.pack("<HQ", cid, base + rb.count))
+            mi.write(rb)
+        index_length = rb.count
+        flush()
+        k = 10 * len(offsets)
+        out = self._indexes.data
+        out += _INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k)
+        out += b"".join(offsets)
+        out += _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data))
+        b.reset()
+
+
+def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = None) -> ChunkFinalizer | None:
+    """A ``ChunkFinalizer`` installed in ``writer``, or None (nothing changed) if the writer's private layout is not
+    the expected one or it does not write zstd chunks with message indexes and CRCs."""
     from mcap.writer import CompressionType, IndexType
 
     w = "_Writer__"
@@ -261,40 +312,4 @@ def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = No
             or not getattr(writer, w + "enable_crcs") or getattr(writer, w + "index_types") != IndexType.ALL
             or getattr(writer, w + "chunk_indices")):
         return None
-    stats = getattr(writer, w + "statistics")
-    stream = getattr(writer, w + "stream")
-    rb = getattr(writer, w + "record_builder")
-    flush = getattr(writer, w + "flush")
-    packed_indexes = PackedChunkIndexes()
-    getattr(writer, w + "chunk_indices").append(packed_indexes)
-    compress = zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
-    crc32 = zlib.crc32
-
-    def finalize_chunk() -> None:
-        if builder.num_messages == 0:
-            return
-        stats.chunk_count += 1
-        data = builder.end()
-        packed = compress(data)
-        t0, t1 = builder.message_start_time, builder.message_end_time
-        flush()
-        start = stream.tell()
-        chunk_length = 53 + len(packed)
-        rb.write(_CHUNK_HEAD.pack(0x06, chunk_length - 9, t0, t1, len(data), crc32(data), 4, b"zstd", len(packed)))
-        rb.write(packed)
-        flush()
-        base = stream.tell()
-        offsets = []
-        for cid, mi in builder.message_indices.items():
-            offsets.append(struct.pack("<HQ", cid, base + rb.count))
-            mi.write(rb)
-        index_length = rb.count
-        flush()
-        k = 10 * len(offsets)
-        packed_indexes.data += _INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k)
-        packed_indexes.data += b"".join(offsets)
-        packed_indexes.data += _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data))
-        builder.reset()
-
-    setattr(writer, w + "finalize_chunk", finalize_chunk)
-    return finalize_chunk
+    return ChunkFinalizer(writer, builder, level)

@@ -28,7 +28,6 @@ import os
 import time
 from typing import Any
 
-import numpy as np
 
 from mcap._chunk_builder import ChunkBuilder
 from mcap.writer import CompressionType, Writer
@@ -160,7 +159,8 @@ class Recorder:
     ``attachments``: ``(name, media_type, data)``, e.g. ``("dialect.xml", "application/xml", xml_bytes)``.
     ``chunk_interval_s``: log time a chunk may span before it is closed (s). ``chunk_size``: bytes, likewise.
     ``force``: overwrite an existing file; otherwise ``FileExistsError``.
-    ``fast``: pack message records with ``_FastChunkBuilder`` (identical bytes; False uses mcap's own builder).
+    ``fast``: pack a chunk's records in one pass and close chunks with ``gse.chunk_builder.ChunkFinalizer`` (the
+    same records; False uses mcap's own builder and finaliser).
     """
 
     def __init__(
