@@ -3,6 +3,9 @@
 The recorder stores every raw unit exactly as it arrived, so feeding them to a fresh decoder reproduces the
 original samples and link statistics. A truncated log is read up to its last complete record and says so in
 ``truncated``.
+
+The raw units come from ``gse.raw_reader.iter_raw_bulk`` (chunks scanned in bulk); ``bulk=False`` reads them with
+``gse.logread.iter_raw``, the readable reference (the same items, order and ``truncated``/``read_error``).
 """
 
 from __future__ import annotations
@@ -14,14 +17,17 @@ from decoders.mavlink import MavlinkDecoder
 from decoders.source import Received, Source, SourceError
 
 from .logread import iter_raw
+from .raw_reader import iter_raw_bulk
 
 
 class McapRawSource(Source):
-    """Re-decodes the raw channel of a gse MCAP log. ``transport`` is known after the first raw unit."""
+    """Re-decodes the raw channel of a gse MCAP log. ``transport`` is known after the first raw unit.
+
+    ``bulk``: read the raw units with the bulk reader (default) or, False, with the reference ``iter_raw``."""
 
     is_file = True
 
-    def __init__(self, path, *, limits=None, signing_key=None) -> None:
+    def __init__(self, path, *, limits=None, signing_key=None, bulk: bool = True) -> None:
         super().__init__()
         self.path = os.fspath(path)
         if not os.path.isfile(self.path):
@@ -30,7 +36,7 @@ class McapRawSource(Source):
         self._signing_key = signing_key
         self._decoder = None
         try:
-            self._it = iter_raw(self.path)
+            self._it = iter_raw_bulk(self.path) if bulk else iter_raw(self.path)
         except Exception as e:  # an unreadable header: one line, exit 2 at the command
             raise SourceError(f"{self.path}: not a readable MCAP log ({e})") from None
 
