@@ -176,6 +176,19 @@ def propagate(q, b, P, u, dt, qdiag, max_step_s):
 
 
 @njit(**_JIT)
+def propagate_hold(q, b, P, u, dt, qdiag, max_step_s, pinv, r0, r1, r2, r3, u_next):
+    """``propagate(q, b, P, u, dt, qdiag, max_step_s)``, then the next held body rate ``u_next = W⁺ r`` (rad/s)
+    from the four sense-axis rates ``r0..r3`` (rad/s) and ``pinv`` = W⁺ (3, 4): a gyro sample in one call."""
+    if dt > 0.0:
+        n, h = _substeps(dt, max_step_s)
+        w = np.empty((10, 3, 3))
+        for _ in range(n):
+            step(q, b, P, u, h, qdiag, w)
+    for i in range(3):
+        u_next[i] = pinv[i, 0] * r0 + pinv[i, 1] * r1 + pinv[i, 2] * r2 + pinv[i, 3] * r3
+
+
+@njit(**_JIT)
 def propagate_n(q, b, P, u, h, qdiag, n):
     """``n`` steps of length ``h`` (benchmarks: the per-step cost without the Python call)."""
     w = np.empty((10, 3, 3))
@@ -390,6 +403,15 @@ class KernelMekf:
             u = uu
         propagate(self._q0, self._b0, self._P0, u, float(dt), self._qdiag, self.max_step_s)
 
+    def propagate_hold(self, u: np.ndarray, dt: float, pinv: np.ndarray, rates) -> np.ndarray:
+        """``propagate(u, dt)`` and the next held rate ``W⁺ rates`` (a new (3,) array, rad/s) in one kernel call;
+        ``u`` and ``pinv`` (3, 4) float64 arrays, ``rates`` the four sense-axis rates (rad/s)."""
+        r0, r1, r2, r3 = rates
+        u_next = np.empty(3)
+        propagate_hold(self._q0, self._b0, self._P0, u, float(dt), self._qdiag, self.max_step_s, pinv,
+                       float(r0), float(r1), float(r2), float(r3), u_next)
+        return u_next
+
     def update(self, q_m, R, active=None) -> np.ndarray:
         """As ``Mekf.update`` for the one run; returns the NIS (1,) (NaN when not attempted)."""
         qm = q_m if (q_m.__class__ is np.ndarray and q_m.shape == (4,) and q_m.dtype == np.float64) \
@@ -414,6 +436,7 @@ def warm_up() -> None:
     qd = np.full(6, 1e-8)
     propagate(q, b, P, np.zeros(3), 0.1, qd, 0.15)
     propagate_n(q, b, P, np.zeros(3), 0.1, qd, 1)
+    propagate_hold(q, b, P, np.zeros(3), 0.1, qd, 0.15, np.zeros((3, 4)), 0.0, 0.0, 0.0, 0.0, np.empty(3))
     update(q, b, P, np.array([0.0, 0.0, 0.0, 1.0]), np.eye(3) * 1e-4, math.inf, True)
     qb, bb, Pb = q[None].copy(), b[None].copy(), P[None].copy()
     propagate_batch(qb, bb, Pb, np.zeros((1, 3)), 0.1, qd, 0.15)

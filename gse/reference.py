@@ -131,6 +131,14 @@ class ReferenceFilter:
         """Take a gyro sample: propagate to its time, then hold its rate. Returns a Gap if samples were missing."""
         gap = _gap("gyro", s.counter, self._last_gyro_counter, 32, s.time_us)
         self._last_gyro_counter = s.counter
+        f = self.filter
+        if (gap is None and self.excluded_gyro is None and f.__class__ is kernel.KernelMekf
+                and self.time_us is not None and s.time_us > self.time_us):
+            # the common case in one kernel call: the same steps as below
+            self._u = f.propagate_hold(self._u, (s.time_us - self.time_us) * 1e-6, self._pinv, s.rates)
+            self.time_us = s.time_us
+            self.gyro_used += 1
+            return None
         self.propagate_to(s.time_us)
         if gap is not None and self.filter is not None:
             self._inflate_for_held_rate(gap.count)

@@ -310,3 +310,37 @@ def test_compiled_comparison_equals_its_python_code_bit_for_bit():
         assert a.tobytes() == b.tobytes()  # bit for bit, NaNs included
     flags = np.array([[_compare_numbers(*c, np.zeros(24))[i] for i in (5, 11, 18, 21)] for c in cases])
     assert flags.min() == 0.0 and flags.max() == 1.0  # the edge cases were really exercised
+
+
+def test_reference_gyro_step_in_one_kernel_call_equals_the_general_path():
+    """``ReferenceFilter.on_gyro``'s one-call path (propagate, then the next held rate W⁺ r, in the kernel) gives the
+    state of its general path (propagate_to, then Geometry's W⁺ by numpy) over a long run with turning rates."""
+    import math
+
+    from decoders.samples import AcsAttitude, GyroSample
+    from gse import kernel
+    from gse.config import StationConfig
+    from gse.reference import ReferenceFilter
+
+    cov = (1e-6, 0.0, 0.0, 1e-6, 0.0, 1e-6)
+    refs = [ReferenceFilter(StationConfig().reference_settings()) for _ in range(2)]
+    for r in refs:
+        r.on_acs(AcsAttitude(1, 0, 0, (0.0, 0.0, 0.0, 1.0), cov, 0))
+
+    class General(kernel.KernelMekf):  # not the class the one-call path is for
+        pass
+
+    refs[1].filter.__class__ = General
+    rng = np.random.default_rng(3)
+    for k in range(1, 2001):
+        rates = tuple((0.1 * math.sin(k / 50.0) + rng.normal(scale=1e-3, size=4)).tolist())
+        g = GyroSample(1, 100_000 * k, k, rates, 0, 20.0)
+        assert refs[0].on_gyro(g) is None and refs[1].on_gyro(g) is None
+        if k % 10 == 0:  # the ACS at 1 Hz, so P stays at its working size
+            for r in refs:
+                r.on_acs(AcsAttitude(1, 100_000 * k + 50_000, k // 10, tuple(r.filter.q[0].tolist()), cov, 0))
+    a, b = refs[0].filter, refs[1].filter
+    assert refs[0].gyro_used == refs[1].gyro_used == 2000 and refs[0].time_us == refs[1].time_us
+    assert np.abs(a.q - b.q).max() <= 1e-14 and np.abs(a.P - b.P).max() <= 1e-12 * np.abs(b.P).max()
+    assert np.allclose(refs[0].held_rate, refs[1].held_rate, rtol=0, atol=1e-16)
+    assert not np.array_equal(a.q[0], [0.0, 0.0, 0.0, 1.0])  # it really turned
