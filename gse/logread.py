@@ -138,7 +138,7 @@ class LogIterator(Generic[T]):
                 if ok:
                     try:
                         out = convert(channels[record.channel_id], record)
-                    except (ValueError, KeyError, TypeError):
+                    except (ValueError, KeyError, TypeError, OverflowError):  # e.g. rx_time_ns 1e400
                         self.skipped += 1
                         continue
                     yield out

@@ -462,7 +462,7 @@ class BulkRawIterator:
         if ch.topic in RAW_TOPICS:
             try:
                 out = raw_to_received(ch.topic, m.log_time, json.loads(m.data))
-            except (ValueError, KeyError, TypeError):
+            except (ValueError, KeyError, TypeError, OverflowError):  # e.g. rx_time_ns 1e400
                 self.skipped += 1
                 return
             yield out
@@ -653,7 +653,7 @@ class BulkRawIterator:
                 topic = "/raw/can" if kd[i] == _CAN else "/raw/mavlink"
                 try:
                     r = raw_to_received(topic, log_time, json.loads(data[p:p + int(rec[i, _LEN])]))
-                except (ValueError, KeyError, TypeError):
+                except (ValueError, KeyError, TypeError, OverflowError):  # e.g. rx_time_ns 1e400
                     self.skipped += 1
                     continue
                 yield r

@@ -301,18 +301,21 @@ def test_stock_writer_files(tmp_path, compression, chunking, crcs):
     assert (it.bulk_chunks > 3) if chunking else (it.chunks == 0)
 
 
-def test_an_overflowing_rx_time_raises_as_in_the_reference(tmp_path):
-    """int(inf) raises OverflowError in raw_to_received, which the reference does not catch: neither does the bulk
-    reader, at the same place (after the same items)."""
+def test_an_overflowing_rx_time_is_skipped_and_counted_as_in_the_reference(tmp_path):
+    """int(inf) raises OverflowError in raw_to_received: both readers count the message as skipped (a bad JSON
+    message) and read on, and ``gse analyze`` of such a log completes."""
     path = tmp_path / "inf.mcap"
     with Recorder(path, transport="mavlink") as rec:
         for i in range(5):
             rec.raw(Received(T0 + i, "mavlink", b"\x01", []))
         rec._write("/raw/mavlink", T0 + 9, b'{"rx_time_ns":1e400,"data":"AAEC"}', T0 + 9)
         rec.raw(Received(T0 + 10, "mavlink", b"\x02", []))
-    a, ea = _drain(iter_raw(path))
-    b, eb = _drain(iter_raw_bulk(path))
-    assert b == a and len(a) == 5 and eb == ea and ea.startswith("OverflowError")
+    ia, ib = iter_raw(path), iter_raw_bulk(path)
+    a, ea = _drain(ia)
+    b, eb = _drain(ib)
+    assert b == a and len(a) == 6 and ea is None and eb is None
+    assert ia.skipped == ib.skipped == 1
+    assert gse_main(["analyze", str(path), "--out", str(tmp_path / "out"), "--quiet", "--no-report"]) == 0
 
 
 # ------------------------------------------------------------------------------------------------ damaged files
