@@ -39,8 +39,9 @@ from pathlib import Path
 import numpy as np
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
-from .can import _DECODE, _SAMPLE_NAME, NODE_MASK, _maker, load_database
-from .samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
+from .can import _DECODE, _SAMPLE_NAME, NODE_MASK, load_database
+from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus,
+                      fast_constructor)
 from .source import CanFrame, Received, Source, SourceError
 from .stats import LinkStats
 from .validate import Limits, Validator
@@ -421,7 +422,7 @@ _CHECKED = {
     "GSE_FILTER_RESET": ((), False),
 }
 
-_Frame = _maker(CanFrame)
+_Frame = fast_constructor(CanFrame)
 _new = object.__new__
 
 

@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from .mavlink import MavlinkDecoder
-from .samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
+from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus,
+                      fast_constructor)
 from .stats import LinkStats
 from .validate import Limits, Validator
 
@@ -429,74 +430,6 @@ def payload_records(data: bytes, table: FrameTable, msgid: int, select: np.ndarr
 
 
 # ------------------------------------------------------------------------------------------------ samples
-def _maker(cls, names):
-    """A constructor for the frozen, slotted sample dataclass ``cls`` that sets its slots directly (the same object
-    as ``cls(...)``, about twice as fast), one closure per field count, no generated code."""
-    new = object.__new__
-    s = [cls.__dict__[n].__set__ for n in names]
-    if len(s) == 2:
-        s0, s1 = s
-
-        def make(a0, a1):
-            o = new(cls)
-            s0(o, a0)
-            s1(o, a1)
-            return o
-    elif len(s) == 5:
-        s0, s1, s2, s3, s4 = s
-
-        def make(a0, a1, a2, a3, a4):
-            o = new(cls)
-            s0(o, a0)
-            s1(o, a1)
-            s2(o, a2)
-            s3(o, a3)
-            s4(o, a4)
-            return o
-    elif len(s) == 6:
-        s0, s1, s2, s3, s4, s5 = s
-
-        def make(a0, a1, a2, a3, a4, a5):
-            o = new(cls)
-            s0(o, a0)
-            s1(o, a1)
-            s2(o, a2)
-            s3(o, a3)
-            s4(o, a4)
-            s5(o, a5)
-            return o
-    elif len(s) == 7:
-        s0, s1, s2, s3, s4, s5, s6 = s
-
-        def make(a0, a1, a2, a3, a4, a5, a6):
-            o = new(cls)
-            s0(o, a0)
-            s1(o, a1)
-            s2(o, a2)
-            s3(o, a3)
-            s4(o, a4)
-            s5(o, a5)
-            s6(o, a6)
-            return o
-    elif len(s) == 8:
-        s0, s1, s2, s3, s4, s5, s6, s7 = s
-
-        def make(a0, a1, a2, a3, a4, a5, a6, a7):
-            o = new(cls)
-            s0(o, a0)
-            s1(o, a1)
-            s2(o, a2)
-            s3(o, a3)
-            s4(o, a4)
-            s5(o, a5)
-            s6(o, a6)
-            s7(o, a7)
-            return o
-    else:
-        return cls
-    return make
-
-
 #: Sample type -> (message name, message field per sample field; "@sysid" = the frame's system id): the mapping
 #: of ``decoders.mavlink._converters``.
 SAMPLE_FIELDS = {
@@ -537,7 +470,7 @@ def _sample_makers() -> dict:
     out = {}
     for cls, (name, cols) in SAMPLE_FIELDS.items():
         dt = LAYOUTS[id_of[name]].dtype
-        out[id_of[name]] = (cls, _maker(cls, list(cls.__dataclass_fields__)),
+        out[id_of[name]] = (cls, fast_constructor(cls),
                             tuple(None if c == "@sysid" else _column_reader(dt, c) for c in cols))
     return out
 

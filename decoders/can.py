@@ -20,14 +20,14 @@ estimate part arrived without its partner (the lost frame itself shows up as a s
 
 from __future__ import annotations
 
-import dataclasses
 from functools import lru_cache
 from operator import itemgetter
 from pathlib import Path
 
 import cantools
 
-from .samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
+from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus,
+                      fast_constructor)
 from .source import CanFrame
 from .stats import LinkStats
 from .validate import Limits, Validator
@@ -50,23 +50,7 @@ def load_database(path: str | Path = DBC_PATH) -> cantools.database.can.Database
     return cantools.database.load_file(str(path))
 
 
-def _maker(cls):
-    """A constructor for the frozen, slotted sample dataclass ``cls`` that sets the slots directly.
-
-    It builds the same object as ``cls(...)`` (equal, same hash) in about half the time: a frozen dataclass's
-    ``__init__`` goes through ``object.__setattr__`` once per field, this calls each slot's setter. Generated like
-    the dataclass ``__init__`` itself. Classes with ``__post_init__`` or without slots get ``cls`` itself.
-    """
-    names = [f.name for f in dataclasses.fields(cls)]
-    if hasattr(cls, "__post_init__") or not all(n in getattr(cls, "__slots__", ()) for n in names):
-        return cls
-    env = {"new": object.__new__, "cls": cls, **{f"set_{n}": cls.__dict__[n].__set__ for n in names}}
-    body = "".join(f"    set_{n}(o, {n})\n" for n in names)
-    exec(f"def make({', '.join(names)}):\n    o = new(cls)\n{body}    return o\n", env)  # noqa: S102
-    return env["make"]
-
-
-_Gyro, _Acs, _Est, _Status, _Stim = map(_maker, (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus, AcsStimulus))
+_Gyro, _Acs, _Est, _Status, _Stim = map(fast_constructor, (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus, AcsStimulus))
 
 
 # --- sample <-> signal dict (names only; bit layouts live in the DBC) -------------------------------------------

@@ -18,6 +18,7 @@ Conventions (see docs/architecture.md):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Union
 
@@ -156,3 +157,20 @@ Sample = Union[GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus, AcsStimu
 DOWNLINK_TYPES = (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus)
 #: Commands the ground sends to the payload.
 UPLINK_TYPES = (AcsStimulus, FilterReset)
+
+
+def fast_constructor(cls):
+    """A constructor for the frozen, slotted dataclass ``cls`` (a sample type, ``CanFrame``) that sets the slots
+    directly, taking the fields positionally in their order.
+
+    It builds the same object as ``cls(...)`` (equal, same hash) in about half the time: a frozen dataclass's
+    ``__init__`` goes through ``object.__setattr__`` once per field, this calls each slot's setter. Generated like
+    the dataclass ``__init__`` itself. Classes with ``__post_init__`` or without slots get ``cls`` itself.
+    """
+    names = [f.name for f in dataclasses.fields(cls)]
+    if hasattr(cls, "__post_init__") or not all(n in getattr(cls, "__slots__", ()) for n in names):
+        return cls
+    env = {"new": object.__new__, "cls": cls, **{f"set_{n}": cls.__dict__[n].__set__ for n in names}}
+    body = "".join(f"    set_{n}(o, {n})\n" for n in names)
+    exec(f"def make({', '.join(names)}):\n    o = new(cls)\n{body}    return o\n", env)  # noqa: S102
+    return env["make"]

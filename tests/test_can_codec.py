@@ -133,9 +133,9 @@ def test_standard_id_with_same_number_is_unknown():
 
 
 def test_fast_sample_constructor_builds_equal_objects():
-    from decoders.can import _maker
+    from decoders.samples import fast_constructor
     for s in one_of_each():
-        make = _maker(type(s))
+        make = fast_constructor(type(s))
         values = [getattr(s, f) for f in type(s).__dataclass_fields__]
         built = make(*values)
         assert type(built) is type(s) and built == s and hash(built) == hash(s)
