@@ -228,17 +228,52 @@ _INDEX_TAIL = struct.Struct("<QI4sQQ")  # message index length, "zstd", compress
 
 class PackedChunkIndexes:
     """The Chunk Index records of every closed chunk, already packed (the bytes ``ChunkIndex.write`` gives), as
-    the single item of the writer's chunk-index list: ``Writer.finish`` only calls ``write`` on its items. About
-    190 bytes per chunk instead of a ``ChunkIndex`` object with its dict (~1.2 kB): a day of one-second chunks
-    keeps ~16 MB, not ~100 MB."""
+    the single item of the writer's chunk-index list (``Writer.finish`` only calls ``write`` on its items).
 
-    __slots__ = ("data",)
+    About 230 bytes a one-second chunk — 20 MB a day — so past ``spill_bytes`` they go to an anonymous temporary
+    file (deleted when closed) and memory stays flat however long a run is; ``finish_streaming`` copies them from
+    there to the summary section without holding them in memory."""
 
-    def __init__(self) -> None:
-        self.data = bytearray()
+    __slots__ = ("data", "_spill", "_spill_bytes", "size")
+
+    def __init__(self, spill_bytes: int = 1 << 20) -> None:
+        self.data = bytearray()  # records not yet spilled
+        self._spill = None
+        self._spill_bytes = spill_bytes
+        self.size = 0  # bytes of all records
+
+    def add(self, record: bytes) -> None:
+        self.data += record
+        self.size += len(record)
+        if len(self.data) >= self._spill_bytes:
+            if self._spill is None:
+                import tempfile
+
+                self._spill = tempfile.TemporaryFile(prefix="gse-chunk-index-")
+            self._spill.write(self.data)
+            self.data = bytearray()
+
+    def pieces(self, block: int = 1 << 20):
+        """The records in order, in pieces of at most ``block`` bytes (spilled ones first)."""
+        if self._spill is not None:
+            self._spill.flush()
+            self._spill.seek(0)
+            while True:
+                piece = self._spill.read(block)
+                if not piece:
+                    break
+                yield piece
+        if self.data:
+            yield bytes(self.data)
 
     def write(self, stream) -> None:
-        stream.write(self.data)  # no copy: the summary builder's BytesIO takes the bytearray as it is
+        for piece in self.pieces():
+            stream.write(piece)
+
+    def close(self) -> None:
+        if self._spill is not None:
+            self._spill.close()
+            self._spill = None
 
 
 class ChunkFinalizer:
@@ -261,7 +296,7 @@ class ChunkFinalizer:
         self._stream = getattr(writer, w + "stream")
         self._rb = getattr(writer, w + "record_builder")
         self._flush = getattr(writer, w + "flush")
-        self._indexes = PackedChunkIndexes()
+        self.indexes = self._indexes = PackedChunkIndexes()
         getattr(writer, w + "chunk_indices").append(self._indexes)
         self._compress = zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
         setattr(writer, w + "finalize_chunk", self)
@@ -291,10 +326,8 @@ class ChunkFinalizer:
         index_length = rb.count
         flush()
         k = 10 * len(offsets)
-        out = self._indexes.data
-        out += _INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k)
-        out += b"".join(offsets)
-        out += _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data))
+        self._indexes.add(_INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k) + b"".join(offsets)
+                          + _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data)))
         b.reset()
 
 
@@ -305,7 +338,9 @@ def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = No
 
     w = "_Writer__"
     names = ("statistics", "stream", "record_builder", "chunk_indices", "flush", "enable_crcs", "index_types",
-             "compression", "chunk_builder", "finalize_chunk")
+             "compression", "chunk_builder", "finalize_chunk",  # and what finish_streaming reads:
+             "data_section_crc", "schemas", "channels", "repeat_schemas", "repeat_channels", "use_statistics",
+             "attachment_indexes", "metadata_indexes", "use_summary_offsets", "summary_offsets")
     if not all(hasattr(writer, w + n) for n in names):
         return None
     if (getattr(writer, w + "compression") != CompressionType.ZSTD or getattr(writer, w + "chunk_builder") is not builder
@@ -313,3 +348,77 @@ def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = No
             or getattr(writer, w + "chunk_indices")):
         return None
     return ChunkFinalizer(writer, builder, level)
+
+
+def finish_streaming(writer, finalizer: ChunkFinalizer) -> None:
+    """``writer.finish()`` with a ``ChunkFinalizer`` installed: the same records in the same order (DataEnd, the
+    summary section — schemas, channels, statistics, chunk indexes, attachment and metadata indexes, summary
+    offsets —, footer with the summary CRC, magic), but the summary is written to the file group by group and the
+    chunk indexes are copied from ``PackedChunkIndexes`` piece by piece, so a long run's indexes are never all in
+    memory (``Writer.finish`` builds the whole summary in one buffer first). Does not close the stream."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.opcode import Opcode
+    from mcap.records import DataEnd, Footer, SummaryOffset
+    from mcap.writer import MCAP0_MAGIC, IndexType
+
+    w = "_Writer__"
+    g = lambda name: getattr(writer, w + name)  # noqa: E731
+    finalizer()
+    rb, stream = g("record_builder"), g("stream")
+    DataEnd(g("data_section_crc")).write(rb)
+    g("flush")()
+    summary_start = stream.tell()
+    crc = 0
+    length = 0
+    crcs = g("enable_crcs")
+
+    def emit(data) -> None:
+        nonlocal crc, length
+        if crcs:
+            crc = zlib.crc32(data, crc)
+        length += len(data)
+        stream.write(data)
+
+    offsets = g("summary_offsets")
+
+    def group(opcode, records=None, pieces=None) -> None:
+        start = summary_start + length
+        if records is not None:
+            builder = RecordBuilder()
+            for r in records:
+                r.write(builder)
+            emit(builder.end())
+        else:
+            for piece in pieces:
+                emit(piece)
+        offsets.append(SummaryOffset(group_opcode=opcode, group_start=start,
+                                     group_length=summary_start + length - start))
+
+    index_types = g("index_types")
+    if g("repeat_schemas"):
+        group(Opcode.SCHEMA, g("schemas").values())
+    if g("repeat_channels"):
+        group(Opcode.CHANNEL, g("channels").values())
+    if g("use_statistics"):
+        group(Opcode.STATISTICS, [g("statistics")])
+    if index_types & IndexType.CHUNK:
+        group(Opcode.CHUNK_INDEX, pieces=finalizer.indexes.pieces())
+    if index_types & IndexType.ATTACHMENT:
+        group(Opcode.ATTACHMENT_INDEX, g("attachment_indexes"))
+    if index_types & IndexType.METADATA:
+        group(Opcode.METADATA_INDEX, g("metadata_indexes"))
+    offset_start = summary_start + length if g("use_summary_offsets") else 0
+    if g("use_summary_offsets"):
+        builder = RecordBuilder()
+        for o in offsets:
+            o.write(builder)
+        emit(builder.end())
+    summary_crc = 0
+    if crcs:
+        summary_crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, 0 if length == 0 else summary_start,
+                                             offset_start), crc)
+    Footer(summary_start=0 if length == 0 else summary_start, summary_offset_start=offset_start,
+           summary_crc=summary_crc).write(rb)
+    g("flush")()
+    stream.write(MCAP0_MAGIC)
+    finalizer.indexes.close()

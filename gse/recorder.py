@@ -35,7 +35,7 @@ from mcap.writer import CompressionType, Writer
 from decoders.source import CanFrame, Received
 
 from . import mcap_schemas as MS
-from .chunk_builder import MESSAGE_HEAD, BatchChunkBuilder, install_finalizer
+from .chunk_builder import MESSAGE_HEAD, BatchChunkBuilder, finish_streaming, install_finalizer
 
 
 def _default(o: Any):
@@ -197,6 +197,7 @@ class Recorder:
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         builder = _install_fast_builder(self._writer) if fast else None
         finalize = install_finalizer(self._writer, builder) if builder is not None else None
+        self._finalizer = finalize
         self.fast_path = finalize is not None
         self._chunk_size = chunk_size
         self._queue = builder.queue if builder is not None else None
@@ -417,8 +418,13 @@ class Recorder:
             return
         self._closed = True
         try:
-            self._writer.finish()
+            if self._finalizer is not None:
+                finish_streaming(self._writer, self._finalizer)  # Writer.finish's records, the summary streamed
+            else:
+                self._writer.finish()
         finally:
+            if self._finalizer is not None:
+                self._finalizer.indexes.close()
             self._stream.close()
 
     def __enter__(self) -> "Recorder":

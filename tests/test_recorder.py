@@ -371,6 +371,38 @@ def test_fast_record_packing_gives_the_same_bytes(tmp_path, monkeypatch):
     assert len(a) == len(b)
 
 
+def test_streamed_summary_and_spilled_chunk_indexes_give_writer_finish_bytes(tmp_path, monkeypatch):
+    """The recorder's own finish (summary written group by group, chunk indexes spilled to a temporary file during
+    the run and copied from it) gives the file ``Writer.finish`` gives from the same chunks, byte for byte:
+    summary, summary offsets, footer CRC and all. The file reads back with its indexes."""
+    import time as time_mod
+
+    from mcap.reader import make_reader
+    from gse import chunk_builder
+    monkeypatch.setattr(time_mod, "time_ns", lambda: 1_700_000_000_000_000_000)  # the metadata's start time
+    monkeypatch.setattr(chunk_builder.PackedChunkIndexes.__init__, "__defaults__", (512,))  # spill early
+    files = []
+    for streamed in (True, False):
+        path = tmp_path / f"streamed_{streamed}.mcap"
+        rec, _ = write_run(path, seconds=30.0)
+        assert rec.fast_path
+        spill = rec._finalizer.indexes._spill
+        assert spill is not None  # the chunk indexes really went to the temporary file
+        fin = rec._finalizer
+        if not streamed:
+            rec._finalizer = None  # close() calls Writer.finish() itself (which writes the same index pieces)
+        rec.close()
+        assert spill.closed is streamed  # the recorder's finish removes its temporary file
+        fin.indexes.close()
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    with open(tmp_path / "streamed_True.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert len(summary.chunk_indexes) >= 25 and summary.statistics.message_count > 2000
+        assert sum(1 for _ in reader.iter_messages()) == summary.statistics.message_count
+
+
 def test_recorder_zstd_level_changes_only_the_compression(tmp_path):
     """At the recorder's own zstd level the chunks hold exactly the records mcap's writer would write (same
     decompressed chunks, same message indexes and counts); only the compressed bytes and what points into the
