@@ -145,7 +145,7 @@ def test_below_capacity_nothing_is_lost(tmp_path, capacity):
     assert link["frames_in"] == n and s["raw_units"] == n and s["recorded"]["/raw/mavlink"] == n
     assert link["lost_packets"] == 0 and link["crc_failures"] == 0 and link["bytes_skipped"] == 0
     assert sum(s["counts"].values()) == n and not link["rejected"] and link["dropped"] == 0
-    assert s["ordering"] == {"late": 0, "duplicate": 0}
+    assert s["ordering"] == {"late": 0, "duplicate": 0, "bad_receive_times": 0}
     FIGURES.setdefault("below", []).append({"target_rate": round(rate), "achieved_rate": round(snd["rate"]),
                                             "seconds": round(snd["seconds"], 1), "sent": n,
                                             "recorded": s["raw_units"], "lost_packets": link["lost_packets"]})

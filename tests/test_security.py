@@ -112,7 +112,7 @@ def test_forged_unsigned_and_replayed_packets_never_reach_the_filter(tmp_path):
     assert sig.get("replayed") == want["replayed"]
     # nothing but payload 1 reached a filter; no replayed sample reached the reorder window either
     assert list(s["payloads"]) == ["1"]
-    assert s["ordering"] == {"late": 0, "duplicate": 0}
+    assert s["ordering"] == {"late": 0, "duplicate": 0, "bad_receive_times": 0}
     assert s["payloads"]["1"]["reference"]["gyro_used"] <= good_by_type["GyroSample"]
     assert s["counts"]["gyro"] == good_by_type["GyroSample"]
     assert s["link"]["lost_packets"] == 0
@@ -254,7 +254,7 @@ FORBIDDEN = [
 
 #: Reviewed exceptions: (file, what, a string the line must contain, why it is safe). Anything else fails.
 ALLOWED = [
-    ("decoders/can.py", "exec", 'exec ( f"def make(',
+    ("decoders/samples.py", "exec", 'exec ( f"def make(',
      "builds a constructor from the package's own sample dataclass field names at import time; no input data "
      "reaches it"),
 ]
