@@ -120,7 +120,8 @@ class _PackedIndex(MessageIndex):
 
 
 class BatchChunkBuilder(ChunkBuilder):
-    """``ChunkBuilder`` that queues messages (``add``) and packs them with ``pack_chunk`` at ``end()``.
+    """``ChunkBuilder`` that queues messages (``add``) and packs them with ``pack_messages`` (before a Schema or
+    Channel record and at ``end()``) and ``pack_index`` (at ``end()``).
 
     ``statistics``: the writer's ``Statistics`` record, kept up to date at each chunk's end (``Writer.finish``
     closes the open chunk before it writes the statistics, so the summary is complete).
@@ -217,8 +218,8 @@ class BatchChunkBuilder(ChunkBuilder):
         self.message_end_time = 0
 
 
-#: zstd level of the chunks: level 1 compresses this JSON as well as the default level 3 (ratio 3.25 vs 3.24 on a
-#: station run) in about 55 % of the time (bench/analyze.py); any level decodes with any zstd reader.
+#: zstd level of the chunks: level 1 compresses the station's JSON as well as zstd's default level 3 (ratio 3.23
+#: both on the 1-h static run) in 45 % of the time (bench/recorder_floor.py); any level decodes with any zstd reader.
 ZSTD_LEVEL = 1
 
 _CHUNK_HEAD = struct.Struct("<BQQQQII4sQ")  # opcode, length, start, end, uncompressed size, crc, "zstd", data length
