@@ -46,13 +46,7 @@ from .source import CanFrame, Received, Source, SourceError
 from .stats import LinkStats
 from .validate import Limits, Validator
 
-try:  # pragma: no cover - exercised by whichever environment runs it
-    from numba import njit
-except ImportError:  # pragma: no cover - plain Python: correct, slow
-    def njit(*args, **kwargs):
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
+from numba import njit
 
 _JIT = dict(cache=True, nogil=True)
 

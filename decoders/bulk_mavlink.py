@@ -44,17 +44,7 @@ from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, Onboard
 from .stats import LinkStats
 from .validate import Limits, Validator
 
-try:  # pragma: no cover - exercised by whichever environment runs it
-    from numba import njit
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    HAVE_NUMBA = False
-
-    def njit(*args, **kwargs):
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
+from numba import njit
 
 
 _JIT = dict(cache=True, nogil=True)

@@ -50,7 +50,8 @@ def load_database(path: str | Path = DBC_PATH) -> cantools.database.can.Database
     return cantools.database.load_file(str(path))
 
 
-_Gyro, _Acs, _Est, _Status, _Stim = map(fast_constructor, (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus, AcsStimulus))
+_Gyro, _Acs, _Est, _Status, _Stim = map(fast_constructor,
+                                          (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus, AcsStimulus))
 
 
 # --- sample <-> signal dict (names only; bit layouts live in the DBC) -------------------------------------------

@@ -135,13 +135,9 @@ class BatchChunkBuilder(ChunkBuilder):
         self._packed: list = []  # (channel ids, log times, offsets) of the messages packed so far in this chunk
         self._n_packed = 0
 
-    # -- what the recorder calls -----------------------------------------------------------------------------------
-    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
-        """Queue one message (times in ns, ≥ 0)."""
-        self.queue.append((channel_id, sequence, log_time, publish_time, data))
-
     def add_message(self, message) -> None:
-        self.add(message.channel_id, message.log_time, message.data, message.publish_time, message.sequence)
+        """Queue one ``mcap.records.Message`` (what ``Writer.add_message`` calls; the recorder appends to ``queue``)."""
+        self.queue.append((message.channel_id, message.sequence, message.log_time, message.publish_time, message.data))
 
     # -- what the writer reads ---------------------------------------------------------------------------------------
     @property
@@ -235,17 +231,15 @@ class PackedChunkIndexes:
     file (deleted when closed) and memory stays flat however long a run is; ``finish_streaming`` copies them from
     there to the summary section without holding them in memory."""
 
-    __slots__ = ("data", "_spill", "_spill_bytes", "size")
+    __slots__ = ("data", "_spill", "_spill_bytes")
 
     def __init__(self, spill_bytes: int = 1 << 20) -> None:
         self.data = bytearray()  # records not yet spilled
         self._spill = None
         self._spill_bytes = spill_bytes
-        self.size = 0  # bytes of all records
 
     def add(self, record: bytes) -> None:
         self.data += record
-        self.size += len(record)
         if len(self.data) >= self._spill_bytes:
             if self._spill is None:
                 import tempfile
@@ -297,8 +291,8 @@ class ChunkFinalizer:
         self._stream = getattr(writer, w + "stream")
         self._rb = getattr(writer, w + "record_builder")
         self._flush = getattr(writer, w + "flush")
-        self.indexes = self._indexes = PackedChunkIndexes()
-        getattr(writer, w + "chunk_indices").append(self._indexes)
+        self.indexes = PackedChunkIndexes()
+        getattr(writer, w + "chunk_indices").append(self.indexes)
         self._compress = zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
         setattr(writer, w + "finalize_chunk", self)
 
@@ -327,7 +321,7 @@ class ChunkFinalizer:
         index_length = rb.count
         flush()
         k = 10 * len(offsets)
-        self._indexes.add(_INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k) + b"".join(offsets)
+        self.indexes.add(_INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k) + b"".join(offsets)
                           + _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data)))
         b.reset()
 
@@ -422,4 +416,3 @@ def finish_streaming(writer, finalizer: ChunkFinalizer) -> None:
            summary_crc=summary_crc).write(rb)
     g("flush")()
     stream.write(MCAP0_MAGIC)
-    finalizer.indexes.close()

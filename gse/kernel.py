@@ -16,8 +16,8 @@ arranged around the block structure instead of full 6×6 matrix products:
 
 Compilation: ``cache=True``, so the first import on a machine compiles (a few seconds, once) and later processes
 load the machine code from ``__pycache__``. ``warm_up()`` compiles eagerly (the station calls it at start-up, so the
-first telemetry sample does not pay for it). Without numba installed the same functions run as plain Python
-(correct, slow) — ``HAVE_NUMBA`` says which.
+first telemetry sample does not pay for it). numba is a declared dependency; ``func.py_func`` runs any kernel as
+plain Python.
 """
 
 from __future__ import annotations
@@ -26,17 +26,7 @@ import math
 
 import numpy as np
 
-try:  # pragma: no cover - exercised by whichever environment runs it
-    from numba import njit
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    HAVE_NUMBA = False
-
-    def njit(*args, **kwargs):
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
+from numba import njit
 
 
 _JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
@@ -179,11 +169,7 @@ def propagate(q, b, P, u, dt, qdiag, max_step_s):
 def propagate_hold(q, b, P, u, dt, qdiag, max_step_s, pinv, r0, r1, r2, r3, u_next):
     """``propagate(q, b, P, u, dt, qdiag, max_step_s)``, then the next held body rate ``u_next = W⁺ r`` (rad/s)
     from the four sense-axis rates ``r0..r3`` (rad/s) and ``pinv`` = W⁺ (3, 4): a gyro sample in one call."""
-    if dt > 0.0:
-        n, h = _substeps(dt, max_step_s)
-        w = np.empty((10, 3, 3))
-        for _ in range(n):
-            step(q, b, P, u, h, qdiag, w)
+    propagate(q, b, P, u, dt, qdiag, max_step_s)
     for i in range(3):
         u_next[i] = pinv[i, 0] * r0 + pinv[i, 1] * r1 + pinv[i, 2] * r2 + pinv[i, 3] * r3
 

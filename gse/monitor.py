@@ -29,6 +29,7 @@ from decoders.stats import LinkStats
 
 from .geometry import Geometry
 from .monitor_config import FLAG_NAMES, MonitorConfig
+from .reference import sym_from_upper
 
 _R2D = 180.0 / math.pi
 
@@ -205,7 +206,8 @@ def compare_numbers(onb: OnboardEstimate, ref_q, ref_b, ref_P) -> list[float]:
     have its types (float tuples from the decoders, float64 arrays from the reference), else the same code in
     Python."""
     if not (ref_P.__class__ is np.ndarray and ref_P.shape == (6, 6)):
-        ref_P = _as_6x6(ref_P)
+        a = np.asarray(ref_P, dtype=float)
+        ref_P = sym_from_upper(a, 6) if a.shape == (21,) else np.ascontiguousarray(a.reshape(6, 6))
     try:
         return _compare_numbers(onb.q, onb.bias, onb.cov, ref_q, ref_b, ref_P, _COMPARE_OUT).tolist()
     except (TypeError, ValueError):  # e.g. ints or lists in a hand-made sample: no new compilation at run time
@@ -213,16 +215,6 @@ def compare_numbers(onb: OnboardEstimate, ref_q, ref_b, ref_P) -> list[float]:
         _compare_numbers.py_func(tuple(map(float, onb.q)), tuple(map(float, onb.bias)), tuple(map(float, onb.cov)),
                                  np.asarray(ref_q, dtype=float), np.asarray(ref_b, dtype=float), ref_P, out)
         return out.tolist()
-
-
-def _as_6x6(P) -> np.ndarray:
-    """A 6×6 float array from a 6×6 array-like or a 21-number upper triangle."""
-    a = np.asarray(P, dtype=float)
-    if a.shape == (21,):
-        m = np.zeros((6, 6))
-        m[np.triu_indices(6)] = a
-        return m + np.triu(m, 1).T
-    return np.ascontiguousarray(a.reshape(6, 6))
 
 
 def _flt(v):

@@ -217,18 +217,16 @@ class Station:
         rec = self.recorder
         self.raw_units += 1
         rx = item.rx_time_ns
+        log_at = None  # the raw unit's log time if not its own receive time
         if not 0 <= rx < RX_TIME_LIMIT_NS:  # a file's time stamp that is no time (MCAP times are u64 ns)
             self.bad_receive_times += 1
-            rx = self._last_rx_ns
-            if rec is not None and item.raw:
-                rec.raw(item, rx)
+            rx = log_at = self._last_rx_ns
+        elif rx:
+            self._last_rx_ns = rx
         else:
-            if rx:
-                self._last_rx_ns = rx
-            else:
-                rx = self._last_rx_ns
-            if rec is not None and item.raw:
-                rec.raw(item)
+            rx = self._last_rx_ns
+        if rec is not None and item.raw:
+            rec.raw(item, log_at)
         st = self.link_stats
         tag = (rx, LinkSnapshot(st.frames_in, st.lost_packets, st.crc_failures, st.malformed))
         samples = item.samples

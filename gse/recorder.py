@@ -28,7 +28,6 @@ import os
 import time
 from typing import Any
 
-
 from mcap._chunk_builder import ChunkBuilder
 from mcap.writer import CompressionType, Writer
 
@@ -116,23 +115,6 @@ def _install_fast_builder(writer: Writer) -> BatchChunkBuilder | None:
     return None
 
 
-def _chunk_closer(writer: Writer, stream):
-    """A function that closes the writer's open chunk and flushes the stream to the OS.
-
-    mcap's public ``Writer.flush()`` (mcap 1.6) does exactly this; older releases only finalise a chunk by size,
-    so fall back to their private ``__finalize_chunk`` then.
-    """
-    if hasattr(writer, "flush"):
-        return writer.flush
-    finalize = getattr(writer, "_Writer__finalize_chunk")
-
-    def flush() -> None:
-        finalize()
-        stream.flush()
-
-    return flush
-
-
 _POSE = (b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"inertial",'
          b'"pose":{"position":{"x":0.0,"y":0.0,"z":0.0},"orientation":{"x":%s,"y":%s,"z":%s,"w":%s}}}')
 
@@ -203,7 +185,7 @@ class Recorder:
         self._queue = builder.queue if builder is not None else None
         # what Writer.add_message does past chunk_size; the writer's own flush() and finish() call it too
         self._finalize = finalize or getattr(self._writer, "_Writer__finalize_chunk", None)
-        self._close_chunk = _chunk_closer(self._writer, self._stream)
+        self._close_chunk = self._writer.flush  # closes the open chunk and flushes the stream to the OS (mcap >= 1.6)
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
         self._queued = 0  # bytes of Message records queued in the open chunk (fast path)
