@@ -107,6 +107,27 @@ def pack_index(cids, logs, offsets):
     return index, order[:m].copy(), starts
 
 
+@njit(cache=True)
+def _span(logs, lens):
+    """``(min log, max log, total length)`` of messages (``logs`` u64, ``lens`` i64, not empty); total -1 if a
+    length is negative."""
+    t0 = logs[0]
+    t1 = logs[0]
+    total = 0
+    bad = False
+    for i in range(logs.shape[0]):
+        t = logs[i]
+        if t < t0:
+            t0 = t
+        if t > t1:
+            t1 = t
+        ln = lens[i]
+        if ln < 0:
+            bad = True
+        total += ln
+    return int(t0), int(t1), -1 if bad else total
+
+
 class _PackedIndex(MessageIndex):
     """One channel's Message Index record, already packed (what ``MessageIndex.write`` would write)."""
 
@@ -174,6 +195,39 @@ class BatchChunkBuilder(ChunkBuilder):
             self.message_end_time = t1
         self._n_packed += len(q)
         q.clear()
+
+    def add_packed(self, cids, seqs, logs, pubs, data, lens) -> None:
+        """Add messages given as arrays — ``cids`` u16 channel ids, ``seqs`` u32 sequence numbers, ``logs``/``pubs``
+        u64 times (ns), ``data`` u8 the messages' data concatenated (exactly ``lens.sum()`` bytes), ``lens`` i64 —
+        with the effect of appending their tuples to ``queue`` and packing it: the queued tuples are packed first,
+        then these messages, in order, onto the chunk's records (``pack_messages``). The channel ids and log times
+        are copied (the chunk's message indexes are built from them at ``end()``)."""
+        cid = np.array(cids, dtype=np.uint16)  # copies
+        if cid.ndim != 1:
+            raise ValueError("add_packed: cids must be 1-D")
+        n = cid.shape[0]
+        if n == 0:
+            return
+        log = np.array(logs, dtype=np.uint64)
+        seq = np.ascontiguousarray(seqs, dtype=np.uint32)
+        pub = np.ascontiguousarray(pubs, dtype=np.uint64)
+        ln = np.ascontiguousarray(lens, dtype=np.int64)
+        buf = np.ascontiguousarray(data, dtype=np.uint8)
+        if not (cid.ndim == log.ndim == seq.ndim == pub.ndim == ln.ndim == buf.ndim == 1
+                and n == log.shape[0] == seq.shape[0] == pub.shape[0] == ln.shape[0]):
+            raise ValueError("add_packed: cids, seqs, logs, pubs and lens must be 1-D of the same length")
+        t0, t1, size = _span(log, ln)
+        if size != buf.shape[0]:
+            raise ValueError("add_packed: data must be exactly the messages' bytes (len(data) == lens.sum())")
+        self._pack_queue()
+        records, offsets = pack_messages(cid, seq, log, pub, ln, buf, self.record_writer.count)
+        self.record_writer.write(records)
+        self._packed.append((cid, log, offsets))
+        if self._n_packed == 0 or t0 < self.message_start_time:
+            self.message_start_time = t0
+        if self._n_packed == 0 or t1 > self.message_end_time:
+            self.message_end_time = t1
+        self._n_packed += n
 
     def add_schema(self, schema) -> None:
         self._pack_queue()

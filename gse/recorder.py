@@ -372,6 +372,90 @@ class Recorder:
         """Record a ``LinkStats.as_dict()`` snapshot on ``/link/stats``."""
         self._write("/link/stats", log_time_ns, encode_json(d), log_time_ns)
 
+    def channel_id(self, topic: str) -> int:
+        """The channel id of ``topic`` for ``write_block``, registered now if it is not yet, as ``_write`` does
+        at a topic's first message. Registering writes the Channel record into the open chunk at that point, so a
+        file equals the per-message one only if a topic not registered at start-up (``/raw/can`` on a MAVLink
+        recorder) gets its id where its first message would have come."""
+        if self._closed:
+            raise ValueError(f"recorder for {self.path} is closed")
+        return self._channel(topic)
+
+    def write_block(self, cids, log_ns, pub_ns, data, lens) -> None:
+        """Record a block of ready messages: message j (channel ``cids[j]``, from ``channel_id``; log and publish
+        times ``log_ns[j]``, ``pub_ns[j]`` (ns); the next ``lens[j]`` bytes of ``data``, u8) has exactly the effect
+        of ``_write(topic_j, log_ns[j], data_j, pub_ns[j])`` one by one: the same per-topic counts and sequence
+        numbers, chunk closes by log time and by size at the same messages, publish times below 0 written as 0 —
+        the same file, byte for byte. The sequence numbers and the closes are worked out in one compiled pass
+        (``block_record.block_plan``); the messages between two closes go to the chunk builder as arrays
+        (``BatchChunkBuilder.add_packed``). Without the fast path, the per-message loop.
+
+        Checked before anything is written (ValueError): a closed recorder, arrays of one length, ``data`` of
+        ``lens.sum()`` bytes, known channel ids, log times in 0..2**63-1. If the file write fails part way (an
+        OS error in a chunk close) the counts already include the whole block."""
+        import numpy as np
+
+        from .block_record import block_plan
+
+        if self._closed:
+            raise ValueError(f"recorder for {self.path} is closed")
+        cid, log, pub, ln = (np.asarray(a) for a in (cids, log_ns, pub_ns, lens))
+        buf = np.asarray(data)
+        if not (cid.ndim == log.ndim == pub.ndim == ln.ndim == 1
+                and cid.shape[0] == log.shape[0] == pub.shape[0] == ln.shape[0]):
+            raise ValueError("write_block: cids, log_ns, pub_ns and lens must be 1-D of the same length")
+        n = cid.shape[0]
+        if n == 0:
+            return
+        if any(a.dtype.kind not in "iu" for a in (cid, log, pub, ln)) or buf.dtype != np.uint8 or buf.ndim != 1:
+            raise ValueError("write_block: integer cids, log_ns, pub_ns, lens and uint8 data")
+        if ln.min() < 0 or int(ln.sum()) != buf.shape[0]:
+            raise ValueError("write_block: data must be exactly the messages' bytes (len(data) == lens.sum())")
+        if log.min() < 0 or int(log.max()) >= 1 << 63:
+            raise ValueError("write_block: log times must be in 0..2**63-1 ns")
+        topics = {c: t for t, c in self._channels.items()}
+        known = np.zeros(max(topics) + 1, dtype=bool)
+        known[list(topics)] = True
+        if cid.min() < 0 or int(cid.max()) >= known.shape[0] or not known[cid].all():
+            raise ValueError("write_block: a channel id the recorder has not registered (use channel_id)")
+        t0 = self._chunk_t0
+        builder = getattr(self._writer, "_Writer__chunk_builder", None)  # the BatchChunkBuilder of self._queue
+        if (self._queue is None or getattr(builder, "queue", None) is not self._queue
+                or (t0 is not None and not 0 <= t0 < 1 << 63)):
+            ends = np.cumsum(ln).tolist()
+            starts = [0] + ends[:-1]
+            for c, lg, p, s, e in zip(cid.tolist(), log.tolist(), pub.tolist(), starts, ends):
+                self._write(topics[c], lg, bytes(buf[s:e]), p)
+            return
+        cid = cid.astype(np.uint16)
+        log = log.astype(np.int64)
+        ln = ln.astype(np.int64)
+        counts = np.zeros(known.shape[0], dtype=np.int64)
+        for c, t in topics.items():
+            counts[c] = self._counts[t]
+        seqs, at, kind, has_t0, t1, queued = block_plan(
+            cid, log, ln, counts, t0 is not None, 0 if t0 is None else t0, self._queued,
+            min(self._interval_ns, (1 << 63) - 1), min(self._chunk_size, (1 << 63) - 1), MESSAGE_HEAD)
+        for c, t in topics.items():
+            self._counts[t] = int(counts[c])
+        log = log.astype(np.uint64)
+        pub = np.maximum(pub, 0).astype(np.uint64)  # a payload clock before its epoch: MCAP times are unsigned
+        off = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(ln, out=off[1:])
+        a = 0
+        for k, what in zip(at.tolist(), kind.tolist()):
+            if k > a:
+                builder.add_packed(cid[a:k], seqs[a:k], log[a:k], pub[a:k], buf[off[a]:off[k]], ln[a:k])
+                a = k
+            if what == 0:
+                self._close_chunk()
+            else:
+                self._finalize()
+        if a < n:
+            builder.add_packed(cid[a:], seqs[a:], log[a:], pub[a:], buf[off[a]:], ln[a:])
+        self._chunk_t0 = int(t1) if has_t0 else None
+        self._queued = int(queued)
+
     def add_metadata(self, name: str, record: dict) -> None:
         """Add a metadata record during the run (e.g. the run's result at its end); values as in ``metadata``."""
         if not self._closed:
