@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bulk_mavlink import TLOG_LOOKAHEAD, _FrameState, _reject, _segment_tlog, _validate, samples_of, scan_segments
+from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, TLOG_LOOKAHEAD, _FrameState, _reject, _segment_tlog, _validate,
+                           payload_records, samples_of, scan_segments)
 from .mavlink_sources import TlogSource
+from .samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 from .source import Received
 
 DEFAULT_BLOCK = 256 << 10
@@ -76,8 +78,9 @@ class BulkTlogSource(TlogSource):
         arr = self._arr
         tab, sf, sc, su = scan_segments(arr, starts, ends, True)
         accepted, reasons, gaps = self._state.accept(self._data, tab)
-        self._fs = samples_of(arr, tab, accepted)
-        self._fsys = tab.sysid.tolist()
+        self._tab, self._accepted, self._sf = tab, accepted, sf
+        self._fs = None  # the sample objects, made when an item is read (``_samples``): a block may not need them
+        self._fsys = None
         self._sig = reasons
         cum_dec = np.concatenate((np.zeros(1, np.int64), np.cumsum(np.where(accepted, tab.length, 0))))
         cum_gap = np.concatenate((np.zeros(1, np.int64), np.cumsum(gaps)))
@@ -92,6 +95,7 @@ class BulkTlogSource(TlogSource):
         self._lost = (st.lost_packets + cum_gap[sf]).tolist()
         self._rec = (self.records + np.cumsum(kinds, dtype=np.int64)).tolist()
         self._rx = times.tolist()
+        self._rx_arr, self._starts_arr, self._ends_arr = times, starts, ends
         self._starts = starts.tolist()
         self._ends = ends.tolist()
         gapped = {}  # item -> [(stream, lost)]
@@ -102,6 +106,13 @@ class BulkTlogSource(TlogSource):
                 gapped.setdefault(k, []).append(("%d/%d" % (int(tab.sysid[f]), int(tab.compid[f])), g))
         self._gapped = gapped
         self._k, self._ni = 0, ni
+
+    def _samples(self) -> list:
+        """The batch's sample objects (one entry per frame, None for frames without one), made once."""
+        if self._fs is None:
+            self._fs = samples_of(self._arr, self._tab, self._accepted)
+            self._fsys = self._tab.sysid.tolist()
+        return self._fs
 
     def _advance(self, k: int) -> None:
         """The stats and ``records`` as ``TlogSource`` leaves them after its item ``k`` of this batch."""
@@ -115,6 +126,52 @@ class BulkTlogSource(TlogSource):
         st.unknown_ids = self._unk[k]
         st.lost_packets = self._lost[k]
         self.records = self._rec[k]
+
+    # -------------------------------------------------------------------------------------------- blocks
+    def next_block(self) -> "SampleBlock | None":
+        """The next batch as columns, for ``gse.block_station`` (None at the end of the file). The station either
+        takes it whole (``commit_block``) or reads its items one by one with ``read()`` — the same items as if
+        ``next_block`` had not been called. Only between batches: ``read()`` must have used up the last one."""
+        if self._stopped or self._k < self._ni:
+            raise RuntimeError("next_block between batches only")
+        if not self._next_batch():
+            self._stopped = True
+            return None
+        return SampleBlock(self)
+
+    def stats_at(self, k: int, counts: dict) -> dict:
+        """``stats.as_dict()`` as it is after item ``k`` of the current batch (``read()`` of items up to ``k``),
+        given the samples counted per type name up to ``k`` in this batch (``counts``). Without signing only."""
+        st = self.stats
+        d = st.as_dict()
+        b_in, b_dec = self._bin[k], self._bdec[k]
+        d.update(bytes_in=b_in, bytes_decoded=b_dec, bytes_skipped=b_in - b_dec, frames_in=self._fin[k],
+                 crc_failures=self._crc[k], unknown_ids=self._unk[k], lost_packets=self._lost[k])
+        if counts:
+            c = st.counts.copy()
+            c.update(counts)
+            d["counts"] = dict(sorted(c.items()))
+        if self._gapped:
+            lb = st.lost_by_stream.copy()
+            for i, gs in self._gapped.items():
+                if i <= k:
+                    for stream, g in gs:
+                        lb[stream] += g
+            d["lost_by_stream"] = dict(sorted(lb.items()))
+        return d
+
+    def commit_block(self, end: int, counts: dict) -> None:
+        """The station took items ``0..end-1`` of the current batch (``end`` ≥ 1): move the stats and ``records``
+        to their values after item ``end-1``, as reading those items would (``counts``: samples accepted per type
+        name); ``read()`` goes on from item ``end``."""
+        st = self.stats
+        for i in sorted(self._gapped):
+            if i < end:
+                for stream, g in self._gapped[i]:
+                    st.lost_by_stream[stream] += g
+        st.counts.update(counts)
+        self._advance(end - 1)
+        self._k = end
 
     # -------------------------------------------------------------------------------------------- Source
     def read(self, timeout: float | None = None) -> Received | None:
@@ -136,8 +193,9 @@ class BulkTlogSource(TlogSource):
             if self._gapped:
                 for stream, g in self._gapped.get(k, ()):
                     st.lost_by_stream[stream] += g
+            fs = self._fs if self._fs is not None else self._samples()
             if f1 - f0 == 1:  # a record: one frame (the loop of _validate, inlined)
-                s = self._fs[f0]
+                s = fs[f0]
                 if s is not None:
                     reason = self._check(s)
                     if reason is None:
@@ -146,7 +204,7 @@ class BulkTlogSource(TlogSource):
                     else:
                         _reject(st, type(s).__name__, self._fsys[f0], s, reason)
             else:
-                _validate(st, self._check, self._fs, self._fsys, f0, f1, out)
+                _validate(st, self._check, fs, self._fsys, f0, f1, out)
         self._advance(k)
         return Received(self._rx[k] * 1000, "mavlink", self._data[self._starts[k]:self._ends[k]], out)
 
@@ -169,7 +227,7 @@ class BulkTlogSource(TlogSource):
                     for stream, g in self._gapped[i]:
                         st.lost_by_stream[stream] += g
             out: list = []
-            _validate(st, self._check, self._fs, self._fsys, f0, self._f1[last], out)
+            _validate(st, self._check, self._samples(), self._fsys, f0, self._f1[last], out)
             self._advance(last)
             self._k = self._ni
             yield out
@@ -180,3 +238,59 @@ class BulkTlogSource(TlogSource):
         for batch in self.sample_batches():
             out += batch
         return out
+
+
+#: Item kinds of a ``SampleBlock``: the sample type codes of ``gse.block_station`` (its payload-time rank).
+KIND_OF_MSG = {}
+for _cls, _code in ((GyroSample, 0), (AcsAttitude, 1), (OnboardEstimate, 2), (PayloadStatus, 3)):
+    KIND_OF_MSG[next(m for m, lay in LAYOUTS.items() if lay.name == SAMPLE_FIELDS[_cls][0])] = _code
+
+
+class SampleBlock:
+    """One batch of a ``BulkTlogSource`` as columns, without sample objects.
+
+    Per item ``k``: ``rx_us`` (record time stamp, µs), ``kind`` (0 gyro, 1 ACS attitude, 2 onboard estimate,
+    3 status; −1 when the item is not exactly one accepted frame of one of those), ``sysid``, ``row`` (its row in
+    ``records[kind]``, the payloads as the message's structured dtype, wire values as the decoder reads them),
+    the raw unit ``buf[starts[k]:ends[k]]``, and the link counters after it: ``frames_in``, ``lost``, ``crc``
+    (``malformed`` does not change inside a batch). ``signed``: the link checks signatures (items carry signing
+    outcomes the block station does not model)."""
+
+    def __init__(self, src: BulkTlogSource) -> None:
+        self.source = src
+        n = self.n = src._ni
+        tab = src._tab
+        sf = src._sf
+        f0 = np.concatenate((np.zeros(1, np.int64), sf[:-1]))
+        single = (sf - f0) == 1
+        fr = np.where(single, f0, 0)
+        kind = np.full(n, -1, np.int64)
+        row = np.zeros(n, np.int64)
+        self.records = {}
+        if len(tab):
+            msgid = tab.msgid[fr]
+            ok = single & src._accepted[fr]
+            for mid, code in KIND_OF_MSG.items():
+                sel = ok & (msgid == mid)
+                idx = np.flatnonzero(sel)
+                kind[idx] = code
+                row[idx] = np.arange(len(idx))
+                self.records[code] = payload_records(src._arr, tab, mid, _frame_mask(len(tab), fr[idx]))
+            self.sysid = tab.sysid[fr].astype(np.int64)
+        else:
+            self.sysid = np.zeros(n, np.int64)
+        self.kind, self.row = kind, row
+        self.rx_us = src._rx_arr
+        self.buf = src._arr
+        self.starts, self.ends = src._starts_arr, src._ends_arr
+        self.frames_in = np.asarray(src._fin, np.int64)
+        self.lost = np.asarray(src._lost, np.int64)
+        self.crc = np.asarray(src._crc, np.int64)
+        self.malformed = src.stats.malformed
+        self.signed = src._sig is not None
+
+
+def _frame_mask(n: int, frames: np.ndarray) -> np.ndarray:
+    m = np.zeros(n, np.bool_)
+    m[frames] = True
+    return m

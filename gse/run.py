@@ -120,6 +120,7 @@ def run_station(
     extra_metadata: dict[str, dict[str, str]] | None = None,
     transport: str | None = None,
     post=None,
+    block: bool = True,
 ) -> RunResult:
     """Run ``source`` through a Station into ``out_dir``. ``duration_s`` (wall clock) bounds a live run.
 
@@ -127,6 +128,10 @@ def run_station(
     each monitor event. ``post(summary, paths)`` may add to the summary once the MCAP is closed (replay uses it to
     compare). The verdict and flags are also stored in the MCAP (metadata ``gse.result``). Returns the summary and
     the exit code (0 pass, 1 fail; ``post`` may set ``summary["exit_code"]``).
+
+    ``block``: a source that hands out whole decoded batches (``next_block``, the bulk ``.tlog`` source) goes
+    through ``gse.block_station.BlockRunner`` — the same results, the steady stretches compiled; ``on_item`` is
+    then called once per batch with ``item=None``. False: one ``Station.process`` per item (the reference).
     """
     out = prepare_out_dir(out_dir, force)
     mcap_path = out / "run.mcap"
@@ -151,9 +156,30 @@ def run_station(
     deadline = None if duration_s is None else time.monotonic() + duration_s
     last_flush = time.monotonic()
     sigint, old_handler = _defer_sigint()
+    runner = None
+    if block and callable(getattr(source, "next_block", None)):
+        from .block_station import BlockRunner
+
+        runner = BlockRunner(station, source)
     try:
         try:
-            while True:
+            while runner is not None:
+                if sigint.is_set():
+                    interrupted = True
+                    break
+                if stop is not None and stop.is_set():
+                    interrupted = stop.interrupted and not source.is_file
+                    break
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                blk = source.next_block()
+                if blk is None:
+                    break
+                runner.process(blk)
+                station.link_stats = source.stats
+                if on_item is not None:
+                    on_item(station, None)
+            while runner is None:
                 if sigint.is_set():  # Ctrl-C, taken between two items: nothing is left half-recorded
                     interrupted = True
                     break
@@ -193,6 +219,8 @@ def run_station(
             _restore_sigint(old_handler)
     summary["interrupted"] = interrupted
     summary["source"] = {"spec": source_desc, "transport": transport}
+    if runner is not None:
+        summary["block_path"] = runner.summary()
     summary["recorded"] = rec.counts
     truncated = getattr(source, "truncated", None)
     if truncated is not None:

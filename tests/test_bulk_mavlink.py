@@ -477,6 +477,7 @@ def _run(src, out):
     summary = json.loads(Path(res.paths["summary"]).read_text())
     for k in ("wall_clock", "outputs"):
         summary.pop(k)
+    summary.pop("block_path", None)  # how the bulk source's batches were taken (tests/test_block_station.py)
     msgs = [(topic, t, json.dumps(d, sort_keys=True, default=repr)) for topic, t, d in read_messages(res.paths["mcap"])]
     return res.exit_code, summary, msgs
 

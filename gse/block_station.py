@@ -1,0 +1,1054 @@
+"""The block station: ``Station.process`` compiled over a whole decoded batch, for the steady state of a file.
+
+``BlockRunner`` takes a ``decoders.bulk_sources.SampleBlock`` (a batch of a ``.tlog`` as columns) and runs its
+items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
+time checks, the reorder window, the reference MEKF (``gse.kernel``), the monitor's tests and their persistence,
+the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
+Python: an event (any flag raising or clearing, a suspension), an input gap, a rejected or late sample, a second
+payload, signing, a stream the kernel does not model. At the first such item the kernel stops; the items before it
+are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
+batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
+
+The per-item ``Station`` stays the reference: the kernel's state is the Python objects' state copied into arrays
+(``_import``) before each run and copied back (``_export``) after each commit, so the two paths can alternate at
+any item, and ``tests/test_block_station.py`` checks that both write the same MCAP bytes and the same summary.
+
+Records are rendered from the kernel's numbers by ``gse.block_record`` templates (the bytes ``gse.recorder``
+writes) and handed to the recorder in one ``Recorder.write_block`` call per batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+
+from . import block_record as BR
+from . import kernel as K
+from .monitor import _compare_numbers
+from .monitor_config import FLAG_NAMES
+from .pipeline import RX_TIME_LIMIT_NS, LinkSnapshot
+
+_R2D = 180.0 / math.pi
+_CLASSES = (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus)
+_KIND = {c: i for i, c in enumerate(_CLASSES)}
+_NAMES = tuple(c.__name__ for c in _CLASSES)
+_COUNT = ("gyro", "acs_attitude", "estimate", "status")
+_FLAG = {n: i for i, n in enumerate(FLAG_NAMES)}
+F_ATT, F_BIAS, F_COV, F_REF, F_GYRO, F_LINK, F_STALE = (_FLAG[n] for n in (
+    "ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH", "REFERENCE_INCONSISTENT", "GYRO_FAULT",
+    "LINK_DEGRADED", "STALE_DATA"))
+
+# Output templates (``out_tpl``): what each record is rendered from.
+T_RAW, T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS, T_REF, T_REF_POSE, T_METRICS, T_LINK = range(11)
+TOPICS = ("/raw/mavlink", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_attitude/pose", "/payload/estimate",
+          "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
+          "/monitor/metrics", "/link/stats")
+
+# Integer state ``si`` (indices).
+(I_TIME, I_HAS_GC, I_GC, I_HAS_AC, I_AC, I_GUSED, I_AUSED, I_UPD, I_REJ, I_HAS_LNIS_R, I_LACC,
+ I_OFF_N, I_HAS_LR, I_HAS_PAR, I_NIS_N, I_HAS_MNIS, I_LINK_N, I_HAS_SG, I_SG, I_HAS_SA, I_SA, I_HAS_SE, I_SE,
+ I_T0, I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_HN0, I_HN1, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
+ I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3,
+ I_RUN0, I_RUN1, I_RUN2, I_RUN3) = range(51)
+NSI = 51
+# Float state ``sf``.
+(S_NISF, S_LNIS_R, S_OFF, S_PAR, S_CHI2, S_MNIS, S_H0SS, S_H0MAX, S_H1SS, S_H1MAX, S_LR0, S_LR1, S_LR2,
+ S_LR3) = range(14)
+NSF = 14
+# Constants ``ci`` / ``cf``.
+(C_SID, C_G_EN, C_SKIP_SAT, C_OFF_NMAX, C_STUCK, C_STALE_EN, C_LIM_G, C_LIM_A, C_LIM_E, C_AC_EN, C_BC_EN,
+ C_CC_EN, C_RC_EN, C_RC_W, C_RC_MAXREJ, C_LC_EN, C_LC_WIN, C_LC_MINP, C_LINK_PER, C_WINDOW, C_NBINS) = range(21)
+NCI = 21
+(D_INV_VAR, D_G_THR, D_V0, D_V1, D_V2, D_V3, D_AC_THR, D_AC_MIN, D_BC_THR, D_BC_MIN, D_CC_HI, D_RC_THR,
+ D_LC_THR, D_LC_BADF, D_GATE, D_MAXSTEP, D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(22)
+NCF = 22
+
+# Persistence state ``pi`` columns; ``pf`` is the peak.
+P_RAISED, P_RUNBAD, P_START, P_HELD, P_LAST, P_HASLAST, P_PERSIST, P_CLEAR = range(8)
+NONE = -1  # run_bad None / a bad=None evaluation
+
+LINK_CAP = 256
+HEAP_CAP = 1 << 14
+
+# Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
+BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
+        6: "late", 7: "gyro gap", 8: "gyro not ahead", 9: "ACS gap", 10: "flag transition", 11: "link window",
+        12: "reorder heap full", 13: "histogram value"}
+
+
+@njit(cache=True)
+def _pupdate(pi, pf, i, t, bad, value):
+    """``Persistence.update`` of flag ``i`` (bad: 1, 0, NONE); +1 raise, −1 clear, 0."""
+    if bad == NONE:
+        pi[i, P_HASLAST] = 0
+        return 0
+    if bad != pi[i, P_RUNBAD]:
+        pi[i, P_RUNBAD] = bad
+        pi[i, P_START] = t
+        pi[i, P_HELD] = 0
+        pf[i] = value
+    else:
+        if pi[i, P_HASLAST] and t > pi[i, P_LAST]:
+            pi[i, P_HELD] += t - pi[i, P_LAST]
+        if bad == 1 and value > pf[i]:
+            pf[i] = value
+    pi[i, P_LAST] = t
+    pi[i, P_HASLAST] = 1
+    if bad == 1:
+        if pi[i, P_RAISED] == 0 and pi[i, P_HELD] >= pi[i, P_PERSIST]:
+            pi[i, P_RAISED] = 1
+            return 1
+    elif pi[i, P_RAISED] != 0 and pi[i, P_HELD] >= pi[i, P_CLEAR]:
+        pi[i, P_RAISED] = 0
+        return -1
+    return 0
+
+
+@njit(cache=True)
+def _hist_add(hc, sf, si, h, x, cf, ci):
+    """``Histogram.add`` of histogram ``h`` (0 diff angle, 1 bias difference)."""
+    if not math.isfinite(x):
+        return
+    x = abs(x)
+    si[I_HN0 + h] += 1
+    sf[S_H0SS + 2 * h] += x * x
+    if x > sf[S_H0MAX + 2 * h]:
+        sf[S_H0MAX + 2 * h] = x
+    lo = cf[D_HLO]
+    if x <= lo:
+        i = 0
+    else:
+        i = min(ci[C_NBINS] - 1, int(math.log10(x / lo) * cf[D_HPD]) + 1)
+    hc[h, i] += 1
+
+
+@njit(cache=True)
+def _hless(a, b, rt, rr, rs):
+    if rt[a] != rt[b]:
+        return rt[a] < rt[b]
+    if rr[a] != rr[b]:
+        return rr[a] < rr[b]
+    return rs[a] < rs[b]
+
+
+@njit(cache=True)
+def _heap_push(heap, n, r, rt, rr, rs):
+    i = n
+    heap[i] = r
+    while i > 0:
+        p = (i - 1) >> 1
+        if _hless(heap[i], heap[p], rt, rr, rs):
+            heap[i], heap[p] = heap[p], heap[i]
+            i = p
+        else:
+            break
+    return n + 1
+
+
+@njit(cache=True)
+def _heap_pop(heap, n, rt, rr, rs):
+    top = heap[0]
+    n -= 1
+    heap[0] = heap[n]
+    i = 0
+    while True:
+        l = 2 * i + 1
+        if l >= n:
+            break
+        c = l
+        if l + 1 < n and _hless(heap[l + 1], heap[l], rt, rr, rs):
+            c = l + 1
+        if _hless(heap[c], heap[i], rt, rr, rs):
+            heap[i], heap[c] = heap[c], heap[i]
+            i = c
+        else:
+            break
+    return top, n
+
+
+@njit(cache=True)
+def _finite_row(f, r, n):
+    for j in range(n):
+        if not math.isfinite(f[r, j]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
+               si, sf, ci, cf, pi, pf, hc, q, b, P, u, qdiag, pinv, nisw, nisok, linkq, heap, nheap,
+               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
+    """Items ``k0..k1-1`` of a block (rows ``nc + k`` of the row table; rows ``0..nc-1`` are the carried, not yet
+    released samples, already in ``heap``). Returns ``(code, k, n_out, n_cmp, n_link, nheap)``: code 0 when
+    every item was taken, else the bail-out code and the item it stopped before (state then unusable)."""
+    m = 0
+    ncmp = 0
+    nlk = 0
+    u_next = np.empty(3)
+    qm = np.empty(4)
+    R = np.empty((3, 3))
+    cmp_out = np.empty(24)
+    sid = ci[C_SID]
+    window = ci[C_WINDOW]
+    for k in range(k0, k1):
+        r = nc + k
+        kd = kind[k]
+        if kd < 0:
+            return 1, k, m, ncmp, nlk, nheap
+        if sysid[k] != sid:
+            return 2, k, m, ncmp, nlk, nheap
+        t_rx = rx[k]
+        if t_rx <= 0:
+            return 3, k, m, ncmp, nlk, nheap
+        t = rt[r]
+        # -- the decoder's value checks (decoders.validate), then the stream's time check
+        if kd == 0:
+            if not _finite_row(rf, r, 5):
+                return 4, k, m, ncmp, nlk, nheap
+            big = 0.0
+            for j in range(4):
+                a = abs(rf[r, j])
+                if a > big:
+                    big = a
+            if big > cf[D_FS]:
+                return 4, k, m, ncmp, nlk, nheap
+        elif kd == 1 or kd == 2:
+            nf = 10 if kd == 1 else 28
+            if not _finite_row(rf, r, nf):
+                return 4, k, m, ncmp, nlk, nheap
+            q0, q1, q2, q3 = rf[r, 0], rf[r, 1], rf[r, 2], rf[r, 3]
+            if not abs(math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3) - 1.0) <= cf[D_QTOL]:
+                return 4, k, m, ncmp, nlk, nheap
+            if kd == 1:
+                if rf[r, 4] < 0.0 or rf[r, 7] < 0.0 or rf[r, 9] < 0.0:
+                    return 4, k, m, ncmp, nlk, nheap
+            else:
+                for j in (0, 6, 11, 15, 18, 20):
+                    if rf[r, 7 + j] < 0.0:
+                        return 4, k, m, ncmp, nlk, nheap
+        else:
+            if not math.isfinite(rf[r, 0]):
+                return 4, k, m, ncmp, nlk, nheap
+        hv = I_HAS_V0 + 2 * kd
+        if si[hv]:
+            dt = t - si[hv + 1]
+            if not (0 < dt and dt <= cf[D_JUMP]):
+                return 5, k, m, ncmp, nlk, nheap
+        si[hv] = 1
+        si[hv + 1] = t
+        # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
+        si[I_RAW] += 1
+        si[I_LASTRX] = t_rx
+        pub = t * 1000
+        out_tpl[m] = T_RAW
+        out_row[m] = k
+        out_log[m] = t_rx
+        out_pub[m] = t_rx
+        m += 1
+        tpl = T_GYRO if kd == 0 else T_ACS if kd == 1 else T_EST if kd == 2 else T_STATUS
+        out_tpl[m] = tpl
+        out_row[m] = k
+        out_log[m] = t_rx
+        out_pub[m] = pub
+        m += 1
+        if kd == 1 or kd == 2:
+            out_tpl[m] = tpl + 1
+            out_row[m] = k
+            out_log[m] = t_rx
+            out_pub[m] = pub
+            m += 1
+        si[I_C0 + kd] += 1
+        if t < si[I_RU]:
+            return 6, k, m, ncmp, nlk, nheap
+        if nheap >= heap.shape[0]:
+            return 12, k, m, ncmp, nlk, nheap
+        rs[r] = si[I_SEQ]
+        si[I_SEQ] += 1
+        nheap = _heap_push(heap, nheap, r, rt, rr, rs)
+        if t > si[I_NEWEST]:
+            si[I_NEWEST] = t
+        until = si[I_NEWEST] - window
+        # -- release, and Station._handle of each released sample
+        while nheap > 0 and rt[heap[0]] <= until:
+            h, nheap = _heap_pop(heap, nheap, rt, rr, rs)
+            th = rt[h]
+            si[I_RU] = th
+            hk = rr[h]
+            log_ns = rlink[h, 4]
+            if hk == 0:  # gyro: ReferenceFilter.on_gyro, Monitor.on_gyro
+                cnt = ri[h, 1]
+                if si[I_HAS_GC]:
+                    missing = (cnt - si[I_GC] - 1) & 0xFFFFFFFF
+                    if 0 < missing and missing < (1 << 31):
+                        return 7, k, m, ncmp, nlk, nheap
+                si[I_HAS_GC] = 1
+                si[I_GC] = cnt
+                if not th > si[I_TIME]:
+                    return 8, k, m, ncmp, nlk, nheap
+                K.propagate_hold(q, b, P, u, (th - si[I_TIME]) * 1e-6, qdiag, cf[D_MAXSTEP], pinv,
+                                 rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], u_next)
+                u[0], u[1], u[2] = u_next[0], u_next[1], u_next[2]
+                si[I_TIME] = th
+                si[I_GUSED] += 1
+                si[I_HAS_SG] = 1
+                si[I_SG] = th
+                if ci[C_G_EN]:
+                    r0, r1, r2, r3 = rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3]
+                    status = ri[h, 2]
+                    stuck = False
+                    ns = ci[C_STUCK]
+                    if ns:
+                        if si[I_HAS_LR] == 0:
+                            runs0 = runs1 = runs2 = runs3 = 1
+                        else:
+                            runs0 = si[I_RUN0] + 1 if r0 == sf[S_LR0] else 1
+                            runs1 = si[I_RUN1] + 1 if r1 == sf[S_LR1] else 1
+                            runs2 = si[I_RUN2] + 1 if r2 == sf[S_LR2] else 1
+                            runs3 = si[I_RUN3] + 1 if r3 == sf[S_LR3] else 1
+                        si[I_HAS_LR] = 1
+                        sf[S_LR0], sf[S_LR1], sf[S_LR2], sf[S_LR3] = r0, r1, r2, r3
+                        if status & 0x0F:
+                            if status & 1:
+                                runs0 = 0
+                            if status & 2:
+                                runs1 = 0
+                            if status & 4:
+                                runs2 = 0
+                            if status & 8:
+                                runs3 = 0
+                        si[I_RUN0], si[I_RUN1], si[I_RUN2], si[I_RUN3] = runs0, runs1, runs2, runs3
+                        stuck = max(max(runs0, runs1), max(runs2, runs3)) >= ns
+                    e = cf[D_V0] * r0 + cf[D_V1] * r1 + cf[D_V2] * r2 + cf[D_V3] * r3 - sf[S_OFF]
+                    chi2 = e * e * cf[D_INV_VAR]
+                    si[I_HAS_PAR] = 1
+                    sf[S_PAR] = e
+                    sf[S_CHI2] = chi2
+                    if ci[C_SKIP_SAT] and status & 0x0F:
+                        bad = 1 if stuck else NONE
+                    else:
+                        bad = 1 if (stuck or chi2 > cf[D_G_THR]) else 0
+                        if bad == 0 and pi[F_GYRO, P_RAISED] == 0 and pi[F_GYRO, P_RUNBAD] != 1:
+                            kk = si[I_OFF_N] + 1
+                            if kk <= ci[C_OFF_NMAX]:
+                                si[I_OFF_N] = kk
+                            sf[S_OFF] += e / si[I_OFF_N]
+                    if not (bad == 0 and pi[F_GYRO, P_RUNBAD] == 0 and pi[F_GYRO, P_RAISED] == 0):
+                        if _pupdate(pi, pf, F_GYRO, th, bad, chi2) != 0:
+                            return 10, k, m, ncmp, nlk, nheap
+            elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
+                cnt = ri[h, 2]
+                if si[I_HAS_AC]:
+                    missing = (cnt - si[I_AC] - 1) & 0xFFFF
+                    if 0 < missing and missing < (1 << 15):
+                        return 9, k, m, ncmp, nlk, nheap
+                si[I_HAS_AC] = 1
+                si[I_AC] = cnt
+                R[0, 0], R[0, 1], R[0, 2] = rf[h, 4], rf[h, 5], rf[h, 6]
+                R[1, 0], R[1, 1], R[1, 2] = rf[h, 5], rf[h, 7], rf[h, 8]
+                R[2, 0], R[2, 1], R[2, 2] = rf[h, 6], rf[h, 8], rf[h, 9]
+                qm[0], qm[1], qm[2], qm[3] = rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3]
+                if th > si[I_TIME]:
+                    dtp = (th - si[I_TIME]) * 1e-6
+                    if dtp > 0.0:
+                        K.propagate(q, b, P, u, dtp, qdiag, cf[D_MAXSTEP])
+                    si[I_TIME] = th
+                nis, code = K.update(q, b, P, qm, R, cf[D_GATE], True)
+                if code == 1:
+                    si[I_UPD] += 1
+                elif code == 2:
+                    si[I_REJ] += 1
+                if code == 0:
+                    nis = np.nan
+                sf[S_NISF] = nis
+                accepted = math.isfinite(nis) and nis <= cf[D_GATE]
+                si[I_AUSED] += 1
+                si[I_HAS_LNIS_R] = 1
+                sf[S_LNIS_R] = nis
+                si[I_LACC] = 1 if accepted else 0
+                if math.isfinite(nis):
+                    si[I_HAS_MNIS] = 1
+                    sf[S_MNIS] = nis
+                    w = ci[C_RC_W]
+                    nn = si[I_NIS_N]
+                    if nn == w:
+                        for j in range(w - 1):
+                            nisw[j] = nisw[j + 1]
+                            nisok[j] = nisok[j + 1]
+                        nn -= 1
+                    nisw[nn] = nis
+                    nisok[nn] = 1 if accepted else 0
+                    si[I_NIS_N] = nn + 1
+                if ci[C_RC_EN]:
+                    w = ci[C_RC_W]
+                    if si[I_NIS_N] == w:
+                        tot = 0.0
+                        rej = 0
+                        for j in range(w):
+                            tot += nisw[j]
+                            if nisok[j] == 0:
+                                rej += 1
+                        mean = tot / w
+                        bad = 1 if (mean > cf[D_RC_THR] or rej > ci[C_RC_MAXREJ]) else 0
+                        if _pupdate(pi, pf, F_REF, th, bad, mean) != 0:
+                            return 10, k, m, ncmp, nlk, nheap
+                si[I_HAS_SA] = 1
+                si[I_SA] = th
+            elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
+                if th > si[I_TIME]:
+                    dtp = (th - si[I_TIME]) * 1e-6
+                    if dtp > 0.0:
+                        K.propagate(q, b, P, u, dtp, qdiag, cf[D_MAXSTEP])
+                    si[I_TIME] = th
+                si[I_HAS_SE] = 1
+                si[I_SE] = th
+                _compare_numbers(rf[h, 0:4], rf[h, 4:7], rf[h, 7:28], q, b, P, cmp_out)
+                angle = cmp_out[0]
+                att_ok = cmp_out[5] != 0.0
+                bias_ok = cmp_out[11] != 0.0
+                att_d2 = cmp_out[4]
+                bias_d2 = cmp_out[10]
+                bnorm = cmp_out[9]
+                if ci[C_AC_EN]:
+                    if ri[h, 2] & EST_DIVERGED:
+                        bad = 1
+                    elif not att_ok:
+                        bad = NONE
+                    else:
+                        bad = 1 if (att_d2 > cf[D_AC_THR] and angle > cf[D_AC_MIN]) else 0
+                    if _pupdate(pi, pf, F_ATT, th, bad, att_d2 if (att_ok and att_d2 != 0.0) else 0.0) != 0:
+                        return 10, k, m, ncmp, nlk, nheap
+                if ci[C_BC_EN]:
+                    if not bias_ok:
+                        bad = NONE
+                    else:
+                        bad = 1 if (bias_d2 > cf[D_BC_THR] and bnorm > cf[D_BC_MIN]) else 0
+                    if _pupdate(pi, pf, F_BIAS, th, bad, bias_d2 if (bias_ok and bias_d2 != 0.0) else 0.0) != 0:
+                        return 10, k, m, ncmp, nlk, nheap
+                if ci[C_CC_EN]:
+                    hi = cf[D_CC_HI]
+                    lo = 1.0 / hi
+                    anynone = False
+                    for j in range(6):
+                        if cmp_out[18 + j] == 0.0:
+                            anynone = True
+                    if anynone:
+                        neg = False
+                        for j in (0, 6, 11, 15, 18, 20):
+                            if not rf[h, 7 + j] >= 0.0:
+                                neg = True
+                        bad = 1 if neg else NONE
+                        worst = math.inf if neg else 0.0
+                    else:
+                        rmax = cmp_out[12]
+                        rmin = cmp_out[12]
+                        for j in range(1, 6):
+                            x = cmp_out[12 + j]
+                            if x > rmax:
+                                rmax = x
+                            if x < rmin:
+                                rmin = x
+                        bad = 1 if (rmax > hi or rmin < lo) else 0
+                        inv = 1.0 / rmin if rmin > 0.0 else math.inf
+                        worst = rmax if rmax >= inv else inv
+                    if _pupdate(pi, pf, F_COV, th, bad, worst) != 0:
+                        return 10, k, m, ncmp, nlk, nheap
+                # the records: reference estimate (+ pose) and metrics, at the estimate's receive time
+                ci_ = cmp_i[ncmp]
+                cf_ = cmp_f[ncmp]
+                ci_[0] = sid
+                ci_[1] = si[I_TIME]
+                ci_[2] = si[I_UPD]
+                ci_[3] = si[I_REJ]
+                ci_[4] = log_ns // 1000000000
+                ci_[5] = log_ns % 1000000000
+                ci_[6] = th
+                for j in range(4):
+                    cf_[j] = q[j]
+                for j in range(3):
+                    cf_[4 + j] = b[j]
+                p = 7
+                for a in range(6):
+                    for c in range(a, 6):
+                        cf_[p] = P[a, c]
+                        p += 1
+                cf_[28] = sf[S_LNIS_R] if si[I_HAS_LNIS_R] else np.nan
+                r2d = cf[D_R2D]
+                cf_[29] = angle * r2d
+                cf_[30] = att_d2 if att_ok else np.nan
+                cf_[31] = cmp_out[6] * r2d
+                cf_[32] = cmp_out[7] * r2d
+                cf_[33] = cmp_out[8] * r2d
+                cf_[34] = bnorm * r2d
+                cf_[35] = bias_d2 if bias_ok else np.nan
+                for j in range(6):
+                    cf_[36 + j] = cmp_out[12 + j] if cmp_out[18 + j] != 0.0 else np.nan
+                cf_[42] = sf[S_MNIS] if si[I_HAS_MNIS] else np.nan
+                cf_[43] = sf[S_PAR] * r2d if si[I_HAS_PAR] else np.nan
+                cf_[44] = sf[S_CHI2] if si[I_HAS_PAR] else np.nan
+                pub_e = si[I_TIME] * 1000
+                for tp in (T_REF, T_REF_POSE):
+                    out_tpl[m] = tp
+                    out_row[m] = ncmp
+                    out_log[m] = log_ns
+                    out_pub[m] = pub_e
+                    m += 1
+                out_tpl[m] = T_METRICS
+                out_row[m] = ncmp
+                out_log[m] = log_ns
+                out_pub[m] = th * 1000
+                m += 1
+                ncmp += 1
+                _hist_add(hc, sf, si, 0, angle * r2d, cf, ci)
+                _hist_add(hc, sf, si, 1, bnorm * r2d, cf, ci)
+            # every sample: PayloadChannel.last_time_us, Monitor.on_time (STALE_DATA), the link check
+            if si[I_HAS_LT] == 0 or th > si[I_LT]:
+                si[I_HAS_LT] = 1
+                si[I_LT] = th
+            if ci[C_STALE_EN]:
+                t0 = si[I_T0]
+                sg = si[I_SG] if si[I_HAS_SG] else t0
+                sa = si[I_SA] if si[I_HAS_SA] else t0
+                se = si[I_SE] if si[I_HAS_SE] else t0
+                stale = th - sg > ci[C_LIM_G] or th - sa > ci[C_LIM_A] or th - se > ci[C_LIM_E]
+                if _pupdate(pi, pf, F_STALE, th, 1 if stale else 0, 1.0 if stale else 0.0) != 0:
+                    return 10, k, m, ncmp, nlk, nheap
+            if si[I_HAS_NL] == 0:
+                si[I_HAS_NL] = 1
+                si[I_NL] = th + ci[C_LINK_PER]
+            elif th >= si[I_NL]:
+                si[I_NL] = th + ci[C_LINK_PER]
+                if ci[C_LC_EN]:
+                    n = si[I_LINK_N]
+                    if n >= LINK_CAP:
+                        return 11, k, m, ncmp, nlk, nheap
+                    linkq[n, 0] = th
+                    linkq[n, 1] = rlink[h, 0]
+                    linkq[n, 2] = rlink[h, 1]
+                    linkq[n, 3] = rlink[h, 2] + rlink[h, 3]
+                    n += 1
+                    horizon = th - ci[C_LC_WIN]
+                    drop = 0
+                    while n - drop >= 2 and linkq[drop + 1, 0] <= horizon:
+                        drop += 1
+                    if drop:
+                        for j in range(n - drop):
+                            for c in range(4):
+                                linkq[j, c] = linkq[j + drop, c]
+                        n -= drop
+                    si[I_LINK_N] = n
+                    if n >= 2:
+                        df = linkq[n - 1, 1] - linkq[0, 1]
+                        dl = linkq[n - 1, 2] - linkq[0, 2]
+                        db = linkq[n - 1, 3] - linkq[0, 3]
+                        expected = df + dl
+                        if expected < ci[C_LC_MINP]:
+                            bad = NONE
+                            loss = 0.0
+                        else:
+                            loss = dl / expected
+                            badf = db / expected
+                            bad = 1 if (loss > cf[D_LC_THR] or badf > cf[D_LC_BADF]) else 0
+                        if _pupdate(pi, pf, F_LINK, th, bad, loss) != 0:
+                            return 10, k, m, ncmp, nlk, nheap
+                lk[nlk, 0] = k
+                lk[nlk, 1] = th
+                out_tpl[m] = T_LINK
+                out_row[m] = nlk
+                out_log[m] = log_ns
+                out_pub[m] = log_ns
+                m += 1
+                nlk += 1
+    return 0, k1, m, ncmp, nlk, nheap
+
+
+# ------------------------------------------------------------------------------------------------ Python side
+def _rows_of_block(blk, nc):
+    """The row table's new part for a block: (rt, rr, rlink, ri, rf) of its items (rows nc.. of the table)."""
+    n = blk.n
+    rt = np.zeros(n, np.int64)
+    ri = np.zeros((n, 6), np.int64)
+    rf = np.zeros((n, 28), np.float64)
+    kind = blk.kind.copy()
+    for code, rec in blk.records.items():
+        idx = np.flatnonzero(blk.kind == code)
+        if not len(idx):
+            continue
+        tu = rec["time_usec"]
+        big = tu >= np.uint64(1 << 62)
+        if big.any():
+            kind[idx[big]] = -1
+        rt[idx] = tu.astype(np.int64)
+        ri[idx, 0] = blk.sysid[idx]
+        if code == 0:
+            ri[idx, 1] = rec["counter"]
+            ri[idx, 2] = rec["status"]
+            rf[idx, 0:4] = rec["rates"]
+            rf[idx, 4] = rec["temperature"]
+        elif code == 1:
+            ri[idx, 1] = rec["acs_time_usec"].astype(np.int64)
+            ri[idx, 2] = rec["counter"]
+            rf[idx, 0:4] = rec["q"]
+            rf[idx, 4:10] = rec["cov"]
+            if (rec["acs_time_usec"] >= np.uint64(1 << 62)).any():
+                kind[idx[rec["acs_time_usec"] >= np.uint64(1 << 62)]] = -1
+        elif code == 2:
+            ri[idx, 1] = rec["gyros_in_use"]
+            ri[idx, 2] = rec["status"]
+            rf[idx, 0:4] = rec["q"]
+            rf[idx, 4:7] = rec["bias"]
+            rf[idx, 7:28] = rec["cov"]
+        else:
+            for j, name in enumerate(("mode", "gyro_count", "acs_accepted", "acs_rejected", "resets")):
+                ri[idx, 1 + j] = rec[name]
+            rf[idx, 0] = rec["cpu_load"]
+    rx_us = blk.rx_us
+    bad_rx = rx_us >= np.uint64(RX_TIME_LIMIT_NS // 1000)
+    if bad_rx.any():
+        kind[bad_rx] = -1
+    rx = np.where(bad_rx, 0, rx_us).astype(np.int64) * 1000
+    rlink = np.empty((n, 5), np.int64)
+    rlink[:, 0] = blk.frames_in
+    rlink[:, 1] = blk.lost
+    rlink[:, 2] = blk.crc
+    rlink[:, 3] = blk.malformed
+    rlink[:, 4] = rx
+    rr = np.where(kind >= 0, kind, 0).astype(np.int64)
+    return kind, rx, rt, rr, rlink, ri, rf
+
+
+def _row_of_sample(s, tag):
+    """One carried (pending) sample as a row: (t, kind, link(5), ints(6), floats(28)); None if the kernel does
+    not model it (an InvalidEstimate)."""
+    c = _KIND.get(type(s))
+    if c is None:
+        return None
+    rx, snap = tag
+    ints = [0] * 6
+    fl = [0.0] * 28
+    ints[0] = s.system_id
+    if c == 0:
+        ints[1], ints[2] = s.counter, s.status
+        fl[0:4] = s.rates
+        fl[4] = s.temperature_c
+    elif c == 1:
+        ints[1], ints[2] = s.acs_time_us, s.counter
+        fl[0:4] = s.q
+        fl[4:10] = s.cov
+    elif c == 2:
+        ints[1], ints[2] = s.gyros_in_use, s.status
+        fl[0:4] = s.q
+        fl[4:7] = s.bias
+        fl[7:28] = s.cov
+    else:
+        ints[1:6] = (s.mode, s.gyro_count, s.acs_accepted, s.acs_rejected, s.resets)
+        fl[0] = s.cpu_load
+    return (s.time_us, c, (snap.frames_in, snap.lost_packets, snap.crc_failures, snap.malformed, rx), ints, fl)
+
+
+def _sample_of_row(c, t, ints, fl):
+    """The sample object of a row (the values the decoder gives: Python ints and floats)."""
+    sid = ints[0]
+    if c == 0:
+        return GyroSample(sid, t, ints[1], tuple(fl[0:4]), ints[2], fl[4])
+    if c == 1:
+        return AcsAttitude(sid, t, ints[1], tuple(fl[0:4]), tuple(fl[4:10]), ints[2])
+    if c == 2:
+        return OnboardEstimate(sid, t, tuple(fl[0:4]), tuple(fl[4:7]), tuple(fl[7:28]), ints[1], ints[2])
+    return PayloadStatus(sid, t, ints[1], ints[2], ints[3], ints[4], ints[5], fl[0])
+
+
+def _key(s):
+    return (type(s), s.time_us, getattr(s, "counter", None))
+
+
+class BlockRunner:
+    """Runs ``SampleBlock`` batches through a ``Station``: the compiled kernel where it can, ``Station.process``
+    item by item where it cannot (see the module docstring). ``stats``: items taken by the kernel and by Python,
+    and the bail-out reasons."""
+
+    def __init__(self, station, source) -> None:
+        self.station = station
+        self.source = source
+        self.kernel_items = 0
+        self.python_items = 0
+        self.bails: dict[str, int] = {}
+        self._validator = source.decoder.validator
+        self._tpl_cids = None
+
+    def summary(self) -> dict:
+        """summary.json ``block_path``: raw units taken by the kernel and item by item, and why the kernel
+        stopped (bail-outs per reason)."""
+        return {"kernel_items": self.kernel_items, "python_items": self.python_items,
+                "stops": dict(sorted(self.bails.items()))}
+
+    # ---------------------------------------------------------------------------------------------- per block
+    def process(self, blk) -> None:
+        n = blk.n
+        taken = 0
+        if n and not blk.signed:
+            st = self._import(blk)
+            if st is not None:
+                taken = self._run(blk, st)
+        if taken < n:
+            self._python(n - taken)
+
+    def _python(self, count: int) -> None:
+        station, src = self.station, self.source
+        for _ in range(count):
+            item = src.read()
+            if item is None:
+                break
+            station.process(item)
+            self.python_items += 1
+
+    def _run(self, blk, st) -> int:
+        """Kernel over the whole block; on a bail-out, again up to the item it stopped before (on the state as
+        imported), committing that part. Returns the number of items taken."""
+        kind, rx, rt_new, rr_new, rlink_new, ri_new, rf_new, carry = st["rows"]
+        nc = len(carry[0])
+        rt = np.concatenate((carry[0], rt_new))
+        rr = np.concatenate((carry[1], rr_new))
+        rlink = np.concatenate((carry[2], rlink_new))
+        ri = np.concatenate((carry[3], ri_new))
+        rf = np.concatenate((carry[4], rf_new))
+        rs = np.concatenate((carry[5], np.zeros(blk.n, np.int64)))
+        n = blk.n
+        end = n
+        for attempt in range(2):
+            s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in st.items() if k != "rows"}
+            cap = 3 * n + 4 * (n + nc) + 8
+            out_tpl = np.empty(cap, np.int64)
+            out_row = np.empty(cap, np.int64)
+            out_log = np.empty(cap, np.int64)
+            out_pub = np.empty(cap, np.int64)
+            cmp_i = np.empty((n + nc + 1, 7), np.int64)
+            cmp_f = np.empty((n + nc + 1, 45), np.float64)
+            lk = np.empty((n + nc + 1, 2), np.int64)
+            rs_run = rs.copy()
+            code, k, m, ncmp, nlk, nheap = run_kernel(
+                0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
+                s["si"], s["sf"], s["ci"], s["cf"], s["pi"], s["pf"], s["hc"], s["q"], s["b"], s["P"], s["u"],
+                s["qdiag"], s["pinv"], s["nisw"], s["nisok"], s["linkq"], s["heap"], s["nheap"],
+                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
+            if code == 0:
+                break
+            why = BAIL.get(int(code), str(code))
+            self.bails[why] = self.bails.get(why, 0) + 1
+            end = int(k)
+            if end == 0:
+                return 0
+        else:  # pragma: no cover - the second run covers only items the first one took
+            raise AssertionError("block kernel stopped twice")
+        self._record(blk, end, kind, rx, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
+                     cmp_f[:ncmp], lk[:nlk])
+        self._export(blk, end, s, int(nheap), rt, rr, rs_run, rlink, ri, rf, kind, cmp_i[:ncmp], cmp_f[:ncmp], nc)
+        self.kernel_items += end
+        return end
+
+    # ---------------------------------------------------------------------------------------------- state in
+    def _import(self, blk):
+        """The station's state as the kernel's arrays, or None when the kernel cannot take over here (no single
+        initialised payload, a suspended comparison, a raised flag, an excluded gyro, a carried sample it does
+        not model)."""
+        station = self.station
+        if len(station.channels) != 1:
+            return None
+        (sid, ch), = station.channels.items()
+        self._import_sid = sid
+        ref, mon, ro = ch.reference, ch.monitor, ch.reorder
+        f = ref.filter
+        if (f is None or type(f) is not K.KernelMekf or ref.time_us is None or ref.excluded_gyro is not None
+                or mon._suspended or mon._t0 is None or any(p.raised for p in mon._p.values())
+                or len(mon._link) > LINK_CAP - 2 or ref.last_accepted is None):
+            return None
+        h0, h1 = ch.diff_angle, ch.bias_diff
+        if (h0.lo, h0.per_decade, h0.n_bins) != (h1.lo, h1.per_decade, h1.n_bins):
+            return None
+        carried = []
+        for t, rank, seq, smp, tag in ro._heap:
+            row = _row_of_sample(smp, tag)
+            if row is None or smp.system_id != sid:
+                return None
+            carried.append((row, seq))
+        carried.sort(key=lambda x: (x[0][0], x[0][1], x[1]))
+        nc = len(carried)
+        c_t = np.array([r[0] for r, _ in carried], np.int64)
+        c_r = np.array([r[1] for r, _ in carried], np.int64)
+        c_l = np.array([r[2] for r, _ in carried], np.int64).reshape(nc, 5)
+        c_i = np.array([r[3] for r, _ in carried], np.int64).reshape(nc, 6)
+        c_f = np.array([r[4] for r, _ in carried], np.float64).reshape(nc, 28)
+        c_s = np.array([q for _, q in carried], np.int64)
+        cfg = mon.config
+        ac, bc, cc = mon._ac, mon._bc, mon._cc
+        rc, lc = cfg.reference_inconsistent, cfg.link_degraded
+        w = mon._nis.maxlen
+        lim = self._validator.limits
+
+        si = np.zeros(NSI, np.int64)
+        sf = np.zeros(NSF, np.float64)
+        si[I_TIME] = ref.time_us
+        if ref._last_gyro_counter is not None:
+            si[I_HAS_GC], si[I_GC] = 1, ref._last_gyro_counter
+        if ref._last_acs_counter is not None:
+            si[I_HAS_AC], si[I_AC] = 1, ref._last_acs_counter
+        si[I_GUSED], si[I_AUSED] = ref.gyro_used, ref.acs_used
+        si[I_UPD], si[I_REJ] = int(f.updates[0]), int(f.rejected[0])
+        sf[S_NISF] = f.nis[0]
+        if ref.last_nis is not None:
+            si[I_HAS_LNIS_R], sf[S_LNIS_R] = 1, ref.last_nis
+        si[I_LACC] = 1 if ref.last_accepted else 0
+        si[I_OFF_N], sf[S_OFF] = mon._off_n, mon._offset
+        si[I_RUN0:I_RUN3 + 1] = mon._runs
+        if mon._last_rates is not None:
+            si[I_HAS_LR] = 1
+            sf[S_LR0:S_LR3 + 1] = mon._last_rates
+        if mon._parity is not None:
+            si[I_HAS_PAR], sf[S_PAR], sf[S_CHI2] = 1, mon._parity, mon._parity_chi2
+        nisw = np.zeros(max(w, 1), np.float64)
+        nisok = np.zeros(max(w, 1), np.int64)
+        for j, (x, ok) in enumerate(mon._nis):
+            nisw[j], nisok[j] = x, 1 if ok else 0
+        si[I_NIS_N] = len(mon._nis)
+        if mon._last_nis is not None:
+            si[I_HAS_MNIS], sf[S_MNIS] = 1, mon._last_nis
+        linkq = np.zeros((LINK_CAP, 4), np.int64)
+        for j, snap in enumerate(mon._link):
+            linkq[j] = snap
+        si[I_LINK_N] = len(mon._link)
+        for has, at, v in ((I_HAS_SG, I_SG, mon._seen_gyro), (I_HAS_SA, I_SA, mon._seen_acs),
+                           (I_HAS_SE, I_SE, mon._seen_est), (I_HAS_LT, I_LT, ch.last_time_us),
+                           (I_HAS_NL, I_NL, ch.next_link_us)):
+            if v is not None:
+                si[has], si[at] = 1, v
+        si[I_T0] = mon._t0
+        hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
+        si[I_HN0], si[I_HN1] = h0.n, h1.n
+        sf[S_H0SS], sf[S_H0MAX], sf[S_H1SS], sf[S_H1MAX] = h0.sum_sq, h0.max, h1.sum_sq, h1.max
+        si[I_NEWEST], si[I_RU], si[I_SEQ] = ro._newest, ro.released_until, ro._seq
+        si[I_RAW], si[I_LASTRX] = station.raw_units, station._last_rx_ns
+        for c, name in enumerate(_NAMES):
+            last = self._validator._last.get((sid, name))
+            if last is not None:
+                si[I_HAS_V0 + 2 * c], si[I_V0 + 2 * c] = 1, last
+
+        ci = np.zeros(NCI, np.int64)
+        ci[C_SID] = sid
+        ci[C_G_EN], ci[C_SKIP_SAT] = bool(mon._g_enabled), bool(mon._skip_sat)
+        ci[C_OFF_NMAX], ci[C_STUCK] = mon._off_nmax, mon._stuck_n or 0
+        ci[C_STALE_EN] = bool(mon._stale_enabled)
+        ci[C_LIM_G], ci[C_LIM_A], ci[C_LIM_E] = mon._stale_limit
+        ci[C_AC_EN], ci[C_BC_EN], ci[C_CC_EN] = bool(ac.enabled), bool(bc.enabled), bool(cc.enabled)
+        ci[C_RC_EN], ci[C_RC_W], ci[C_RC_MAXREJ] = bool(rc.enabled), w, rc.max_rejections
+        ci[C_LC_EN], ci[C_LC_WIN], ci[C_LC_MINP] = bool(lc.enabled), int(round(lc.window_s * 1e6)), lc.min_packets
+        ci[C_LINK_PER], ci[C_WINDOW], ci[C_NBINS] = station._link_period_us, station._window_us, h0.n_bins
+        cf = np.zeros(NCF, np.float64)
+        cf[D_INV_VAR], cf[D_G_THR] = mon._inv_var, mon._g_thr
+        cf[D_V0:D_V3 + 1] = mon._v
+        cf[D_AC_THR], cf[D_AC_MIN], cf[D_BC_THR], cf[D_BC_MIN] = ac.threshold, ac.min_diff, bc.threshold, bc.min_diff
+        cf[D_CC_HI], cf[D_RC_THR] = cc.threshold, rc.threshold
+        cf[D_LC_THR], cf[D_LC_BADF] = lc.threshold, lc.bad_fraction
+        cf[D_GATE], cf[D_MAXSTEP] = f._gate, f.max_step_s
+        cf[D_FS] = lim.gyro_full_scale_rad_s * (1.0 + 1e-6)
+        cf[D_QTOL], cf[D_JUMP] = lim.quaternion_norm_tol, lim.max_time_jump_s * 1e6
+        cf[D_HLO], cf[D_HPD], cf[D_R2D] = h0.lo, h0.per_decade, _R2D
+
+        pi = np.zeros((len(FLAG_NAMES), 8), np.int64)
+        pf = np.zeros(len(FLAG_NAMES), np.float64)
+        for i, name in enumerate(FLAG_NAMES):
+            p = mon._p[name]
+            pi[i] = (int(p.raised), NONE if p.run_bad is None else int(p.run_bad), p.run_start_us, p.held_us,
+                     p._last_us or 0, p._last_us is not None, p.persist_us, p.clear_us)
+            pf[i] = p.peak
+        heap = np.zeros(HEAP_CAP, np.int64)
+        heap[:nc] = np.arange(nc)  # sorted rows: a valid heap
+        rows = _rows_of_block(blk, nc)
+        return {"si": si, "sf": sf, "ci": ci, "cf": cf, "pi": pi, "pf": pf, "hc": hc,
+                "q": f._q0.copy(), "b": f._b0.copy(), "P": f._P0.copy(), "u": np.array(ref._u, np.float64),
+                "qdiag": f._qdiag, "pinv": np.ascontiguousarray(ref._pinv, np.float64), "nisw": nisw,
+                "nisok": nisok, "linkq": linkq, "heap": heap, "nheap": nc,
+                "rows": rows + ((c_t, c_r, c_l, c_i, c_f, c_s),), "sid": sid}
+
+    # ---------------------------------------------------------------------------------------------- state out
+    def _export(self, blk, end, s, nheap, rt, rr, rs, rlink, ri, rf, kind, cmp_i, cmp_f, nc) -> None:
+        """Copy the kernel's state after items ``0..end-1`` back into the station's objects and the source."""
+        from collections import deque
+
+        station, src = self.station, self.source
+        sid = s["sid"]
+        ch = station.channels[sid]
+        ref, mon, ro = ch.reference, ch.monitor, ch.reorder
+        f = ref.filter
+        si, sf = s["si"].tolist(), s["sf"].tolist()
+        f._q0[:] = s["q"]
+        f._b0[:] = s["b"]
+        f._P0[:] = s["P"]
+        f.updates[0], f.rejected[0], f.nis[0] = si[I_UPD], si[I_REJ], sf[S_NISF]
+        ref.time_us = si[I_TIME]
+        ref._u = s["u"].copy()
+        ref._last_gyro_counter = si[I_GC] if si[I_HAS_GC] else None
+        ref._last_acs_counter = si[I_AC] if si[I_HAS_AC] else None
+        ref.gyro_used, ref.acs_used = si[I_GUSED], si[I_AUSED]
+        ref.last_nis = sf[S_LNIS_R] if si[I_HAS_LNIS_R] else None
+        ref.last_accepted = bool(si[I_LACC])
+
+        mon._off_n, mon._offset = si[I_OFF_N], sf[S_OFF]
+        mon._runs = si[I_RUN0:I_RUN3 + 1]
+        mon._last_rates = tuple(sf[S_LR0:S_LR3 + 1]) if si[I_HAS_LR] else None
+        if si[I_HAS_PAR]:
+            mon._parity, mon._parity_chi2 = sf[S_PAR], sf[S_CHI2]
+        w = mon._nis.maxlen
+        nisw, nisok = s["nisw"].tolist(), s["nisok"].tolist()
+        mon._nis = deque(((nisw[j], bool(nisok[j])) for j in range(si[I_NIS_N])), maxlen=w)
+        mon._last_nis = sf[S_MNIS] if si[I_HAS_MNIS] else None
+        mon._link = deque(tuple(r) for r in s["linkq"][:si[I_LINK_N]].tolist())
+        mon._seen_gyro = si[I_SG] if si[I_HAS_SG] else None
+        mon._seen_acs = si[I_SA] if si[I_HAS_SA] else None
+        mon._seen_est = si[I_SE] if si[I_HAS_SE] else None
+        mon._t0 = si[I_T0]
+        pi, pf = s["pi"].tolist(), s["pf"].tolist()
+        for i, name in enumerate(FLAG_NAMES):
+            p = mon._p[name]
+            row = pi[i]
+            p.raised = bool(row[P_RAISED])
+            p.run_bad = None if row[P_RUNBAD] == NONE else bool(row[P_RUNBAD])
+            p.run_start_us, p.held_us = row[P_START], row[P_HELD]
+            p._last_us = row[P_LAST] if row[P_HASLAST] else None
+            p.peak = pf[i]
+
+        ch.last_time_us = si[I_LT] if si[I_HAS_LT] else None
+        ch.next_link_us = si[I_NL] if si[I_HAS_NL] else None
+        for h, hist in enumerate((ch.diff_angle, ch.bias_diff)):
+            hist.counts[:] = s["hc"][h]
+            hist.n = si[I_HN0 + h]
+            hist.sum_sq, hist.max = sf[S_H0SS + 2 * h], sf[S_H0MAX + 2 * h]
+        if len(cmp_f):
+            ch.last_metrics = _metrics_dict(cmp_i[-1].tolist(), cmp_f[-1].tolist(), mon)
+
+        # the reorder window: the samples still pending, and the keys a duplicate could match
+        ru = si[I_RU]
+        heap = sorted(s["heap"][:nheap].tolist(), key=lambda r: (int(rt[r]), int(rr[r]), int(rs[r])))
+        pend = []
+        for r in heap:
+            smp = _sample_of_row(int(rr[r]), int(rt[r]), ri[r].tolist(), rf[r].tolist())
+            lnk = rlink[r].tolist()
+            pend.append((int(rt[r]), int(rr[r]), int(rs[r]), smp,
+                         (lnk[4], LinkSnapshot(lnk[0], lnk[1], lnk[2], lnk[3]))))
+        ro._heap = pend
+        ro._newest, ro.released_until, ro._seq = si[I_NEWEST], ru, si[I_SEQ]
+        seen = {k: v for k, v in ro._seen.items() if v >= ru}
+        for r in np.flatnonzero(rt[:nc + end] >= ru).tolist():
+            c, t = int(rr[r]), int(rt[r])
+            seen[(_CLASSES[c], t, int(ri[r, 2]) if c == 1 else int(ri[r, 1]) if c == 0 else None)] = t
+        ro._seen = seen
+
+        counts = {}
+        for c in range(4):
+            k = si[I_C0 + c]
+            if k:
+                station.counts[_COUNT[c]] += k
+                counts[_NAMES[c]] = k
+                key = (sid, _NAMES[c])
+                self._validator._last[key] = si[I_V0 + 2 * c]
+                self._validator._pending.pop(key, None)
+        station.raw_units, station._last_rx_ns = si[I_RAW], si[I_LASTRX]
+        src.commit_block(end, counts)
+
+    # ---------------------------------------------------------------------------------------------- records
+    def _record(self, blk, end, kind, rx, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk) -> None:
+        rec = self.station.recorder
+        if rec is None or not len(out_tpl):
+            return
+        if self._tpl_cids is None:
+            self._tpl_cids = np.array([rec.channel_id(t) for t in TOPICS], np.uint16)
+        parts = [None] * len(TOPICS)
+        parts[T_RAW] = BR.render_raw(rx, blk.buf, blk.starts, blk.ends)
+        sid = blk.sysid
+        for code, rec_c in blk.records.items():
+            idx = np.flatnonzero(blk.kind == code)
+            nrow = len(rec_c)
+            t = rec_c["time_usec"].astype(np.int64)
+            ints = np.empty((nrow, {0: 4, 1: 4, 2: 4, 3: 7}[code]), np.int64)
+            ints[:, 0] = sid[idx]
+            ints[:, 1] = t
+            if code == 0:
+                ints[:, 2] = rec_c["counter"]
+                ints[:, 3] = rec_c["status"]
+                fl = np.empty((nrow, 5))
+                fl[:, 0:4] = rec_c["rates"]
+                fl[:, 4] = rec_c["temperature"]
+                parts[T_GYRO] = BR.GYRO.render(ints, fl)
+                continue
+            if code == 3:
+                for j, name in enumerate(("mode", "gyro_count", "acs_accepted", "acs_rejected", "resets")):
+                    ints[:, 2 + j] = rec_c[name]
+                parts[T_STATUS] = BR.STATUS.render(ints, np.ascontiguousarray(
+                    rec_c["cpu_load"].astype(np.float64).reshape(nrow, 1)))
+                continue
+            if code == 1:
+                ints[:, 2] = rec_c["acs_time_usec"].astype(np.int64)
+                ints[:, 3] = rec_c["counter"]
+                fl = np.empty((nrow, 10))
+                fl[:, 0:4] = rec_c["q"]
+                fl[:, 4:10] = rec_c["cov"]
+                parts[T_ACS] = BR.ACS.render(ints, fl)
+            else:
+                ints[:, 2] = rec_c["gyros_in_use"]
+                ints[:, 3] = rec_c["status"]
+                fl = np.empty((nrow, 28))
+                fl[:, 0:4] = rec_c["q"]
+                fl[:, 4:7] = rec_c["bias"]
+                fl[:, 7:28] = rec_c["cov"]
+                parts[T_EST] = BR.ESTIMATE.render(ints, fl)
+            lg = rx[idx]
+            pose_i = np.empty((nrow, 2), np.int64)
+            pose_i[:, 0] = lg // 1_000_000_000
+            pose_i[:, 1] = lg % 1_000_000_000
+            parts[T_ACS_POSE if code == 1 else T_EST_POSE] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4]))
+        if len(cmp_i):
+            parts[T_REF] = BR.REFERENCE.render(np.ascontiguousarray(cmp_i[:, 0:4]), np.ascontiguousarray(cmp_f[:, 0:29]))
+            parts[T_REF_POSE] = BR.POSE.render(np.ascontiguousarray(cmp_i[:, 4:6]), np.ascontiguousarray(cmp_f[:, 0:4]))
+            mi = np.empty((len(cmp_i), 2), np.int64)
+            mi[:, 0] = cmp_i[:, 6]
+            mi[:, 1] = cmp_i[:, 0]
+            parts[T_METRICS] = BR.METRICS.render(mi, np.ascontiguousarray(cmp_f[:, 29:45]))
+        if len(lk):
+            from .recorder import encode_json
+
+            onehot = np.zeros((blk.n, 4), np.int64)
+            ok = kind >= 0
+            onehot[np.flatnonzero(ok), kind[ok]] = 1
+            cum = np.cumsum(onehot, axis=0)
+            lits = []
+            for k, t in lk.tolist():
+                cnt = {_NAMES[c]: int(cum[k, c]) for c in range(4) if cum[k, c]}
+                d = self.source.stats_at(k, cnt)
+                d["time_us"] = t
+                d["system_id"] = int(self._import_sid)
+                lits.append(encode_json(d))
+            parts[T_LINK] = BR.literal_part(lits)
+        empty = (np.zeros(0, np.uint8), np.zeros(1, np.int64))
+        parts = [p if p is not None else empty for p in parts]
+        sample_tpl = np.isin(out_tpl, (T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS))
+        row = out_row.copy()
+        row[sample_tpl] = blk.row[out_row[sample_tpl]]
+        data, lens = BR.assemble(parts, out_tpl, row)
+        rec.write_block(self._tpl_cids[out_tpl], out_log, out_pub, data, lens)
+
+
+def _metrics_dict(ci, cf, mon) -> dict:
+    """The metrics dict ``Monitor.on_compare`` returned for a kernel comparison row (None where NaN)."""
+
+    def v(x):
+        return None if x != x else x
+
+    return {
+        "time_us": ci[6], "system_id": ci[0], "diff_angle_deg": cf[29], "att_d2": v(cf[30]),
+        "bias_diff_dps": cf[31:34], "bias_diff_norm_dps": cf[34], "bias_d2": v(cf[35]),
+        "sigma_ratio": [v(x) for x in cf[36:42]], "ref_nis": v(cf[42]), "parity_dps": v(cf[43]),
+        "parity_chi2": v(cf[44]), "suspended": False, "flags": [],
+    }
+

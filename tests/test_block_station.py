@@ -1,0 +1,152 @@
+"""The block station (``gse.block_station``) against the per-item station it compiles.
+
+The reference is ``run_station(..., block=False)``: one ``Station.process`` per ``Received`` item. The block path
+must give the same MCAP file byte for byte (wall-clock stamps fixed) and the same summary, whatever the data does:
+the fault scenarios raise and clear flags, suspend the comparison, reject values and exclude gyros, a corrupted
+file has CRC failures, lost packets and input gaps — each makes the kernel stop and hand over to Python at that
+item, and take over again after. Small blocks make many hand-overs in a short log.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import random
+import time
+
+import numpy as np
+import pytest
+
+from decoders.bulk_sources import BulkTlogSource
+from gse import block_station as BS
+from gse.config import StationConfig
+from gse.monitor import Persistence
+from gse.run import run_station
+from replay.payload import simulate
+from replay.recordings import write_tlog
+from replay.scenario import load_scenario
+
+FAULTS = ["gyro_stuck", "gyro_bias_step", "acs_outage", "onboard_state_nan", "onboard_bias_sign",
+          "covariance_blowup", "onboard_skip_acs", "onboard_bit_flip", "onboard_wrong_dt"]
+
+
+def _tlog(path, name, duration_s=None, seed=7):
+    scn = load_scenario(name)
+    if duration_s is not None:
+        scn = dataclasses.replace(scn, duration_s=duration_s)
+    write_tlog(path, simulate(scn, seed=seed))
+    return path
+
+
+def _run(path, out, block, block_size, config=None):
+    src = BulkTlogSource(path) if block_size is None else BulkTlogSource(path, block_size=block_size)
+    res = run_station(src, out, config or StationConfig(), source_desc="test", write_report=False, block=block)
+    s = dict(res.summary)
+    info = s.pop("block_path", None)
+    for k in ("wall_clock", "outputs"):
+        s.pop(k)
+    return s, (out / "run.mcap").read_bytes(), info
+
+
+def assert_same(tmp_path, path, block_size, config=None):
+    ref, ref_mcap, none = _run(path, tmp_path / "item", False, block_size, config)
+    got, got_mcap, info = _run(path, tmp_path / "block", True, block_size, config)
+    assert none is None
+    assert got == ref
+    assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
+    assert info["kernel_items"] + info["python_items"] == ref["raw_units"]
+    return ref, info
+
+
+@pytest.fixture(autouse=True)
+def _fixed_clock(monkeypatch):
+    """The recorder stamps its start and the attachments with the wall clock: fix it, so two runs compare."""
+    monkeypatch.setattr(time, "time_ns", lambda: 1_765_000_000_000_000_000)
+
+
+@pytest.mark.parametrize("block_size", [None, 6000, 1500])
+def test_static_same_bytes_and_kernel_takes_the_steady_state(tmp_path, block_size):
+    path = _tlog(tmp_path / "static.tlog", "static", duration_s=300.0)
+    ref, info = assert_same(tmp_path, path, block_size)
+    assert ref["verdict"] == "pass"
+    # after the first block (the start-up: comparison suspended, flags settling) the kernel takes everything
+    assert info["kernel_items"] > 0.5 * ref["raw_units"]
+
+
+def test_spin_same_bytes(tmp_path):
+    path = _tlog(tmp_path / "spin.tlog", "spin_40rpm")
+    ref, info = assert_same(tmp_path, path, 4000)
+    assert info["kernel_items"] > 0
+
+
+@pytest.mark.parametrize("name", FAULTS)
+def test_fault_scenarios_same_bytes(tmp_path, name):
+    path = _tlog(tmp_path / f"{name}.tlog", name)
+    ref, info = assert_same(tmp_path, path, 3000)
+    assert info["kernel_items"] > 0 and info["python_items"] > 0
+    if ref["flags"]:  # a flag raised after the start-up: the kernel stopped at it and Python took the event
+        assert info["stops"], info
+
+
+def test_corrupted_file_same_bytes(tmp_path):
+    """Flipped bytes (CRC failures, garbage runs) and cut-out stretches (lost packets, gyro and ACS gaps)."""
+    path = _tlog(tmp_path / "static.tlog", "static", duration_s=200.0)
+    data = bytearray(path.read_bytes())
+    rng = random.Random(3)
+    for _ in range(40):
+        data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+    for _ in range(6):
+        a = rng.randrange(len(data) - 3000)
+        del data[a:a + rng.randrange(100, 3000)]
+    bad = tmp_path / "bad.tlog"
+    bad.write_bytes(bytes(data))
+    ref, info = assert_same(tmp_path, bad, 5000)
+    assert ref["link"]["crc_failures"] > 0 and ref["link"]["lost_packets"] > 0
+    assert info["kernel_items"] > 0 and info["stops"]
+
+
+def test_two_payloads_stay_item_by_item(tmp_path):
+    """Two system ids in one file: the kernel models one payload, so every item goes through Python."""
+    from replay.recordings import write_tlog as wt
+
+    scn = dataclasses.replace(load_scenario("static"), duration_s=60.0)
+    merged = sorted(list(simulate(scn, seed=1, system_id=1)) + list(simulate(scn, seed=2, system_id=2)),
+                    key=lambda s: getattr(s, "time_us", getattr(s, "acs_time_us", 0)))
+    path = tmp_path / "two.tlog"
+    wt(path, merged)
+    ref, info = assert_same(tmp_path, path, 3000)
+    assert set(ref["payloads"]) == {"1", "2"}
+    assert info["kernel_items"] == 0
+
+
+def test_config_variants_same_bytes(tmp_path):
+    """Thresholds and switches reach the kernel: tight limits that raise flags, tests switched off."""
+    path = _tlog(tmp_path / "static.tlog", "static", duration_s=150.0)
+    d = StationConfig().as_dict()
+    d["monitor"]["attitude_divergence"]["threshold"] = 3.0
+    d["monitor"]["covariance_mismatch"]["enabled"] = False
+    d["monitor"]["stale_data"]["enabled"] = False
+    d["monitor"]["gyro_fault"]["stuck_samples"] = 0
+    cfg = StationConfig.from_json(d)
+    assert_same(tmp_path, path, 2500, cfg)
+
+
+def test_persistence_port_matches_persistence():
+    """``_pupdate`` (compiled) against ``monitor.Persistence`` over random evaluations, state after each step."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        ps = Persistence(float(rng.uniform(0, 2)), float(rng.uniform(0, 2)))
+        pi = np.zeros((1, 8), np.int64)
+        pf = np.zeros(1)
+        pi[0] = (0, BS.NONE, 0, 0, 0, 0, ps.persist_us, ps.clear_us)
+        t = 0
+        for _ in range(400):
+            t += int(rng.choice([0, 1, 100_000, 700_000, -50]))
+            bad = [True, False, None][int(rng.integers(3))]
+            v = float(rng.normal())
+            want = ps.update(t, bad, v)
+            got = BS._pupdate(pi, pf, 0, t, BS.NONE if bad is None else int(bad), v)
+            assert got == want
+            assert (bool(pi[0, BS.P_RAISED]), None if pi[0, BS.P_RUNBAD] == BS.NONE else bool(pi[0, BS.P_RUNBAD]),
+                    int(pi[0, BS.P_START]), int(pi[0, BS.P_HELD]),
+                    int(pi[0, BS.P_LAST]) if pi[0, BS.P_HASLAST] else None, float(pf[0])) == \
+                (ps.raised, ps.run_bad, ps.run_start_us, ps.held_us, ps._last_us, ps.peak)
