@@ -139,9 +139,15 @@ class BulkTlogSource(TlogSource):
             return None
         return SampleBlock(self)
 
-    def stats_at(self, k: int, counts: dict) -> dict:
-        """``stats.as_dict()`` as it is after item ``k`` of the current batch (``read()`` of items up to ``k``),
-        given the samples counted per type name up to ``k`` in this batch (``counts``). Without signing only."""
+    @property
+    def block_pos(self) -> int:
+        """The next item of the current batch that ``read()`` would return (``SampleBlock.n`` when used up)."""
+        return self._k
+
+    def stats_at(self, k: int, counts: dict, start: int = 0) -> dict:
+        """``stats.as_dict()`` as it will be after item ``k`` of the current batch, the source being at item
+        ``start`` now (``block_pos``), given the samples accepted per type name in items ``start..k``
+        (``counts``). Without signing only."""
         st = self.stats
         d = st.as_dict()
         b_in, b_dec = self._bin[k], self._bdec[k]
@@ -154,19 +160,19 @@ class BulkTlogSource(TlogSource):
         if self._gapped:
             lb = st.lost_by_stream.copy()
             for i, gs in self._gapped.items():
-                if i <= k:
+                if start <= i <= k:
                     for stream, g in gs:
                         lb[stream] += g
             d["lost_by_stream"] = dict(sorted(lb.items()))
         return d
 
-    def commit_block(self, end: int, counts: dict) -> None:
-        """The station took items ``0..end-1`` of the current batch (``end`` ≥ 1): move the stats and ``records``
-        to their values after item ``end-1``, as reading those items would (``counts``: samples accepted per type
-        name); ``read()`` goes on from item ``end``."""
+    def commit_block(self, start: int, end: int, counts: dict) -> None:
+        """The station took items ``start..end-1`` of the current batch (``start`` = ``block_pos`` < ``end``):
+        move the stats and ``records`` to their values after item ``end-1``, as reading those items would
+        (``counts``: samples accepted per type name); ``read()`` goes on from item ``end``."""
         st = self.stats
         for i in sorted(self._gapped):
-            if i < end:
+            if start <= i < end:
                 for stream, g in self._gapped[i]:
                     st.lost_by_stream[stream] += g
         st.counts.update(counts)

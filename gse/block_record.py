@@ -41,9 +41,9 @@ import re
 
 import numpy as np
 import orjson
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
+
+from .chunk_builder import load8 as _load8, store8 as _store8
 
 __all__ = ["Template", "render_raw", "assemble", "literal_part", "block_plan",
            "GYRO", "ACS", "ESTIMATE", "STATUS", "POSE", "REFERENCE", "METRICS"]
@@ -120,31 +120,7 @@ def _put_int(out, p, v):
 
 # -- templates ----------------------------------------------------------------------------------------------------
 
-@intrinsic
-def _load8(typingctx, arr, idx):
-    """The 8 bytes ``arr[idx:idx+8]`` as one little-endian u64 (an unaligned load; no bounds check)."""
-    sig = types.uint64(arr, idx)
-
-    def codegen(context, builder, signature, args):
-        ary = context.make_array(signature.args[0])(context, builder, args[0])
-        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), ir.IntType(64).as_pointer())
-        return builder.load(ptr, align=1)
-    return sig, codegen
-
-
-@intrinsic
-def _store8(typingctx, arr, idx, val):
-    """Store the u64 ``val`` at ``arr[idx:idx+8]``, little-endian (an unaligned store; no bounds check)."""
-    sig = types.void(arr, idx, val)
-
-    def codegen(context, builder, signature, args):
-        ary = context.make_array(signature.args[0])(context, builder, args[0])
-        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), ir.IntType(64).as_pointer())
-        builder.store(args[2], ptr, align=1)
-        return context.get_dummy_value()
-    return sig, codegen
-
-
+_PAD8 = np.zeros(8, dtype=np.uint8)
 _COMMAS = np.uint64(0x2C2C2C2C2C2C2C2C)
 _BRACKETS = np.uint64(0x5D5D5D5D5D5D5D5D)
 _LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
@@ -427,15 +403,18 @@ def _gather(data, starts, ends, rowbase, nrows, which, row):
         g = rowbase[w] + r
         lens[j] = ends[g] - starts[g]
         total += lens[j]
-    out = np.empty(total, dtype=np.uint8)
+    out = np.empty(total + 8, dtype=np.uint8)
     p = 0
     for j in range(m):
         g = rowbase[which[j]] + row[j]
         s = starts[g]
         ln = lens[j]
-        out[p:p + ln] = data[s:s + ln]
+        # 8 bytes at a time (``data`` has 8 bytes of slack at its end, ``out`` too; the next message overwrites
+        # what a copy writes past its end): a byte loop or a slice assignment cost ~7 ns a byte here
+        for k in range(0, ln, 8):
+            _store8(out, p + k, _load8(data, s + k))
         p += ln
-    return out, lens
+    return out[:total], lens
 
 
 def assemble(parts: list[tuple[np.ndarray, np.ndarray]], which: np.ndarray, row: np.ndarray
@@ -464,7 +443,7 @@ def assemble(parts: list[tuple[np.ndarray, np.ndarray]], which: np.ndarray, row:
     rowbase = np.zeros(len(parts), dtype=np.int64)
     if len(parts) > 1:
         np.cumsum(nrows[:-1], out=rowbase[1:])
-    data = np.concatenate(datas) if datas else _EMPTY_U8
+    data = np.concatenate(datas + [_PAD8])  # 8 bytes of slack for the word copies
     st = np.concatenate(starts) if starts else np.zeros(0, dtype=np.int64)
     en = np.concatenate(ends) if ends else np.zeros(0, dtype=np.int64)
     return _gather(data, st, en, rowbase, nrows, which, row)

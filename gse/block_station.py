@@ -73,6 +73,8 @@ NONE = -1  # run_bad None / a bad=None evaluation
 
 LINK_CAP = 256
 HEAP_CAP = 1 << 14
+#: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again.
+RETRY = 256
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
@@ -566,8 +568,9 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
 
 
 # ------------------------------------------------------------------------------------------------ Python side
-def _rows_of_block(blk, nc):
-    """The row table's new part for a block: (rt, rr, rlink, ri, rf) of its items (rows nc.. of the table)."""
+def _rows_of_block(blk):
+    """The row table's part for a block's items: (kind, rx, rt, rr, rlink, ri, rf), one row per item (after the
+    carried rows in the kernel's table)."""
     n = blk.n
     rt = np.zeros(n, np.int64)
     ri = np.zeros((n, 6), np.int64)
@@ -687,14 +690,20 @@ class BlockRunner:
 
     # ---------------------------------------------------------------------------------------------- per block
     def process(self, blk) -> None:
+        """Take every item of ``blk``: the kernel from the current item as far as it can, then ``Station.process``
+        for a stretch of ``RETRY`` items (or the rest), then the kernel again."""
         n = blk.n
-        taken = 0
-        if n and not blk.signed:
-            st = self._import(blk)
-            if st is not None:
-                taken = self._run(blk, st)
-        if taken < n:
-            self._python(n - taken)
+        src = self.source
+        rows = None
+        while src.block_pos < n:
+            k0 = src.block_pos
+            if not blk.signed:
+                if rows is None:
+                    rows = _rows_of_block(blk)
+                st = self._import(blk)
+                if st is not None and self._run(blk, st, rows, k0) == n:
+                    return
+            self._python(min(RETRY, n - src.block_pos))
 
     def _python(self, count: int) -> None:
         station, src = self.station, self.source
@@ -705,10 +714,11 @@ class BlockRunner:
             station.process(item)
             self.python_items += 1
 
-    def _run(self, blk, st) -> int:
-        """Kernel over the whole block; on a bail-out, again up to the item it stopped before (on the state as
-        imported), committing that part. Returns the number of items taken."""
-        kind, rx, rt_new, rr_new, rlink_new, ri_new, rf_new, carry = st["rows"]
+    def _run(self, blk, st, rows, k0: int) -> int:
+        """Kernel over items ``k0..`` of the block; on a bail-out, again up to the item it stopped before (on the
+        state as imported), committing that part. Returns where the source now is in the block."""
+        kind, rx, rt_new, rr_new, rlink_new, ri_new, rf_new = rows
+        carry = st["carry"]
         nc = len(carry[0])
         rt = np.concatenate((carry[0], rt_new))
         rr = np.concatenate((carry[1], rr_new))
@@ -719,7 +729,7 @@ class BlockRunner:
         n = blk.n
         end = n
         for attempt in range(2):
-            s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in st.items() if k != "rows"}
+            s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in st.items() if k != "carry"}
             cap = 3 * n + 4 * (n + nc) + 8
             out_tpl = np.empty(cap, np.int64)
             out_row = np.empty(cap, np.int64)
@@ -730,7 +740,7 @@ class BlockRunner:
             lk = np.empty((n + nc + 1, 2), np.int64)
             rs_run = rs.copy()
             code, k, m, ncmp, nlk, nheap = run_kernel(
-                0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
+                k0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
                 s["si"], s["sf"], s["ci"], s["cf"], s["pi"], s["pf"], s["hc"], s["q"], s["b"], s["P"], s["u"],
                 s["qdiag"], s["pinv"], s["nisw"], s["nisok"], s["linkq"], s["heap"], s["nheap"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
@@ -739,14 +749,14 @@ class BlockRunner:
             why = BAIL.get(int(code), str(code))
             self.bails[why] = self.bails.get(why, 0) + 1
             end = int(k)
-            if end == 0:
-                return 0
+            if end == k0:
+                return k0
         else:  # pragma: no cover - the second run covers only items the first one took
             raise AssertionError("block kernel stopped twice")
-        self._record(blk, end, kind, rx, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
+        self._record(blk, k0, end, kind, rx, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
                      cmp_f[:ncmp], lk[:nlk])
-        self._export(blk, end, s, int(nheap), rt, rr, rs_run, rlink, ri, rf, kind, cmp_i[:ncmp], cmp_f[:ncmp], nc)
-        self.kernel_items += end
+        self._export(blk, k0, end, s, int(nheap), rt, rr, rs_run, rlink, ri, rf, cmp_i[:ncmp], cmp_f[:ncmp], nc)
+        self.kernel_items += end - k0
         return end
 
     # ---------------------------------------------------------------------------------------------- state in
@@ -865,16 +875,15 @@ class BlockRunner:
             pf[i] = p.peak
         heap = np.zeros(HEAP_CAP, np.int64)
         heap[:nc] = np.arange(nc)  # sorted rows: a valid heap
-        rows = _rows_of_block(blk, nc)
         return {"si": si, "sf": sf, "ci": ci, "cf": cf, "pi": pi, "pf": pf, "hc": hc,
                 "q": f._q0.copy(), "b": f._b0.copy(), "P": f._P0.copy(), "u": np.array(ref._u, np.float64),
                 "qdiag": f._qdiag, "pinv": np.ascontiguousarray(ref._pinv, np.float64), "nisw": nisw,
                 "nisok": nisok, "linkq": linkq, "heap": heap, "nheap": nc,
-                "rows": rows + ((c_t, c_r, c_l, c_i, c_f, c_s),), "sid": sid}
+                "carry": (c_t, c_r, c_l, c_i, c_f, c_s), "sid": sid}
 
     # ---------------------------------------------------------------------------------------------- state out
-    def _export(self, blk, end, s, nheap, rt, rr, rs, rlink, ri, rf, kind, cmp_i, cmp_f, nc) -> None:
-        """Copy the kernel's state after items ``0..end-1`` back into the station's objects and the source."""
+    def _export(self, blk, k0, end, s, nheap, rt, rr, rs, rlink, ri, rf, cmp_i, cmp_f, nc) -> None:
+        """Copy the kernel's state after items ``k0..end-1`` back into the station's objects and the source."""
         from collections import deque
 
         station, src = self.station, self.source
@@ -940,7 +949,8 @@ class BlockRunner:
         ro._heap = pend
         ro._newest, ro.released_until, ro._seq = si[I_NEWEST], ru, si[I_SEQ]
         seen = {k: v for k, v in ro._seen.items() if v >= ru}
-        for r in np.flatnonzero(rt[:nc + end] >= ru).tolist():
+        rows = np.concatenate((np.arange(nc), np.arange(nc + k0, nc + end)))  # carried and taken, not others
+        for r in rows[rt[rows] >= ru].tolist():
             c, t = int(rr[r]), int(rt[r])
             seen[(_CLASSES[c], t, int(ri[r, 2]) if c == 1 else int(ri[r, 1]) if c == 0 else None)] = t
         ro._seen = seen
@@ -955,46 +965,52 @@ class BlockRunner:
                 self._validator._last[key] = si[I_V0 + 2 * c]
                 self._validator._pending.pop(key, None)
         station.raw_units, station._last_rx_ns = si[I_RAW], si[I_LASTRX]
-        src.commit_block(end, counts)
+        src.commit_block(k0, end, counts)
 
     # ---------------------------------------------------------------------------------------------- records
-    def _record(self, blk, end, kind, rx, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk) -> None:
+    def _record(self, blk, k0, end, kind, rx, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk) -> None:
+        """Render the records of items ``k0..end-1`` (``out_*``: template, row, log and publish time of each, in
+        write order) and hand them to the recorder in one ``write_block``."""
         rec = self.station.recorder
         if rec is None or not len(out_tpl):
             return
         if self._tpl_cids is None:
             self._tpl_cids = np.array([rec.channel_id(t) for t in TOPICS], np.uint16)
         parts = [None] * len(TOPICS)
-        parts[T_RAW] = BR.render_raw(rx, blk.buf, blk.starts, blk.ends)
-        sid = blk.sysid
-        for code, rec_c in blk.records.items():
+        first = np.zeros(len(TOPICS), np.int64)  # row of each part's first message
+        parts[T_RAW] = BR.render_raw(rx[k0:end], blk.buf, blk.starts[k0:end], blk.ends[k0:end])
+        first[T_RAW] = k0
+        for code, rec_all in blk.records.items():
             idx = np.flatnonzero(blk.kind == code)
-            nrow = len(rec_c)
-            t = rec_c["time_usec"].astype(np.int64)
-            ints = np.empty((nrow, {0: 4, 1: 4, 2: 4, 3: 7}[code]), np.int64)
-            ints[:, 0] = sid[idx]
-            ints[:, 1] = t
+            lo, hi = np.searchsorted(idx, (k0, end)).tolist()
+            if lo == hi:
+                continue
+            rec_c, idx = rec_all[lo:hi], idx[lo:hi]
+            nrow = hi - lo
+            ints = np.empty((nrow, 7 if code == 3 else 4), np.int64)
+            ints[:, 0] = blk.sysid[idx]
+            ints[:, 1] = rec_c["time_usec"]
             if code == 0:
                 ints[:, 2] = rec_c["counter"]
                 ints[:, 3] = rec_c["status"]
                 fl = np.empty((nrow, 5))
                 fl[:, 0:4] = rec_c["rates"]
                 fl[:, 4] = rec_c["temperature"]
-                parts[T_GYRO] = BR.GYRO.render(ints, fl)
+                parts[T_GYRO], first[T_GYRO] = BR.GYRO.render(ints, fl), lo
                 continue
             if code == 3:
                 for j, name in enumerate(("mode", "gyro_count", "acs_accepted", "acs_rejected", "resets")):
                     ints[:, 2 + j] = rec_c[name]
-                parts[T_STATUS] = BR.STATUS.render(ints, np.ascontiguousarray(
-                    rec_c["cpu_load"].astype(np.float64).reshape(nrow, 1)))
+                fl = np.ascontiguousarray(rec_c["cpu_load"].astype(np.float64).reshape(nrow, 1))
+                parts[T_STATUS], first[T_STATUS] = BR.STATUS.render(ints, fl), lo
                 continue
             if code == 1:
-                ints[:, 2] = rec_c["acs_time_usec"].astype(np.int64)
+                ints[:, 2] = rec_c["acs_time_usec"]
                 ints[:, 3] = rec_c["counter"]
                 fl = np.empty((nrow, 10))
                 fl[:, 0:4] = rec_c["q"]
                 fl[:, 4:10] = rec_c["cov"]
-                parts[T_ACS] = BR.ACS.render(ints, fl)
+                parts[T_ACS], first[T_ACS] = BR.ACS.render(ints, fl), lo
             else:
                 ints[:, 2] = rec_c["gyros_in_use"]
                 ints[:, 3] = rec_c["status"]
@@ -1002,15 +1018,18 @@ class BlockRunner:
                 fl[:, 0:4] = rec_c["q"]
                 fl[:, 4:7] = rec_c["bias"]
                 fl[:, 7:28] = rec_c["cov"]
-                parts[T_EST] = BR.ESTIMATE.render(ints, fl)
+                parts[T_EST], first[T_EST] = BR.ESTIMATE.render(ints, fl), lo
             lg = rx[idx]
             pose_i = np.empty((nrow, 2), np.int64)
             pose_i[:, 0] = lg // 1_000_000_000
             pose_i[:, 1] = lg % 1_000_000_000
-            parts[T_ACS_POSE if code == 1 else T_EST_POSE] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4]))
+            tp = T_ACS_POSE if code == 1 else T_EST_POSE
+            parts[tp], first[tp] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4])), lo
         if len(cmp_i):
-            parts[T_REF] = BR.REFERENCE.render(np.ascontiguousarray(cmp_i[:, 0:4]), np.ascontiguousarray(cmp_f[:, 0:29]))
-            parts[T_REF_POSE] = BR.POSE.render(np.ascontiguousarray(cmp_i[:, 4:6]), np.ascontiguousarray(cmp_f[:, 0:4]))
+            parts[T_REF] = BR.REFERENCE.render(np.ascontiguousarray(cmp_i[:, 0:4]),
+                                               np.ascontiguousarray(cmp_f[:, 0:29]))
+            parts[T_REF_POSE] = BR.POSE.render(np.ascontiguousarray(cmp_i[:, 4:6]),
+                                               np.ascontiguousarray(cmp_f[:, 0:4]))
             mi = np.empty((len(cmp_i), 2), np.int64)
             mi[:, 0] = cmp_i[:, 6]
             mi[:, 1] = cmp_i[:, 0]
@@ -1020,21 +1039,23 @@ class BlockRunner:
 
             onehot = np.zeros((blk.n, 4), np.int64)
             ok = kind >= 0
+            ok[:k0] = False  # items before k0 were read (and counted) by the source already
             onehot[np.flatnonzero(ok), kind[ok]] = 1
             cum = np.cumsum(onehot, axis=0)
             lits = []
             for k, t in lk.tolist():
                 cnt = {_NAMES[c]: int(cum[k, c]) for c in range(4) if cum[k, c]}
-                d = self.source.stats_at(k, cnt)
+                d = self.source.stats_at(k, cnt, k0)
                 d["time_us"] = t
                 d["system_id"] = int(self._import_sid)
                 lits.append(encode_json(d))
             parts[T_LINK] = BR.literal_part(lits)
         empty = (np.zeros(0, np.uint8), np.zeros(1, np.int64))
         parts = [p if p is not None else empty for p in parts]
-        sample_tpl = np.isin(out_tpl, (T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS))
         row = out_row.copy()
-        row[sample_tpl] = blk.row[out_row[sample_tpl]]
+        of_item = np.isin(out_tpl, (T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS))
+        row[of_item] = blk.row[out_row[of_item]]
+        row -= first[out_tpl]
         data, lens = BR.assemble(parts, out_tpl, row)
         rec.write_block(self._tpl_cids[out_tpl], out_log, out_pub, data, lens)
 

@@ -22,10 +22,37 @@ import zlib
 import numpy as np
 from mcap._chunk_builder import ChunkBuilder
 from mcap.records import MessageIndex
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 MESSAGE_HEAD = 31  # bytes of a Message record before its data
 _EMPTY = np.zeros(0, dtype=np.uint8)
+
+
+@intrinsic
+def load8(typingctx, arr, idx):
+    """The 8 bytes ``arr[idx:idx+8]`` as one little-endian u64 (an unaligned load; no bounds check)."""
+    sig = types.uint64(arr, idx)
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), ir.IntType(64).as_pointer())
+        return builder.load(ptr, align=1)
+    return sig, codegen
+
+
+@intrinsic
+def store8(typingctx, arr, idx, val):
+    """Store the u64 ``val`` at ``arr[idx:idx+8]``, little-endian (an unaligned store; no bounds check)."""
+    sig = types.void(arr, idx, val)
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), ir.IntType(64).as_pointer())
+        builder.store(args[2], ptr, align=1)
+        return context.get_dummy_value()
+    return sig, codegen
 
 
 @njit(cache=True, inline="always")
@@ -43,8 +70,9 @@ def pack_messages(cids, seqs, logs, pubs, lens, data, base):
     total = 0
     for i in range(n):
         total += MESSAGE_HEAD + lens[i]
-    out = np.empty(total, dtype=np.uint8)
+    out = np.empty(total + 8, dtype=np.uint8)  # 8 bytes of slack for the word copies
     offsets = np.empty(n, dtype=np.int64)
+    nd = data.shape[0]
     p = 0
     q = 0
     for i in range(n):
@@ -56,10 +84,17 @@ def pack_messages(cids, seqs, logs, pubs, lens, data, base):
         _put(out, p + 11, np.int64(seqs[i]), 4)
         _put(out, p + 15, np.int64(logs[i]), 8)
         _put(out, p + 23, np.int64(pubs[i]), 8)
-        out[p + MESSAGE_HEAD:p + MESSAGE_HEAD + ln] = data[q:q + ln]
+        d = p + MESSAGE_HEAD
+        k = 0
+        while k + 8 <= ln or (k < ln and q + k + 8 <= nd):  # 8 bytes at a time (a slice assignment: ~7 ns a byte)
+            store8(out, d + k, load8(data, q + k))
+            k += 8
+        while k < ln:  # the last bytes of ``data``
+            out[d + k] = data[q + k]
+            k += 1
         p += MESSAGE_HEAD + ln
         q += ln
-    return out, offsets
+    return out[:total], offsets
 
 
 @njit(cache=True)

@@ -78,10 +78,13 @@ def test_spin_same_bytes(tmp_path):
     assert info["kernel_items"] > 0
 
 
+@pytest.mark.parametrize("block_size", [3000, None])
 @pytest.mark.parametrize("name", FAULTS)
-def test_fault_scenarios_same_bytes(tmp_path, name):
+def test_fault_scenarios_same_bytes(tmp_path, name, block_size):
+    """Small blocks: many batches; the default: the whole log in one batch, the kernel starting mid-batch after
+    each stretch of ``RETRY`` items through Python."""
     path = _tlog(tmp_path / f"{name}.tlog", name)
-    ref, info = assert_same(tmp_path, path, 3000)
+    ref, info = assert_same(tmp_path, path, block_size)
     assert info["kernel_items"] > 0 and info["python_items"] > 0
     if ref["flags"]:  # a flag raised after the start-up: the kernel stopped at it and Python took the event
         assert info["stops"], info
