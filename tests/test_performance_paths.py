@@ -169,7 +169,7 @@ def _strip_volatile(d):
     if isinstance(d, dict):
         return {k: _strip_volatile(v) for k, v in d.items()
                 if k not in ("outputs", "wall_time_s", "started", "finished", "elapsed_s", "wall_clock", "source",
-                             "processing_s", "rate_msgs_s")}
+                             "processing_s", "rate_msgs_s", "block_path")}
     if isinstance(d, list):
         return [_strip_volatile(v) for v in d]
     return d
