@@ -417,6 +417,25 @@ def _gather(data, starts, ends, rowbase, nrows, which, row):
     return out[:total], lens
 
 
+@njit(cache=True)
+def part_lengths(offs, which, row):
+    """Data length of each message ``(which[j], row[j])`` of parts with offsets ``offs`` (a tuple of int64
+    arrays); IndexError for a pair that names no message."""
+    m = which.shape[0]
+    lens = np.empty(m, dtype=np.int64)
+    nparts = len(offs)
+    for j in range(m):
+        w = which[j]
+        r = row[j]
+        if w < 0 or w >= nparts:
+            raise IndexError("a (which, row) pair names no message")
+        o = offs[w]
+        if r < 0 or r + 1 >= o.shape[0]:
+            raise IndexError("a (which, row) pair names no message")
+        lens[j] = o[r + 1] - o[r]
+    return lens
+
+
 def assemble(parts: list[tuple[np.ndarray, np.ndarray]], which: np.ndarray, row: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
     """Messages in output order from rendered ``parts`` (``(data, offsets)`` as ``Template.render``,

@@ -1056,8 +1056,7 @@ class BlockRunner:
         of_item = np.isin(out_tpl, (T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS))
         row[of_item] = blk.row[out_row[of_item]]
         row -= first[out_tpl]
-        data, lens = BR.assemble(parts, out_tpl, row)
-        rec.write_block(self._tpl_cids[out_tpl], out_log, out_pub, data, lens)
+        rec.write_parts(self._tpl_cids[out_tpl], out_log, out_pub, parts, out_tpl, row)
 
 
 def _metrics_dict(ci, cf, mon) -> dict:

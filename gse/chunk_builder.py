@@ -98,6 +98,46 @@ def pack_messages(cids, seqs, logs, pubs, lens, data, base):
 
 
 @njit(cache=True)
+def pack_parts(cids, seqs, logs, pubs, datas, offs, which, row, base):
+    """``pack_messages`` of messages that are rows of rendered parts: message j's data is
+    ``datas[w][offs[w][r]:offs[w][r + 1]]`` with ``w = which[j]``, ``r = row[j]`` (``datas``/``offs`` tuples of
+    u8 / int64 arrays, ``gse.block_record`` parts) — the records straight from the parts, with no copy of the
+    messages in between. Returns (records u8, offsets int64)."""
+    n = cids.shape[0]
+    total = 0
+    for i in range(n):
+        o = offs[which[i]]
+        total += MESSAGE_HEAD + o[row[i] + 1] - o[row[i]]
+    out = np.empty(total + 8, dtype=np.uint8)
+    offsets = np.empty(n, dtype=np.int64)
+    p = 0
+    for i in range(n):
+        w = which[i]
+        o = offs[w]
+        d = datas[w]
+        q = o[row[i]]
+        ln = o[row[i] + 1] - q
+        nd = d.shape[0]
+        offsets[i] = base + p
+        out[p] = 0x05
+        _put(out, p + 1, np.int64(22) + ln, 8)
+        _put(out, p + 9, np.int64(cids[i]), 2)
+        _put(out, p + 11, np.int64(seqs[i]), 4)
+        _put(out, p + 15, np.int64(logs[i]), 8)
+        _put(out, p + 23, np.int64(pubs[i]), 8)
+        h = p + MESSAGE_HEAD
+        k = 0
+        while k + 8 <= ln or (k < ln and q + k + 8 <= nd):
+            store8(out, h + k, load8(d, q + k))
+            k += 8
+        while k < ln:
+            out[h + k] = d[q + k]
+            k += 1
+        p += MESSAGE_HEAD + ln
+    return out[:total], offsets
+
+
+@njit(cache=True)
 def pack_index(cids, logs, offsets):
     """The Message Index records of a chunk's messages: ``(index, order, starts)`` — the records of every channel
     in order of first appearance (u8), those channel ids, and where each channel's record starts in ``index``
@@ -264,6 +304,28 @@ class BatchChunkBuilder(ChunkBuilder):
             self.message_end_time = t1
         self._n_packed += n
 
+    def add_parts(self, cids, seqs, logs, pubs, lens, datas, offs, which, row) -> None:
+        """``add_packed`` of messages that are rows of rendered parts (``pack_parts``): no copy of their data
+        first. ``lens`` their data lengths (i64), the rest as ``pack_parts`` takes them."""
+        n = cids.shape[0]
+        if n == 0:
+            return
+        cid = np.array(cids, dtype=np.uint16)  # copies (the chunk's message indexes are built from them)
+        log = np.array(logs, dtype=np.uint64)
+        t0, t1, _ = _span(log, np.ascontiguousarray(lens, dtype=np.int64))
+        self._pack_queue()
+        records, offsets = pack_parts(cid, np.ascontiguousarray(seqs, dtype=np.uint32), log,
+                                      np.ascontiguousarray(pubs, dtype=np.uint64), datas, offs,
+                                      np.ascontiguousarray(which, dtype=np.int64),
+                                      np.ascontiguousarray(row, dtype=np.int64), self.record_writer.count)
+        self.record_writer.write(records)
+        self._packed.append((cid, log, offsets))
+        if self._n_packed == 0 or t0 < self.message_start_time:
+            self.message_start_time = t0
+        if self._n_packed == 0 or t1 > self.message_end_time:
+            self.message_end_time = t1
+        self._n_packed += n
+
     def add_schema(self, schema) -> None:
         self._pack_queue()
         super().add_schema(schema)
@@ -367,11 +429,13 @@ class ChunkFinalizer:
     and one reused ``zstandard.ZstdCompressor`` at ``level`` (default ``ZSTD_LEVEL``) instead of a new compressor at
     zstd's default level 3 per chunk. Use ``install_finalizer``, which checks the writer's private layout first.
 
-    (Compressing and writing on a second thread was tried: zstd releases the GIL, but handing each chunk over cost
-    more than it saved — 18.7k against 20.2k msg/s end to end, bench/analyze.py.)
+    ``threaded``: compression and writing happen on one writer thread, chunk after chunk, while the caller goes on
+    (zstd releases the GIL; ``drain`` before anything else writes to the stream). With one-second chunks and the
+    per-item station holding the GIL this cost more than it saved (18.7k against 20.2k msg/s, 2026-12-15); a
+    recorded file's run has 60-s / 1 MiB chunks and a compiled station, and uses it (docs/performance.md).
     """
 
-    def __init__(self, writer, builder: BatchChunkBuilder, level: int | None) -> None:
+    def __init__(self, writer, builder: BatchChunkBuilder, level: int | None, threaded: bool = False) -> None:
         import zstandard
 
         w = "_Writer__"
@@ -384,15 +448,34 @@ class ChunkFinalizer:
         getattr(writer, w + "chunk_indices").append(self.indexes)
         self._compress = zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
         setattr(writer, w + "finalize_chunk", self)
+        self._jobs = None  # threaded: the queue of closed chunks the writer thread compresses and writes, in order
+        self._error: BaseException | None = None
+        if threaded:
+            import queue
+            import threading
+
+            self._jobs = queue.Queue(maxsize=2)
+            self._thread = threading.Thread(target=self._work, name="gse-mcap-chunks", daemon=True)
+            self._thread.start()
 
     def __call__(self) -> None:
-        """Close the open chunk (nothing if it is empty)."""
+        """Close the open chunk (nothing if it is empty): its records and indexes now, its compression and writing
+        now or, threaded, on the writer thread (in order; ``drain`` waits for them)."""
         b = self._builder
         if b.num_messages == 0:
             return
         self._stats.chunk_count += 1
         data = b.end()
-        t0, t1 = b.message_start_time, b.message_end_time
+        job = (data, b.message_start_time, b.message_end_time, list(b.message_indices.items()))
+        b.reset()
+        if self._jobs is None:
+            self._write_chunk(*job)
+            return
+        if self._error is not None:
+            self._raise()
+        self._jobs.put(job)
+
+    def _write_chunk(self, data, t0, t1, indices) -> None:
         rb, stream, flush = self._rb, self._stream, self._flush
         packed = self._compress(data)
         flush()
@@ -404,18 +487,53 @@ class ChunkFinalizer:
         flush()
         base = stream.tell()
         offsets = []
-        for cid, mi in b.message_indices.items():
+        for cid, mi in indices:
             offsets.append(struct.pack("<HQ", cid, base + rb.count))
             mi.write(rb)
         index_length = rb.count
         flush()
         k = 10 * len(offsets)
         self.indexes.add(_INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k) + b"".join(offsets)
-                          + _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data)))
-        b.reset()
+                         + _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data)))
+
+    # -- threaded -------------------------------------------------------------------------------------------------
+    def _work(self) -> None:
+        jobs = self._jobs
+        while True:
+            job = jobs.get()
+            try:
+                if job is None:
+                    return
+                if self._error is None:
+                    self._write_chunk(*job)
+                    self._stream.flush()  # to the OS, as Writer.flush does for a live run's chunk
+            except BaseException as e:  # noqa: BLE001 - handed to the recorder's thread (disk full, ...)
+                self._error = e
+            finally:
+                jobs.task_done()
+
+    def _raise(self) -> None:
+        e, self._error = self._error, None
+        raise OSError(f"writing an MCAP chunk failed: {e}") from e
+
+    def drain(self) -> None:
+        """Wait until every closed chunk is written (before anything else writes to the stream); re-raise a
+        failure of the writer thread."""
+        if self._jobs is not None:
+            self._jobs.join()
+            if self._error is not None:
+                self._raise()
+
+    def stop(self) -> None:
+        """End the writer thread (after ``drain``); idempotent."""
+        if self._jobs is not None:
+            self._jobs.put(None)
+            self._thread.join()
+            self._jobs = None
 
 
-def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = None) -> ChunkFinalizer | None:
+def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = None,
+                      threaded: bool = False) -> ChunkFinalizer | None:
     """A ``ChunkFinalizer`` installed in ``writer``, or None (nothing changed) if the writer's private layout is not
     the expected one or it does not write zstd chunks with message indexes and CRCs."""
     from mcap.writer import CompressionType, IndexType
@@ -431,7 +549,7 @@ def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = No
             or not getattr(writer, w + "enable_crcs") or getattr(writer, w + "index_types") != IndexType.ALL
             or getattr(writer, w + "chunk_indices")):
         return None
-    return ChunkFinalizer(writer, builder, level)
+    return ChunkFinalizer(writer, builder, level, threaded)
 
 
 def finish_streaming(writer, finalizer: ChunkFinalizer) -> None:
@@ -448,6 +566,7 @@ def finish_streaming(writer, finalizer: ChunkFinalizer) -> None:
     w = "_Writer__"
     g = lambda name: getattr(writer, w + name)  # noqa: E731
     finalizer()
+    finalizer.drain()
     rb, stream = g("record_builder"), g("stream")
     DataEnd(g("data_section_crc")).write(rb)
     g("flush")()

@@ -182,12 +182,13 @@ def _cmd_analyze(args) -> int:
 
             def on_item(station, item):
                 tick[0] += 1
-                if tick[0] % 2000 == 0:
+                if item is None or tick[0] % 2000 == 0:  # None: after a batch of the block path
                     done = station.link_stats.bytes_in
                     bar.update(task, n=station.raw_units, total=size or None, completed=min(done, size))
 
             res = run_station(source, args.out, config, force=args.force, source_desc=path, on_item=on_item,
-                              write_report=not args.no_report)
+                              write_report=not args.no_report, block=not args.per_item,
+                              chunk_interval_s=args.chunk_interval)
     except OutputExistsError as e:
         source.close()
         raise UsageError(str(e)) from None
@@ -400,6 +401,12 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Example: gse analyze pass.tlog --out out/pass   (exit 0 pass, 1 fail, 2 bad usage/input)",
     )
     an.add_argument("file", help="recorded log: .tlog, candump .log, .asc, .blf, or a gse .mcap")
+    an.add_argument("--chunk-interval", type=float, default=None, metavar="S",
+                    help="log time an MCAP chunk of run.mcap may span (default 60 s for a file; chunks also close "
+                         "at 1 MiB)")
+    an.add_argument("--per-item", action="store_true",
+                    help="run every raw unit through the per-item station (the reference the compiled block path "
+                         "is checked against; the same results, slower)")
     _add_common(an)
     an.set_defaults(func=_cmd_analyze)
 

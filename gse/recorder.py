@@ -141,6 +141,8 @@ class Recorder:
     ``attachments``: ``(name, media_type, data)``, e.g. ``("dialect.xml", "application/xml", xml_bytes)``.
     ``chunk_interval_s``: log time a chunk may span before it is closed (s). ``chunk_size``: bytes, likewise.
     ``force``: overwrite an existing file; otherwise ``FileExistsError``.
+    ``threaded``: compress and write each closed chunk on a writer thread (zstd releases the GIL), in order — the
+    same file byte for byte; for runs whose chunks are large (a recorded file's), where the hand-over is rare.
     ``fast``: pack a chunk's records in one pass and close chunks with ``gse.chunk_builder.ChunkFinalizer`` (the
     same records; False uses mcap's own builder and finaliser).
     """
@@ -156,6 +158,7 @@ class Recorder:
         chunk_size: int = 1024 * 1024,
         force: bool = False,
         fast: bool = True,
+        threaded: bool = False,
     ) -> None:
         if transport not in ("mavlink", "can"):
             raise ValueError(f"transport must be 'mavlink' or 'can', not {transport!r}")
@@ -168,24 +171,28 @@ class Recorder:
         except FileExistsError:
             raise FileExistsError(f"{self.path} exists; refusing to overwrite it (use --force)") from None
         try:
-            self._setup(metadata, attachments, chunk_size, chunk_interval_s, fast)
+            self._setup(metadata, attachments, chunk_size, chunk_interval_s, fast, threaded)
         except BaseException:  # e.g. a metadata value that is not JSON-able: leave no half-written file
+            if getattr(self, "_finalizer", None) is not None:
+                self._finalizer.stop()
             self._stream.close()
             os.unlink(self.path)
             raise
 
-    def _setup(self, metadata, attachments, chunk_size: int, chunk_interval_s: float, fast: bool) -> None:
+    def _setup(self, metadata, attachments, chunk_size: int, chunk_interval_s: float, fast: bool,
+               threaded: bool) -> None:
         transport = self.transport
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         builder = _install_fast_builder(self._writer) if fast else None
-        finalize = install_finalizer(self._writer, builder) if builder is not None else None
+        finalize = install_finalizer(self._writer, builder, threaded=threaded) if builder is not None else None
         self._finalizer = finalize
         self.fast_path = finalize is not None
         self._chunk_size = chunk_size
         self._queue = builder.queue if builder is not None else None
         # what Writer.add_message does past chunk_size; the writer's own flush() and finish() call it too
         self._finalize = finalize or getattr(self._writer, "_Writer__finalize_chunk", None)
-        self._close_chunk = self._writer.flush  # closes the open chunk and flushes the stream to the OS (mcap >= 1.6)
+        # closes the open chunk and flushes the stream to the OS (mcap >= 1.6); threaded, the writer thread does both
+        self._close_chunk = self._writer.flush if finalize is None or not threaded else finalize
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
         self._queued = 0  # bytes of Message records queued in the open chunk (fast path)
@@ -381,7 +388,7 @@ class Recorder:
             raise ValueError(f"recorder for {self.path} is closed")
         return self._channel(topic)
 
-    def write_block(self, cids, log_ns, pub_ns, data, lens) -> None:
+    def write_block(self, cids, log_ns, pub_ns, data, lens, _parts=None) -> None:
         """Record a block of ready messages: message j (channel ``cids[j]``, from ``channel_id``; log and publish
         times ``log_ns[j]``, ``pub_ns[j]`` (ns); the next ``lens[j]`` bytes of ``data``, u8) has exactly the effect
         of ``_write(topic_j, log_ns[j], data_j, pub_ns[j])`` one by one: the same per-topic counts and sequence
@@ -400,16 +407,18 @@ class Recorder:
         if self._closed:
             raise ValueError(f"recorder for {self.path} is closed")
         cid, log, pub, ln = (np.asarray(a) for a in (cids, log_ns, pub_ns, lens))
-        buf = np.asarray(data)
+        parts = _parts  # (datas, offs, which, row) from write_parts: the records come from the parts
+        buf = np.asarray(data) if parts is None else None
         if not (cid.ndim == log.ndim == pub.ndim == ln.ndim == 1
                 and cid.shape[0] == log.shape[0] == pub.shape[0] == ln.shape[0]):
             raise ValueError("write_block: cids, log_ns, pub_ns and lens must be 1-D of the same length")
         n = cid.shape[0]
         if n == 0:
             return
-        if any(a.dtype.kind not in "iu" for a in (cid, log, pub, ln)) or buf.dtype != np.uint8 or buf.ndim != 1:
+        if any(a.dtype.kind not in "iu" for a in (cid, log, pub, ln)) or (
+                buf is not None and (buf.dtype != np.uint8 or buf.ndim != 1)):
             raise ValueError("write_block: integer cids, log_ns, pub_ns, lens and uint8 data")
-        if ln.min() < 0 or int(ln.sum()) != buf.shape[0]:
+        if ln.min() < 0 or (buf is not None and int(ln.sum()) != buf.shape[0]):
             raise ValueError("write_block: data must be exactly the messages' bytes (len(data) == lens.sum())")
         if log.min() < 0 or int(log.max()) >= 1 << 63:
             raise ValueError("write_block: log times must be in 0..2**63-1 ns")
@@ -422,6 +431,10 @@ class Recorder:
         builder = getattr(self._writer, "_Writer__chunk_builder", None)  # the BatchChunkBuilder of self._queue
         if (self._queue is None or getattr(builder, "queue", None) is not self._queue
                 or (t0 is not None and not 0 <= t0 < 1 << 63)):
+            if buf is None:  # the per-message loop needs the messages themselves
+                from .block_record import assemble
+
+                buf, _ = assemble(list(zip(parts[0], parts[1])), parts[2], parts[3])
             ends = np.cumsum(ln).tolist()
             starts = [0] + ends[:-1]
             for c, lg, p, s, e in zip(cid.tolist(), log.tolist(), pub.tolist(), starts, ends):
@@ -440,24 +453,49 @@ class Recorder:
             self._counts[t] = int(counts[c])
         log = log.astype(np.uint64)
         pub = np.maximum(pub, 0).astype(np.uint64)  # a payload clock before its epoch: MCAP times are unsigned
-        off = np.zeros(n + 1, dtype=np.int64)
-        np.cumsum(ln, out=off[1:])
+        if parts is None:
+            off = np.zeros(n + 1, dtype=np.int64)
+            np.cumsum(ln, out=off[1:])
         a = 0
-        for k, what in zip(at.tolist(), kind.tolist()):
+        for k, what in zip(at.tolist() + [n], kind.tolist() + [-1]):
             if k > a:
-                builder.add_packed(cid[a:k], seqs[a:k], log[a:k], pub[a:k], buf[off[a]:off[k]], ln[a:k])
+                if parts is None:
+                    builder.add_packed(cid[a:k], seqs[a:k], log[a:k], pub[a:k], buf[off[a]:off[k]], ln[a:k])
+                else:
+                    builder.add_parts(cid[a:k], seqs[a:k], log[a:k], pub[a:k], ln[a:k], parts[0], parts[1],
+                                      parts[2][a:k], parts[3][a:k])
                 a = k
             if what == 0:
                 self._close_chunk()
-            else:
+            elif what == 1:
                 self._finalize()
-        if a < n:
-            builder.add_packed(cid[a:], seqs[a:], log[a:], pub[a:], buf[off[a]:], ln[a:])
         self._chunk_t0 = int(t1) if has_t0 else None
         self._queued = int(queued)
 
+    def write_parts(self, cids, log_ns, pub_ns, parts, which, row) -> None:
+        """``write_block`` of messages that are rows of rendered parts (``gse.block_record``: a list of
+        ``(data u8, offsets int64)``): message j is row ``row[j]`` of part ``which[j]``. The records are packed
+        straight from the parts (``BatchChunkBuilder.add_parts``) — no assembled copy of the messages; the same
+        file as ``write_block(cids, log_ns, pub_ns, *block_record.assemble(parts, which, row))``."""
+        import numpy as np
+
+        from .block_record import part_lengths
+
+        def arr(a, dtype):  # one array type for every part (a read-only one would be a second type)
+            a = np.ascontiguousarray(a, dtype=dtype)
+            return a if a.flags.writeable else a.copy()
+
+        datas = tuple(arr(d, np.uint8) for d, _ in parts)
+        offs = tuple(arr(o, np.int64) for _, o in parts)
+        which = np.ascontiguousarray(which, dtype=np.int64)
+        row = np.ascontiguousarray(row, dtype=np.int64)
+        lens = part_lengths(offs, which, row)  # checks every (which, row)
+        self.write_block(cids, log_ns, pub_ns, None, lens, _parts=(datas, offs, which, row))
+
     def add_metadata(self, name: str, record: dict) -> None:
         """Add a metadata record during the run (e.g. the run's result at its end); values as in ``metadata``."""
+        if not self._closed and self._finalizer is not None:
+            self._finalizer.drain()  # the writer thread's chunks first: one writer of the stream at a time
         if not self._closed:
             self._writer.add_metadata(name, {str(k): v if isinstance(v, str) else encode_json(v).decode()
                                              for k, v in record.items()})
@@ -490,6 +528,7 @@ class Recorder:
                 self._writer.finish()
         finally:
             if self._finalizer is not None:
+                self._finalizer.stop()
                 self._finalizer.indexes.close()
             self._stream.close()
 

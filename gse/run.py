@@ -105,6 +105,12 @@ def _restore_sigint(old_handler) -> None:
             pass
 
 
+#: MCAP chunk interval (s of log time) of a live run: a crash loses about this much.
+LIVE_CHUNK_INTERVAL_S = 1.0
+#: ... of a recorded file's run (chunks close at 1 MiB before that at the station's usual rates).
+FILE_CHUNK_INTERVAL_S = 60.0
+
+
 def run_station(
     source: Source,
     out_dir: str | Path,
@@ -121,6 +127,7 @@ def run_station(
     transport: str | None = None,
     post=None,
     block: bool = True,
+    chunk_interval_s: float | None = None,
 ) -> RunResult:
     """Run ``source`` through a Station into ``out_dir``. ``duration_s`` (wall clock) bounds a live run.
 
@@ -132,6 +139,11 @@ def run_station(
     ``block``: a source that hands out whole decoded batches (``next_block``, the bulk ``.tlog`` source) goes
     through ``gse.block_station.BlockRunner`` — the same results, the steady stretches compiled; ``on_item`` is
     then called once per batch with ``item=None``. False: one ``Station.process`` per item (the reference).
+
+    ``chunk_interval_s``: log time an MCAP chunk may span. None: ``LIVE_CHUNK_INTERVAL_S`` (1 s) for a live
+    link, so a crash loses about a second; ``FILE_CHUNK_INTERVAL_S`` (60 s, chunks then close at the recorder's
+    1 MiB first) for a recorded file, whose hour of log time takes a fraction of a second to analyse — a crash
+    loses nothing a re-run does not restore, and 60× fewer chunks cost less and compress better.
     """
     out = prepare_out_dir(out_dir, force)
     mcap_path = out / "run.mcap"
@@ -145,8 +157,10 @@ def run_station(
     }
     if extra_metadata:
         metadata.update(extra_metadata)
+    if chunk_interval_s is None:
+        chunk_interval_s = FILE_CHUNK_INTERVAL_S if source.is_file else LIVE_CHUNK_INTERVAL_S
     rec = Recorder(mcap_path, transport=transport, metadata=metadata, attachments=protocol_attachments(),
-                   force=force)
+                   force=force, chunk_interval_s=chunk_interval_s, threaded=source.is_file)
     station = Station(config, recorder=rec, link_stats=source.stats, on_event=on_event)
     from . import kernel
 

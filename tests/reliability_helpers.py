@@ -31,7 +31,7 @@ def make_can(path, duration_s: float = 5.0) -> int:
 
 def make_mcap(out_dir, duration_s: float = 20.0, chunk_interval_s: float | None = None) -> Path:
     """``gse analyze`` of a simulated tlog (no report): returns the run.mcap. ``chunk_interval_s``: recorder
-    chunk interval (default: the station's 1 s; the tlog's receive times are 1 s of payload time apart)."""
+    chunk interval (default 1 s, a live run's, for many chunks in a short log; a file's own default is 60 s)."""
     from gse.config import StationConfig
     from gse.mcap_source import McapRawSource  # noqa: F401 - import check
     from gse.run import run_station
@@ -43,7 +43,8 @@ def make_mcap(out_dir, duration_s: float = 20.0, chunk_interval_s: float | None 
     make_tlog(tlog, duration_s)
     cfg = StationConfig()
     src = open_source(str(tlog), limits=cfg.limits())
-    res = run_station(src, out_dir / "run", cfg, source_desc=str(tlog), write_report=False)
+    res = run_station(src, out_dir / "run", cfg, source_desc=str(tlog), write_report=False,
+                      chunk_interval_s=1.0 if chunk_interval_s is None else chunk_interval_s)
     return Path(res.paths["mcap"])
 
 

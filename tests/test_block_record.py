@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 
 from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 from gse import block_record as B
+from gse.block_record import assemble, literal_part
 from gse.recorder import Recorder
 
 T0 = 1_765_000_000_000_000_000  # ns
@@ -477,3 +478,68 @@ def test_speed_note(capsys, tmp_path):
     assert topic_messages(a, "/payload/estimate/pose") == topic_messages(b, "/payload/estimate/pose")
     with capsys.disabled():
         print("\n" + "\n".join(lines))
+
+
+@pytest.mark.parametrize("kw", [{}, {"chunk_interval_s": 0.05, "chunk_size": 3000}])
+def test_threaded_chunk_writer_gives_the_same_file(tmp_path, monkeypatch, kw):
+    """Chunks compressed and written on the writer thread (``threaded=True``, what a file run uses): the same file
+    byte for byte, per-message and block writes alike, flushes and size closes included."""
+    rows = message_sequence(np.random.default_rng(9), 8000, 5000)
+    (a, b), _ = write_both(tmp_path, monkeypatch, rows, seed=4, tag="s", **kw)
+    (c, d), recs = write_both(tmp_path, monkeypatch, rows, seed=4, tag="t", threaded=True, **kw)
+    assert recs[0]._finalizer._jobs is None  # the writer thread ended at close
+    assert a == b == c == d
+
+
+def test_threaded_metadata_mid_run_waits_for_the_chunks(tmp_path, monkeypatch):
+    """A metadata record added mid-run lands after every chunk closed before it, as without the thread."""
+    import time as time_mod
+    monkeypatch.setattr(time_mod, "time_ns", lambda: 1_700_000_000_000_000_000)
+    tix, logs, pubs, data = message_sequence(np.random.default_rng(2), 3000)
+    out = []
+    for threaded in (False, True):
+        path = tmp_path / f"m{threaded}.mcap"
+        with Recorder(path, transport="mavlink", chunk_interval_s=0.01, threaded=threaded) as rec:
+            for j in range(len(tix)):
+                rec._write(TOPICS[tix[j]], int(logs[j]), data[j], int(pubs[j]))
+                if j in (100, 2000):
+                    rec.add_metadata(f"note{j}", {"j": str(j)})
+        out.append(path.read_bytes())
+    assert out[0] == out[1]
+
+
+@pytest.mark.parametrize("kw", [{}, {"chunk_interval_s": 0.05, "chunk_size": 3000}, {"fast": False}])
+def test_write_parts_is_write_block_of_the_assembled_messages(tmp_path, monkeypatch, kw):
+    """``Recorder.write_parts`` packs records straight from rendered parts: the file of ``write_block`` of the
+    assembled messages, size and time closes included (and the per-message loop without the fast path)."""
+    import time as time_mod
+    monkeypatch.setattr(time_mod, "time_ns", lambda: 1_700_000_000_000_000_000)
+    rng = np.random.default_rng(11)
+    tix, logs, pubs, data = message_sequence(rng, 6000, 4000)
+    parts, which, row = [], np.zeros(len(tix), np.int64), np.zeros(len(tix), np.int64)
+    for w in range(4):  # each message a row of one of four parts (a literal part, rows in any order)
+        sel = np.flatnonzero(tix % 4 == w)
+        order = rng.permutation(len(sel))
+        msgs = [b""] * len(sel)
+        for r, j in zip(order.tolist(), sel.tolist()):
+            msgs[r] = data[j]
+        parts.append(literal_part(msgs))
+        which[sel], row[sel] = w, order
+    cids_of = None
+    out = []
+    for how in ("block", "parts"):
+        path = tmp_path / f"{how}.mcap"
+        with Recorder(path, transport="mavlink", **kw) as rec:
+            cids = np.array([rec.channel_id(t) for t in TOPICS], dtype=np.uint16)[tix]
+            for a in range(0, len(tix), 1700):
+                b = a + 1700
+                if how == "block":
+                    d, ln = assemble(parts, which[a:b], row[a:b])
+                    rec.write_block(cids[a:b], logs[a:b], pubs[a:b], d, ln)
+                else:
+                    rec.write_parts(cids[a:b], logs[a:b], pubs[a:b], parts, which[a:b], row[a:b])
+        out.append(path.read_bytes())
+    assert out[0] == out[1]
+    with pytest.raises(IndexError):
+        Recorder(tmp_path / "x.mcap", transport="mavlink").write_parts(cids[:1], logs[:1], pubs[:1], parts,
+                                                                      np.array([9]), np.array([0]))

@@ -71,7 +71,7 @@ def same(path, **kw):
 
 
 def _analyze(out: Path, log: Path) -> Path:
-    code = gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report"])
+    code = gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report", "--chunk-interval", "1"])
     assert code in (0, 1)
     return out / "run.mcap"
 
