@@ -258,7 +258,7 @@ def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, 
     for fast in (True, False):
         monkeypatch.setattr(run_mod, "Recorder", functools.partial(Recorder, fast=fast))
         out = tmp_path / f"fast_{fast}"
-        gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report"])
+        gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report", "--chunk-interval", "1"])
         with open(out / "run.mcap", "rb") as f:
             reader = make_reader(f)
             summary = reader.get_summary()
