@@ -8,7 +8,10 @@ simulated payload (``replay.payload.simulate`` with the duration replaced; ~1.9 
   stamps stripped beforehand, untimed), 4 KiB at a time — decoding only, no statistics, no station;
 - ``gse analyze``: ``gse.run.run_station`` on the source ``gse analyze`` opens (``decoders.links.open_source``:
   the bulk tlog source) — the full pipeline (decoder with link statistics,
-  reorder window, reference MEKF, monitor, zstd-chunked MCAP recorder), report off.
+  reorder window, reference MEKF, monitor, zstd-chunked MCAP recorder), report off: the block station
+  (``gse.block_station``) with the chunk writer thread, as ``gse analyze`` runs;
+- ``per-item``: the same with ``block=False`` and no writer thread — one ``Station.process`` per raw unit, the
+  reference the block path is checked against (``--per-item``), on one core.
 
 Input messages/s over wall clock, and the peak RSS of each subprocess (``ru_maxrss``, which includes the
 interpreter and the imported libraries). The machine is shared: ``--rounds`` rounds, best reported.
@@ -76,20 +79,26 @@ def child_pymavlink(path: str) -> dict:
     return {"messages": n, "seconds": dt, "cpu_seconds": cpu}
 
 
-def child_station(path: str) -> dict:
+def child_station(path: str, per_item: bool = False) -> dict:
     from decoders.links import open_source
     from gse.config import StationConfig
     from gse.run import run_station
 
+    if per_item:  # the reference path on one thread: no writer thread either
+        import gse.recorder as R
+
+        init = R.Recorder.__init__
+        R.Recorder.__init__ = lambda self, *a, **k: init(self, *a, **dict(k, threaded=False))
     with tempfile.TemporaryDirectory() as out:
         src = open_source(path)  # what `gse analyze` opens: the bulk tlog source
         t0, c0 = time.perf_counter(), time.process_time()
-        res = run_station(src, os.path.join(out, "run"), StationConfig(), source_desc=path, write_report=False)
+        res = run_station(src, os.path.join(out, "run"), StationConfig(), source_desc=path, write_report=False,
+                          block=not per_item)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         n = src.records
         mcap = os.path.getsize(os.path.join(out, "run", "run.mcap"))
     return {"messages": n, "seconds": dt, "cpu_seconds": cpu, "verdict": res.summary["verdict"], "mcap_bytes": mcap,
-            "counts": res.summary.get("counts")}
+            "counts": res.summary.get("counts"), "block_path": res.summary.get("block_path")}
 
 
 def run_child(kind: str, path: str) -> dict:
@@ -111,7 +120,7 @@ def main() -> None:
 
     if args.child:
         kind, path = args.child
-        out = child_pymavlink(path) if kind == "pymavlink" else child_station(path)
+        out = child_pymavlink(path) if kind == "pymavlink" else child_station(path, per_item=kind == "per-item")
         out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         print(json.dumps(out))
         return
@@ -133,7 +142,7 @@ def main() -> None:
     for h, path in logs:
         best = {}
         for _ in range(args.rounds):
-            for kind in ("pymavlink", "station"):
+            for kind in ("pymavlink", "per-item", "station"):
                 r = run_child(kind, path)
                 r["rate"] = r["messages"] / r["seconds"]
                 r["cpu_rate"] = r["messages"] / r["cpu_seconds"]
@@ -144,13 +153,14 @@ def main() -> None:
     print(f"gse analyze end to end vs pymavlink parse_buffer, static scenario; each in a fresh subprocess, "
           f"best of {args.rounds}")
     print("msg/s over wall clock, and (in brackets) over the process's CPU time")
-    print(f"{'log':>6} {'messages':>10} {'pymavlink msg/s':>22} {'RSS MiB':>8} {'gse analyze msg/s':>22} "
-          f"{'RSS MiB':>8} {'ratio':>6}")
+    print(f"{'log':>6} {'messages':>10} {'pymavlink msg/s':>22} {'per-item msg/s':>22} {'gse analyze msg/s':>22} "
+          f"{'RSS MiB':>8} {'vs pymavlink':>12} {'vs per-item':>11}")
     for h, best in results.items():
-        p, s = best["pymavlink"], best["station"]
-        print(f"{h:>5g}h {s['messages']:>10,} {p['rate']:>11,.0f} ({p['cpu_rate']:>8,.0f}) {p['peak_rss_mib']:>8.0f} "
-              f"{s['rate']:>11,.0f} ({s['cpu_rate']:>8,.0f}) {s['peak_rss_mib']:>8.0f} "
-              f"{s['rate'] / p['rate']:>6.3f}   verdict {s['verdict']}, MCAP {s['mcap_bytes'] / 1e6:.0f} MB")
+        p, q, s = best["pymavlink"], best["per-item"], best["station"]
+        print(f"{h:>5g}h {s['messages']:>10,} {p['rate']:>11,.0f} ({p['cpu_rate']:>8,.0f}) "
+              f"{q['rate']:>11,.0f} ({q['cpu_rate']:>8,.0f}) {s['rate']:>11,.0f} ({s['cpu_rate']:>8,.0f}) "
+              f"{s['peak_rss_mib']:>8.0f} {s['rate'] / p['rate']:>12.3f} {s['rate'] / q['rate']:>11.2f}   "
+              f"verdict {s['verdict']}, MCAP {s['mcap_bytes'] / 1e6:.0f} MB, block path {s['block_path']}")
     hs = sorted(results)
     if len(hs) >= 2:
         m0, m1 = results[hs[0]]["station"]["peak_rss_mib"], results[hs[-1]]["station"]["peak_rss_mib"]

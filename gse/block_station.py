@@ -129,6 +129,20 @@ def _hist_add(hc, sf, si, h, x, cf, ci):
 
 
 @njit(cache=True)
+def _counter_gap(si, has, cnt, bits):
+    """``reference._gap`` for the counter kept at ``si[has]`` (flag) / ``si[has + 1]`` (value): True when samples
+    are missing between the last value and ``cnt`` (a ``bits``-wide wrapping counter; a step back is no gap).
+    Records ``cnt``."""
+    gap = False
+    if si[has]:
+        missing = (cnt - si[has + 1] - 1) & ((1 << bits) - 1)
+        gap = 0 < missing and missing < (1 << (bits - 1))
+    si[has] = 1
+    si[has + 1] = cnt
+    return gap
+
+
+@njit(cache=True)
 def _hless(a, b, rt, rr, rs):
     if rt[a] != rt[b]:
         return rt[a] < rt[b]
@@ -282,13 +296,8 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
             hk = rr[h]
             log_ns = rlink[h, 4]
             if hk == 0:  # gyro: ReferenceFilter.on_gyro, Monitor.on_gyro
-                cnt = ri[h, 1]
-                if si[I_HAS_GC]:
-                    missing = (cnt - si[I_GC] - 1) & 0xFFFFFFFF
-                    if 0 < missing and missing < (1 << 31):
-                        return 7, k, m, ncmp, nlk, nheap
-                si[I_HAS_GC] = 1
-                si[I_GC] = cnt
+                if _counter_gap(si, I_HAS_GC, ri[h, 1], 32):
+                    return 7, k, m, ncmp, nlk, nheap
                 if not th > si[I_TIME]:
                     return 8, k, m, ncmp, nlk, nheap
                 K.propagate_hold(q, b, P, u, (th - si[I_TIME]) * 1e-6, qdiag, cf[D_MAXSTEP], pinv,
@@ -342,13 +351,8 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                         if _pupdate(pi, pf, F_GYRO, th, bad, chi2) != 0:
                             return 10, k, m, ncmp, nlk, nheap
             elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
-                cnt = ri[h, 2]
-                if si[I_HAS_AC]:
-                    missing = (cnt - si[I_AC] - 1) & 0xFFFF
-                    if 0 < missing and missing < (1 << 15):
-                        return 9, k, m, ncmp, nlk, nheap
-                si[I_HAS_AC] = 1
-                si[I_AC] = cnt
+                if _counter_gap(si, I_HAS_AC, ri[h, 2], 16):
+                    return 9, k, m, ncmp, nlk, nheap
                 R[0, 0], R[0, 1], R[0, 2] = rf[h, 4], rf[h, 5], rf[h, 6]
                 R[1, 0], R[1, 1], R[1, 2] = rf[h, 5], rf[h, 7], rf[h, 8]
                 R[2, 0], R[2, 1], R[2, 2] = rf[h, 6], rf[h, 8], rf[h, 9]

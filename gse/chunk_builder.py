@@ -62,6 +62,29 @@ def _put(out, p, value, nbytes):
 
 
 @njit(cache=True)
+def _put_message(out, p, cid, seq, log, pub, src, q, ln):
+    """One Message record at ``out[p:]``: header (channel ``cid``, ``seq``, ``log``/``pub`` times) and the ``ln``
+    data bytes ``src[q:q+ln]``, copied 8 at a time where ``src`` has the bytes (a slice assignment costs ~7 ns a
+    byte); writes up to 7 bytes past the record, which ``out`` must have as slack. Returns the record's end."""
+    out[p] = 0x05
+    _put(out, p + 1, np.int64(22) + ln, 8)
+    _put(out, p + 9, np.int64(cid), 2)
+    _put(out, p + 11, np.int64(seq), 4)
+    _put(out, p + 15, np.int64(log), 8)
+    _put(out, p + 23, np.int64(pub), 8)
+    h = p + MESSAGE_HEAD
+    nd = src.shape[0]
+    k = 0
+    while k + 8 <= ln or (k < ln and q + k + 8 <= nd):
+        store8(out, h + k, load8(src, q + k))
+        k += 8
+    while k < ln:  # the last bytes of ``src``
+        out[h + k] = src[q + k]
+        k += 1
+    return h + ln
+
+
+@njit(cache=True)
 def pack_messages(cids, seqs, logs, pubs, lens, data, base):
     """Message records (u8) and each one's offset (``base`` + position), from ``cids`` u16 channel ids,
     ``seqs`` sequence numbers, ``logs``/``pubs`` times (ns, ≥ 0), ``lens`` data lengths and ``data`` the
@@ -72,28 +95,12 @@ def pack_messages(cids, seqs, logs, pubs, lens, data, base):
         total += MESSAGE_HEAD + lens[i]
     out = np.empty(total + 8, dtype=np.uint8)  # 8 bytes of slack for the word copies
     offsets = np.empty(n, dtype=np.int64)
-    nd = data.shape[0]
     p = 0
     q = 0
     for i in range(n):
-        ln = lens[i]
         offsets[i] = base + p
-        out[p] = 0x05
-        _put(out, p + 1, np.int64(22) + ln, 8)
-        _put(out, p + 9, np.int64(cids[i]), 2)
-        _put(out, p + 11, np.int64(seqs[i]), 4)
-        _put(out, p + 15, np.int64(logs[i]), 8)
-        _put(out, p + 23, np.int64(pubs[i]), 8)
-        d = p + MESSAGE_HEAD
-        k = 0
-        while k + 8 <= ln or (k < ln and q + k + 8 <= nd):  # 8 bytes at a time (a slice assignment: ~7 ns a byte)
-            store8(out, d + k, load8(data, q + k))
-            k += 8
-        while k < ln:  # the last bytes of ``data``
-            out[d + k] = data[q + k]
-            k += 1
-        p += MESSAGE_HEAD + ln
-        q += ln
+        p = _put_message(out, p, cids[i], seqs[i], logs[i], pubs[i], data, q, lens[i])
+        q += lens[i]
     return out[:total], offsets
 
 
@@ -112,28 +119,10 @@ def pack_parts(cids, seqs, logs, pubs, datas, offs, which, row, base):
     offsets = np.empty(n, dtype=np.int64)
     p = 0
     for i in range(n):
-        w = which[i]
-        o = offs[w]
-        d = datas[w]
+        o = offs[which[i]]
         q = o[row[i]]
-        ln = o[row[i] + 1] - q
-        nd = d.shape[0]
         offsets[i] = base + p
-        out[p] = 0x05
-        _put(out, p + 1, np.int64(22) + ln, 8)
-        _put(out, p + 9, np.int64(cids[i]), 2)
-        _put(out, p + 11, np.int64(seqs[i]), 4)
-        _put(out, p + 15, np.int64(logs[i]), 8)
-        _put(out, p + 23, np.int64(pubs[i]), 8)
-        h = p + MESSAGE_HEAD
-        k = 0
-        while k + 8 <= ln or (k < ln and q + k + 8 <= nd):
-            store8(out, h + k, load8(d, q + k))
-            k += 8
-        while k < ln:
-            out[h + k] = d[q + k]
-            k += 1
-        p += MESSAGE_HEAD + ln
+        p = _put_message(out, p, cids[i], seqs[i], logs[i], pubs[i], datas[which[i]], q, o[row[i] + 1] - q)
     return out[:total], offsets
 
 
@@ -296,13 +285,7 @@ class BatchChunkBuilder(ChunkBuilder):
             raise ValueError("add_packed: data must be exactly the messages' bytes (len(data) == lens.sum())")
         self._pack_queue()
         records, offsets = pack_messages(cid, seq, log, pub, ln, buf, self.record_writer.count)
-        self.record_writer.write(records)
-        self._packed.append((cid, log, offsets))
-        if self._n_packed == 0 or t0 < self.message_start_time:
-            self.message_start_time = t0
-        if self._n_packed == 0 or t1 > self.message_end_time:
-            self.message_end_time = t1
-        self._n_packed += n
+        self._took(records, offsets, cid, log, t0, t1)
 
     def add_parts(self, cids, seqs, logs, pubs, lens, datas, offs, which, row) -> None:
         """``add_packed`` of messages that are rows of rendered parts (``pack_parts``): no copy of their data
@@ -318,13 +301,17 @@ class BatchChunkBuilder(ChunkBuilder):
                                       np.ascontiguousarray(pubs, dtype=np.uint64), datas, offs,
                                       np.ascontiguousarray(which, dtype=np.int64),
                                       np.ascontiguousarray(row, dtype=np.int64), self.record_writer.count)
+        self._took(records, offsets, cid, log, t0, t1)
+
+    def _took(self, records, offsets, cid, log, t0, t1) -> None:
+        """Packed records of messages (channel ids ``cid``, log times ``log`` spanning ``t0..t1``) onto the chunk."""
         self.record_writer.write(records)
         self._packed.append((cid, log, offsets))
         if self._n_packed == 0 or t0 < self.message_start_time:
             self.message_start_time = t0
         if self._n_packed == 0 or t1 > self.message_end_time:
             self.message_end_time = t1
-        self._n_packed += n
+        self._n_packed += cid.shape[0]
 
     def add_schema(self, schema) -> None:
         self._pack_queue()

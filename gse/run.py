@@ -170,6 +170,17 @@ def run_station(
     deadline = None if duration_s is None else time.monotonic() + duration_s
     last_flush = time.monotonic()
     sigint, old_handler = _defer_sigint()
+    def halted():
+        """Why the run stops now, taken between two items (or batches) so nothing is left half-recorded: True
+        (interrupted: Ctrl-C, or a stop flag on a live run), False (a stop flag on a file, the duration), None."""
+        if sigint.is_set():
+            return True
+        if stop is not None and stop.is_set():
+            return stop.interrupted and not source.is_file
+        if deadline is not None and time.monotonic() >= deadline:
+            return False
+        return None
+
     runner = None
     if block and callable(getattr(source, "next_block", None)):
         from .block_station import BlockRunner
@@ -178,13 +189,9 @@ def run_station(
     try:
         try:
             while runner is not None:
-                if sigint.is_set():
-                    interrupted = True
-                    break
-                if stop is not None and stop.is_set():
-                    interrupted = stop.interrupted and not source.is_file
-                    break
-                if deadline is not None and time.monotonic() >= deadline:
+                halt = halted()
+                if halt is not None:
+                    interrupted = halt
                     break
                 blk = source.next_block()
                 if blk is None:
@@ -194,13 +201,9 @@ def run_station(
                 if on_item is not None:
                     on_item(station, None)
             while runner is None:
-                if sigint.is_set():  # Ctrl-C, taken between two items: nothing is left half-recorded
-                    interrupted = True
-                    break
-                if stop is not None and stop.is_set():
-                    interrupted = stop.interrupted and not source.is_file
-                    break
-                if deadline is not None and time.monotonic() >= deadline:
+                halt = halted()
+                if halt is not None:
+                    interrupted = halt
                     break
                 item = source.read(timeout=0.1)
                 if item is None:
