@@ -79,7 +79,7 @@ RETRY = 256
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
         6: "late", 7: "gyro gap", 8: "gyro not ahead", 9: "ACS gap", 10: "flag transition", 11: "link window",
-        12: "reorder heap full", 13: "histogram value"}
+        12: "reorder heap full"}
 
 
 @njit(cache=True)
