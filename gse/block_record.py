@@ -506,6 +506,21 @@ METRICS = Template.from_format(b'{"time_us":%i,"system_id":%i,"diff_angle_deg":%
                                + b',"ref_nis":%f,"parity_dps":%f,"parity_chi2":%f,"suspended":false,"flags":[]}')
 
 
+_METRICS_BY_FLAGS: dict = {(): METRICS}
+
+
+def metrics_template(flags: tuple[str, ...]) -> Template:
+    """``METRICS`` for a comparison made while the flags ``flags`` (names, in ``FLAG_NAMES`` order) are raised:
+    the same slots, ``"flags"`` listing them as ``Monitor.on_compare`` does (orjson's text of the list)."""
+    t = _METRICS_BY_FLAGS.get(flags)
+    if t is None:
+        tail = METRICS.pieces[-1]
+        assert tail.endswith(b'"flags":[]}')
+        pieces = list(METRICS.pieces[:-1]) + [tail[:-len(b'[]}')] + orjson.dumps(list(flags)) + b"}"]
+        t = _METRICS_BY_FLAGS[flags] = Template(pieces, METRICS.slots)
+    return t
+
+
 # -- the recorder's chunking of a block ---------------------------------------------------------------------------
 
 @njit(cache=True)

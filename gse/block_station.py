@@ -5,7 +5,8 @@ items through one compiled kernel that does what ``Station.process`` does item b
 time checks, the reorder window, the reference MEKF (``gse.kernel``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
 Python: an event (any flag raising or clearing, a suspension), an input gap, a rejected or late sample, a second
-payload, signing, a stream the kernel does not model. At the first such item the kernel stops; the items before it
+payload, signing, an excluded gyro, a stream the kernel does not model. Flags that stay raised are modelled (the
+metrics list them). At the first such item the kernel stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
 batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
 
@@ -685,6 +686,7 @@ class BlockRunner:
         self.bails: dict[str, int] = {}
         self._validator = source.decoder.validator
         self._tpl_cids = None
+        self._raised: tuple = ()
 
     def summary(self) -> dict:
         """summary.json ``block_path``: raw units taken by the kernel and item by item, and why the kernel
@@ -766,7 +768,7 @@ class BlockRunner:
     # ---------------------------------------------------------------------------------------------- state in
     def _import(self, blk):
         """The station's state as the kernel's arrays, or None when the kernel cannot take over here (no single
-        initialised payload, a suspended comparison, a raised flag, an excluded gyro, a carried sample it does
+        initialised payload, a suspended comparison, an excluded gyro, a carried sample it does
         not model)."""
         station = self.station
         if len(station.channels) != 1:
@@ -776,9 +778,9 @@ class BlockRunner:
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
         f = ref.filter
         if (f is None or type(f) is not K.KernelMekf or ref.time_us is None or ref.excluded_gyro is not None
-                or mon._suspended or mon._t0 is None or any(p.raised for p in mon._p.values())
-                or len(mon._link) > LINK_CAP - 2 or ref.last_accepted is None):
+                or mon._suspended or mon._t0 is None or len(mon._link) > LINK_CAP - 2 or ref.last_accepted is None):
             return None
+        self._raised = tuple(n for n in FLAG_NAMES if mon._p[n].raised)  # the metrics' "flags" in this run
         h0, h1 = ch.diff_angle, ch.bias_diff
         if (h0.lo, h0.per_decade, h0.n_bins) != (h1.lo, h1.per_decade, h1.n_bins):
             return None
@@ -939,7 +941,7 @@ class BlockRunner:
             hist.n = si[I_HN0 + h]
             hist.sum_sq, hist.max = sf[S_H0SS + 2 * h], sf[S_H0MAX + 2 * h]
         if len(cmp_f):
-            ch.last_metrics = _metrics_dict(cmp_i[-1].tolist(), cmp_f[-1].tolist(), mon)
+            ch.last_metrics = _metrics_dict(cmp_i[-1].tolist(), cmp_f[-1].tolist(), list(self._raised))
 
         # the reorder window: the samples still pending, and the keys a duplicate could match
         ru = si[I_RU]
@@ -1037,7 +1039,8 @@ class BlockRunner:
             mi = np.empty((len(cmp_i), 2), np.int64)
             mi[:, 0] = cmp_i[:, 6]
             mi[:, 1] = cmp_i[:, 0]
-            parts[T_METRICS] = BR.METRICS.render(mi, np.ascontiguousarray(cmp_f[:, 29:45]))
+            # the raised flags cannot change inside a kernel run (a raise or a clear stops it)
+            parts[T_METRICS] = BR.metrics_template(self._raised).render(mi, np.ascontiguousarray(cmp_f[:, 29:45]))
         if len(lk):
             from .recorder import encode_json
 
@@ -1063,7 +1066,7 @@ class BlockRunner:
         rec.write_parts(self._tpl_cids[out_tpl], out_log, out_pub, parts, out_tpl, row)
 
 
-def _metrics_dict(ci, cf, mon) -> dict:
+def _metrics_dict(ci, cf, flags) -> dict:
     """The metrics dict ``Monitor.on_compare`` returned for a kernel comparison row (None where NaN)."""
 
     def v(x):
@@ -1073,6 +1076,6 @@ def _metrics_dict(ci, cf, mon) -> dict:
         "time_us": ci[6], "system_id": ci[0], "diff_angle_deg": cf[29], "att_d2": v(cf[30]),
         "bias_diff_dps": cf[31:34], "bias_diff_norm_dps": cf[34], "bias_d2": v(cf[35]),
         "sigma_ratio": [v(x) for x in cf[36:42]], "ref_nis": v(cf[42]), "parity_dps": v(cf[43]),
-        "parity_chi2": v(cf[44]), "suspended": False, "flags": [],
+        "parity_chi2": v(cf[44]), "suspended": False, "flags": flags,
     }
 

@@ -90,6 +90,16 @@ def test_fault_scenarios_same_bytes(tmp_path, name, block_size):
         assert info["stops"], info
 
 
+def test_kernel_takes_over_again_while_flags_stay_raised(tmp_path):
+    """After ATTITUDE_DIVERGENCE and COVARIANCE_MISMATCH raise (and stay raised) the kernel runs again: it stops
+    only at the transitions, and its metrics list the raised flags as the per-item station does (same bytes)."""
+    path = _tlog(tmp_path / "bias_sign.tlog", "onboard_bias_sign")
+    ref, info = assert_same(tmp_path, path, 3000)
+    assert {f["name"] for f in ref["flags"]} >= {"ATTITUDE_DIVERGENCE", "COVARIANCE_MISMATCH"}
+    assert all(f["cleared_s"] is None for f in ref["flags"])
+    assert info["kernel_items"] > 0.85 * ref["raw_units"] and set(info["stops"]) == {"flag transition"}
+
+
 def test_corrupted_file_same_bytes(tmp_path):
     """Flipped bytes (CRC failures, garbage runs) and cut-out stretches (lost packets, gyro and ACS gaps)."""
     path = _tlog(tmp_path / "static.tlog", "static", duration_s=200.0)
