@@ -759,7 +759,7 @@ class BlockRunner:
                 return k0
         else:  # pragma: no cover - the second run covers only items the first one took
             raise AssertionError("block kernel stopped twice")
-        self._record(blk, k0, end, kind, rx, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
+        self._record(blk, k0, end, rows, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
                      cmp_f[:ncmp], lk[:nlk])
         self._export(blk, k0, end, s, int(nheap), rt, rr, rs_run, rlink, ri, rf, cmp_i[:ncmp], cmp_f[:ncmp], nc)
         self.kernel_items += end - k0
@@ -974,63 +974,38 @@ class BlockRunner:
         src.commit_block(k0, end, counts)
 
     # ---------------------------------------------------------------------------------------------- records
-    def _record(self, blk, k0, end, kind, rx, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk) -> None:
+    def _record(self, blk, k0, end, rows, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk) -> None:
         """Render the records of items ``k0..end-1`` (``out_*``: template, row, log and publish time of each, in
-        write order) and hand them to the recorder in one ``write_block``."""
+        write order) and hand them to the recorder in one ``Recorder.write_parts``."""
         rec = self.station.recorder
         if rec is None or not len(out_tpl):
             return
         if self._tpl_cids is None:
             self._tpl_cids = np.array([rec.channel_id(t) for t in TOPICS], np.uint16)
+        kind, rx, rt, _, _, ri, rf = rows  # the row table's columns (one row per item): what the samples' JSON holds
         parts = [None] * len(TOPICS)
         first = np.zeros(len(TOPICS), np.int64)  # row of each part's first message
         parts[T_RAW] = BR.render_raw(rx[k0:end], blk.buf, blk.starts[k0:end], blk.ends[k0:end])
         first[T_RAW] = k0
-        for code, rec_all in blk.records.items():
-            idx = np.flatnonzero(blk.kind == code)
+        for code, tpl, n_int, n_float in ((0, T_GYRO, 3, 5), (1, T_ACS, 3, 10), (2, T_EST, 3, 28),
+                                          (3, T_STATUS, 6, 1)):
+            idx = np.flatnonzero(blk.kind == code)  # the items of that kind, in the order of their ``blk.row``
             lo, hi = np.searchsorted(idx, (k0, end)).tolist()
             if lo == hi:
                 continue
-            rec_c, idx = rec_all[lo:hi], idx[lo:hi]
-            nrow = hi - lo
-            ints = np.empty((nrow, 7 if code == 3 else 4), np.int64)
-            ints[:, 0] = blk.sysid[idx]
-            ints[:, 1] = rec_c["time_usec"]
-            if code == 0:
-                ints[:, 2] = rec_c["counter"]
-                ints[:, 3] = rec_c["status"]
-                fl = np.empty((nrow, 5))
-                fl[:, 0:4] = rec_c["rates"]
-                fl[:, 4] = rec_c["temperature"]
-                parts[T_GYRO], first[T_GYRO] = BR.GYRO.render(ints, fl), lo
-                continue
-            if code == 3:
-                for j, name in enumerate(("mode", "gyro_count", "acs_accepted", "acs_rejected", "resets")):
-                    ints[:, 2 + j] = rec_c[name]
-                fl = np.ascontiguousarray(rec_c["cpu_load"].astype(np.float64).reshape(nrow, 1))
-                parts[T_STATUS], first[T_STATUS] = BR.STATUS.render(ints, fl), lo
-                continue
-            if code == 1:
-                ints[:, 2] = rec_c["acs_time_usec"]
-                ints[:, 3] = rec_c["counter"]
-                fl = np.empty((nrow, 10))
-                fl[:, 0:4] = rec_c["q"]
-                fl[:, 4:10] = rec_c["cov"]
-                parts[T_ACS], first[T_ACS] = BR.ACS.render(ints, fl), lo
-            else:
-                ints[:, 2] = rec_c["gyros_in_use"]
-                ints[:, 3] = rec_c["status"]
-                fl = np.empty((nrow, 28))
-                fl[:, 0:4] = rec_c["q"]
-                fl[:, 4:7] = rec_c["bias"]
-                fl[:, 7:28] = rec_c["cov"]
-                parts[T_EST], first[T_EST] = BR.ESTIMATE.render(ints, fl), lo
-            lg = rx[idx]
-            pose_i = np.empty((nrow, 2), np.int64)
-            pose_i[:, 0] = lg // 1_000_000_000
-            pose_i[:, 1] = lg % 1_000_000_000
-            tp = T_ACS_POSE if code == 1 else T_EST_POSE
-            parts[tp], first[tp] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4])), lo
+            idx = idx[lo:hi]
+            ints = np.empty((hi - lo, n_int + 1), np.int64)  # system_id, time_us, then the kind's other ints
+            ints[:, 0] = ri[idx, 0]
+            ints[:, 1] = rt[idx]
+            ints[:, 2:] = ri[idx, 1:n_int]
+            fl = np.ascontiguousarray(rf[idx, :n_float])
+            parts[tpl], first[tpl] = _SAMPLE_TEMPLATE[code].render(ints, fl), lo
+            if code in (1, 2):  # the attitude's pose at the receive time
+                lg = rx[idx]
+                pose_i = np.empty((hi - lo, 2), np.int64)
+                pose_i[:, 0] = lg // 1_000_000_000
+                pose_i[:, 1] = lg % 1_000_000_000
+                parts[tpl + 1], first[tpl + 1] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4])), lo
         if len(cmp_i):
             parts[T_REF] = BR.REFERENCE.render(np.ascontiguousarray(cmp_i[:, 0:4]),
                                                np.ascontiguousarray(cmp_f[:, 0:29]))
@@ -1064,6 +1039,11 @@ class BlockRunner:
         row[of_item] = blk.row[out_row[of_item]]
         row -= first[out_tpl]
         rec.write_parts(self._tpl_cids[out_tpl], out_log, out_pub, parts, out_tpl, row)
+
+
+#: Sample kind -> its record template (ints: system_id, time_us and the row table's ints of the kind; floats: the
+#: row table's floats of the kind — the same order as the sample's fields, ``_rows_of_block``).
+_SAMPLE_TEMPLATE = {0: BR.GYRO, 1: BR.ACS, 2: BR.ESTIMATE, 3: BR.STATUS}
 
 
 def _metrics_dict(ci, cf, flags) -> dict:
