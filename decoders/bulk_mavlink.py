@@ -132,6 +132,64 @@ _CRC_TABLE = _crc_table()
 
 
 # ------------------------------------------------------------------------------------------------ compiled parts
+# Outcomes of ``_candidate``: the rule-2 checks of decoders.mavlink, in the reference's order.
+HELD, BAD_FLAGS, UNKNOWN, BAD_CRC, FRAME = range(5)
+
+
+@njit(**_JIT)
+def _candidate(buf, i, e, ids, extras, table):
+    """The candidate frame whose marker is ``buf[i]``, with the bytes up to ``e``: ``(outcome, need, flen)``.
+    ``need``: the bytes from ``i`` its decision reads (a HELD candidate needs more than ``e - i``; 10 or 6 before
+    the header is complete); ``flen``: the frame length (header, payload, CRC, signature)."""
+    if buf[i] == STX_V2:
+        if e - i < 10:
+            return HELD, 10, 0
+        plen = np.int64(buf[i + 1])
+        flags = np.int64(buf[i + 2])
+        if flags & 0xFE:
+            return BAD_FLAGS, 10, 0
+        hlen = 10
+        flen = 12 + plen + (13 if flags else 0)
+        msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+    else:
+        if e - i < 6:
+            return HELD, 6, 0
+        plen = np.int64(buf[i + 1])
+        hlen = 6
+        flen = 8 + plen
+        msgid = np.int64(buf[i + 5])
+    if e - i < flen:
+        return HELD, flen, flen
+    x = -1
+    for j in range(ids.shape[0]):
+        if ids[j] == msgid:
+            x = j
+            break
+    if x < 0:
+        return UNKNOWN, flen, flen
+    end = i + hlen + plen
+    crc = np.int64(0xFFFF)
+    for j in range(i + 1, end):
+        crc = (crc >> 8) ^ table[(crc ^ buf[j]) & 0xFF]
+    crc = (crc >> 8) ^ table[(crc ^ extras[x]) & 0xFF]
+    if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+        return BAD_CRC, flen, flen
+    return FRAME, flen, flen
+
+
+@njit(**_JIT)
+def _put_frame(buf, i, flen, nf, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags):
+    """Row ``nf`` of the frame arrays: the CRC-valid frame at ``i``."""
+    f_off[nf] = i
+    f_len[nf] = flen
+    if buf[i] == STX_V2:
+        f_msgid[nf] = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
+        f_seq[nf], f_sys[nf], f_comp[nf], f_flags[nf] = buf[i + 4], buf[i + 5], buf[i + 6], buf[i + 2]
+    else:
+        f_msgid[nf] = np.int64(buf[i + 5])
+        f_seq[nf], f_sys[nf], f_comp[nf], f_flags[nf] = buf[i + 2], buf[i + 3], buf[i + 4], 0
+
+
 @njit(**_JIT)
 def _scan_segments(buf, seg_start, seg_end, final, ids, extras, table,
                    f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags, seg_frames, seg_crc, seg_unknown):
@@ -144,7 +202,6 @@ def _scan_segments(buf, seg_start, seg_end, final, ids, extras, table,
     crc_fail = 0
     unknown = 0
     held = -1
-    nids = ids.shape[0]
     for k in range(seg_start.shape[0]):
         pos = seg_start[k]
         e = seg_end[k]
@@ -153,76 +210,71 @@ def _scan_segments(buf, seg_start, seg_end, final, ids, extras, table,
             if b != STX_V2 and b != STX_V1:
                 pos += 1
                 continue
-            i = pos
-            if b == STX_V2:
-                if e - i < 10:
-                    if final:
-                        pos += 1
-                        continue
-                    held = i
-                    break
-                plen = np.int64(buf[i + 1])
-                flags = np.int64(buf[i + 2])
-                if flags & 0xFE:
-                    pos += 1
-                    continue
-                hlen = 10
-                flen = 12 + plen + (13 if flags else 0)
-                msgid = np.int64(buf[i + 7]) | (np.int64(buf[i + 8]) << 8) | (np.int64(buf[i + 9]) << 16)
-                seq = buf[i + 4]
-                sysid = buf[i + 5]
-                compid = buf[i + 6]
-            else:
-                if e - i < 6:
-                    if final:
-                        pos += 1
-                        continue
-                    held = i
-                    break
-                plen = np.int64(buf[i + 1])
-                flags = np.int64(0)
-                hlen = 6
-                flen = 8 + plen
-                msgid = np.int64(buf[i + 5])
-                seq = buf[i + 2]
-                sysid = buf[i + 3]
-                compid = buf[i + 4]
-            if e - i < flen:
-                if final:
-                    pos += 1
-                    continue
-                held = i
+            out, need, flen = _candidate(buf, pos, e, ids, extras, table)
+            if out == FRAME:
+                _put_frame(buf, pos, flen, nf, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags)
+                nf += 1
+                pos += flen
+                continue
+            if out == HELD and not final:
+                held = pos
                 break
-            x = -1
-            for j in range(nids):
-                if ids[j] == msgid:
-                    x = j
-                    break
-            if x < 0:
+            if out == UNKNOWN:
                 unknown += 1
-                pos += 1
-                continue
-            end = i + hlen + plen
-            crc = np.int64(0xFFFF)
-            for j in range(i + 1, end):
-                crc = (crc >> 8) ^ table[(crc ^ buf[j]) & 0xFF]
-            crc = (crc >> 8) ^ table[(crc ^ extras[x]) & 0xFF]
-            if crc != (np.int64(buf[end]) | (np.int64(buf[end + 1]) << 8)):
+            elif out == BAD_CRC:
                 crc_fail += 1
-                pos += 1
-                continue
-            f_off[nf] = i
-            f_len[nf] = flen
-            f_msgid[nf] = msgid
-            f_sys[nf] = sysid
-            f_comp[nf] = compid
-            f_seq[nf] = seq
-            f_flags[nf] = flags
-            nf += 1
-            pos = i + flen
+            pos += 1
         seg_frames[k] = nf
         seg_crc[k] = crc_fail
         seg_unknown[k] = unknown
+    return nf, held
+
+
+@njit(**_JIT)
+def _scan_stream(buf, item_end, ids, extras, table, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags,
+                 it_frames, it_crc, it_unknown, it_pos):
+    """``buf`` as one stream fed to ``MavlinkDecoder.feed`` in pieces that end at ``item_end`` (increasing; the
+    first piece may start after bytes held from before): the same frames as one scan, and per piece the running
+    totals after its ``feed`` — frames, CRC failures, unknown ids, and ``it_pos``, where the scan then stands (the
+    start of the held candidate, else the piece's end). A candidate is decided in the first piece that holds the
+    bytes its decision needs, and never before the candidates ahead of it. Returns ``(frames, held)``: where an
+    incomplete candidate starts at the end of ``buf``, else -1."""
+    n = buf.shape[0]
+    ni = item_end.shape[0]
+    nf = 0
+    crc_fail = 0
+    unknown = 0
+    cur = 0
+    pos = 0
+    held = -1
+    while pos < n:
+        while cur < ni and item_end[cur] <= pos:
+            it_frames[cur], it_crc[cur], it_unknown[cur], it_pos[cur] = nf, crc_fail, unknown, item_end[cur]
+            cur += 1
+        b = buf[pos]
+        if b != STX_V2 and b != STX_V1:
+            pos += 1
+            continue
+        out, need, flen = _candidate(buf, pos, n, ids, extras, table)
+        if out == HELD:
+            held = pos
+            break
+        while item_end[cur] < pos + need:  # decided in a later piece: the pieces before end holding it
+            it_frames[cur], it_crc[cur], it_unknown[cur], it_pos[cur] = nf, crc_fail, unknown, pos
+            cur += 1
+        if out == FRAME:
+            _put_frame(buf, pos, flen, nf, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags)
+            nf += 1
+            pos += flen
+            continue
+        if out == UNKNOWN:
+            unknown += 1
+        elif out == BAD_CRC:
+            crc_fail += 1
+        pos += 1
+    for j in range(cur, ni):
+        it_frames[j], it_crc[j], it_unknown[j] = nf, crc_fail, unknown
+        it_pos[j] = held if held >= 0 else item_end[j]
     return nf, held
 
 
@@ -397,6 +449,20 @@ def scan_segments(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, final: 
     tab = FrameTable(*(a[:nf] for a in fa), crc_failures=int(sc[-1]) if k else 0,
                      unknown_ids=int(su[-1]) if k else 0, held=int(held))
     return tab, sf, sc, su
+
+
+def scan_stream(arr: np.ndarray, item_end: np.ndarray):
+    """Frame ``arr`` as a stream fed in pieces ending at ``item_end`` (``_scan_stream``); returns the ``FrameTable``
+    (``held``: where the incomplete candidate at the end starts, else -1) and per piece the running frames, CRC
+    failures, unknown ids and scan position after it."""
+    k = len(item_end)
+    cap = len(arr) // 8 + 2
+    fa = _frame_arrays(cap)
+    it = [np.empty(k, np.int64) for _ in range(4)]
+    nf, held = _scan_stream(arr, item_end, _IDS, _EXTRAS, _CRC_TABLE, *fa, *it)
+    tab = FrameTable(*(a[:nf] for a in fa), crc_failures=int(it[1][-1]) if k else 0,
+                     unknown_ids=int(it[2][-1]) if k else 0, held=int(held))
+    return (tab, *it)
 
 
 def scan_frames(data: bytes, final: bool = True) -> FrameTable:

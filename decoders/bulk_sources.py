@@ -1,31 +1,226 @@
-"""``BulkTlogSource``: a ``.tlog`` read in large blocks through the bulk MAVLink path (``decoders.bulk_mavlink``).
+"""Bulk sources: MAVLink read in batches through the bulk path (``decoders.bulk_mavlink``), handed out item for
+item like their readable per-item twins, or whole as ``SampleBlock`` columns for ``gse.block_station``.
 
-It yields the same ``Received`` items as ``TlogSource`` (the readable per-record reference), in the same order, with
-the same ``rx_time_ns``, raw bytes and samples, and after every ``read()`` the same ``LinkStats`` (every counter,
-``rejected_log`` entries included) and ``records``. Per block (``block_size`` bytes, default 256 KiB, plus the few
-hundred bytes a record decision looks ahead; a garbage run longer than a block is held whole, as ``TlogSource``
-holds it) the compiled segmenter cuts the items exactly where ``TlogSource.read`` would (records, plausible time
-stamps, clock resets, garbage runs), the compiled scanner frames each item as one ``feed`` + ``flush`` of the
-decoder, and the payloads become samples per message type; ``read()`` then hands out one item at a time, moving the
-stats to their running totals at that item and validating its samples.
+- ``BulkTlogSource``: a ``.tlog`` file, the same ``Received`` items as ``TlogSource`` (the readable per-record
+  reference), in the same order, with the same ``rx_time_ns``, raw bytes and samples, and after every ``read()`` the
+  same ``LinkStats`` (every counter, ``rejected_log`` entries included) and ``records``. Per block (``block_size``
+  bytes, default 256 KiB, plus the few hundred bytes a record decision looks ahead; a garbage run longer than a
+  block is held whole, as ``TlogSource`` holds it) the compiled segmenter cuts the items exactly where
+  ``TlogSource.read`` would (records, plausible time stamps, clock resets, garbage runs) and the compiled scanner
+  frames each item as one ``feed`` + ``flush`` of the decoder.
+- ``BulkUdpSource``: a live UDP link, the same items as ``UdpSource``: one per datagram, received with the host
+  clock (ns), decoded as one stream (a frame may span datagrams, exactly as the recorded raw channel is decoded
+  again). Each batch is every datagram already queued (at most ``block_size`` bytes): one compiled stream scan
+  (``bulk_mavlink.scan_stream``) decides each candidate frame in the datagram whose bytes complete its decision,
+  as ``MavlinkDecoder.feed`` one datagram at a time would.
+
+In both the payloads become samples per message type, and ``read()`` hands out one item at a time, moving the stats
+to their running totals at that item and validating its samples.
 """
 
 from __future__ import annotations
 
+import sys
+import time
+
 import numpy as np
 
-from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, TLOG_LOOKAHEAD, _FrameState, _reject, _segment_tlog, _validate,
-                           payload_records, samples_of, scan_segments)
-from .mavlink_sources import TlogSource
+from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, TLOG_LOOKAHEAD, _SAMPLE_OF, BulkMavlinkDecoder, _FrameState,
+                           _reject, _segment_tlog, _validate, payload_records, samples_of, scan_segments,
+                           scan_stream)
+from .mavlink_sources import _CHUNK, _OVFL_SPACE, _SO_RXQ_OVFL, TlogSource, UdpSource, _wait_readable
 from .samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 from .source import Received
 
 DEFAULT_BLOCK = 256 << 10
+#: Most datagrams a live batch takes (``BulkUdpSource``).
+MAX_DATAGRAMS = 4096
+_LITTLE = sys.byteorder == "little"
+_NS_LIMIT = np.uint64(1 << 63)
 
 
-class BulkTlogSource(TlogSource):
+class _Batched:
+    """What the bulk sources share: one decoded batch, handed out item by item (``read``) or whole
+    (``next_block``, ``commit_block``). A subclass fills the batch with ``_take`` and reads more with
+    ``_next_batch``."""
+
+    _k = _ni = 0
+    _fs = _fsys = _sig = None
+    _rec = _drop = _bpend = None
+    _rx_mul = 1  # receive time unit of ``_rx``, in ns
+
+    def _take(self, data: bytes, arr: np.ndarray, tab, sf, sc, su, accepted, reasons, gaps, rx, starts, ends,
+              consumed=None) -> None:
+        """The batch: ``tab`` (the frames, offsets into ``data``), per item ``sf``/``sc``/``su`` (running frames,
+        CRC failures, unknown ids), ``rx`` (receive times, units of ``_rx_mul`` ns) and its bytes
+        ``data[starts:ends]``; per frame ``accepted``, signing ``reasons``, sequence ``gaps``. ``consumed``: a
+        stream's scan position after each item (bytes after it are pending); None: every item was flushed."""
+        st = self.stats
+        self._data, self._arr = data, arr
+        self._tab, self._accepted, self._sf = tab, accepted, sf
+        self._fs = self._fsys = None  # the sample objects, made when an item is read: a block may not need them
+        self._sig = reasons
+        cum_dec = np.concatenate((np.zeros(1, np.int64), np.cumsum(np.where(accepted, tab.length, 0))))
+        cum_gap = np.concatenate((np.zeros(1, np.int64), np.cumsum(gaps)))
+        dec = cum_dec[sf]
+        f1 = sf.tolist()
+        self._f1 = f1
+        self._f0 = [0] + f1[:-1]
+        b_in = st.bytes_in + np.cumsum(ends - starts)
+        self._bin = b_in.tolist()
+        self._bdec = (st.bytes_decoded + dec).tolist()
+        if consumed is None:
+            self._bskip = (b_in - st.bytes_decoded - dec).tolist()
+            self._bpend = None
+        else:
+            self._bskip = (st.bytes_skipped + consumed - dec).tolist()
+            self._bpend = (ends - consumed).tolist()
+        self._fin = (st.frames_in + sf).tolist()
+        self._crc = (st.crc_failures + sc).tolist()
+        self._unk = (st.unknown_ids + su).tolist()
+        self._lost = (st.lost_packets + cum_gap[sf]).tolist()
+        self._rx = rx.tolist()
+        self._rx_arr, self._starts_arr, self._ends_arr = rx, starts, ends
+        self._starts = starts.tolist()
+        self._ends = ends.tolist()
+        gapped = {}  # item -> [(stream, lost)]
+        gf = np.flatnonzero(gaps)
+        if len(gf):
+            items = np.searchsorted(sf, gf, side="right")
+            for k, f, g in zip(items.tolist(), gf.tolist(), gaps[gf].tolist()):
+                gapped.setdefault(k, []).append(("%d/%d" % (int(tab.sysid[f]), int(tab.compid[f])), g))
+        self._gapped = gapped
+        self._k, self._ni = 0, len(f1)
+
+    def _samples(self) -> list:
+        """The batch's sample objects (one entry per frame, None for frames without one), made once."""
+        if self._fs is None:
+            self._fs = samples_of(self._arr, self._tab, self._accepted)
+            self._fsys = self._tab.sysid.tolist()
+        return self._fs
+
+    def _advance(self, k: int) -> None:
+        """The stats (and a tlog's ``records``) as the per-item source leaves them after item ``k`` of this batch."""
+        st = self.stats
+        st.bytes_in = self._bin[k]
+        st.bytes_decoded = self._bdec[k]
+        st.bytes_skipped = self._bskip[k]
+        if self._bpend is not None:
+            st.bytes_pending = self._bpend[k]
+        st.frames_in = self._fin[k]
+        st.crc_failures = self._crc[k]
+        st.unknown_ids = self._unk[k]
+        st.lost_packets = self._lost[k]
+        if self._rec is not None:
+            self.records = self._rec[k]
+        if self._drop is not None:
+            st.dropped = self._drop[k]
+
+    def rx_ns(self) -> np.ndarray:
+        """The batch's receive times as int64 ns (-1 where they do not fit)."""
+        rx = self._rx_arr
+        if self._rx_mul == 1:
+            return rx.astype(np.int64)
+        ok = rx < _NS_LIMIT // np.uint64(self._rx_mul)
+        out = np.where(ok, rx, 0).astype(np.int64) * self._rx_mul
+        out[~ok] = -1
+        return out
+
+    def _item(self) -> Received:
+        """Item ``_k`` of the batch (which must have one left): its samples validated, the stats moved past it."""
+        k = self._k
+        self._k = k + 1
+        out: list = []
+        f0, f1 = self._f0[k], self._f1[k]
+        if f1 > f0:
+            st = self.stats
+            if self._sig is not None:
+                st.signing.update(self._sig[f0:f1])
+            if self._gapped:
+                for stream, g in self._gapped.get(k, ()):
+                    st.lost_by_stream[stream] += g
+            fs = self._fs if self._fs is not None else self._samples()
+            if f1 - f0 == 1:  # one frame (the loop of _validate, inlined)
+                s = fs[f0]
+                if s is not None:
+                    reason = self._check(s)
+                    if reason is None:
+                        st.counts[type(s).__name__] += 1
+                        out.append(s)
+                    else:
+                        _reject(st, type(s).__name__, self._fsys[f0], s, reason)
+            else:
+                _validate(st, self._check, fs, self._fsys, f0, f1, out)
+        self._advance(k)
+        return Received(self._rx[k] * self._rx_mul, "mavlink", self._data[self._starts[k]:self._ends[k]], out)
+
+    # -------------------------------------------------------------------------------------------- blocks
+    def next_block(self, timeout: float | None = None) -> "SampleBlock | None":
+        """The next batch as columns, for ``gse.block_station`` (None at the end of a file, or when nothing
+        arrived on a live link within ``timeout`` s). The station either takes it whole (``commit_block``) or
+        reads its items one by one with ``read()`` — the same items as if ``next_block`` had not been called.
+        Only between batches: ``read()`` must have used up the last one."""
+        if self._k < self._ni:
+            raise RuntimeError("next_block between batches only")
+        if self._stopped or not self._next_batch(timeout):
+            return None
+        return SampleBlock(self)
+
+    @property
+    def block_pos(self) -> int:
+        """The next item of the current batch that ``read()`` would return (``SampleBlock.n`` when used up)."""
+        return self._k
+
+    @property
+    def unread(self) -> int:
+        """Items of the current batch not handed out yet (a live run processes them before it ends)."""
+        return self._ni - self._k
+
+    def stats_at(self, k: int, counts: dict, start: int = 0) -> dict:
+        """``stats.as_dict()`` as it will be after item ``k`` of the current batch, the source being at item
+        ``start`` now (``block_pos``), given the samples accepted per type name in items ``start..k``
+        (``counts``). Without signing only."""
+        st = self.stats
+        d = st.as_dict()
+        b_in, b_dec = self._bin[k], self._bdec[k]
+        d.update(bytes_in=b_in, bytes_decoded=b_dec, bytes_skipped=self._bskip[k], frames_in=self._fin[k],
+                 crc_failures=self._crc[k], unknown_ids=self._unk[k], lost_packets=self._lost[k])
+        if self._bpend is not None:
+            d["bytes_pending"] = self._bpend[k]
+        if self._drop is not None:
+            d["dropped"] = self._drop[k]
+        if counts:
+            c = st.counts.copy()
+            c.update(counts)
+            d["counts"] = dict(sorted(c.items()))
+        if self._gapped:
+            lb = st.lost_by_stream.copy()
+            for i, gs in self._gapped.items():
+                if start <= i <= k:
+                    for stream, g in gs:
+                        lb[stream] += g
+            d["lost_by_stream"] = dict(sorted(lb.items()))
+        return d
+
+    def commit_block(self, start: int, end: int, counts: dict) -> None:
+        """The station took items ``start..end-1`` of the current batch (``start`` = ``block_pos`` < ``end``):
+        move the stats to their values after item ``end-1``, as reading those items would (``counts``: samples
+        accepted per type name); ``read()`` goes on from item ``end``."""
+        st = self.stats
+        for i in sorted(self._gapped):
+            if start <= i < end:
+                for stream, g in self._gapped[i]:
+                    st.lost_by_stream[stream] += g
+        st.counts.update(counts)
+        self._advance(end - 1)
+        self._k = end
+
+
+class BulkTlogSource(_Batched, TlogSource):
     """A ``.tlog`` file, item for item like ``TlogSource`` (same arguments, same items and stats), decoded a block at
     a time. ``block_size``: bytes read per block."""
+
+    _rx_mul = 1000  # record time stamps are µs
 
     def __init__(self, path, *, limits=None, signing_key=None, max_step_s: float = 86400.0,
                  block_size: int = DEFAULT_BLOCK) -> None:
@@ -43,11 +238,10 @@ class BulkTlogSource(TlogSource):
         self._step_mag = np.uint64(min(abs(m), (1 << 64) - 1))
         self._step_neg = m < 0
         self._done = False
-        self._k = self._ni = 0
 
     # -------------------------------------------------------------------------------------------- batches
-    def _next_batch(self) -> bool:
-        """Cut and decode the next items; False at the end of the file."""
+    def _next_batch(self, timeout: float | None = None) -> bool:
+        """Cut and decode the next items; False at the end of the file (the source is then exhausted)."""
         self._fs = self._fsys = self._sig = None  # the last batch's samples: consumed, not to be held twice
         while not self._done:
             avail = len(self._data) - self._dpos
@@ -60,7 +254,7 @@ class BulkTlogSource(TlogSource):
             self._dpos, self._gq, self._has_last, self._last = int(pos), int(gq), bool(has_last), int(last)
             self._done = bool(done)
             if ni:
-                self._batch(ni, s_start[:ni], s_end[:ni], s_time[:ni], s_kind[:ni])
+                self._batch(s_start[:ni], s_end[:ni], s_time[:ni], s_kind[:ni])
                 return True
             if self._done:
                 break
@@ -71,148 +265,20 @@ class BulkTlogSource(TlogSource):
             self._data = self._data[self._dpos:] + more
             self._arr = np.frombuffer(self._data, np.uint8)
             self._dpos = 0
+        self._stopped = True
         return False
 
-    def _batch(self, ni, starts, ends, times, kinds) -> None:
-        st = self.stats
-        arr = self._arr
-        tab, sf, sc, su = scan_segments(arr, starts, ends, True)
+    def _batch(self, starts, ends, times, kinds) -> None:
+        tab, sf, sc, su = scan_segments(self._arr, starts, ends, True)
         accepted, reasons, gaps = self._state.accept(self._data, tab)
-        self._tab, self._accepted, self._sf = tab, accepted, sf
-        self._fs = None  # the sample objects, made when an item is read (``_samples``): a block may not need them
-        self._fsys = None
-        self._sig = reasons
-        cum_dec = np.concatenate((np.zeros(1, np.int64), np.cumsum(np.where(accepted, tab.length, 0))))
-        cum_gap = np.concatenate((np.zeros(1, np.int64), np.cumsum(gaps)))
-        f1 = sf.tolist()
-        self._f1 = f1
-        self._f0 = [0] + f1[:-1]
-        self._bin = (st.bytes_in + np.cumsum(ends - starts)).tolist()
-        self._bdec = (st.bytes_decoded + cum_dec[sf]).tolist()
-        self._fin = (st.frames_in + sf).tolist()
-        self._crc = (st.crc_failures + sc).tolist()
-        self._unk = (st.unknown_ids + su).tolist()
-        self._lost = (st.lost_packets + cum_gap[sf]).tolist()
         self._rec = (self.records + np.cumsum(kinds, dtype=np.int64)).tolist()
-        self._rx = times.tolist()
-        self._rx_arr, self._starts_arr, self._ends_arr = times, starts, ends
-        self._starts = starts.tolist()
-        self._ends = ends.tolist()
-        gapped = {}  # item -> [(stream, lost)]
-        gf = np.flatnonzero(gaps)
-        if len(gf):
-            items = np.searchsorted(sf, gf, side="right")
-            for k, f, g in zip(items.tolist(), gf.tolist(), gaps[gf].tolist()):
-                gapped.setdefault(k, []).append(("%d/%d" % (int(tab.sysid[f]), int(tab.compid[f])), g))
-        self._gapped = gapped
-        self._k, self._ni = 0, ni
-
-    def _samples(self) -> list:
-        """The batch's sample objects (one entry per frame, None for frames without one), made once."""
-        if self._fs is None:
-            self._fs = samples_of(self._arr, self._tab, self._accepted)
-            self._fsys = self._tab.sysid.tolist()
-        return self._fs
-
-    def _advance(self, k: int) -> None:
-        """The stats and ``records`` as ``TlogSource`` leaves them after its item ``k`` of this batch."""
-        st = self.stats
-        b_in, b_dec = self._bin[k], self._bdec[k]
-        st.bytes_in = b_in
-        st.bytes_decoded = b_dec
-        st.bytes_skipped = b_in - b_dec
-        st.frames_in = self._fin[k]
-        st.crc_failures = self._crc[k]
-        st.unknown_ids = self._unk[k]
-        st.lost_packets = self._lost[k]
-        self.records = self._rec[k]
-
-    # -------------------------------------------------------------------------------------------- blocks
-    def next_block(self) -> "SampleBlock | None":
-        """The next batch as columns, for ``gse.block_station`` (None at the end of the file). The station either
-        takes it whole (``commit_block``) or reads its items one by one with ``read()`` — the same items as if
-        ``next_block`` had not been called. Only between batches: ``read()`` must have used up the last one."""
-        if self._stopped or self._k < self._ni:
-            raise RuntimeError("next_block between batches only")
-        if not self._next_batch():
-            self._stopped = True
-            return None
-        return SampleBlock(self)
-
-    @property
-    def block_pos(self) -> int:
-        """The next item of the current batch that ``read()`` would return (``SampleBlock.n`` when used up)."""
-        return self._k
-
-    def stats_at(self, k: int, counts: dict, start: int = 0) -> dict:
-        """``stats.as_dict()`` as it will be after item ``k`` of the current batch, the source being at item
-        ``start`` now (``block_pos``), given the samples accepted per type name in items ``start..k``
-        (``counts``). Without signing only."""
-        st = self.stats
-        d = st.as_dict()
-        b_in, b_dec = self._bin[k], self._bdec[k]
-        d.update(bytes_in=b_in, bytes_decoded=b_dec, bytes_skipped=b_in - b_dec, frames_in=self._fin[k],
-                 crc_failures=self._crc[k], unknown_ids=self._unk[k], lost_packets=self._lost[k])
-        if counts:
-            c = st.counts.copy()
-            c.update(counts)
-            d["counts"] = dict(sorted(c.items()))
-        if self._gapped:
-            lb = st.lost_by_stream.copy()
-            for i, gs in self._gapped.items():
-                if start <= i <= k:
-                    for stream, g in gs:
-                        lb[stream] += g
-            d["lost_by_stream"] = dict(sorted(lb.items()))
-        return d
-
-    def commit_block(self, start: int, end: int, counts: dict) -> None:
-        """The station took items ``start..end-1`` of the current batch (``start`` = ``block_pos`` < ``end``):
-        move the stats and ``records`` to their values after item ``end-1``, as reading those items would
-        (``counts``: samples accepted per type name); ``read()`` goes on from item ``end``."""
-        st = self.stats
-        for i in sorted(self._gapped):
-            if start <= i < end:
-                for stream, g in self._gapped[i]:
-                    st.lost_by_stream[stream] += g
-        st.counts.update(counts)
-        self._advance(end - 1)
-        self._k = end
+        self._take(self._data, self._arr, tab, sf, sc, su, accepted, reasons, gaps, times, starts, ends)
 
     # -------------------------------------------------------------------------------------------- Source
     def read(self, timeout: float | None = None) -> Received | None:
-        if self._stopped:
+        if self._stopped or (self._k >= self._ni and not self._next_batch()):
             return None
-        k = self._k
-        if k >= self._ni:
-            if not self._next_batch():
-                self._stopped = True
-                return None
-            k = 0
-        self._k = k + 1
-        out: list = []
-        f0, f1 = self._f0[k], self._f1[k]
-        if f1 > f0:
-            st = self.stats
-            if self._sig is not None:
-                st.signing.update(self._sig[f0:f1])
-            if self._gapped:
-                for stream, g in self._gapped.get(k, ()):
-                    st.lost_by_stream[stream] += g
-            fs = self._fs if self._fs is not None else self._samples()
-            if f1 - f0 == 1:  # a record: one frame (the loop of _validate, inlined)
-                s = fs[f0]
-                if s is not None:
-                    reason = self._check(s)
-                    if reason is None:
-                        st.counts[type(s).__name__] += 1
-                        out.append(s)
-                    else:
-                        _reject(st, type(s).__name__, self._fsys[f0], s, reason)
-            else:
-                _validate(st, self._check, fs, self._fsys, f0, f1, out)
-        self._advance(k)
-        return Received(self._rx[k] * 1000, "mavlink", self._data[self._starts[k]:self._ends[k]], out)
+        return self._item()
 
     def sample_batches(self):
         """The remaining samples a block at a time, as lists, without ``Received`` items (the fast way to decode a
@@ -221,8 +287,7 @@ class BulkTlogSource(TlogSource):
         while not self._stopped:
             k = self._k
             if k >= self._ni:
-                if not self._next_batch():
-                    self._stopped = True
+                self._next_batch()
                 continue
             st = self.stats
             f0, last = self._f0[k], self._ni - 1
@@ -246,23 +311,106 @@ class BulkTlogSource(TlogSource):
         return out
 
 
+class BulkUdpSource(_Batched, UdpSource):
+    """``udpin:`` / ``udpout:`` like ``UdpSource`` (same arguments, same items and stats: one item per datagram,
+    ``rx_time_ns`` the host clock when it was read, the kernel's drop count in ``stats.dropped``), received and
+    decoded a batch at a time: every datagram already queued, up to ``block_size`` bytes or ``max_datagrams``."""
+
+    def __init__(self, host: str, port: int, *, listen: bool, limits=None, signing_key=None,
+                 block_size: int = DEFAULT_BLOCK, max_datagrams: int = MAX_DATAGRAMS) -> None:
+        super().__init__(host, port, listen=listen, limits=limits, signing_key=signing_key)
+        self.decoder = BulkMavlinkDecoder(limits, signing_key)  # the stream state between batches: held bytes
+        self.stats = self.decoder.stats
+        self._check = self.decoder.validator.check
+        self._block = max(int(block_size), _CHUNK)
+        self._max_units = max(1, int(max_datagrams))
+        self._drop = []
+
+    def _next_batch(self, timeout: float | None = None) -> bool:
+        """Receive every datagram already queued (waiting up to ``timeout`` s for the first) and decode them; False
+        if none came."""
+        self._fs = self._fsys = self._sig = None
+        times, datas, drops = [], [], []
+        total, dropped, addr = 0, self.stats.dropped, None
+        recv, now, ovfl = self.sock.recvmsg, time.time_ns, self._ovfl
+        while total < self._block and len(datas) < self._max_units:
+            try:
+                data, anc, _flags, addr = recv(_CHUNK, _OVFL_SPACE)
+            except BlockingIOError:
+                if datas or not _wait_readable(self.sock, timeout):
+                    break
+                timeout = 0
+                continue
+            except OSError:  # e.g. ICMP port unreachable reported on the next recv
+                break
+            times.append(now())
+            if ovfl and anc:
+                for level, kind, value in anc:
+                    if level == 1 and kind == _SO_RXQ_OVFL and len(value) >= 4:  # SOL_SOCKET
+                        dropped = int.from_bytes(value[:4], "little" if _LITTLE else "big")
+            drops.append(dropped)
+            datas.append(data)
+            total += len(data)
+        if not datas:
+            return False
+        if self.listen:
+            self.peer = addr
+        self._drop = drops
+        self._stream_batch(np.array(times, np.int64), datas)
+        return True
+
+    def _stream_batch(self, rx: np.ndarray, datas: list) -> None:
+        """Decode the raw units ``datas`` (received at ``rx``) as the continuation of the stream: the bytes held
+        for an incomplete frame first."""
+        dec = self.decoder
+        held = dec._buf
+        data = held + b"".join(datas) if held else b"".join(datas)
+        arr = np.frombuffer(data, np.uint8)
+        lens = np.fromiter(map(len, datas), np.int64, len(datas))
+        ends = len(held) + np.cumsum(lens)
+        starts = ends - lens
+        tab, sf, sc, su, consumed = scan_stream(arr, ends)
+        accepted, reasons, gaps = dec._state.accept(data, tab)
+        self._take(data, arr, tab, sf, sc, su, accepted, reasons, gaps, rx, starts, ends, consumed)
+        dec._buf = data[int(consumed[-1]):]
+
+    def read(self, timeout: float | None = None) -> Received | None:
+        if self._k >= self._ni and (self._stopped or not self._next_batch(timeout)):
+            return None
+        return self._item()
+
+    def drain(self) -> Received | None:
+        """End of a live run: the held bytes flushed (``Source.drain``), once every received item was read."""
+        if self._k < self._ni:
+            raise RuntimeError("drain with received items unread")
+        return super().drain()
+
+
 #: Item kinds of a ``SampleBlock``: the sample type codes of ``gse.block_station`` (its payload-time rank).
 KIND_OF_MSG = {}
 for _cls, _code in ((GyroSample, 0), (AcsAttitude, 1), (OnboardEstimate, 2), (PayloadStatus, 3)):
     KIND_OF_MSG[next(m for m, lay in LAYOUTS.items() if lay.name == SAMPLE_FIELDS[_cls][0])] = _code
+#: Message ids that give a sample.
+_SAMPLE_MSGS = np.array(sorted(_SAMPLE_OF), np.int64)
+
+
+#: ``SampleBlock.kind`` of an item that carries no sample (only frames without one — a heartbeat —, garbage, part of
+#: a frame) and nothing rejected: the station only records its raw bytes.
+NO_SAMPLE = -2
 
 
 class SampleBlock:
-    """One batch of a ``BulkTlogSource`` as columns, without sample objects.
+    """One batch of a bulk source as columns, without sample objects.
 
-    Per item ``k``: ``rx_us`` (record time stamp, µs), ``kind`` (0 gyro, 1 ACS attitude, 2 onboard estimate,
-    3 status; −1 when the item is not exactly one accepted frame of one of those), ``sysid``, ``row`` (its row in
-    ``records[kind]``, the payloads as the message's structured dtype, wire values as the decoder reads them),
-    the raw unit ``buf[starts[k]:ends[k]]``, and the link counters after it: ``frames_in``, ``lost``, ``crc``
-    (``malformed`` does not change inside a batch). ``signed``: the link checks signatures (items carry signing
-    outcomes the block station does not model)."""
+    Per item ``k``: ``rx_ns`` (receive time, ns since the Unix epoch; −1 where it does not fit in int64),
+    ``kind`` (0 gyro, 1 ACS attitude, 2 onboard estimate, 3 status; ``NO_SAMPLE`` for raw bytes without a sample;
+    −1 otherwise: several frames, a frame the block station does not model, an empty unit), ``sysid``, ``row``
+    (its row in ``records[kind]``, the payloads as the message's structured dtype, wire values as the decoder reads
+    them), the raw unit ``buf[starts[k]:ends[k]]``, and the link counters after it: ``frames_in``, ``lost``,
+    ``crc`` (``malformed`` does not change inside a batch). ``signed``: the link checks signatures (items carry
+    signing outcomes the block station does not model)."""
 
-    def __init__(self, src: BulkTlogSource) -> None:
+    def __init__(self, src: _Batched) -> None:
         self.source = src
         n = self.n = src._ni
         tab = src._tab
@@ -283,17 +431,30 @@ class SampleBlock:
                 row[idx] = np.arange(len(idx))
                 self.records[code] = payload_records(src._arr, tab, mid, _frame_mask(len(tab), fr[idx]))
             self.sysid = tab.sysid[fr].astype(np.int64)
+            gives = src._accepted & np.isin(tab.msgid, _SAMPLE_MSGS)
+            cum = np.concatenate((np.zeros(1, np.int64), np.cumsum(gives)))
+            none = cum[sf] == cum[f0]
         else:
             self.sysid = np.zeros(n, np.int64)
-        self.kind, self.row = kind, row
-        self.rx_us = src._rx_arr
-        self.buf = src._arr
+            none = np.ones(n, np.bool_)
         self.starts, self.ends = src._starts_arr, src._ends_arr
+        kind[none & (self.ends > self.starts)] = NO_SAMPLE
+        self.kind, self.row = kind, row
+        self.rx_ns = src.rx_ns()
+        self.buf = src._arr
         self.frames_in = np.asarray(src._fin, np.int64)
         self.lost = np.asarray(src._lost, np.int64)
         self.crc = np.asarray(src._crc, np.int64)
         self.malformed = src.stats.malformed
         self.signed = src._sig is not None
+
+    def first_sample(self) -> tuple[int, int] | None:
+        """(receive time ns, payload time µs) of the batch's first payload sample (as decoded, not yet validated),
+        or None: what a HIL stimulus anchors its clock on."""
+        for k in np.flatnonzero(self.kind >= 0).tolist():
+            t = int(self.records[int(self.kind[k])]["time_usec"][self.row[k]])
+            return int(self.rx_ns[k]), t
+        return None
 
 
 def _frame_mask(n: int, frames: np.ndarray) -> np.ndarray:

@@ -67,12 +67,11 @@ def open_source(spec: str, *, limits=None, signing_key=None, **kw) -> Source:
         except ImportError as e:
             raise SourceError("CAN support is not available: %s" % e) from None
         return open_can_source(spec, limits=limits, **kw)
-    if scheme in ("udpin", "udp"):
+    if scheme in ("udpin", "udp", "udpout"):  # received in batches; item for item what ms.UdpSource yields
+        from .bulk_sources import BulkUdpSource
+
         host, port = _host_port(rest, spec)
-        return ms.UdpSource(host, port, listen=True, limits=limits, signing_key=signing_key, **kw)
-    if scheme == "udpout":
-        host, port = _host_port(rest, spec)
-        return ms.UdpSource(host, port, listen=False, limits=limits, signing_key=signing_key, **kw)
+        return BulkUdpSource(host, port, listen=scheme != "udpout", limits=limits, signing_key=signing_key, **kw)
     if scheme in ("tcp", "tcpin"):
         host, port = _host_port(rest, spec)
         return ms.TcpSource(host, port, server=scheme == "tcpin", limits=limits, signing_key=signing_key, **kw)

@@ -25,6 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
+from decoders.bulk_sources import NO_SAMPLE
 from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 
 from . import block_record as BR
@@ -214,6 +215,18 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
     for k in range(k0, k1):
         r = nc + k
         kd = kind[k]
+        if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
+            t_rx = rx[k]
+            if t_rx <= 0:
+                return 3, k, m, ncmp, nlk, nheap
+            si[I_RAW] += 1
+            si[I_LASTRX] = t_rx
+            out_tpl[m] = T_RAW
+            out_row[m] = k
+            out_log[m] = t_rx
+            out_pub[m] = t_rx
+            m += 1
+            continue
         if kd < 0:
             return 1, k, m, ncmp, nlk, nheap
         if sysid[k] != sid:
@@ -613,11 +626,11 @@ def _rows_of_block(blk):
             for j, name in enumerate(("mode", "gyro_count", "acs_accepted", "acs_rejected", "resets")):
                 ri[idx, 1 + j] = rec[name]
             rf[idx, 0] = rec["cpu_load"]
-    rx_us = blk.rx_us
-    bad_rx = rx_us >= np.uint64(RX_TIME_LIMIT_NS // 1000)
+    rx = blk.rx_ns
+    bad_rx = (rx < 0) | (rx >= RX_TIME_LIMIT_NS)
     if bad_rx.any():
         kind[bad_rx] = -1
-    rx = np.where(bad_rx, 0, rx_us).astype(np.int64) * 1000
+        rx = np.where(bad_rx, 0, rx)
     rlink = np.empty((n, 5), np.int64)
     rlink[:, 0] = blk.frames_in
     rlink[:, 1] = blk.lost

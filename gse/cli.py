@@ -162,6 +162,8 @@ def _print_run(summary: dict) -> None:
 
 
 def _cmd_analyze(args) -> int:
+    from decoders.bulk_sources import SampleBlock
+
     from .outputs import OutputExistsError
     from .run import run_station
 
@@ -182,7 +184,7 @@ def _cmd_analyze(args) -> int:
 
             def on_item(station, item):
                 tick[0] += 1
-                if item is None or tick[0] % 2000 == 0:  # None: after a batch of the block path
+                if item is None or isinstance(item, SampleBlock) or tick[0] % 2000 == 0:
                     done = station.link_stats.bytes_in
                     bar.update(task, n=station.raw_units, total=size or None, completed=min(done, size))
 
@@ -323,6 +325,7 @@ def _hil_stimulus(args, source, on_item):
     (the offset is learned from the payload's first telemetry)."""
     import time
 
+    from decoders.bulk_sources import SampleBlock
     from replay.runner import Pacer, Stimulator, _has_peer
     from replay.scenario import ScenarioError, load_scenario
 
@@ -335,7 +338,13 @@ def _hil_stimulus(args, source, on_item):
 
     def learn(station, item):
         # scenario time 0 is the payload time of the first telemetry heard; it then runs in real time
-        if offset[0] is None and item is not None:
+        if offset[0] is None and isinstance(item, SampleBlock):  # a batch of the block path
+            first = item.first_sample()
+            if first is not None:
+                rx_ns, t = first
+                pacer.start = time.monotonic() - max(0.0, (time.time_ns() - rx_ns) * 1e-9)
+                offset[0] = t
+        elif offset[0] is None and item is not None:
             for s in item.samples:
                 t = getattr(s, "time_us", None)
                 if t is not None:

@@ -131,14 +131,16 @@ def run_station(
 ) -> RunResult:
     """Run ``source`` through a Station into ``out_dir``. ``duration_s`` (wall clock) bounds a live run.
 
-    ``on_item(station, item)`` is called after each item (progress, live display); ``on_event(event_dict)`` with
+    ``on_item(station, item)`` is called after each item (progress, live display; ``item`` None: nothing arrived
+    on a live link within 0.1 s); ``on_event(event_dict)`` with
     each monitor event. ``post(summary, paths)`` may add to the summary once the MCAP is closed (replay uses it to
     compare). The verdict and flags are also stored in the MCAP (metadata ``gse.result``). Returns the summary and
     the exit code (0 pass, 1 fail; ``post`` may set ``summary["exit_code"]``).
 
-    ``block``: a source that hands out whole decoded batches (``next_block``, the bulk ``.tlog`` source) goes
-    through ``gse.block_station.BlockRunner`` — the same results, the steady stretches compiled; ``on_item`` is
-    then called once per batch with ``item=None``. False: one ``Station.process`` per item (the reference).
+    ``block``: a source that hands out whole decoded batches (``next_block``: the bulk ``.tlog`` and UDP sources)
+    goes through ``gse.block_station.BlockRunner`` — the same results, the steady stretches compiled; ``on_item``
+    is then called once per batch with the ``SampleBlock``. False: one ``Station.process`` per item (the
+    reference).
 
     ``chunk_interval_s``: log time an MCAP chunk may span. None: ``LIVE_CHUNK_INTERVAL_S`` (1 s) for a live
     link, so a crash loses about a second; ``FILE_CHUNK_INTERVAL_S`` (60 s, chunks then close at the recorder's
@@ -193,13 +195,20 @@ def run_station(
                 if halt is not None:
                     interrupted = halt
                     break
-                blk = source.next_block()
-                if blk is None:
-                    break
+                blk = source.next_block(timeout=0.1)
+                if blk is None:  # the end of a file, or nothing arrived on a live link
+                    if source.exhausted:
+                        break
+                    if time.monotonic() - last_flush > 1.0:
+                        rec.flush()
+                        last_flush = time.monotonic()
+                    if on_item is not None:
+                        on_item(station, None)
+                    continue
                 runner.process(blk)
                 station.link_stats = source.stats
                 if on_item is not None:
-                    on_item(station, None)
+                    on_item(station, blk)
             while runner is None:
                 halt = halted()
                 if halt is not None:
@@ -222,6 +231,9 @@ def run_station(
                     on_item(station, item)
         except KeyboardInterrupt:
             interrupted = True
+        if not source.is_file:  # what a live source has received is processed, not dropped at the stop
+            while getattr(source, "unread", 0):
+                station.process(source.read())
         tail = source.drain()
         if tail is not None:
             station.process(tail)

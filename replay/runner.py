@@ -33,6 +33,7 @@ import numpy as np
 from decoders.can import CanEncoder
 from decoders.can_sources import CanBusSource, open_can_bus
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
+from decoders.bulk_sources import BulkUdpSource
 from decoders.mavlink_sources import SerialSource, TcpSource, UdpSource
 from decoders.samples import AcsStimulus, FilterReset
 from decoders.source import Source, SourceError
@@ -157,7 +158,7 @@ class LinkPair:
 def open_link_pair(kind: str, *, limits=None, signing_key=None) -> LinkPair:
     """Open a real link of ``kind`` (udp, tcp, serial, can) on this machine, both ends."""
     if kind == "udp":
-        st = UdpSource("127.0.0.1", 0, listen=True, limits=limits, signing_key=signing_key)
+        st = BulkUdpSource("127.0.0.1", 0, listen=True, limits=limits, signing_key=signing_key)
         host, port = st.address
         pl = UdpSource(host, port, listen=False, signing_key=signing_key)
         return LinkPair(kind, st, SourceEndpoint(pl), f"udpin:{host}:{port}")

@@ -121,7 +121,7 @@ def run_live(tmp_path: Path, packets: list[bytes], rate: float, *, tail: int = 0
 @pytest.fixture(scope="module")
 def capacity(tmp_path_factory):
     """Packets/s the whole station sustains here (best of two passes over a 8,000-packet .tlog), as a live link
-    runs it: item by item (the block path is for files) with one-second chunks written synchronously."""
+    runs it: the block path, one-second chunks written synchronously."""
     d = tmp_path_factory.mktemp("cap")
     smp = stream(8000)
     write_tlog(d / "cap.tlog", smp)
@@ -131,7 +131,7 @@ def capacity(tmp_path_factory):
         t = time.perf_counter()
         src = open_source(str(d / "cap.tlog"), limits=cfg.limits())
         src.is_file = False  # the recorder as on a live link: no writer thread
-        r = run_station(src, d / f"o{i}", cfg, write_report=False, block=False, chunk_interval_s=1.0)
+        r = run_station(src, d / f"o{i}", cfg, write_report=False, chunk_interval_s=1.0)
         best = max(best, r.summary["raw_units"] / (time.perf_counter() - t))
     FIGURES["capacity_pkt_s"] = round(best)
     return best
