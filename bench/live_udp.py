@@ -3,7 +3,9 @@
 For each rate, a fresh ``gse live udpin:127.0.0.1:PORT --no-report --quiet`` subprocess (the whole station:
 decoder, reference, monitor, MCAP) is started; once its socket is bound, this process sends the payload's telemetry
 mix (bench/decode_mavlink.py's stream: 10 Hz gyro + 10 Hz estimate + 1 Hz ACS + 1 Hz status, one MAVLink 2 packet
-per datagram) paced at the rate for ``--seconds`` seconds (at most ``--max-messages``), waits ``--drain`` seconds,
+per datagram) paced at the rate for ``--seconds`` seconds (at most ``--max-messages``; the sender sleeps whenever it
+is a millisecond ahead, so it sends in bursts of at most a millisecond's packets and takes only the CPU its
+``sendto`` calls cost, as a link would, instead of spinning a core), waits ``--drain`` seconds,
 then stops the station with SIGINT (a clean finish). Received = the station's ``/raw/mavlink`` count (datagrams it
 processed); lost = sent − received (dropped by the kernel when the socket buffer overflowed, or still unread).
 Bounded in count and in time. The highest rate without loss is reported.
@@ -73,14 +75,10 @@ def one_rate(rate: float, packets: list[bytes], seconds: float, drain: float) ->
             dest = ("127.0.0.1", port)
             t0 = time.perf_counter()
             period = 1.0 / rate
-            for i in range(n):
-                target = t0 + i * period
-                while True:  # pace: sleep when well ahead, spin otherwise
-                    ahead = target - time.perf_counter()
-                    if ahead <= 0:
-                        break
-                    if ahead > 0.002:
-                        time.sleep(ahead - 0.001)
+            for i in range(n):  # paced without spinning: bursts of at most a millisecond's packets
+                ahead = t0 + i * period - time.perf_counter()
+                if ahead > 0.001:
+                    time.sleep(ahead)
                 tx.sendto(packets[i], dest)
             send_s = time.perf_counter() - t0
             tx.close()

@@ -76,7 +76,7 @@ NONE = -1  # run_bad None / a bad=None evaluation
 LINK_CAP = 256
 HEAP_CAP = 1 << 14
 #: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again.
-RETRY = 256
+RETRY = 32
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
@@ -1072,3 +1072,30 @@ def _metrics_dict(ci, cf, flags) -> dict:
         "parity_chi2": v(cf[44]), "suspended": False, "flags": flags,
     }
 
+
+
+def warm_up() -> None:
+    """Load (or compile) the compiled parts of the block path now — the stream scan, the kernel (on empty input:
+    no item runs), the record renderers and the recorder's packing (a throw-away file) — so that a live link does
+    not wait for them in the middle of a stream: numba loads a compiled function from its cache at its first call
+    (0.7 s for the kernel on the 2-core machine of docs/performance.md, longer than a UDP receive buffer lasts
+    at 20,000 datagrams/s)."""
+    import tempfile
+
+    from decoders import bulk_mavlink
+    from decoders.bulk_mavlink import scan_stream
+
+    from .recorder import Recorder
+
+    bulk_mavlink.warm_up()
+    scan_stream(np.zeros(4, np.uint8), np.full(1, 4, np.int64))
+    BR.warm_up()
+    with tempfile.TemporaryDirectory() as d:
+        with Recorder(f"{d}/warm.mcap", transport="mavlink", threaded=False) as rec:
+            rec.write_parts(np.array([rec.channel_id(TOPICS[T_RAW])], np.uint16), np.ones(1, np.int64),
+                            np.ones(1, np.int64), [BR.literal_part([b"{}"])], np.zeros(1, np.int64),
+                            np.zeros(1, np.int64))
+    i1, f1 = np.zeros(1, np.int64), np.zeros(1, np.float64)
+    i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
+    run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, f1, i1, f1, i2, f1, i2, f1, f1, f2, f1, f1, f2,
+               f1, i1, i2, i1, 0, i1, i1, i1, i1, i2, f2, i2)

@@ -162,7 +162,7 @@ def run_station(
     if chunk_interval_s is None:
         chunk_interval_s = FILE_CHUNK_INTERVAL_S if source.is_file else LIVE_CHUNK_INTERVAL_S
     rec = Recorder(mcap_path, transport=transport, metadata=metadata, attachments=protocol_attachments(),
-                   force=force, chunk_interval_s=chunk_interval_s, threaded=source.is_file)
+                   force=force, chunk_interval_s=chunk_interval_s, threaded=True)
     station = Station(config, recorder=rec, link_stats=source.stats, on_event=on_event)
     from . import kernel
 
@@ -188,6 +188,10 @@ def run_station(
         from .block_station import BlockRunner
 
         runner = BlockRunner(station, source)
+        if not source.is_file:
+            from .block_station import warm_up
+
+            warm_up()
     try:
         try:
             while runner is not None:
