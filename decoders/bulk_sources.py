@@ -50,11 +50,12 @@ class _Batched:
     _rx_mul = 1  # receive time unit of ``_rx``, in ns
 
     def _take(self, data: bytes, arr: np.ndarray, tab, sf, sc, su, accepted, reasons, gaps, rx, starts, ends,
-              consumed=None) -> None:
+              consumed=None, rx_list=None) -> None:
         """The batch: ``tab`` (the frames, offsets into ``data``), per item ``sf``/``sc``/``su`` (running frames,
         CRC failures, unknown ids), ``rx`` (receive times, units of ``_rx_mul`` ns) and its bytes
         ``data[starts:ends]``; per frame ``accepted``, signing ``reasons``, sequence ``gaps``. ``consumed``: a
-        stream's scan position after each item (bytes after it are pending); None: every item was flushed."""
+        stream's scan position after each item (bytes after it are pending); None: every item was flushed.
+        ``rx_list``: the receive times as the items give them (Python ints), if ``rx`` is not exact."""
         st = self.stats
         self._data, self._arr = data, arr
         self._tab, self._accepted, self._sf = tab, accepted, sf
@@ -79,7 +80,7 @@ class _Batched:
         self._crc = (st.crc_failures + sc).tolist()
         self._unk = (st.unknown_ids + su).tolist()
         self._lost = (st.lost_packets + cum_gap[sf]).tolist()
-        self._rx = rx.tolist()
+        self._rx = rx.tolist() if rx_list is None else rx_list
         self._rx_arr, self._starts_arr, self._ends_arr = rx, starts, ends
         self._starts = starts.tolist()
         self._ends = ends.tolist()
@@ -311,7 +312,31 @@ class BulkTlogSource(_Batched, TlogSource):
         return out
 
 
-class BulkUdpSource(_Batched, UdpSource):
+class _StreamBatched(_Batched):
+    """Raw units decoded as one MAVLink stream, a batch at a time: ``decoder`` (a ``BulkMavlinkDecoder``) holds the
+    bytes of an incomplete frame from one batch to the next."""
+
+    def _stream_batch(self, rx: list, datas: list) -> None:
+        """Decode the raw units ``datas`` (received at ``rx``, ns) as the continuation of the stream: the bytes held
+        for an incomplete frame first."""
+        try:
+            rx_arr = np.array(rx, np.int64)
+        except OverflowError:  # a recorded time that is no time: the block station hands it to Python
+            rx_arr = np.array([t if -(1 << 63) <= t < (1 << 63) else -1 for t in rx], np.int64)
+        dec = self.decoder
+        held = dec._buf
+        data = held + b"".join(datas) if held else b"".join(datas)
+        arr = np.frombuffer(data, np.uint8)
+        lens = np.fromiter(map(len, datas), np.int64, len(datas))
+        ends = len(held) + np.cumsum(lens)
+        starts = ends - lens
+        tab, sf, sc, su, consumed = scan_stream(arr, ends)
+        accepted, reasons, gaps = dec._state.accept(data, tab)
+        self._take(data, arr, tab, sf, sc, su, accepted, reasons, gaps, rx_arr, starts, ends, consumed, rx)
+        dec._buf = data[int(consumed[-1]):]
+
+
+class BulkUdpSource(_StreamBatched, UdpSource):
     """``udpin:`` / ``udpout:`` like ``UdpSource`` (same arguments, same items and stats: one item per datagram,
     ``rx_time_ns`` the host clock when it was read, the kernel's drop count in ``stats.dropped``), received and
     decoded a batch at a time: every datagram already queued, up to ``block_size`` bytes or ``max_datagrams``."""
@@ -356,23 +381,8 @@ class BulkUdpSource(_Batched, UdpSource):
         if self.listen:
             self.peer = addr
         self._drop = drops
-        self._stream_batch(np.array(times, np.int64), datas)
+        self._stream_batch(times, datas)
         return True
-
-    def _stream_batch(self, rx: np.ndarray, datas: list) -> None:
-        """Decode the raw units ``datas`` (received at ``rx``) as the continuation of the stream: the bytes held
-        for an incomplete frame first."""
-        dec = self.decoder
-        held = dec._buf
-        data = held + b"".join(datas) if held else b"".join(datas)
-        arr = np.frombuffer(data, np.uint8)
-        lens = np.fromiter(map(len, datas), np.int64, len(datas))
-        ends = len(held) + np.cumsum(lens)
-        starts = ends - lens
-        tab, sf, sc, su, consumed = scan_stream(arr, ends)
-        accepted, reasons, gaps = dec._state.accept(data, tab)
-        self._take(data, arr, tab, sf, sc, su, accepted, reasons, gaps, rx, starts, ends, consumed)
-        dec._buf = data[int(consumed[-1]):]
 
     def read(self, timeout: float | None = None) -> Received | None:
         if self._k >= self._ni and (self._stopped or not self._next_batch(timeout)):

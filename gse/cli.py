@@ -110,11 +110,11 @@ def open_input(path: str, config, signing_key=None):
     from decoders.links import open_source
     from decoders.source import SourceError
 
-    from .mcap_source import McapRawSource
+    from .mcap_source import open_mcap
 
     try:
         if path.lower().endswith(".mcap"):
-            return McapRawSource(path, limits=config.limits(), signing_key=signing_key)
+            return open_mcap(path, limits=config.limits(), signing_key=signing_key)
         return open_source(path, limits=config.limits(), signing_key=signing_key)
     except SourceError as e:
         raise UsageError(str(e)) from None

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import os
 
+from decoders.bulk_mavlink import BulkMavlinkDecoder
+from decoders.bulk_sources import DEFAULT_BLOCK, _StreamBatched
 from decoders.can import CanDecoder
 from decoders.mavlink import MavlinkDecoder
 from decoders.source import Received, Source, SourceError
@@ -39,6 +41,9 @@ class McapRawSource(Source):
             self._it = iter_raw_bulk(self.path) if bulk else iter_raw(self.path)
         except Exception as e:  # an unreadable header: one line, exit 2 at the command
             raise SourceError(f"{self.path}: not a readable MCAP log ({e})") from None
+        self._peek = next(self._it, None)  # the first raw unit: the log's transport, known now
+        if self._peek is not None:
+            self.transport = self._peek.transport
 
     @property
     def truncated(self) -> bool:
@@ -62,7 +67,7 @@ class McapRawSource(Source):
         if self._stopped:
             return None
         try:
-            r = next(self._it)
+            r, self._peek = (self._peek, None) if self._peek is not None else (next(self._it), None)
         except StopIteration:
             if self._decoder is not None:
                 tail = self._decoder.flush()
@@ -74,3 +79,74 @@ class McapRawSource(Source):
         dec = self._decoder_for(r.transport)
         r.samples = dec.feed(r.raw, r.rx_time_ns)
         return r
+
+
+class McapStreamSource(_StreamBatched, McapRawSource):
+    """The raw channel of a MAVLink log re-decoded a batch at a time (``block_size`` bytes or ``max_units`` raw
+    units), as one stream: item for item what ``McapRawSource`` gives (same items, samples and stats, the held
+    frame flushed at the end), and whole batches (``next_block``) for ``gse.block_station``."""
+
+    def __init__(self, path, *, limits=None, signing_key=None, block_size: int = DEFAULT_BLOCK,
+                 max_units: int = 4096) -> None:
+        super().__init__(path, limits=limits, signing_key=signing_key)
+        if self.transport not in ("", "mavlink"):
+            self.close()
+            raise SourceError(f"{self.path}: a {self.transport} log, not MAVLink")
+        self.transport = "mavlink"
+        self._decoder = self.decoder = BulkMavlinkDecoder(limits, signing_key)
+        self.stats = self.decoder.stats
+        self._check = self.decoder.validator.check
+        self._block = max(int(block_size), 1)
+        self._max_units = max(1, int(max_units))
+        self._eof = False  # the log was read to its end (not stopped): the held frame is flushed then
+        self._tail_done = False
+
+    def _next_batch(self, timeout: float | None = None) -> bool:
+        self._fs = self._fsys = self._sig = None
+        rx, datas, total = [], [], 0
+        while total < self._block and len(datas) < self._max_units:
+            if self._peek is not None:
+                r, self._peek = self._peek, None
+            else:
+                r = next(self._it, None)
+                if r is None:
+                    self._eof = True
+                    break
+            rx.append(r.rx_time_ns)
+            datas.append(r.raw)
+            total += len(r.raw)
+        if not datas:
+            self._stopped = True
+            return False
+        self._stream_batch(rx, datas)
+        return True
+
+    def _tail(self) -> Received | None:
+        """At the end of the log, once: what the decoder still holds, flushed (``McapRawSource``'s last item)."""
+        if not self._eof or self._tail_done:
+            return None
+        self._tail_done = True
+        samples = self.decoder.flush()
+        return Received(rx_time_ns=0, transport="mavlink", raw=b"", samples=samples) if samples else None
+
+    def read(self, timeout: float | None = None) -> Received | None:
+        if self._k < self._ni:
+            return self._item()
+        if not self._stopped and self._next_batch():
+            return self._item()
+        return self._tail()
+
+    def drain(self) -> Received | None:
+        """After the block path's last batch: the flushed tail (what ``read`` gives at the end)."""
+        return self._tail()
+
+
+def open_mcap(path, *, limits=None, signing_key=None) -> McapRawSource:
+    """A gse MCAP log as a source: a MAVLink log in batches (``McapStreamSource``, which the block station takes),
+    a CAN log unit by unit (``McapRawSource``)."""
+    try:
+        return McapStreamSource(path, limits=limits, signing_key=signing_key)
+    except SourceError:
+        if not os.path.isfile(os.fspath(path)):
+            raise
+    return McapRawSource(path, limits=limits, signing_key=signing_key)

@@ -19,7 +19,7 @@ from decoders.source import SourceError
 from gse import quaternion as quat
 from gse.config import StationConfig
 from gse.logread import read_messages, read_metadata
-from gse.mcap_source import McapRawSource
+from gse.mcap_source import open_mcap
 from gse.run import RunResult, run_station
 
 DEFAULT_TOLERANCE_RAD = 1e-9
@@ -83,7 +83,7 @@ def replay_log(path, out_dir, *, force: bool = False, config: StationConfig | No
             raise SourceError(f"{path}: gse.config metadata is not a valid configuration: "
                               f"{' '.join(str(e).split())}") from None
     recorded = recorded_result(path)
-    source = McapRawSource(path, limits=config.limits(), signing_key=signing_key)
+    source = open_mcap(path, limits=config.limits(), signing_key=signing_key)
 
     def post(summary, paths):
         cmp = compare_references(path, paths["mcap"])

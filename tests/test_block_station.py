@@ -163,3 +163,27 @@ def test_persistence_port_matches_persistence():
                     int(pi[0, BS.P_START]), int(pi[0, BS.P_HELD]),
                     int(pi[0, BS.P_LAST]) if pi[0, BS.P_HASLAST] else None, float(pf[0])) == \
                 (ps.raised, ps.run_bad, ps.run_start_us, ps.held_us, ps._last_us, ps.peak)
+
+
+@pytest.mark.parametrize("name", ["static", "onboard_bias_sign"])
+def test_mcap_replay_same_bytes(tmp_path, name):
+    """``gse analyze`` of a station's own MCAP log: its raw channel in batches through the kernel
+    (``McapStreamSource``) or one unit at a time (``McapRawSource``, the reference) writes the same file."""
+    from gse.mcap_source import McapRawSource, McapStreamSource
+
+    path = _tlog(tmp_path / "a.tlog", name, duration_s=200.0)
+    run_station(BulkTlogSource(path), tmp_path / "first", StationConfig(), write_report=False)
+    log = tmp_path / "first" / "run.mcap"
+    out = {}
+    for kind, src, block in (("item", McapRawSource(log), False), ("block", McapStreamSource(log, max_units=900),
+                                                                   True)):
+        res = run_station(src, tmp_path / kind, StationConfig(), source_desc="test", write_report=False,
+                          block=block)
+        s = dict(res.summary)
+        for k in ("wall_clock", "outputs"):
+            s.pop(k)
+        out[kind] = (s, s.pop("block_path", None), (tmp_path / kind / "run.mcap").read_bytes())
+    (ref, _, ref_mcap), (got, info, got_mcap) = out["item"], out["block"]
+    assert got == ref
+    assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
+    assert info["kernel_items"] > 0.3 * ref["raw_units"], info

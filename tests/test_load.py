@@ -118,11 +118,9 @@ def run_live(tmp_path: Path, packets: list[bytes], rate: float, *, tail: int = 0
     return res.summary, json.loads(out)
 
 
-@pytest.fixture(scope="module")
-def capacity(tmp_path_factory):
+def _capacity(d: Path, block: bool) -> float:
     """Packets/s the whole station sustains here (best of two passes over a 8,000-packet .tlog), as a live link
-    runs it: the block path, one-second chunks written synchronously."""
-    d = tmp_path_factory.mktemp("cap")
+    runs it (one-second chunks); ``block``: through the block station (as UDP goes), else item by item."""
     smp = stream(8000)
     write_tlog(d / "cap.tlog", smp)
     cfg = StationConfig()
@@ -130,10 +128,25 @@ def capacity(tmp_path_factory):
     for i in range(2):
         t = time.perf_counter()
         src = open_source(str(d / "cap.tlog"), limits=cfg.limits())
-        src.is_file = False  # the recorder as on a live link: no writer thread
-        r = run_station(src, d / f"o{i}", cfg, write_report=False, chunk_interval_s=1.0)
+        src.is_file = False  # run as a live link
+        r = run_station(src, d / f"o{i}", cfg, write_report=False, chunk_interval_s=1.0, block=block)
         best = max(best, r.summary["raw_units"] / (time.perf_counter() - t))
+    return best
+
+
+@pytest.fixture(scope="module")
+def capacity(tmp_path_factory):
+    """The station's capacity on a clean stream: the block path, as a UDP link runs it."""
+    best = _capacity(tmp_path_factory.mktemp("cap"), True)
     FIGURES["capacity_pkt_s"] = round(best)
+    return best
+
+
+@pytest.fixture(scope="module")
+def capacity_per_item(tmp_path_factory):
+    """The per-item station's capacity: what a stream the block kernel hands over often (a noisy link) runs at."""
+    best = _capacity(tmp_path_factory.mktemp("cap_item"), False)
+    FIGURES["capacity_per_item_pkt_s"] = round(best)
     return best
 
 
@@ -176,9 +189,13 @@ def test_above_capacity_every_drop_is_counted(tmp_path, capacity, factor):
                         "seconds": round(snd["seconds"], 2)})
 
 
-def test_garbage_mixed_with_frames_at_rate_every_intact_frame_decoded(tmp_path, capacity):
-    """A noisy link at 0.4 × capacity: half the frames have 1–40 random bytes before them, and one datagram in
-    five is garbage alone. The station keeps running, decodes every intact frame and skips exactly the garbage."""
+def test_garbage_mixed_with_frames_at_rate_every_intact_frame_decoded(tmp_path, capacity_per_item):
+    """A noisy link at 0.4 × the per-item capacity: half the frames have 1–40 random bytes before them, and one
+    datagram in five is garbage alone. The station keeps running, decodes every intact frame and skips exactly the
+    garbage. (A false marker in the garbage can hold the frames behind it until a later datagram completes its
+    decision, several in one raw unit: the block kernel hands those units to the per-item station, so this link
+    runs partly item by item.)"""
+    capacity = capacity_per_item
     import random
 
     rng = random.Random(5)

@@ -122,6 +122,8 @@ def test_gse_analyze_summary_is_the_same_through_both_paths(logs, transport, tmp
     for s in (s_bulk, s_ref):
         s.pop("outputs")
         s.pop("wall_clock")
+    info = s_bulk.pop("block_path", None)  # a MAVLink log goes through the block station: how, not what
+    assert (info is not None) == (transport == "mavlink") and "block_path" not in s_ref
     assert s_bulk == s_ref
     assert s_bulk["raw_units"] > 2000
 

@@ -176,3 +176,55 @@ def test_live_block_path_records_what_the_per_item_station_does(tmp_path, name):
         assert g == w, "message %d (%s) differs" % (k, g[0])
     assert again.summary["flags"] == live.summary["flags"]
 
+
+
+# ------------------------------------------------------------------------------------------------ MCAP replay
+def _raw_log(path, pieces, t0=1_765_000_000_000_000_000):
+    """An MCAP log whose raw channel holds ``pieces`` as received raw units, 1 ms apart."""
+    from decoders.source import Received
+    from gse.recorder import Recorder
+
+    with Recorder(path, transport="mavlink") as rec:
+        for k, p in enumerate(pieces):
+            rec.raw(Received(t0 + k * 1_000_000, "mavlink", p, []))
+    return path
+
+
+def _items(src):
+    out = []
+    while True:
+        r = src.read()
+        if r is None:
+            return out
+        out.append((r.rx_time_ns, r.raw, repr(r.samples), src.stats.as_dict()))
+
+
+@pytest.mark.parametrize("max_units", [4096, 7])
+def test_mcap_stream_source_is_item_for_item_mcap_raw_source(tmp_path, max_units):
+    """A log's raw channel re-decoded in batches: the items, samples and stats of the per-unit reference
+    (``McapRawSource`` over ``iter_raw``), the incomplete frame at the end flushed as the last item."""
+    from gse.mcap_source import McapStreamSource
+
+    pieces = _damaged_pieces(_packets(20.0), seed=9)
+    pieces[-1] = pieces[-1] + b"\xfd\x09"  # an incomplete frame at the end
+    path = _raw_log(tmp_path / "raw.mcap", pieces)
+    want = _items(McapRawSource(path, bulk=False))
+    got = _items(McapStreamSource(path, max_units=max_units))
+    assert len(got) == len(want) >= len(pieces)
+    for k, (g, w) in enumerate(zip(got, want)):
+        assert g == w, "item %d" % k
+
+
+def test_mcap_of_can_opens_unit_by_unit(tmp_path):
+    from gse.mcap_source import McapStreamSource, open_mcap
+    from replay.recordings import write_can
+
+    from decoders.can_sources import open_can_source
+
+    scn = dataclasses.replace(load_scenario("static"), duration_s=5.0)
+    write_can(tmp_path / "a.log", simulate(scn, seed=1))
+    run_station(open_can_source(str(tmp_path / "a.log")), tmp_path / "can", station_config_for(scn),
+                write_report=False)
+    src = open_mcap(tmp_path / "can" / "run.mcap")
+    assert src.transport == "can" and not isinstance(src, McapStreamSource)
+    assert sum(len(r.samples) for r in iter(src.read, None)) > 100
