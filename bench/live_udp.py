@@ -8,7 +8,9 @@ is a millisecond ahead, so it sends in bursts of at most a millisecond's packets
 ``sendto`` calls cost, as a link would, instead of spinning a core), waits ``--drain`` seconds,
 then stops the station with SIGINT (a clean finish). Received = the station's ``/raw/mavlink`` count (datagrams it
 processed); lost = sent − received (dropped by the kernel when the socket buffer overflowed, or still unread).
-Bounded in count and in time. The highest rate without loss is reported.
+Bounded in count and in time. The highest rate without loss is reported, next to the peer: pymavlink's
+``parse_buffer`` over the same packets in this process (``bench/decode_mavlink.py``'s loop, CPU time), and the ratio
+(the issue's 50,000 msg/s was set on a machine where that loop decodes 160,000: 0.31).
 
 Usage: ``python bench/live_udp.py [--rates 1000 2000 5000 10000 20000 50000] [--seconds 3] [--drain 3]``.
 """
@@ -29,10 +31,12 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
 sys.path.insert(0, HERE)
 
-from decode_mavlink import payload_stream  # noqa: E402
+from decode_mavlink import bench_pymavlink, payload_stream  # noqa: E402
 from decoders.mavlink import MavlinkEncoder  # noqa: E402
 
 TARGET = 50_000
+#: The issue's target as a ratio: 50,000 msg/s on a machine where pymavlink's parse_buffer decodes 160,000.
+TARGET_RATIO = 50_000 / 160_000
 
 
 def free_port() -> int:
@@ -116,7 +120,13 @@ def main() -> None:
               f"{r['lost_packets_seen']!s:>9}", flush=True)
         if r["lost"] == 0:
             best = max(best, rate)
-    print(f"highest rate without loss: {best:,.0f} msg/s (target ≥ {TARGET:,} → {'met' if best >= TARGET else 'NOT met'})")
+    data = b"".join(packets)
+    peer = max(n / max(dt, 1e-9) for dt, n in (bench_pymavlink(data) for _ in range(2)))  # msg/s, CPU, best of 2
+    ratio = best / peer
+    print(f"peer: pymavlink parse_buffer of the same packets {peer:,.0f} msg/s (CPU, best of 2)")
+    print(f"ours: highest rate without loss {best:,.0f} msg/s; ratio {ratio:.2f} "
+          f"(target ≥ {TARGET:,} msg/s → {'met' if best >= TARGET else 'NOT met'}; as a ratio ≥ {TARGET_RATIO:.2f} "
+          f"→ {'met' if ratio >= TARGET_RATIO else 'NOT met'})")
 
 
 if __name__ == "__main__":
