@@ -20,7 +20,6 @@ to their running totals at that item and validating its samples.
 
 from __future__ import annotations
 
-import sys
 import time
 
 import numpy as np
@@ -28,14 +27,13 @@ import numpy as np
 from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, TLOG_LOOKAHEAD, _SAMPLE_OF, BulkMavlinkDecoder, _FrameState,
                            _reject, _segment_tlog, _validate, payload_records, samples_of, scan_segments,
                            scan_stream)
-from .mavlink_sources import _CHUNK, _OVFL_SPACE, _SO_RXQ_OVFL, TlogSource, UdpSource, _wait_readable
+from .mavlink_sources import _CHUNK, _OVFL_SPACE, TlogSource, UdpSource, _wait_readable, kernel_drops
 from .samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 from .source import Received
 
 DEFAULT_BLOCK = 256 << 10
 #: Most datagrams a live batch takes (``BulkUdpSource``).
 MAX_DATAGRAMS = 4096
-_LITTLE = sys.byteorder == "little"
 _NS_LIMIT = np.uint64(1 << 63)
 
 
@@ -357,7 +355,7 @@ class BulkUdpSource(_StreamBatched, UdpSource):
         self._fs = self._fsys = self._sig = None
         times, datas, drops = [], [], []
         total, dropped, addr = 0, self.stats.dropped, None
-        recv, now, ovfl = self.sock.recvmsg, time.time_ns, self._ovfl
+        recv, now = self.sock.recvmsg, time.time_ns
         while total < self._block and len(datas) < self._max_units:
             try:
                 data, anc, _flags, addr = recv(_CHUNK, _OVFL_SPACE)
@@ -369,10 +367,8 @@ class BulkUdpSource(_StreamBatched, UdpSource):
             except OSError:  # e.g. ICMP port unreachable reported on the next recv
                 break
             times.append(now())
-            if ovfl and anc:
-                for level, kind, value in anc:
-                    if level == 1 and kind == _SO_RXQ_OVFL and len(value) >= 4:  # SOL_SOCKET
-                        dropped = int.from_bytes(value[:4], "little" if _LITTLE else "big")
+            if anc:
+                dropped = kernel_drops(anc, dropped)
             drops.append(dropped)
             datas.append(data)
             total += len(data)
@@ -461,10 +457,11 @@ class SampleBlock:
     def first_sample(self) -> tuple[int, int] | None:
         """(receive time ns, payload time µs) of the batch's first payload sample (as decoded, not yet validated),
         or None: what a HIL stimulus anchors its clock on."""
-        for k in np.flatnonzero(self.kind >= 0).tolist():
-            t = int(self.records[int(self.kind[k])]["time_usec"][self.row[k]])
-            return int(self.rx_ns[k]), t
-        return None
+        idx = np.flatnonzero(self.kind >= 0)
+        if not len(idx):
+            return None
+        k = int(idx[0])
+        return int(self.rx_ns[k]), int(self.records[int(self.kind[k])]["time_usec"][self.row[k]])
 
 
 def _frame_mask(n: int, frames: np.ndarray) -> np.ndarray:

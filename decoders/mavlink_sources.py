@@ -62,6 +62,15 @@ _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("lin
 _OVFL_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
 
 
+def kernel_drops(anc: list, current: int) -> int:
+    """The socket's drop count in a ``recvmsg``'s ancillary data (SO_RXQ_OVFL; the kernel sends it only once
+    something was dropped), else ``current``."""
+    for level, kind, value in anc:
+        if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
+            current = int.from_bytes(value[:4], sys.byteorder)
+    return current
+
+
 class UdpSource(MavlinkSource):
     """``udpin:HOST:PORT`` (``listen=True``: bind, reply to the last peer heard from) or ``udpout:HOST:PORT``
     (send to the target, receive its replies on an ephemeral port)."""
@@ -123,9 +132,8 @@ class UdpSource(MavlinkSource):
         """One datagram and its sender; with SO_RXQ_OVFL, the kernel's drop count goes to ``stats.dropped``."""
         if self._ovfl:
             data, anc, _flags, addr = self.sock.recvmsg(_CHUNK, _OVFL_SPACE)
-            for level, kind, value in anc:
-                if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(value) >= 4:
-                    self.stats.dropped = int.from_bytes(value[:4], sys.byteorder)
+            if anc:
+                self.stats.dropped = kernel_drops(anc, self.stats.dropped)
             return data, addr
         return self.sock.recvfrom(_CHUNK)
 

@@ -93,7 +93,7 @@ class McapStreamSource(_StreamBatched, McapRawSource):
             self.close()
             raise SourceError(f"{self.path}: a {self.transport} log, not MAVLink")
         self.transport = "mavlink"
-        self._decoder = self.decoder = BulkMavlinkDecoder(limits, signing_key)
+        self.decoder = BulkMavlinkDecoder(limits, signing_key)
         self.stats = self.decoder.stats
         self._check = self.decoder.validator.check
         self._block = max(int(block_size), 1)

@@ -185,41 +185,25 @@ def run_station(
 
     runner = None
     if block and callable(getattr(source, "next_block", None)):
-        from .block_station import BlockRunner
+        from .block_station import BlockRunner, warm_up
 
         runner = BlockRunner(station, source)
         if not source.is_file:
-            from .block_station import warm_up
-
             warm_up()
     try:
         try:
-            while runner is not None:
+            # one loop for both paths: a whole batch to the block runner, or one item to the station
+            if runner is not None:
+                fetch, take = source.next_block, runner.process
+            else:
+                fetch, take = source.read, station.process
+            while True:
                 halt = halted()
                 if halt is not None:
                     interrupted = halt
                     break
-                blk = source.next_block(timeout=0.1)
-                if blk is None:  # the end of a file, or nothing arrived on a live link
-                    if source.exhausted:
-                        break
-                    if time.monotonic() - last_flush > 1.0:
-                        rec.flush()
-                        last_flush = time.monotonic()
-                    if on_item is not None:
-                        on_item(station, None)
-                    continue
-                runner.process(blk)
-                station.link_stats = source.stats
-                if on_item is not None:
-                    on_item(station, blk)
-            while runner is None:
-                halt = halted()
-                if halt is not None:
-                    interrupted = halt
-                    break
-                item = source.read(timeout=0.1)
-                if item is None:
+                got = fetch(timeout=0.1)
+                if got is None:  # the end of a file, or nothing arrived on a live link
                     if source.exhausted:
                         break
                     if time.monotonic() - last_flush > 1.0:  # a quiet live link: close the open chunk anyway
@@ -228,11 +212,11 @@ def run_station(
                     if on_item is not None:
                         on_item(station, None)
                     continue
-                station.process(item)
+                take(got)
                 # a source may replace its stats object when it learns its transport (MCAP input)
                 station.link_stats = source.stats
                 if on_item is not None:
-                    on_item(station, item)
+                    on_item(station, got)
         except KeyboardInterrupt:
             interrupted = True
         if not source.is_file:  # what a live source has received is processed, not dropped at the stop

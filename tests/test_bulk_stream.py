@@ -109,7 +109,8 @@ def test_items_and_stats_are_those_of_udp_source(max_datagrams):
         while len(got) < len(pieces):
             item = src.read(timeout=2.0)
             assert item is not None, "datagram %d never arrived" % len(got)
-            assert item.raw == pieces[len(got)] and item.rx_time_ns >= last_rx > 0 or not got
+            assert item.raw == pieces[len(got)]
+            assert item.rx_time_ns >= last_rx and item.rx_time_ns > 0
             last_rx = item.rx_time_ns
             got.append((repr(item.samples), src.stats.as_dict()))
         assert src.read(timeout=0.05) is None
