@@ -32,7 +32,9 @@ CAN buses and files:
   FILE.log|.asc|.blf      candump log, Vector ASC or BLF recording"""
 
 
-def _host_port(rest: str, spec: str) -> tuple[str, int]:
+def host_port(rest: str, spec: str) -> tuple[str, int]:
+    """``(host, port)`` of the ``HOST:PORT`` (or ``PORT``) part ``rest`` of the link ``spec``; the host defaults to
+    127.0.0.1. SourceError (one line, naming ``spec``) for a port that is not a number in 0..65535."""
     host, sep, port = rest.rpartition(":")
     if not sep:
         host, port = "", rest
@@ -73,10 +75,10 @@ def open_source(spec: str, *, limits=None, signing_key=None, **kw) -> Source:
     if scheme in ("udpin", "udp", "udpout"):  # received in batches; item for item what ms.UdpSource yields
         from .bulk_sources import BulkUdpSource
 
-        host, port = _host_port(rest, spec)
+        host, port = host_port(rest, spec)
         return BulkUdpSource(host, port, listen=scheme != "udpout", limits=limits, signing_key=signing_key, **kw)
     if scheme in ("tcp", "tcpin"):
-        host, port = _host_port(rest, spec)
+        host, port = host_port(rest, spec)
         return ms.TcpSource(host, port, server=scheme == "tcpin", limits=limits, signing_key=signing_key, **kw)
     if scheme == "serial":
         device, baud = _serial(rest, spec)

@@ -83,7 +83,7 @@ def _cmd_montecarlo(args) -> int:
     return EXIT_PASS if summary["verdict"] == "pass" else EXIT_FAIL
 
 
-def _signing_key(args):
+def signing_key(args):
     """The MAVLink signing key from ``--signing-key-file`` or the ``GSE_SIGNING_KEY`` environment variable (hex);
     never from a visible command-line argument, never printed."""
     import os
@@ -174,7 +174,7 @@ def _cmd_analyze(args) -> int:
     _check_ci_reports(args)
     recorded = recorded_config(path) if path.lower().endswith(".mcap") and not args.config else None
     config = _station_config(args, recorded)
-    source = open_input(path, config, _signing_key(args))
+    source = open_input(path, config, signing_key(args))
     import os
 
     size = os.path.getsize(path) if os.path.isfile(path) else 0
@@ -219,7 +219,7 @@ def _cmd_live(args) -> int:
     except OutputExistsError as e:
         raise UsageError(str(e)) from None
     try:
-        source = open_source(args.link, limits=config.limits(), signing_key=_signing_key(args))
+        source = open_source(args.link, limits=config.limits(), signing_key=signing_key(args))
     except SourceError as e:
         raise UsageError(str(e)) from None
     try:
@@ -256,7 +256,8 @@ def _cmd_live(args) -> int:
     return _ci_reports(args, res, "live")
 
 
-def _speed(text: str) -> float:
+def parse_speed(text: str) -> float:
+    """``--speed``'s argument type: a factor > 0 of real time, or ``max`` (infinity)."""
     import math
 
     if text.lower() == "max":
@@ -279,7 +280,7 @@ def _cmd_replay(args) -> int:
 
     target = args.target
     _check_ci_reports(args)
-    key = _signing_key(args)
+    key = signing_key(args)
     if target.lower().endswith(".mcap"):
         from replay.logreplay import replay_log
 
@@ -358,7 +359,7 @@ def _hil_stimulus(args, source, on_item):
         on_item(station, item)
 
     stim = Stimulator(scn, source.send, source.transport, seed=args.seed if args.seed is not None else scn.seed,
-                      pacer=pacer, signing_key=_signing_key(args), offset_us=lambda: offset[0],
+                      pacer=pacer, signing_key=signing_key(args), offset_us=lambda: offset[0],
                       can_send=has_peer(source))
     stim.start()
     return stim, learn
@@ -456,14 +457,14 @@ def build_parser() -> argparse.ArgumentParser:
         "not. LOG.mcap: decode the log's raw packets again, re-run reference and monitor with the recorded "
         "configuration, and compare with the recorded verdict and reference estimates; exit 0 when it passes and "
         "reproduces the log, 1 otherwise.",
-        epilog=f"Bundled scenarios: {', '.join(_bundled())}.\nExamples: gse replay --out out/demo   |   "
+        epilog=f"Bundled scenarios: {', '.join(bundled_names())}.\nExamples: gse replay --out out/demo   |   "
         "gse replay gyro_stuck --link can --out out/stuck   |   gse replay out/demo/run.mcap --out out/check",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     rp.add_argument("target", nargs="?", default=DEFAULT_SCENARIO,
                     help=f"scenario (path or bundled name) or a .mcap log (default: {DEFAULT_SCENARIO})")
     rp.add_argument("--link", choices=("udp", "tcp", "serial", "can"), default="udp", help="link (default udp)")
-    rp.add_argument("--speed", type=_speed, default=_speed("max"),
+    rp.add_argument("--speed", type=parse_speed, default=parse_speed("max"),
                     help="payload time per wall time: a number (1 = real time) or 'max' (default)")
     rp.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     rp.add_argument("--foxglove", metavar="[HOST:]PORT", help=FOXGLOVE_HELP)
@@ -475,7 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _bundled() -> list[str]:
+def bundled_names() -> list[str]:
+    """The bundled scenarios' names for help texts ([] if they cannot be listed)."""
     try:
         from replay.scenario import bundled_scenarios
 

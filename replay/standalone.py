@@ -44,7 +44,7 @@ LINK_HELP = ("udpout:HOST:PORT | udpin:HOST:PORT | tcp:HOST:PORT | tcpin:HOST:PO
 def open_payload_end(spec: str):
     """The payload's end of the link ``spec`` names: (endpoint for PayloadRunner, the Source under it, listening).
     Raises SourceError (one line) for a form a payload cannot speak or a link that cannot be opened."""
-    from decoders.links import _host_port, open_source
+    from decoders.links import host_port, open_source
 
     scheme, sep, rest = spec.strip().partition(":")
     scheme = scheme.lower()
@@ -52,7 +52,7 @@ def open_payload_end(spec: str):
         raise SourceError(f"unknown payload link {spec!r}; expected {LINK_HELP}")
     if scheme in ("udpout", "udpin"):
         # Item by item (replay's payload end): the station's batch source would compile its kernels here.
-        host, port = _host_port(rest, spec)
+        host, port = host_port(rest, spec)
         source = UdpSource(host, port, listen=scheme == "udpin")
         return SourceEndpoint(source), source, scheme == "udpin"
     source = open_source(spec)  # tcp, tcpin, serial, can: the station's own classes, which can also send
@@ -174,7 +174,7 @@ def simulate_standalone(scn: Scenario, link: str, *, speed: float = 1.0, seed: i
 def _cmd_simulate(args) -> int:
     # Usage errors are printed here (one line, exit 2), not raised to gse.cli.main: run as ``python -m gse.cli``
     # that module is __main__, whose UsageError is another class than gse.cli's.
-    from gse.cli import UsageError, _signing_key
+    from gse.cli import UsageError, signing_key
 
     from .scenario import ScenarioError, load_scenario
 
@@ -184,7 +184,7 @@ def _cmd_simulate(args) -> int:
 
     try:
         scn = load_scenario(args.scenario)
-        key = _signing_key(args)
+        key = signing_key(args)
     except (ScenarioError, OSError, UsageError) as e:
         return usage(str(e))
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
@@ -214,7 +214,7 @@ def add_parser(sub) -> None:
     """``gse simulate`` on the command line's subparsers (gse/cli.py)."""
     import argparse
 
-    from gse.cli import _bundled, _speed
+    from gse.cli import bundled_names, parse_speed
 
     sp = sub.add_parser(
         "simulate",
@@ -228,14 +228,14 @@ def add_parser(sub) -> None:
         "on bad usage.",
         epilog=f"Links: {LINK_HELP}\n  udpin:/tcpin: listen and send once a ground station has been heard or has "
         "connected;\n  listening sockets bind 127.0.0.1 unless you name another address.\n"
-        f"Bundled scenarios: {', '.join(_bundled())}.\n"
+        f"Bundled scenarios: {', '.join(bundled_names())}.\n"
         "Example (two terminals):  gse live udpin:127.0.0.1:14550 --stimulus static --out out/bench\n"
         "                          gse simulate static --link udpout:127.0.0.1:14550",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sp.add_argument("scenario", help="scenario file or bundled name")
     sp.add_argument("--link", required=True, metavar="LINK", help="the payload's end of the link (below)")
-    sp.add_argument("--speed", type=_speed, default=1.0,
+    sp.add_argument("--speed", type=parse_speed, default=1.0,
                     help="payload time per wall time: a number (default 1 = real time, as the hardware) or 'max'")
     sp.add_argument("--seed", type=int, default=None, help="seed of the payload's sensor noise (default: the "
                     "scenario's)")
