@@ -456,6 +456,8 @@ class Station:
                 "late": ch.reorder.late,
                 "duplicate": ch.reorder.duplicate,
                 "invalid_estimates": ch.invalid_estimates,
+                # the parity residual's tracked offset (v·b of the four sensor biases) at the end: gse campaign's trend
+                "parity_offset_dps": ch.monitor.summary()["parity_offset_dps"],
             }
         flags += [{"name": f.name, "raised_s": f.raised_s, "cleared_s": f.cleared_s, "evidence": f.evidence,
                    "system_id": sid} for sid, f in self.silences]
