@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
-from .can import _DECODE, _SAMPLE_NAME, NODE_MASK, count_error_frame, load_database
+from .can import NODE_MASK, SAMPLE_NAME, count_error_frame, load_database
+from .can_files import FILE_SUFFIXES, READERS, ends_cut, open_reader
 from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus,
                       fast_constructor)
 from .source import CanFrame, Received, Source, SourceError
@@ -469,7 +470,7 @@ class _MsgType:
         self.layout = MessageLayout(message)
         self.name = message.name
         self.length = message.length
-        self.type_name = _SAMPLE_NAME[message.name]
+        self.type_name = SAMPLE_NAME[message.name]
         self.is_est = message.name == "GSE_ESTIMATE"
         fields, self.has_time = _CHECKED[message.name]
         cols, _, _ = self.layout.decode(np.zeros((1, self.length), dtype=np.uint8))
@@ -617,7 +618,7 @@ class BulkCanDecoder:
         self.db = database or load_database()
         self.stats = LinkStats()
         self.validator = Validator(limits or Limits())
-        msgs = [m for m in self.db.messages if m.name in _DECODE]
+        msgs = [m for m in self.db.messages if m.name in SAMPLE_NAME]
         self._types = [_MsgType(i, m) for i, m in enumerate(msgs)]
         self._base = {m.frame_id: i for i, m in enumerate(msgs)}
         self._bases = np.array(sorted(self._base), dtype=np.int64)
@@ -1078,14 +1079,12 @@ class BulkCanFileSource(Source):
     def __init__(self, path: str | Path, limits=None, *, database=None, block_bytes: int = BLOCK_BYTES,
                  block_frames: int = BLOCK_FRAMES) -> None:
         super().__init__()
-        from .can_sources import _READERS, FILE_SUFFIXES
-
         self.block_bytes = max(1, int(block_bytes))
         self.block_frames = max(1, int(block_frames))
 
         self.path = Path(path)
         suffix = self.path.suffix.lower()
-        if suffix not in _READERS:
+        if suffix not in READERS:
             raise SourceError(f"{path}: not a CAN log (expected {', '.join(FILE_SUFFIXES)})")
         if not self.path.is_file():
             raise SourceError(f"{path}: no such file")
@@ -1099,8 +1098,7 @@ class BulkCanFileSource(Source):
             if suffix == ".log" and _ascii_locale() and _plain_ascii(self.path):
                 self._file = open(self.path, "rb")  # noqa: SIM115 - closed by close()
             else:
-                kw = {"relative_timestamp": False} if suffix == ".asc" else {}
-                self._reader = _READERS[suffix](str(self.path), **kw)
+                self._reader = open_reader(self.path)
                 self._it = iter(self._reader)
         except Exception as e:  # noqa: BLE001 - python-can raises many kinds on a bad header
             raise SourceError(f"{path}: cannot read CAN log: {e}") from None
@@ -1194,8 +1192,6 @@ class BulkCanFileSource(Source):
         # lines python-can reads itself, one by one, in order
         st_l, ok_l, big_l, rx_l = status.tolist(), ok_ts.tolist(), big.tolist(), rx_a.tolist()
         ids_l, ext_l, fd_l, brs_l, dlen_l = ids_a.tolist(), ext.tolist(), fd.tolist(), brs.tolist(), dlen.tolist()
-        from .can_sources import _READERS
-
         for li, code in enumerate(st_l):
             if code == _LINE_FRAME:
                 if not ok_l[li]:
@@ -1211,7 +1207,7 @@ class BulkCanFileSource(Source):
                     self._errors.append((int(round(float(ts[li]) * 1e9)), ERROR_FRAME))
             elif code == _LINE_OTHER:
                 try:
-                    msgs = list(_READERS[".log"](io.StringIO(buf[starts[li]:ends[li] + 1].decode("ascii"))))
+                    msgs = list(READERS[".log"](io.StringIO(buf[starts[li]:ends[li] + 1].decode("ascii"))))
                 except Exception as e:  # noqa: BLE001 - the reference ends the file at this line
                     self._fail = f"{self.path}: {type(e).__name__}: {e}"
                     events.append(_EV_FAIL)
@@ -1285,8 +1281,6 @@ class BulkCanFileSource(Source):
         return None
 
     def _finish(self) -> None:
-        from .can_sources import ends_cut
-
         self.truncated = self.error is not None or ends_cut(self.path, self._reader)
         self.decoder.flush()
         self.close()
@@ -1299,12 +1293,3 @@ class BulkCanFileSource(Source):
             if self._reader is not None:
                 self._reader.stop()
         super().close()
-
-
-def open_bulk_can_file(path: str | Path, limits=None) -> Source:
-    """``BulkCanFileSource`` when the bulk decoder supports the payload DBC, else the reference ``CanFileSource``."""
-    if supports():
-        return BulkCanFileSource(path, limits)
-    from .can_sources import CanFileSource
-
-    return CanFileSource(path, limits)

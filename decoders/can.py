@@ -186,12 +186,13 @@ class _Stream:
         self.build = _DECODE[message.name]  # None: GSE_ESTIMATE, two parts
         self.node = arb_id & NODE_MASK
         self.key = f"can:0x{arb_id:08X}"
-        self.type_name = _SAMPLE_NAME[message.name]
+        self.type_name = SAMPLE_NAME[message.name]
         self.last_seq = None
         self.pending = None  # (seq, part-0 signals) of GSE_ESTIMATE
 
 
-_SAMPLE_NAME = {name: t.__name__ for t, (name, _) in _ENCODE.items()}
+#: DBC message name -> the name of the sample type it carries, for every message the decoder takes.
+SAMPLE_NAME = {name: t.__name__ for t, (name, _) in _ENCODE.items()}
 
 
 def count_error_frame(st: LinkStats, frame: CanFrame) -> None:

@@ -17,82 +17,17 @@ frames count as ``malformed`` (the payload protocol uses none) and are skipped.
 
 from __future__ import annotations
 
-import os
-import struct
 import math
 import time
 from pathlib import Path
 
 import can
-from can.io.blf import BLFParseError
 
 from .can import CanDecoder
+from .can_files import FILE_SUFFIXES, READERS, WRITERS, ends_cut, open_reader
 from .source import CanFrame, Received, Source, SourceError
 
-FILE_SUFFIXES = (".log", ".asc", ".blf")
 _DAY_NS = 86_400 * 10**9
-
-
-
-def _undersized_object(data: bytes) -> int | None:
-    """Offset of the first BLF object in ``data`` whose size is below its 16-byte base header, else ``None``.
-
-    Walks the object chain as python-can's ``BLFReader._parse_data`` does (next ``LOBJ`` within 8 bytes of padding).
-    """
-    pos, end = 0, len(data)
-    while True:
-        i = data.find(b"LOBJ", pos, pos + 8)
-        if i < 0 or i + 16 > end:
-            return None  # the end of the container (or a parse error python-can reports itself)
-        size = struct.unpack_from("<L", data, i + 8)[0]
-        if size < 16:
-            return i
-        pos = i + size
-        if pos > end:
-            return None  # continues in the next container
-
-
-class _GuardedBLFReader(can.BLFReader):
-    """python-can's BLFReader that stops with BLFParseError at an object smaller than its header.
-
-    python-can 4.x loops for ever on such an object when its header version is unknown (``pos = pos + 0``); a
-    corrupt file must end the file, not hang the station.
-    """
-
-    def _parse_data(self, data: bytes):
-        bad = _undersized_object(data)
-        if bad is None:
-            yield from super()._parse_data(data)
-            return
-        yield from super()._parse_data(data[:bad])
-        raise BLFParseError(f"BLF object of size < 16 bytes at container offset {bad}")
-
-
-_READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": _GuardedBLFReader}
-_WRITERS = {".log": can.CanutilsLogWriter, ".asc": can.ASCWriter, ".blf": can.BLFWriter}
-
-
-def ends_cut(path: Path, reader=None) -> bool:
-    """True if the CAN log ``path`` ends in the middle of a record, as far as its format (and python-can's reader,
-    ``reader``, after reading it) tell: a ``.log`` whose last line has no newline; an ``.asc`` whose last line is
-    not its closing ``End TriggerBlock``; a ``.blf`` shorter than its header's file size, or whose last object
-    python-can's reader was left holding only a part of."""
-    suffix = path.suffix.lower()
-    try:
-        size = os.path.getsize(path)
-        with open(path, "rb") as f:
-            f.seek(max(0, size - 256))
-            end = f.read()
-    except OSError:
-        return False
-    if suffix == ".log":
-        return bool(end) and not end.endswith(b"\n")
-    if suffix == ".asc":
-        lines = end.rstrip().splitlines()
-        return not lines or lines[-1].strip().lower() != b"end triggerblock"
-    if suffix == ".blf" and reader is not None:
-        return size < getattr(reader, "file_size", 0) or bool(getattr(reader, "_tail", b""))
-    return False
 
 
 def to_message(frame: CanFrame, rx_time_ns: int | None = None) -> can.Message:
@@ -189,13 +124,12 @@ class CanFileSource(_CanSource):
         super().__init__(limits)
         self.path = Path(path)
         suffix = self.path.suffix.lower()
-        if suffix not in _READERS:
+        if suffix not in READERS:
             raise SourceError(f"{path}: not a CAN log (expected {', '.join(FILE_SUFFIXES)})")
         if not self.path.is_file():
             raise SourceError(f"{path}: no such file")
         try:
-            kw = {"relative_timestamp": False} if suffix == ".asc" else {}
-            self._reader = _READERS[suffix](str(self.path), **kw)
+            self._reader = open_reader(self.path)
             self._it = iter(self._reader)
         except Exception as e:  # noqa: BLE001 - python-can raises many kinds on a bad header
             raise SourceError(f"{path}: cannot read CAN log: {e}") from None
@@ -278,9 +212,10 @@ def open_can_source(spec: str, *, limits=None, **kw) -> Source:
         if kw:
             raise SourceError(f"{path}: unexpected options for a CAN file: {', '.join(sorted(kw))}")
         if path.lower().endswith(".log"):  # CanFileSource's bulk twin: same items and stats (test_bulk_can.py)
-            from .bulk_can import open_bulk_can_file
+            from .bulk_can import BulkCanFileSource, supports
 
-            return open_bulk_can_file(path, limits)
+            if supports():  # the bulk decoder takes the payload DBC (else the reference reads it)
+                return BulkCanFileSource(path, limits)
         return CanFileSource(path, limits)
     if spec[:4].lower() != "can:":
         raise SourceError(f"bad CAN spec {spec!r}: expected can:<interface>:<channel> or a .log/.asc/.blf file")
@@ -296,11 +231,11 @@ class CanFileWriter:
     def __init__(self, path: str | Path, channel: str | int | None = None) -> None:
         self.path = Path(path)
         suffix = self.path.suffix.lower()
-        if suffix not in _WRITERS:
+        if suffix not in WRITERS:
             raise SourceError(f"{path}: not a CAN log name (expected {', '.join(FILE_SUFFIXES)})")
         kw = {} if channel is None else {"channel": channel}
         try:
-            self._writer = _WRITERS[suffix](str(self.path), **kw)
+            self._writer = WRITERS[suffix](str(self.path), **kw)
         except OSError as e:
             raise SourceError(f"{path}: cannot write: {e.strerror or e}") from None
 
