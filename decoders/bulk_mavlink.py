@@ -366,7 +366,7 @@ def _record_len(buf, p, n, eof, has_last, last_us, step_mag, step_neg):
 
 
 @njit(**_JIT)
-def _segment_tlog(buf, eof, pos, gq, has_last, last_us, step_mag, step_neg, s_start, s_end, s_time, s_kind):
+def segment_tlog(buf, eof, pos, gq, has_last, last_us, step_mag, step_neg, s_start, s_end, s_time, s_kind):
     """Cut ``buf`` from ``pos`` into the items ``TlogSource.read`` yields: a record (kind 1: its packet, time = its
     time stamp) or a garbage run up to the next plausible record (kind 0, time = the last record's or 0). ``gq >= 0``:
     a garbage run starts at ``pos`` and its record search resumes at ``gq``. Stops where a decision would need bytes
@@ -535,7 +535,8 @@ def _sample_makers() -> dict:
     return out
 
 
-_SAMPLE_OF = _sample_makers()
+#: Message id -> (sample type, fast constructor, column readers): what ``samples_of`` builds samples with.
+SAMPLE_MAKERS = _sample_makers()
 
 
 def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
@@ -546,7 +547,7 @@ def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
     if paused:  # no cycles are made here; a collection every 700 new tuples would cost ~40 % of the conversion
         gc.disable()
     try:
-        for mid, (cls, make, readers) in _SAMPLE_OF.items():
+        for mid, (cls, make, readers) in SAMPLE_MAKERS.items():
             idx = np.flatnonzero((tab.msgid == mid) & accepted)
             if not len(idx):
                 continue
@@ -561,7 +562,7 @@ def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
     return out
 
 
-class _FrameState:
+class FrameState:
     """What carries from one buffer to the next: signing state (a ``MavlinkDecoder``, whose ``_check_signature``
     decides), the last sequence number per (sysid, compid), the validator."""
 
@@ -592,7 +593,7 @@ class _FrameState:
         return accepted, reasons, gaps
 
 
-def _validate(st: LinkStats, check, fs: list, sysids: list, lo: int, hi: int, out: list) -> None:
+def validate_frames(st: LinkStats, check, fs: list, sysids: list, lo: int, hi: int, out: list) -> None:
     """Rule 5's validation for frames ``lo..hi-1`` in order, exactly as ``MavlinkDecoder._scan`` counts it."""
     counts = st.counts
     for f in range(lo, hi):
@@ -605,10 +606,10 @@ def _validate(st: LinkStats, check, fs: list, sysids: list, lo: int, hi: int, ou
             counts[name] += 1
             out.append(s)
         else:
-            _reject(st, name, sysids[f], s, reason)
+            count_rejected(st, name, sysids[f], s, reason)
 
 
-def _reject(st: LinkStats, name: str, sysid: int, s, reason: str) -> None:
+def count_rejected(st: LinkStats, name: str, sysid: int, s, reason: str) -> None:
     """Count a sample the validator rejected, as ``MavlinkDecoder._scan`` does (``sysid``: the frame's)."""
     st.rejected[reason] += 1
     st.rejected_by_source["%s/%d" % (name, sysid)] += 1
@@ -623,7 +624,7 @@ class BulkMavlinkDecoder:
         self._ref = MavlinkDecoder(limits, signing_key, validator=validator)  # signing state and the validator
         self.stats = self._ref.stats
         self.validator = self._ref.validator
-        self._state = _FrameState(self._ref)
+        self._state = FrameState(self._ref)
         self._buf = b""
 
     def __repr__(self) -> str:  # never show the key
@@ -661,7 +662,7 @@ class BulkMavlinkDecoder:
             st.signing.update(reasons)
         _count_gaps(st, tab, gaps)
         out: list = []
-        _validate(st, self.validator.check, samples_of(arr, tab, accepted), tab.sysid.tolist(), 0, len(tab), out)
+        validate_frames(st, self.validator.check, samples_of(arr, tab, accepted), tab.sysid.tolist(), 0, len(tab), out)
         self._buf = buf[pos:]
         st.bytes_pending = len(self._buf)
         return out
@@ -684,6 +685,6 @@ def warm_up() -> None:
     dec.flush()
     rec = np.frombuffer(b"\0" * 7 + b"\1" + pkt, np.uint8)
     one = np.zeros(4, np.int64)
-    _segment_tlog(rec, True, 0, -1, False, np.uint64(0), np.uint64(1), False, one, one.copy(),
+    segment_tlog(rec, True, 0, -1, False, np.uint64(0), np.uint64(1), False, one, one.copy(),
                   np.zeros(4, np.uint64), np.zeros(4, np.uint8))
     samples_of(np.frombuffer(pkt, np.uint8), scan_frames(pkt), np.ones(1, np.bool_))

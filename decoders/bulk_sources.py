@@ -24,11 +24,11 @@ import time
 
 import numpy as np
 
-from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, TLOG_LOOKAHEAD, _SAMPLE_OF, BulkMavlinkDecoder, _FrameState,
-                           _reject, _segment_tlog, _validate, payload_records, samples_of, scan_segments,
-                           scan_stream)
-from .mavlink_sources import (_CHUNK, _OVFL_SPACE, TlogSource, UdpSource, _wait_readable, kernel_drops,
-                              tlog_cut_record)
+from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, SAMPLE_MAKERS, TLOG_LOOKAHEAD, BulkMavlinkDecoder, FrameState,
+                           count_rejected, payload_records, samples_of, scan_segments, scan_stream, segment_tlog,
+                           validate_frames)
+from .mavlink_sources import (READ_SIZE, RXQ_OVFL_SPACE, TlogSource, UdpSource, kernel_drops, tlog_cut_record,
+                              wait_readable)
 from .samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 from .source import Received
 
@@ -38,7 +38,7 @@ MAX_DATAGRAMS = 4096
 _NS_LIMIT = np.uint64(1 << 63)
 
 
-class _Batched:
+class Batched:
     """What the bulk sources share: one decoded batch, handed out item by item (``read``) or whole
     (``next_block``, ``commit_block``). A subclass fills the batch with ``_take`` and reads more with
     ``_next_batch``."""
@@ -140,7 +140,7 @@ class _Batched:
                 for stream, g in self._gapped.get(k, ()):
                     st.lost_by_stream[stream] += g
             fs = self._fs if self._fs is not None else self._samples()
-            if f1 - f0 == 1:  # one frame (the loop of _validate, inlined)
+            if f1 - f0 == 1:  # one frame (the loop of validate_frames, inlined)
                 s = fs[f0]
                 if s is not None:
                     reason = self._check(s)
@@ -148,9 +148,9 @@ class _Batched:
                         st.counts[type(s).__name__] += 1
                         out.append(s)
                     else:
-                        _reject(st, type(s).__name__, self._fsys[f0], s, reason)
+                        count_rejected(st, type(s).__name__, self._fsys[f0], s, reason)
             else:
-                _validate(st, self._check, fs, self._fsys, f0, f1, out)
+                validate_frames(st, self._check, fs, self._fsys, f0, f1, out)
         self._advance(k)
         return Received(self._rx[k] * self._rx_mul, "mavlink", self._data[self._starts[k]:self._ends[k]], out)
 
@@ -216,7 +216,7 @@ class _Batched:
         self._k = end
 
 
-class BulkTlogSource(_Batched, TlogSource):
+class BulkTlogSource(Batched, TlogSource):
     """A ``.tlog`` file, item for item like ``TlogSource`` (same arguments, same items and stats), decoded a block at
     a time. ``block_size``: bytes read per block."""
 
@@ -226,7 +226,7 @@ class BulkTlogSource(_Batched, TlogSource):
                  block_size: int = DEFAULT_BLOCK) -> None:
         super().__init__(path, limits=limits, signing_key=signing_key, max_step_s=max_step_s)
         self._block = max(int(block_size), TLOG_LOOKAHEAD)
-        self._state = _FrameState(self.decoder)
+        self._state = FrameState(self.decoder)
         self._check = self.decoder.validator.check
         self._data = b""
         self._arr = np.frombuffer(self._data, np.uint8)
@@ -248,7 +248,7 @@ class BulkTlogSource(_Batched, TlogSource):
             cap = avail // 8 + 3  # records take >= 16 bytes, garbage runs lie between records
             s_start, s_end = np.empty(cap, np.int64), np.empty(cap, np.int64)
             s_time, s_kind = np.empty(cap, np.uint64), np.empty(cap, np.uint8)
-            ni, pos, gq, has_last, last, done = _segment_tlog(
+            ni, pos, gq, has_last, last, done = segment_tlog(
                 self._arr, self._eof, self._dpos, self._gq, self._has_last, np.uint64(self._last), self._step_mag,
                 self._step_neg, s_start, s_end, s_time, s_kind)
             self._dpos, self._gq, self._has_last, self._last = int(pos), int(gq), bool(has_last), int(last)
@@ -301,7 +301,7 @@ class BulkTlogSource(_Batched, TlogSource):
                     for stream, g in self._gapped[i]:
                         st.lost_by_stream[stream] += g
             out: list = []
-            _validate(st, self._check, self._samples(), self._fsys, f0, self._f1[last], out)
+            validate_frames(st, self._check, self._samples(), self._fsys, f0, self._f1[last], out)
             self._advance(last)
             self._k = self._ni
             yield out
@@ -314,7 +314,7 @@ class BulkTlogSource(_Batched, TlogSource):
         return out
 
 
-class _StreamBatched(_Batched):
+class StreamBatched(Batched):
     """Raw units decoded as one MAVLink stream, a batch at a time: ``decoder`` (a ``BulkMavlinkDecoder``) holds the
     bytes of an incomplete frame from one batch to the next."""
 
@@ -338,7 +338,7 @@ class _StreamBatched(_Batched):
         dec._buf = data[int(consumed[-1]):]
 
 
-class BulkUdpSource(_StreamBatched, UdpSource):
+class BulkUdpSource(StreamBatched, UdpSource):
     """``udpin:`` / ``udpout:`` like ``UdpSource`` (same arguments, same items and stats: one item per datagram,
     ``rx_time_ns`` the host clock when it was read, the kernel's drop count in ``stats.dropped``), received and
     decoded a batch at a time: every datagram already queued, up to ``block_size`` bytes or ``max_datagrams``."""
@@ -349,7 +349,7 @@ class BulkUdpSource(_StreamBatched, UdpSource):
         self.decoder = BulkMavlinkDecoder(limits, signing_key)  # the stream state between batches: held bytes
         self.stats = self.decoder.stats
         self._check = self.decoder.validator.check
-        self._block = max(int(block_size), _CHUNK)
+        self._block = max(int(block_size), READ_SIZE)
         self._max_units = max(1, int(max_datagrams))
         self._drop = []
 
@@ -362,9 +362,9 @@ class BulkUdpSource(_StreamBatched, UdpSource):
         recv, now = self.sock.recvmsg, time.time_ns
         while total < self._block and len(datas) < self._max_units:
             try:
-                data, anc, _flags, addr = recv(_CHUNK, _OVFL_SPACE)
+                data, anc, _flags, addr = recv(READ_SIZE, RXQ_OVFL_SPACE)
             except BlockingIOError:
-                if datas or not _wait_readable(self.sock, timeout):
+                if datas or not wait_readable(self.sock, timeout):
                     break
                 timeout = 0
                 continue
@@ -401,7 +401,7 @@ KIND_OF_MSG = {}
 for _cls, _code in ((GyroSample, 0), (AcsAttitude, 1), (OnboardEstimate, 2), (PayloadStatus, 3)):
     KIND_OF_MSG[next(m for m, lay in LAYOUTS.items() if lay.name == SAMPLE_FIELDS[_cls][0])] = _code
 #: Message ids that give a sample.
-_SAMPLE_MSGS = np.array(sorted(_SAMPLE_OF), np.int64)
+_SAMPLE_MSGS = np.array(sorted(SAMPLE_MAKERS), np.int64)
 
 
 #: ``SampleBlock.kind`` of an item that carries no sample (only frames without one — a heartbeat —, garbage, part of
@@ -420,7 +420,7 @@ class SampleBlock:
     ``crc`` (``malformed`` does not change inside a batch). ``signed``: the link checks signatures (items carry
     signing outcomes the block station does not model)."""
 
-    def __init__(self, src: _Batched) -> None:
+    def __init__(self, src: Batched) -> None:
         self.source = src
         n = self.n = src._ni
         tab = src._tab

@@ -24,7 +24,8 @@ from .mavlink import IFLAG_SIGNED, SIGNATURE_LEN, STX_V1, STX_V2, MavlinkDecoder
 from .source import Received, Source, SourceError
 
 DEFAULT_HOST = "127.0.0.1"
-_CHUNK = 65536
+#: Bytes one read of a link asks for: a stream chunk, or any UDP datagram whole.
+READ_SIZE = 65536
 _LOOKAHEAD = 8 + 280 + 8 + 10 + 14  # a record, the next record's header: what a record decision looks at
 #: Requested receive buffer of a UDP socket, bytes.
 UDP_RCVBUF = 8 << 20
@@ -51,7 +52,9 @@ class MavlinkSource(Source):
         raise SourceError("%s cannot send" % type(self).__name__)
 
 
-def _wait_readable(fileobj, timeout: float | None) -> bool:
+def wait_readable(fileobj, timeout: float | None) -> bool:
+    """True once ``fileobj`` (a socket, a file descriptor) has something to read within ``timeout`` seconds (None:
+    wait); False on a time-out or when it was closed meanwhile."""
     try:
         r, _, _ = select.select([fileobj], [], [], timeout)
     except (OSError, ValueError):  # closed under our feet
@@ -60,7 +63,8 @@ def _wait_readable(fileobj, timeout: float | None) -> bool:
 
 
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
-_OVFL_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
+#: Ancillary-data space a ``recvmsg`` needs for the SO_RXQ_OVFL drop count (0 where there is none).
+RXQ_OVFL_SPACE = socket.CMSG_SPACE(4) if hasattr(socket, "CMSG_SPACE") else 0
 
 
 def kernel_drops(anc: list, current: int) -> int:
@@ -115,7 +119,7 @@ class UdpSource(MavlinkSource):
         try:  # the socket is non-blocking: a datagram already queued costs no select() call
             data, addr = self._recv()
         except BlockingIOError:
-            if not _wait_readable(self.sock, timeout):
+            if not wait_readable(self.sock, timeout):
                 return None
             try:
                 data, addr = self._recv()
@@ -132,11 +136,11 @@ class UdpSource(MavlinkSource):
     def _recv(self) -> tuple[bytes, tuple]:
         """One datagram and its sender; with SO_RXQ_OVFL, the kernel's drop count goes to ``stats.dropped``."""
         if self._ovfl:
-            data, anc, _flags, addr = self.sock.recvmsg(_CHUNK, _OVFL_SPACE)
+            data, anc, _flags, addr = self.sock.recvmsg(READ_SIZE, RXQ_OVFL_SPACE)
             if anc:
                 self.stats.dropped = kernel_drops(anc, self.stats.dropped)
             return data, addr
-        return self.sock.recvfrom(_CHUNK)
+        return self.sock.recvfrom(READ_SIZE)
 
     def send(self, data: bytes) -> None:
         if self.peer is None:
@@ -189,15 +193,15 @@ class TcpSource(MavlinkSource):
         if self._stopped:
             return None
         if self.conn is None:
-            if self.listener is None or not _wait_readable(self.listener, timeout):
+            if self.listener is None or not wait_readable(self.listener, timeout):
                 return None
             self.conn, _ = self.listener.accept()
             self.conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             timeout = 0
-        if not _wait_readable(self.conn, timeout):
+        if not wait_readable(self.conn, timeout):
             return None
         try:
-            data = self.conn.recv(_CHUNK)
+            data = self.conn.recv(READ_SIZE)
         except OSError:
             data = b""
         if not data:  # peer closed
@@ -242,7 +246,7 @@ class SerialSource(MavlinkSource):
         import serial
 
         try:
-            if not self.port.in_waiting and not _wait_readable(self.port.fileno(), timeout):
+            if not self.port.in_waiting and not wait_readable(self.port.fileno(), timeout):
                 return None
             data = self.port.read(max(1, self.port.in_waiting))
         except (serial.SerialException, OSError, TypeError, ValueError):

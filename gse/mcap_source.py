@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 
 from decoders.bulk_mavlink import BulkMavlinkDecoder
-from decoders.bulk_sources import DEFAULT_BLOCK, _StreamBatched
+from decoders.bulk_sources import DEFAULT_BLOCK, StreamBatched
 from decoders.can import CanDecoder
 from decoders.mavlink import MavlinkDecoder
 from decoders.source import Received, Source, SourceError
@@ -81,7 +81,7 @@ class McapRawSource(Source):
         return r
 
 
-class McapStreamSource(_StreamBatched, McapRawSource):
+class McapStreamSource(StreamBatched, McapRawSource):
     """The raw channel of a MAVLink log re-decoded a batch at a time (``block_size`` bytes or ``max_units`` raw
     units), as one stream: item for item what ``McapRawSource`` gives (same items, samples and stats, the held
     frame flushed at the end), and whole batches (``next_block``) for ``gse.block_station``."""
