@@ -30,7 +30,7 @@ from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstim
 
 from . import block_record as BR
 from . import kernel as K
-from .monitor import _compare_numbers
+from . import rules
 from .monitor_config import FLAG_NAMES
 from .pipeline import RX_TIME_LIMIT_NS, LinkSnapshot
 
@@ -39,10 +39,6 @@ _CLASSES = (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus)
 _KIND = {c: i for i, c in enumerate(_CLASSES)}
 _NAMES = tuple(c.__name__ for c in _CLASSES)
 _COUNT = ("gyro", "acs_attitude", "estimate", "status")
-_FLAG = {n: i for i, n in enumerate(FLAG_NAMES)}
-F_ATT, F_BIAS, F_COV, F_REF, F_GYRO, F_LINK, F_STALE = (_FLAG[n] for n in (
-    "ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH", "REFERENCE_INCONSISTENT", "GYRO_FAULT",
-    "LINK_DEGRADED", "STALE_DATA"))
 
 # Output templates (``out_tpl``): what each record is rendered from.
 T_RAW, T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS, T_REF, T_REF_POSE, T_METRICS, T_LINK = range(11)
@@ -50,30 +46,20 @@ TOPICS = ("/raw/mavlink", "/payload/gyro", "/payload/acs_attitude", "/payload/ac
           "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
           "/monitor/metrics", "/link/stats")
 
-# Integer state ``si`` (indices).
+# The station's and the reference's state in the kernel: integers ``si``, floats ``sf`` (indices). The monitor's
+# state is the monitor's own (``gse.rules`` records, passed as they are).
 (I_TIME, I_HAS_GC, I_GC, I_HAS_AC, I_AC, I_GUSED, I_AUSED, I_UPD, I_REJ, I_HAS_LNIS_R, I_LACC,
- I_OFF_N, I_HAS_LR, I_HAS_PAR, I_NIS_N, I_HAS_MNIS, I_LINK_N, I_HAS_SG, I_SG, I_HAS_SA, I_SA, I_HAS_SE, I_SE,
- I_T0, I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_HN0, I_HN1, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
- I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3,
- I_RUN0, I_RUN1, I_RUN2, I_RUN3) = range(51)
-NSI = 51
-# Float state ``sf``.
-(S_NISF, S_LNIS_R, S_OFF, S_PAR, S_CHI2, S_MNIS, S_H0SS, S_H0MAX, S_H1SS, S_H1MAX, S_LR0, S_LR1, S_LR2,
- S_LR3) = range(14)
-NSF = 14
-# Constants ``ci`` / ``cf``.
-(C_SID, C_G_EN, C_SKIP_SAT, C_OFF_NMAX, C_STUCK, C_STALE_EN, C_LIM_G, C_LIM_A, C_LIM_E, C_AC_EN, C_BC_EN,
- C_CC_EN, C_RC_EN, C_RC_W, C_RC_MAXREJ, C_LC_EN, C_LC_WIN, C_LC_MINP, C_LINK_PER, C_WINDOW, C_NBINS) = range(21)
-NCI = 21
-(D_INV_VAR, D_G_THR, D_V0, D_V1, D_V2, D_V3, D_AC_THR, D_AC_MIN, D_BC_THR, D_BC_MIN, D_CC_HI, D_RC_THR,
- D_LC_THR, D_LC_BADF, D_GATE, D_MAXSTEP, D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(22)
-NCF = 22
+ I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_HN0, I_HN1, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
+ I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(34)
+NSI = 34
+(S_NISF, S_LNIS_R, S_H0SS, S_H0MAX, S_H1SS, S_H1MAX) = range(6)
+NSF = 6
+# Constants ``ci`` / ``cf`` of the station, the validator and the reference (each set by ``_import``).
+(C_SID, C_LINK_PER, C_WINDOW, C_NBINS) = range(4)
+NCI = 4
+(D_GATE, D_MAXSTEP, D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(8)
+NCF = 8
 
-# Persistence state ``pi`` columns; ``pf`` is the peak.
-P_RAISED, P_RUNBAD, P_START, P_HELD, P_LAST, P_HASLAST, P_PERSIST, P_CLEAR = range(8)
-NONE = -1  # run_bad None / a bad=None evaluation
-
-LINK_CAP = 256
 HEAP_CAP = 1 << 14
 #: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again.
 RETRY = 32
@@ -82,34 +68,6 @@ RETRY = 32
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
         6: "late", 7: "gyro gap", 8: "gyro not ahead", 9: "ACS gap", 10: "flag transition", 11: "link window",
         12: "reorder heap full"}
-
-
-@njit(cache=True)
-def _pupdate(pi, pf, i, t, bad, value):
-    """``Persistence.update`` of flag ``i`` (bad: 1, 0, NONE); +1 raise, −1 clear, 0."""
-    if bad == NONE:
-        pi[i, P_HASLAST] = 0
-        return 0
-    if bad != pi[i, P_RUNBAD]:
-        pi[i, P_RUNBAD] = bad
-        pi[i, P_START] = t
-        pi[i, P_HELD] = 0
-        pf[i] = value
-    else:
-        if pi[i, P_HASLAST] and t > pi[i, P_LAST]:
-            pi[i, P_HELD] += t - pi[i, P_LAST]
-        if bad == 1 and value > pf[i]:
-            pf[i] = value
-    pi[i, P_LAST] = t
-    pi[i, P_HASLAST] = 1
-    if bad == 1:
-        if pi[i, P_RAISED] == 0 and pi[i, P_HELD] >= pi[i, P_PERSIST]:
-            pi[i, P_RAISED] = 1
-            return 1
-    elif pi[i, P_RAISED] != 0 and pi[i, P_HELD] >= pi[i, P_CLEAR]:
-        pi[i, P_RAISED] = 0
-        return -1
-    return 0
 
 
 @njit(cache=True)
@@ -135,10 +93,7 @@ def _counter_gap(si, has, cnt, bits):
     """``reference._gap`` for the counter kept at ``si[has]`` (flag) / ``si[has + 1]`` (value): True when samples
     are missing between the last value and ``cnt`` (a ``bits``-wide wrapping counter; a step back is no gap).
     Records ``cnt``."""
-    gap = False
-    if si[has]:
-        missing = (cnt - si[has + 1] - 1) & ((1 << bits) - 1)
-        gap = 0 < missing and missing < (1 << (bits - 1))
+    gap = si[has] != 0 and rules.missing_between(si[has + 1], cnt, bits) > 0
     si[has] = 1
     si[has + 1] = cnt
     return gap
@@ -198,7 +153,7 @@ def _finite_row(f, r, n):
 
 @njit(cache=True)
 def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
-               si, sf, ci, cf, pi, pf, hc, q, b, P, u, qdiag, pinv, nisw, nisok, linkq, heap, nheap,
+               si, sf, ci, cf, ms, fl, mc, hc, q, b, P, u, qdiag, pinv, nisw, linkq, heap, nheap,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
     """Items ``k0..k1-1`` of a block (rows ``nc + k`` of the row table; rows ``0..nc-1`` are the carried, not yet
     released samples, already in ``heap``). Returns ``(code, k, n_out, n_cmp, n_link, nheap)``: code 0 when
@@ -209,7 +164,7 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
     u_next = np.empty(3)
     qm = np.empty(4)
     R = np.empty((3, 3))
-    cmp_out = np.empty(24)
+    cmp_out = np.empty(25)
     sid = ci[C_SID]
     window = ci[C_WINDOW]
     for k in range(k0, k1):
@@ -319,51 +274,8 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 u[0], u[1], u[2] = u_next[0], u_next[1], u_next[2]
                 si[I_TIME] = th
                 si[I_GUSED] += 1
-                si[I_HAS_SG] = 1
-                si[I_SG] = th
-                if ci[C_G_EN]:
-                    r0, r1, r2, r3 = rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3]
-                    status = ri[h, 2]
-                    stuck = False
-                    ns = ci[C_STUCK]
-                    if ns:
-                        if si[I_HAS_LR] == 0:
-                            runs0 = runs1 = runs2 = runs3 = 1
-                        else:
-                            runs0 = si[I_RUN0] + 1 if r0 == sf[S_LR0] else 1
-                            runs1 = si[I_RUN1] + 1 if r1 == sf[S_LR1] else 1
-                            runs2 = si[I_RUN2] + 1 if r2 == sf[S_LR2] else 1
-                            runs3 = si[I_RUN3] + 1 if r3 == sf[S_LR3] else 1
-                        si[I_HAS_LR] = 1
-                        sf[S_LR0], sf[S_LR1], sf[S_LR2], sf[S_LR3] = r0, r1, r2, r3
-                        if status & 0x0F:
-                            if status & 1:
-                                runs0 = 0
-                            if status & 2:
-                                runs1 = 0
-                            if status & 4:
-                                runs2 = 0
-                            if status & 8:
-                                runs3 = 0
-                        si[I_RUN0], si[I_RUN1], si[I_RUN2], si[I_RUN3] = runs0, runs1, runs2, runs3
-                        stuck = max(max(runs0, runs1), max(runs2, runs3)) >= ns
-                    e = cf[D_V0] * r0 + cf[D_V1] * r1 + cf[D_V2] * r2 + cf[D_V3] * r3 - sf[S_OFF]
-                    chi2 = e * e * cf[D_INV_VAR]
-                    si[I_HAS_PAR] = 1
-                    sf[S_PAR] = e
-                    sf[S_CHI2] = chi2
-                    if ci[C_SKIP_SAT] and status & 0x0F:
-                        bad = 1 if stuck else NONE
-                    else:
-                        bad = 1 if (stuck or chi2 > cf[D_G_THR]) else 0
-                        if bad == 0 and pi[F_GYRO, P_RAISED] == 0 and pi[F_GYRO, P_RUNBAD] != 1:
-                            kk = si[I_OFF_N] + 1
-                            if kk <= ci[C_OFF_NMAX]:
-                                si[I_OFF_N] = kk
-                            sf[S_OFF] += e / si[I_OFF_N]
-                    if not (bad == 0 and pi[F_GYRO, P_RUNBAD] == 0 and pi[F_GYRO, P_RAISED] == 0):
-                        if _pupdate(pi, pf, F_GYRO, th, bad, chi2) != 0:
-                            return 10, k, m, ncmp, nlk, nheap
+                if rules.gyro_rule(ms, fl, mc, th, rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], ri[h, 2]) != 0:
+                    return 10, k, m, ncmp, nlk, nheap
             elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
                 if _counter_gap(si, I_HAS_AC, ri[h, 2], 16):
                     return 9, k, m, ncmp, nlk, nheap
@@ -389,93 +301,21 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 si[I_HAS_LNIS_R] = 1
                 sf[S_LNIS_R] = nis
                 si[I_LACC] = 1 if accepted else 0
-                if math.isfinite(nis):
-                    si[I_HAS_MNIS] = 1
-                    sf[S_MNIS] = nis
-                    w = ci[C_RC_W]
-                    nn = si[I_NIS_N]
-                    if nn == w:
-                        for j in range(w - 1):
-                            nisw[j] = nisw[j + 1]
-                            nisok[j] = nisok[j + 1]
-                        nn -= 1
-                    nisw[nn] = nis
-                    nisok[nn] = 1 if accepted else 0
-                    si[I_NIS_N] = nn + 1
-                if ci[C_RC_EN]:
-                    w = ci[C_RC_W]
-                    if si[I_NIS_N] == w:
-                        tot = 0.0
-                        rej = 0
-                        for j in range(w):
-                            tot += nisw[j]
-                            if nisok[j] == 0:
-                                rej += 1
-                        mean = tot / w
-                        bad = 1 if (mean > cf[D_RC_THR] or rej > ci[C_RC_MAXREJ]) else 0
-                        if _pupdate(pi, pf, F_REF, th, bad, mean) != 0:
-                            return 10, k, m, ncmp, nlk, nheap
-                si[I_HAS_SA] = 1
-                si[I_SA] = th
+                if rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted) != 0:
+                    return 10, k, m, ncmp, nlk, nheap
+                rules.acs_rule(ms, th)
             elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
                 if th > si[I_TIME]:
                     dtp = (th - si[I_TIME]) * 1e-6
                     if dtp > 0.0:
                         K.propagate(q, b, P, u, dtp, qdiag, cf[D_MAXSTEP])
                     si[I_TIME] = th
-                si[I_HAS_SE] = 1
-                si[I_SE] = th
-                _compare_numbers(rf[h, 0:4], rf[h, 4:7], rf[h, 7:28], q, b, P, cmp_out)
-                angle = cmp_out[0]
-                att_ok = cmp_out[5] != 0.0
-                bias_ok = cmp_out[11] != 0.0
-                att_d2 = cmp_out[4]
-                bias_d2 = cmp_out[10]
-                bnorm = cmp_out[9]
-                if ci[C_AC_EN]:
-                    if ri[h, 2] & EST_DIVERGED:
-                        bad = 1
-                    elif not att_ok:
-                        bad = NONE
-                    else:
-                        bad = 1 if (att_d2 > cf[D_AC_THR] and angle > cf[D_AC_MIN]) else 0
-                    if _pupdate(pi, pf, F_ATT, th, bad, att_d2 if (att_ok and att_d2 != 0.0) else 0.0) != 0:
-                        return 10, k, m, ncmp, nlk, nheap
-                if ci[C_BC_EN]:
-                    if not bias_ok:
-                        bad = NONE
-                    else:
-                        bad = 1 if (bias_d2 > cf[D_BC_THR] and bnorm > cf[D_BC_MIN]) else 0
-                    if _pupdate(pi, pf, F_BIAS, th, bad, bias_d2 if (bias_ok and bias_d2 != 0.0) else 0.0) != 0:
-                        return 10, k, m, ncmp, nlk, nheap
-                if ci[C_CC_EN]:
-                    hi = cf[D_CC_HI]
-                    lo = 1.0 / hi
-                    anynone = False
-                    for j in range(6):
-                        if cmp_out[18 + j] == 0.0:
-                            anynone = True
-                    if anynone:
-                        neg = False
-                        for j in (0, 6, 11, 15, 18, 20):
-                            if not rf[h, 7 + j] >= 0.0:
-                                neg = True
-                        bad = 1 if neg else NONE
-                        worst = math.inf if neg else 0.0
-                    else:
-                        rmax = cmp_out[12]
-                        rmin = cmp_out[12]
-                        for j in range(1, 6):
-                            x = cmp_out[12 + j]
-                            if x > rmax:
-                                rmax = x
-                            if x < rmin:
-                                rmin = x
-                        bad = 1 if (rmax > hi or rmin < lo) else 0
-                        inv = 1.0 / rmin if rmin > 0.0 else math.inf
-                        worst = rmax if rmax >= inv else inv
-                    if _pupdate(pi, pf, F_COV, th, bad, worst) != 0:
-                        return 10, k, m, ncmp, nlk, nheap
+                rules.comparison_numbers(rf[h, 0:4], rf[h, 4:7], rf[h, 7:28], q, b, P, cmp_out)
+                ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (ri[h, 2] & EST_DIVERGED) != 0, False)
+                if ra != 0 or rb != 0 or rc != 0:
+                    return 10, k, m, ncmp, nlk, nheap
+                angle, att_d2, bias_d2, bnorm = cmp_out[0], cmp_out[4], cmp_out[10], cmp_out[9]
+                att_ok, bias_ok = cmp_out[5] != 0.0, cmp_out[11] != 0.0
                 # the records: reference estimate (+ pose) and metrics, at the estimate's receive time
                 ci_ = cmp_i[ncmp]
                 cf_ = cmp_f[ncmp]
@@ -506,9 +346,10 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 cf_[35] = bias_d2 if bias_ok else np.nan
                 for j in range(6):
                     cf_[36 + j] = cmp_out[12 + j] if cmp_out[18 + j] != 0.0 else np.nan
-                cf_[42] = sf[S_MNIS] if si[I_HAS_MNIS] else np.nan
-                cf_[43] = sf[S_PAR] * r2d if si[I_HAS_PAR] else np.nan
-                cf_[44] = sf[S_CHI2] if si[I_HAS_PAR] else np.nan
+                mon = ms[0]
+                cf_[42] = mon.last_nis if mon.has_last_nis else np.nan
+                cf_[43] = mon.parity * r2d if mon.has_parity else np.nan
+                cf_[44] = mon.parity_chi2 if mon.has_parity else np.nan
                 pub_e = si[I_TIME] * 1000
                 for tp in (T_REF, T_REF_POSE):
                     out_tpl[m] = tp
@@ -528,52 +369,18 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
             if si[I_HAS_LT] == 0 or th > si[I_LT]:
                 si[I_HAS_LT] = 1
                 si[I_LT] = th
-            if ci[C_STALE_EN]:
-                t0 = si[I_T0]
-                sg = si[I_SG] if si[I_HAS_SG] else t0
-                sa = si[I_SA] if si[I_HAS_SA] else t0
-                se = si[I_SE] if si[I_HAS_SE] else t0
-                stale = th - sg > ci[C_LIM_G] or th - sa > ci[C_LIM_A] or th - se > ci[C_LIM_E]
-                if _pupdate(pi, pf, F_STALE, th, 1 if stale else 0, 1.0 if stale else 0.0) != 0:
-                    return 10, k, m, ncmp, nlk, nheap
+            if rules.stale_rule(ms, fl, mc, th) != 0:
+                return 10, k, m, ncmp, nlk, nheap
             if si[I_HAS_NL] == 0:
                 si[I_HAS_NL] = 1
                 si[I_NL] = th + ci[C_LINK_PER]
             elif th >= si[I_NL]:
                 si[I_NL] = th + ci[C_LINK_PER]
-                if ci[C_LC_EN]:
-                    n = si[I_LINK_N]
-                    if n >= LINK_CAP:
-                        return 11, k, m, ncmp, nlk, nheap
-                    linkq[n, 0] = th
-                    linkq[n, 1] = rlink[h, 0]
-                    linkq[n, 2] = rlink[h, 1]
-                    linkq[n, 3] = rlink[h, 2] + rlink[h, 3]
-                    n += 1
-                    horizon = th - ci[C_LC_WIN]
-                    drop = 0
-                    while n - drop >= 2 and linkq[drop + 1, 0] <= horizon:
-                        drop += 1
-                    if drop:
-                        for j in range(n - drop):
-                            for c in range(4):
-                                linkq[j, c] = linkq[j + drop, c]
-                        n -= drop
-                    si[I_LINK_N] = n
-                    if n >= 2:
-                        df = linkq[n - 1, 1] - linkq[0, 1]
-                        dl = linkq[n - 1, 2] - linkq[0, 2]
-                        db = linkq[n - 1, 3] - linkq[0, 3]
-                        expected = df + dl
-                        if expected < ci[C_LC_MINP]:
-                            bad = NONE
-                            loss = 0.0
-                        else:
-                            loss = dl / expected
-                            badf = db / expected
-                            bad = 1 if (loss > cf[D_LC_THR] or badf > cf[D_LC_BADF]) else 0
-                        if _pupdate(pi, pf, F_LINK, th, bad, loss) != 0:
-                            return 10, k, m, ncmp, nlk, nheap
+                if ms[0].link_n >= linkq.shape[0]:
+                    return 11, k, m, ncmp, nlk, nheap
+                r_link, _ = rules.link_rule(ms, fl, mc, linkq, th, rlink[h, 0], rlink[h, 1], rlink[h, 2] + rlink[h, 3])
+                if r_link != 0:
+                    return 10, k, m, ncmp, nlk, nheap
                 lk[nlk, 0] = k
                 lk[nlk, 1] = th
                 out_tpl[m] = T_LINK
@@ -815,8 +622,8 @@ class BlockRunner:
             rs_run = rs.copy()
             code, k, m, ncmp, nlk, nheap = run_kernel(
                 k0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
-                s["si"], s["sf"], s["ci"], s["cf"], s["pi"], s["pf"], s["hc"], s["q"], s["b"], s["P"], s["u"],
-                s["qdiag"], s["pinv"], s["nisw"], s["nisok"], s["linkq"], s["heap"], s["nheap"],
+                s["si"], s["sf"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["hc"], s["q"], s["b"], s["P"],
+                s["u"], s["qdiag"], s["pinv"], s["nisw"], s["linkq"], s["heap"], s["nheap"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
             if code == 0:
                 break
@@ -847,9 +654,10 @@ class BlockRunner:
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
         f = ref.filter
         if (f is None or type(f) is not K.KernelMekf or ref.time_us is None or ref.excluded_gyro is not None
-                or mon._suspended or mon._t0 is None or len(mon._link) > LINK_CAP - 2 or ref.last_accepted is None):
+                or mon.suspended or not mon.state[0]["has_t0"] or ref.last_accepted is None):
             return None
-        self._raised = tuple(n for n in FLAG_NAMES if mon._p[n].raised)  # the metrics' "flags" in this run
+        raised = mon.raised
+        self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run
         h0, h1 = ch.diff_angle, ch.bias_diff
         if (h0.lo, h0.per_decade, h0.n_bins) != (h1.lo, h1.per_decade, h1.n_bins):
             return None
@@ -867,12 +675,7 @@ class BlockRunner:
         c_i = np.array([r[3] for r, _ in carried], np.int64).reshape(nc, 6)
         c_f = np.array([r[4] for r, _ in carried], np.float64).reshape(nc, 28)
         c_s = np.array([q for _, q in carried], np.int64)
-        cfg = mon.config
-        ac, bc, cc = mon._ac, mon._bc, mon._cc
-        rc, lc = cfg.reference_inconsistent, cfg.link_degraded
-        w = mon._nis.maxlen
         lim = self._validator.limits
-
         si = np.zeros(NSI, np.int64)
         sf = np.zeros(NSF, np.float64)
         si[I_TIME] = ref.time_us
@@ -886,30 +689,9 @@ class BlockRunner:
         if ref.last_nis is not None:
             si[I_HAS_LNIS_R], sf[S_LNIS_R] = 1, ref.last_nis
         si[I_LACC] = 1 if ref.last_accepted else 0
-        si[I_OFF_N], sf[S_OFF] = mon._off_n, mon._offset
-        si[I_RUN0:I_RUN3 + 1] = mon._runs
-        if mon._last_rates is not None:
-            si[I_HAS_LR] = 1
-            sf[S_LR0:S_LR3 + 1] = mon._last_rates
-        if mon._parity is not None:
-            si[I_HAS_PAR], sf[S_PAR], sf[S_CHI2] = 1, mon._parity, mon._parity_chi2
-        nisw = np.zeros(max(w, 1), np.float64)
-        nisok = np.zeros(max(w, 1), np.int64)
-        for j, (x, ok) in enumerate(mon._nis):
-            nisw[j], nisok[j] = x, 1 if ok else 0
-        si[I_NIS_N] = len(mon._nis)
-        if mon._last_nis is not None:
-            si[I_HAS_MNIS], sf[S_MNIS] = 1, mon._last_nis
-        linkq = np.zeros((LINK_CAP, 4), np.int64)
-        for j, snap in enumerate(mon._link):
-            linkq[j] = snap
-        si[I_LINK_N] = len(mon._link)
-        for has, at, v in ((I_HAS_SG, I_SG, mon._seen_gyro), (I_HAS_SA, I_SA, mon._seen_acs),
-                           (I_HAS_SE, I_SE, mon._seen_est), (I_HAS_LT, I_LT, ch.last_time_us),
-                           (I_HAS_NL, I_NL, ch.next_link_us)):
+        for has, at, v in ((I_HAS_LT, I_LT, ch.last_time_us), (I_HAS_NL, I_NL, ch.next_link_us)):
             if v is not None:
                 si[has], si[at] = 1, v
-        si[I_T0] = mon._t0
         hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
         si[I_HN0], si[I_HN1] = h0.n, h1.n
         sf[S_H0SS], sf[S_H0MAX], sf[S_H1SS], sf[S_H1MAX] = h0.sum_sq, h0.max, h1.sum_sq, h1.max
@@ -921,46 +703,25 @@ class BlockRunner:
                 si[I_HAS_V0 + 2 * c], si[I_V0 + 2 * c] = 1, last
 
         ci = np.zeros(NCI, np.int64)
-        ci[C_SID] = sid
-        ci[C_G_EN], ci[C_SKIP_SAT] = bool(mon._g_enabled), bool(mon._skip_sat)
-        ci[C_OFF_NMAX], ci[C_STUCK] = mon._off_nmax, mon._stuck_n or 0
-        ci[C_STALE_EN] = bool(mon._stale_enabled)
-        ci[C_LIM_G], ci[C_LIM_A], ci[C_LIM_E] = mon._stale_limit
-        ci[C_AC_EN], ci[C_BC_EN], ci[C_CC_EN] = bool(ac.enabled), bool(bc.enabled), bool(cc.enabled)
-        ci[C_RC_EN], ci[C_RC_W], ci[C_RC_MAXREJ] = bool(rc.enabled), w, rc.max_rejections
-        ci[C_LC_EN], ci[C_LC_WIN], ci[C_LC_MINP] = bool(lc.enabled), int(round(lc.window_s * 1e6)), lc.min_packets
-        ci[C_LINK_PER], ci[C_WINDOW], ci[C_NBINS] = station._link_period_us, station._window_us, h0.n_bins
+        ci[C_SID], ci[C_LINK_PER], ci[C_WINDOW], ci[C_NBINS] = sid, station._link_period_us, station._window_us, \
+            h0.n_bins
         cf = np.zeros(NCF, np.float64)
-        cf[D_INV_VAR], cf[D_G_THR] = mon._inv_var, mon._g_thr
-        cf[D_V0:D_V3 + 1] = mon._v
-        cf[D_AC_THR], cf[D_AC_MIN], cf[D_BC_THR], cf[D_BC_MIN] = ac.threshold, ac.min_diff, bc.threshold, bc.min_diff
-        cf[D_CC_HI], cf[D_RC_THR] = cc.threshold, rc.threshold
-        cf[D_LC_THR], cf[D_LC_BADF] = lc.threshold, lc.bad_fraction
         cf[D_GATE], cf[D_MAXSTEP] = f._gate, f.max_step_s
         cf[D_FS] = lim.gyro_full_scale_rad_s * (1.0 + 1e-6)
         cf[D_QTOL], cf[D_JUMP] = lim.quaternion_norm_tol, lim.max_time_jump_s * 1e6
         cf[D_HLO], cf[D_HPD], cf[D_R2D] = h0.lo, h0.per_decade, _R2D
-
-        pi = np.zeros((len(FLAG_NAMES), 8), np.int64)
-        pf = np.zeros(len(FLAG_NAMES), np.float64)
-        for i, name in enumerate(FLAG_NAMES):
-            p = mon._p[name]
-            pi[i] = (int(p.raised), NONE if p.run_bad is None else int(p.run_bad), p.run_start_us, p.held_us,
-                     p._last_us or 0, p._last_us is not None, p.persist_us, p.clear_us)
-            pf[i] = p.peak
         heap = np.zeros(HEAP_CAP, np.int64)
         heap[:nc] = np.arange(nc)  # sorted rows: a valid heap
-        return {"si": si, "sf": sf, "ci": ci, "cf": cf, "pi": pi, "pf": pf, "hc": hc,
+        return {"si": si, "sf": sf, "ci": ci, "cf": cf, "ms": mon.state, "fl": mon.flag_state,
+                "mc": mon.constants, "hc": hc,
                 "q": f._q0.copy(), "b": f._b0.copy(), "P": f._P0.copy(), "u": np.array(ref._u, np.float64),
-                "qdiag": f._qdiag, "pinv": np.ascontiguousarray(ref._pinv, np.float64), "nisw": nisw,
-                "nisok": nisok, "linkq": linkq, "heap": heap, "nheap": nc,
+                "qdiag": f._qdiag, "pinv": np.ascontiguousarray(ref._pinv, np.float64),
+                "nisw": mon.nis_window, "linkq": mon.link_window, "heap": heap, "nheap": nc,
                 "carry": (c_t, c_r, c_l, c_i, c_f, c_s), "sid": sid}
 
     # ---------------------------------------------------------------------------------------------- state out
     def _export(self, blk, k0, end, s, nheap, rt, rr, rs, rlink, ri, rf, cmp_i, cmp_f, nc) -> None:
         """Copy the kernel's state after items ``k0..end-1`` back into the station's objects and the source."""
-        from collections import deque
-
         station, src = self.station, self.source
         sid = s["sid"]
         ch = station.channels[sid]
@@ -979,30 +740,10 @@ class BlockRunner:
         ref.last_nis = sf[S_LNIS_R] if si[I_HAS_LNIS_R] else None
         ref.last_accepted = bool(si[I_LACC])
 
-        mon._off_n, mon._offset = si[I_OFF_N], sf[S_OFF]
-        mon._runs = si[I_RUN0:I_RUN3 + 1]
-        mon._last_rates = tuple(sf[S_LR0:S_LR3 + 1]) if si[I_HAS_LR] else None
-        if si[I_HAS_PAR]:
-            mon._parity, mon._parity_chi2 = sf[S_PAR], sf[S_CHI2]
-        w = mon._nis.maxlen
-        nisw, nisok = s["nisw"].tolist(), s["nisok"].tolist()
-        mon._nis = deque(((nisw[j], bool(nisok[j])) for j in range(si[I_NIS_N])), maxlen=w)
-        mon._last_nis = sf[S_MNIS] if si[I_HAS_MNIS] else None
-        mon._link = deque(tuple(r) for r in s["linkq"][:si[I_LINK_N]].tolist())
-        mon._seen_gyro = si[I_SG] if si[I_HAS_SG] else None
-        mon._seen_acs = si[I_SA] if si[I_HAS_SA] else None
-        mon._seen_est = si[I_SE] if si[I_HAS_SE] else None
-        mon._t0 = si[I_T0]
-        pi, pf = s["pi"].tolist(), s["pf"].tolist()
-        for i, name in enumerate(FLAG_NAMES):
-            p = mon._p[name]
-            row = pi[i]
-            p.raised = bool(row[P_RAISED])
-            p.run_bad = None if row[P_RUNBAD] == NONE else bool(row[P_RUNBAD])
-            p.run_start_us, p.held_us = row[P_START], row[P_HELD]
-            p._last_us = row[P_LAST] if row[P_HASLAST] else None
-            p.peak = pf[i]
-
+        mon.state[:] = s["ms"]  # the monitor's rule state, as the kernel left it
+        mon.flag_state[:] = s["fl"]
+        mon.nis_window[:] = s["nisw"]
+        mon.link_window[:] = s["linkq"]
         ch.last_time_us = si[I_LT] if si[I_HAS_LT] else None
         ch.next_link_us = si[I_NL] if si[I_HAS_NL] else None
         for h, hist in enumerate((ch.diff_angle, ch.bias_diff)):
@@ -1142,10 +883,14 @@ def warm_up() -> None:
 
 def warm_up_kernel() -> None:
     """Load (or compile) ``run_kernel``, on empty input (no item runs)."""
+    from .monitor import Monitor
+    from .monitor_config import MonitorConfig
+
+    mon = Monitor(MonitorConfig())
     i1, f1 = np.zeros(1, np.int64), np.zeros(1, np.float64)
     i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
-    run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, f1, i1, f1, i2, f1, i2, f1, f1, f2, f1, f1, f2,
-               f1, i1, i2, i1, 0, i1, i1, i1, i1, i2, f2, i2)
+    run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, f1, i1, f1, mon.state, mon.flag_state, mon.constants,
+               i2, f1, f1, f2, f1, f1, f2, mon.nis_window, mon.link_window, i1, 0, i1, i1, i1, i1, i2, f2, i2)
 
 
 def warm_up_parts() -> None:

@@ -18,18 +18,18 @@ attitude errors full-angle body-frame (docs/design.md §3, §7). Defaults and re
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate
 from decoders.stats import LinkStats
 
+from . import rules
 from .geometry import Geometry
 from .monitor_config import FLAG_NAMES, MonitorConfig
 from .reference import sym_from_upper
+from .rules import comparison_numbers
 
 _R2D = 180.0 / math.pi
 
@@ -86,135 +86,24 @@ class FlagRecord:
         return {"name": self.name, "raised_s": self.raised_s, "cleared_s": self.cleared_s, "evidence": self.evidence}
 
 
-class Persistence:
-    """Persistence and hysteresis of one flag, on payload time (integer µs).
-
-    ``update(t_us, bad)`` takes one evaluation of the flag's condition: ``True`` (violated), ``False`` (absent) or
-    ``None`` (not evaluated: suspended or not computable). Consecutive evaluations of the same kind form a run; the
-    run's ``held_us`` is the payload time from its first to its latest evaluation. The flag raises when a bad run has
-    held for ``persistence_us`` and clears when a good run has held for ``clear_us``. A ``None`` evaluation counts
-    neither way: it neither ends the run nor credits the time across it. Returns +1 on a raise, −1 on a clear, else 0.
-    """
-
-    __slots__ = ("persist_us", "clear_us", "raised", "run_bad", "run_start_us", "held_us", "peak", "_last_us")
-
-    def __init__(self, persistence_s: float, clear_s: float):
-        self.persist_us = int(round(persistence_s * 1e6))
-        self.clear_us = int(round(clear_s * 1e6))
-        self.raised = False
-        self.run_bad: bool | None = None  # kind of the current run
-        self.run_start_us = 0  # first evaluation of the current run
-        self.held_us = 0  # credited time of the current run
-        self.peak = 0.0  # largest value seen in the current bad run
-        self._last_us: int | None = None  # last evaluation, None after a suspended one
-
-    def update(self, t_us: int, bad: bool | None, value: float = 0.0) -> int:
-        if bad is None:
-            self._last_us = None
-            return 0
-        if bad is not self.run_bad:
-            self.run_bad = bad
-            self.run_start_us = t_us
-            self.held_us = 0
-            self.peak = value
-        else:
-            if self._last_us is not None and t_us > self._last_us:
-                self.held_us += t_us - self._last_us
-            if bad and value > self.peak:
-                self.peak = value
-        self._last_us = t_us
-        if bad:
-            if not self.raised and self.held_us >= self.persist_us:
-                self.raised = True
-                return 1
-        elif self.raised and self.held_us >= self.clear_us:
-            self.raised = False
-            return -1
-        return 0
+_COMPARE_OUT = np.zeros(25)
 
 
-@njit(cache=True)
-def _quad3(a, b, c, d, e, f, x, y, z):
-    """``(dᵀ S⁻¹ d, True)`` for a symmetric 3×3 ``S = (xx=a, xy=b, xz=c, yy=d, yz=e, zz=f)`` and ``d = (x, y, z)``
-    by cofactors; ``(0.0, False)`` if S is not positive definite."""
-    ca = d * f - e * e
-    cb = c * e - b * f
-    cc = b * e - c * d
-    det = a * ca + b * cb + c * cc
-    if not (a > 0.0 and a * d - b * b > 0.0 and det > 0.0):
-        return 0.0, False
-    cd = a * f - c * c
-    ce = b * c - a * e
-    cf = a * d - b * b
-    return (ca * x * x + cd * y * y + cf * z * z + 2.0 * (cb * x * y + cc * x * z + ce * y * z)) / det, True
-
-
-#: Upper-triangle (row-major, 21 numbers) positions of the six variances of a 6×6 covariance.
-_TRI_DIAG = (0, 6, 11, 15, 18, 20)
-
-
-@njit(cache=True)
-def _compare_numbers(oq, ob, oc, rq, rb, rP, out):
-    """The numbers of one onboard/reference comparison, into ``out`` (float64, 24).
-
-    ``oq`` onboard quaternion (4, scalar-last), ``ob`` onboard bias (3, rad/s), ``oc`` onboard covariance as its
-    21-number upper triangle; ``rq``, ``rb``, ``rP`` the reference's (4,), (3,), (6, 6). ``out``: [0] difference
-    angle (rad), [1:4] full-angle error vector δθ (rad, body) of δq = q_onb ⊗ q_ref⁻¹, [4] attitude D² with [5] 1.0
-    if computable, [6:9] bias difference (rad/s), [9] its norm, [10] bias D² with [11] its flag, [12:18] onboard /
-    reference σ per axis (att x y z, bias x y z) with [18:24] their flags (0.0: a variance is negative, NaN or
-    zero). Compiled; ``_compare_numbers.py_func`` is the same code in Python.
-    """
-    q1, q2, q3, q4 = oq[0], oq[1], oq[2], oq[3]
-    r1, r2, r3, r4 = rq[0], rq[1], rq[2], rq[3]
-    # δq = q_onb ⊗ q_ref⁻¹ (Shuster product, A(p ⊗ q) = A(p) A(q)); q_ref⁻¹ = (−r, r4).
-    x = r4 * q1 - q4 * r1 + q2 * r3 - q3 * r2
-    y = r4 * q2 - q4 * r2 + q3 * r1 - q1 * r3
-    z = r4 * q3 - q4 * r3 + q1 * r2 - q2 * r1
-    w = q4 * r4 + q1 * r1 + q2 * r2 + q3 * r3
-    vn = math.sqrt(x * x + y * y + z * z)
-    out[0] = 2.0 * math.atan2(vn, abs(w))
-    k = 2.0 / math.sqrt(vn * vn + w * w)
-    if w < 0.0:
-        k = -k
-    dx, dy, dz = k * x, k * y, k * z  # full-angle error vector, rad, body
-    out[1], out[2], out[3] = dx, dy, dz
-    d2, ok = _quad3(oc[0] + rP[0, 0], oc[1] + rP[0, 1], oc[2] + rP[0, 2], oc[6] + rP[1, 1], oc[7] + rP[1, 2],
-                    oc[11] + rP[2, 2], dx, dy, dz)
-    out[4], out[5] = d2, 1.0 if ok else 0.0
-    bx, by, bz = ob[0] - rb[0], ob[1] - rb[1], ob[2] - rb[2]
-    out[6], out[7], out[8] = bx, by, bz
-    out[9] = math.sqrt(bx * bx + by * by + bz * bz)
-    d2, ok = _quad3(oc[15] + rP[3, 3], oc[16] + rP[3, 4], oc[17] + rP[3, 5], oc[18] + rP[4, 4], oc[19] + rP[4, 5],
-                    oc[20] + rP[5, 5], bx, by, bz)
-    out[10], out[11] = d2, 1.0 if ok else 0.0
-    for i in range(6):
-        o = oc[_TRI_DIAG[i]]
-        p = rP[i, i]
-        if o >= 0.0 and p > 0.0:
-            out[12 + i], out[18 + i] = math.sqrt(o / p), 1.0
-        else:
-            out[12 + i], out[18 + i] = 0.0, 0.0
-    return out
-
-
-_COMPARE_OUT = np.zeros(24)
-
-
-def compare_numbers(onb: OnboardEstimate, ref_q, ref_b, ref_P) -> list[float]:
-    """``_compare_numbers`` of an onboard estimate and a reference state (q (4,), b (3,) rad/s, P as a 6×6 array,
-    nested lists or its 21-number upper triangle), as a list of 24 floats. The compiled function when the values
-    have its types (float tuples from the decoders, float64 arrays from the reference), else the same code in
-    Python."""
+def compare_numbers(onb: OnboardEstimate, ref_q, ref_b, ref_P) -> np.ndarray:
+    """``comparison_numbers`` of an onboard estimate and a reference state (q (4,), b (3,) rad/s, P as a 6×6 array,
+    nested lists or its 21-number upper triangle), as an array of 25 floats (valid until the next call). The
+    compiled function when the values have its types (float tuples from the decoders, float64 arrays from the
+    reference), else the same code in Python."""
     if not (ref_P.__class__ is np.ndarray and ref_P.shape == (6, 6)):
         a = np.asarray(ref_P, dtype=float)
         ref_P = sym_from_upper(a, 6) if a.shape == (21,) else np.ascontiguousarray(a.reshape(6, 6))
     try:
-        return _compare_numbers(onb.q, onb.bias, onb.cov, ref_q, ref_b, ref_P, _COMPARE_OUT).tolist()
+        return comparison_numbers(onb.q, onb.bias, onb.cov, ref_q, ref_b, ref_P, _COMPARE_OUT)
     except (TypeError, ValueError):  # e.g. ints or lists in a hand-made sample: no new compilation at run time
-        out = np.zeros(24)
-        _compare_numbers.py_func(tuple(map(float, onb.q)), tuple(map(float, onb.bias)), tuple(map(float, onb.cov)),
-                                 np.asarray(ref_q, dtype=float), np.asarray(ref_b, dtype=float), ref_P, out)
-        return out.tolist()
+        comparison_numbers.py_func(tuple(map(float, onb.q)), tuple(map(float, onb.bias)), tuple(map(float, onb.cov)),
+                                 np.asarray(ref_q, dtype=float), np.asarray(ref_b, dtype=float), ref_P,
+                                 _COMPARE_OUT)
+        return _COMPARE_OUT
 
 
 def _flt(v):
@@ -229,54 +118,43 @@ def _s(t_us: int) -> float:
 class Monitor:
     """Compares one payload's onboard estimate with the reference and watches its gyros, link and streams.
 
-    ``geometry`` gives the gyro sense axes for the parity vector and isolation (default: the ``tetra_z`` layout).
+    The rules are ``gse.rules``' (the block kernel calls the same ones); their state is ``state``
+    (``rules.MONITOR_STATE``), ``flag_state`` (``rules.FLAG_STATE``, ``FLAG_NAMES`` order), ``nis_window`` and
+    ``link_window``, and the constants ``constants``. This class feeds them and turns their transitions into
+    events with evidence. ``geometry`` gives the gyro sense axes for the parity vector and isolation (default: the
+    ``tetra_z`` layout).
     """
 
     def __init__(self, config: MonitorConfig, system_id: int = 1, geometry: Geometry | None = None):
         self.config = config
         self.system_id = system_id
         self.geometry = geometry if geometry is not None else Geometry.from_layout("tetra_z")
-        self._p = {n: Persistence(config.flag(n).persistence_s, config.flag(n).clear_s) for n in FLAG_NAMES}
         self._records: list[FlagRecord] = []
         self._open: dict[str, FlagRecord] = {}
-
-        # Parity (GYRO_FAULT).
-        g = config.gyro_fault
-        self._pg = self._p["GYRO_FAULT"]
-        self._g_enabled = g.enabled
-        self._skip_sat = g.skip_saturated
-        v = [float(x) for x in self.geometry.parity]
-        self._v = v
-        vn = math.sqrt(sum(x * x for x in v))
-        self._sigma_e = config.gyro_noise * vn  # rad/s
-        self._inv_var = 1.0 / (self._sigma_e * self._sigma_e)
-        self._g_thr = g.threshold
-        self._offset = g.offset  # rad/s, tracked v·b_s
-        self._off_n = 0
-        self._off_nmax = max(1, int(round(g.offset_tau_s * config.gyro_rate_hz)))
-        self._stuck_n = g.stuck_samples
-        self._runs = [0, 0, 0, 0]
-        self._last_rates: tuple | None = None
-        self._parity: float | None = None  # last residual after the offset, rad/s
-        self._parity_chi2: float | None = None
-
-        # Reference NIS (REFERENCE_INCONSISTENT).
-        self._nis: deque = deque(maxlen=config.reference_inconsistent.window)
-        self._last_nis: float | None = None
-
-        # Link (LINK_DEGRADED): (t_us, frames, lost, bad) snapshots.
-        self._link: deque = deque()
-
-        # Streams (STALE_DATA): last payload time seen, and the limits (µs) of gyro, acs, estimate.
-        self._seen_gyro: int | None = None
-        self._seen_acs: int | None = None
-        self._seen_est: int | None = None
-        sc = config.stale_data
-        self._stale_enabled = sc.enabled
-        self._stale_limit = tuple(int(round(max(sc.threshold / r, sc.min_s) * 1e6))
-                                  for r in (config.gyro_rate_hz, config.acs_rate_hz, config.estimate_rate_hz))
-        self._ac, self._bc, self._cc = config.attitude_divergence, config.bias_divergence, config.covariance_mismatch
-        self._t0: int | None = None  # first payload time the monitor saw
+        g, rc, lc, sc = config.gyro_fault, config.reference_inconsistent, config.link_degraded, config.stale_data
+        ac, bc, cc = config.attitude_divergence, config.bias_divergence, config.covariance_mismatch
+        v = np.array([float(x) for x in self.geometry.parity])
+        self._sigma_e = config.gyro_noise * float(np.linalg.norm(v))  # rad/s, σ of the parity residual
+        stale = [int(round(max(sc.threshold / r, sc.min_s) * 1e6))
+                 for r in (config.gyro_rate_hz, config.acs_rate_hz, config.estimate_rate_hz)]
+        self.constants = rules.monitor_constants(
+            gyro_enabled=g.enabled, skip_saturated=g.skip_saturated, parity_vector=v,
+            parity_inv_var=1.0 / (self._sigma_e * self._sigma_e), gyro_threshold=g.threshold,
+            offset_n_max=max(1, int(round(g.offset_tau_s * config.gyro_rate_hz))), stuck_samples=g.stuck_samples or 0,
+            ref_enabled=rc.enabled, ref_window=rc.window, ref_threshold=rc.threshold,
+            ref_max_rejections=rc.max_rejections,
+            link_enabled=lc.enabled, link_window_us=int(round(lc.window_s * 1e6)), link_min_packets=lc.min_packets,
+            link_threshold=lc.threshold, link_bad_fraction=lc.bad_fraction,
+            stale_enabled=sc.enabled, stale_gyro_us=stale[0], stale_acs_us=stale[1], stale_est_us=stale[2],
+            att_enabled=ac.enabled, att_threshold=ac.threshold, att_min_diff=ac.min_diff,
+            bias_enabled=bc.enabled, bias_threshold=bc.threshold, bias_min_diff=bc.min_diff,
+            cov_enabled=cc.enabled, cov_threshold=cc.threshold)
+        self.flag_state = rules.flag_states([(config.flag(n).persistence_s, config.flag(n).clear_s)
+                                             for n in FLAG_NAMES])
+        self.state = np.zeros(1, rules.MONITOR_STATE)
+        self.state[0]["offset"] = g.offset  # rad/s, the tracked v·b_s
+        self.nis_window = np.zeros((max(rc.window, 1), 2))
+        self.link_window = np.zeros((16, rules.LINK_COLUMNS), np.int64)
 
         # Comparison suspension.
         self._settle = config.settle_updates
@@ -294,21 +172,21 @@ class Monitor:
 
     # ---------------------------------------------------------------------------------------------------- flags
     def _step(self, name: str, t_us: int, r: int, evidence: dict, message: str) -> Event:
-        """The event and record of a transition ``r`` (+1 raise, −1 clear) of flag ``name``'s persistence.
-        Callers build evidence and message only when ``Persistence.update`` reported a transition."""
-        p = self._p[name]
+        """The event and record of a transition ``r`` (+1 raise, −1 clear) of flag ``name``. Callers build evidence
+        and message only when a rule reported a transition."""
+        p = self.flag_state[FLAG_NAMES.index(name)]
         ev = evidence
-        ev["held_s"] = p.held_us * 1e-6
-        ev["since_s"] = _s(p.run_start_us)
+        ev["held_s"] = int(p["held_us"]) * 1e-6
+        ev["since_s"] = _s(int(p["run_start_us"]))
         t_s = _s(t_us)
         if r > 0:
-            ev["persistence_s"] = p.persist_us * 1e-6
+            ev["persistence_s"] = int(p["persist_us"]) * 1e-6
             rec = FlagRecord(name, t_s, None, ev)
             self._records.append(rec)
             self._open[name] = rec
             return Event(t_us, name, "raise", f"{name} raised: {message} (held {ev['held_s']:.2f} s)", ev,
                          self.system_id)
-        ev["clear_s"] = p.clear_us * 1e-6
+        ev["clear_s"] = int(p["clear_us"]) * 1e-6
         rec = self._open.pop(name, None)
         if rec is not None:
             rec.cleared_s = t_s
@@ -317,95 +195,53 @@ class Monitor:
         return Event(t_us, name, "clear", f"{name} cleared: {message} (absent {ev['held_s']:.2f} s)", ev,
                      self.system_id)
 
-    def _tick(self, t_us: int) -> None:
-        if self._t0 is None:
-            self._t0 = t_us
+    def is_raised(self, name: str) -> bool:
+        """Whether flag ``name`` is raised now."""
+        return bool(self.flag_state[FLAG_NAMES.index(name)]["raised"])
 
     # ---------------------------------------------------------------------------------------------------- gyro
     def on_gyro(self, s: GyroSample, predicted_rate=None) -> list[Event]:
-        """Parity and stuck-output test of one raw sample (GYRO_FAULT).
-
-        Parity residual ``e = v·s − offset`` (rad/s), normalised ``e²/σ²`` with ``σ = gyro_noise·|v|`` (χ²(1) when
-        healthy). The offset tracks ``v·b_s`` (the sensor biases' parity component): a running mean over the first
-        ``offset_tau_s·gyro_rate_hz`` samples, then an exponential average with that time constant, updated only
-        with samples that pass the test, follow a passing sample and arrive while GYRO_FAULT is not raised, so a
-        fault is never learned as an offset. A gyro whose raw reading repeats exactly for ``stuck_samples``
-        consecutive samples is stuck (a noisy quantised MEMS gyro never repeats that often). Samples with a
-        saturation bit set are not parity-tested, and a saturated gyro's repeats do not count as stuck.
+        """Parity and stuck-output test of one raw sample (GYRO_FAULT; ``rules.gyro_rule``).
 
         ``predicted_rate`` (optional, rad/s, body): the rate the gyros should read, ``ω̂ + b̂``, from a source
         independent of this sample (e.g. the reference before the fault); used to isolate the faulty gyro in the
         raise evidence (``Geometry.isolate``).
         """
-        t = s.time_us
-        self._seen_gyro = t
-        if self._t0 is None:
-            self._t0 = t
-        if not self._g_enabled:
-            return []
-        rates = s.rates
-        r0, r1, r2, r3 = rates
-        stuck = False
-        n = self._stuck_n
-        if n:
-            last = self._last_rates
-            runs = self._runs
-            if last is None:
-                runs[0] = runs[1] = runs[2] = runs[3] = 1
-            else:
-                runs[0] = runs[0] + 1 if r0 == last[0] else 1
-                runs[1] = runs[1] + 1 if r1 == last[1] else 1
-                runs[2] = runs[2] + 1 if r2 == last[2] else 1
-                runs[3] = runs[3] + 1 if r3 == last[3] else 1
-            self._last_rates = rates
-            if s.status & 0x0F:  # a clipped (saturated) reading repeats legitimately
-                for i in range(4):
-                    if s.status & (1 << i):
-                        runs[i] = 0
-            stuck = max(runs) >= n
-        v = self._v
-        e = v[0] * r0 + v[1] * r1 + v[2] * r2 + v[3] * r3 - self._offset
-        chi2 = e * e * self._inv_var
-        self._parity = e
-        self._parity_chi2 = chi2
-        p = self._pg
-        if self._skip_sat and s.status & 0x0F:
-            bad = True if stuck else None
-        else:
-            bad = stuck or chi2 > self._g_thr
-            if not bad and not p.raised and p.run_bad is not True:
-                k = self._off_n + 1
-                if k <= self._off_nmax:
-                    self._off_n = k
-                self._offset += e / self._off_n
-        if bad is False and p.run_bad is False and not p.raised:
-            return []  # healthy and steady: nothing Persistence.update could change that matters
-        r = p.update(t, bad, chi2)
+        r0, r1, r2, r3 = s.rates
+        r = rules.gyro_rule(self.state, self.flag_state, self.constants, s.time_us, float(r0), float(r1), float(r2),
+                            float(r3), s.status)
         if not r:
             return []
-        return [self._step("GYRO_FAULT", t, r, self._gyro_evidence(s, e, chi2, stuck, predicted_rate),
+        m = self.state[0]
+        e, chi2 = float(m["parity"]), float(m["parity_chi2"])
+        stuck = bool(self.constants[0]["stuck_samples"]) and max(m["runs"]) >= self.constants[0]["stuck_samples"]
+        return [self._step("GYRO_FAULT", s.time_us, r, self._gyro_evidence(s, e, chi2, stuck, predicted_rate),
                            self._gyro_message(chi2, stuck))]
 
     def _gyro_message(self, chi2: float, stuck: bool) -> str:
-        if self._p["GYRO_FAULT"].raised:
+        thr = float(self.constants[0]["gyro_threshold"])
+        if self.is_raised("GYRO_FAULT"):
             if stuck:
-                return f"gyro {[i for i in range(4) if self._runs[i] >= self._stuck_n]} output stuck"
-            return f"parity chi2 {chi2:.1f} > {self._g_thr:g}"
-        return f"parity chi2 {chi2:.2f} <= {self._g_thr:g} and no stuck output"
+                n = self.constants[0]["stuck_samples"]
+                return f"gyro {[i for i in range(4) if self.state[0]['runs'][i] >= n]} output stuck"
+            return f"parity chi2 {chi2:.1f} > {thr:g}"
+        return f"parity chi2 {chi2:.2f} <= {thr:g} and no stuck output"
 
     def _gyro_evidence(self, s: GyroSample, e: float, chi2: float, stuck: bool, predicted_rate) -> dict:
-        n = self._stuck_n
-        stuck_gyros = [i for i in range(4) if n and self._runs[i] >= n]
+        n = int(self.constants[0]["stuck_samples"])
+        runs = [int(x) for x in self.state[0]["runs"]]
+        stuck_gyros = [i for i in range(4) if n and runs[i] >= n]
+        thr = float(self.constants[0]["gyro_threshold"])
         ev = {
             "parity_dps": float(e) * _R2D,
             "parity_chi2": float(chi2),
-            "threshold": self._g_thr,
-            "peak_parity_chi2": float(self._p["GYRO_FAULT"].peak),
+            "threshold": thr,
+            "peak_parity_chi2": float(self.flag_state[rules.F_GYRO]["peak"]),
             "sigma_dps": self._sigma_e * _R2D,
-            "offset_dps": float(self._offset) * _R2D,
+            "offset_dps": float(self.state[0]["offset"]) * _R2D,
             "rates_dps": [float(x) * _R2D for x in s.rates],
             "stuck_gyros": stuck_gyros,
-            "stuck_runs": list(self._runs) if n else [],
+            "stuck_runs": runs if n else [],
             "stuck_samples": n,
             "payload_fault_bits": [i for i in range(4) if s.status & (0x10 << i)],
             "saturated": [i for i in range(4) if s.status & (0x01 << i)],
@@ -420,7 +256,7 @@ class Monitor:
             ev["isolation_residuals_dps"] = [x * _R2D for x in res]
             order = sorted(range(4), key=lambda i: -abs(res[i]))
             big, second = abs(res[order[0]]), abs(res[order[1]])
-            if big > math.sqrt(self._g_thr) * self.config.gyro_noise and big > 2.0 * second:
+            if big > math.sqrt(thr) * self.config.gyro_noise and big > 2.0 * second:
                 ev["gyro"] = order[0]
                 ev["isolation"] = "largest residual against the predicted rate"
             else:
@@ -430,39 +266,27 @@ class Monitor:
     # ---------------------------------------------------------------------------------------------------- acs
     def on_acs(self, a: AcsAttitude) -> list[Event]:
         """Notes an ACS attitude the payload used (for STALE_DATA)."""
-        self._seen_acs = a.time_us
-        self._tick(a.time_us)
+        rules.acs_rule(self.state, a.time_us)
         return []
 
     # ---------------------------------------------------------------------------------------------------- reference
     def on_reference_update(self, time_us: int, nis: float | None, accepted: bool) -> list[Event]:
-        """One reference-MEKF measurement update: its NIS (χ²(3)) and whether the gate accepted it.
-
-        REFERENCE_INCONSISTENT is evaluated once ``window`` updates are in: the mean NIS of the last ``window``
-        (rejected ones included) above ``threshold`` (χ²(3N)/N quantile), or more than ``max_rejections`` gate
-        rejections among them. Accepted updates also count towards ending a comparison suspension.
-        """
-        self._tick(time_us)
+        """One reference-MEKF measurement update: its NIS (χ²(3)) and whether the gate accepted it
+        (REFERENCE_INCONSISTENT; ``rules.reference_rule``). Accepted updates also count towards ending a comparison
+        suspension."""
         events: list[Event] = []
-        rc = self.config.reference_inconsistent
-        if nis is not None and math.isfinite(nis):
-            self._last_nis = float(nis)
-            self._nis.append((float(nis), bool(accepted)))
-        if rc.enabled:
-            bad = None
-            w = self._nis
-            if len(w) == w.maxlen:
-                mean = sum(x for x, _ in w) / len(w)
-                rej = sum(1 for _, ok in w if not ok)
-                bad = mean > rc.threshold or rej > rc.max_rejections
-                r = self._p["REFERENCE_INCONSISTENT"].update(time_us, bad, mean)
-                if r:
-                    events.append(self._step(
-                        "REFERENCE_INCONSISTENT", time_us, r,
-                        {"mean_nis": mean, "threshold": rc.threshold, "window": len(w), "rejections": rej,
-                         "max_rejections": rc.max_rejections, "nis": [x for x, _ in w]},
-                        f"mean NIS {mean:.2f} over {len(w)} updates (threshold {rc.threshold:.3f}), "
-                        f"{rej} gate rejections (max {rc.max_rejections})"))
+        r = rules.reference_rule(self.state, self.flag_state, self.constants, self.nis_window, time_us,
+                                 math.nan if nis is None else float(nis), bool(accepted))
+        if r:
+            rc = self.config.reference_inconsistent
+            n = int(self.state[0]["nis_n"])
+            mean, rej = rules.window_nis(self.nis_window, n)
+            events.append(self._step(
+                "REFERENCE_INCONSISTENT", time_us, r,
+                {"mean_nis": mean, "threshold": rc.threshold, "window": n, "rejections": rej,
+                 "max_rejections": rc.max_rejections, "nis": self.nis_window[:n, 0].tolist()},
+                f"mean NIS {mean:.2f} over {n} updates (threshold {rc.threshold:.3f}), "
+                f"{rej} gate rejections (max {rc.max_rejections})"))
         if accepted and self._suspended:
             self._settled += 1
             if self._settled >= self._settle:
@@ -525,86 +349,65 @@ class Monitor:
         """The decoder rejected ``count`` onboard estimates of this payload stamped ``time_us`` (NaN/inf state,
         non-unit quaternion, negative variance): the onboard filter's output is unusable, which is a bad evaluation
         of ATTITUDE_DIVERGENCE (held for its persistence like any other), never a silent stop of the stream."""
-        ac = self._ac
-        if not ac.enabled or count <= 0:
-            return []
-        r = self._p["ATTITUDE_DIVERGENCE"].update(time_us, True, float(count))
+        r = rules.invalid_estimate_rule(self.flag_state, self.constants, time_us, int(count))
         if not r:
             return []
         return [self._step("ATTITUDE_DIVERGENCE", time_us, r,
-                           {"invalid_estimate": True, "reasons": dict(reasons or {}), "threshold": ac.threshold},
+                           {"invalid_estimate": True, "reasons": dict(reasons or {}),
+                            "threshold": self.config.attitude_divergence.threshold},
                            "onboard estimates rejected as invalid (non-finite or non-unit state)")]
 
     # ---------------------------------------------------------------------------------------------------- compare
     def on_compare(self, onb: OnboardEstimate, ref_q, ref_b, ref_P) -> tuple[dict, list[Event]]:
-        """Compare an onboard estimate with the reference state at the same payload time.
+        """Compare an onboard estimate with the reference state at the same payload time (``rules.compare_rule``).
 
         ``ref_q`` scalar-last quaternion, ``ref_b`` body bias (rad/s), ``ref_P`` the reference 6×6 covariance of
         ``[δθ (rad, full angle, body); Δb (rad/s)]`` (array, nested lists, or its 21-number upper triangle).
         Returns the metrics dict (JSON-ready, keys listed in docs/monitor.md) and the events.
         """
         t = onb.time_us
-        self._seen_est = t
-        if self._t0 is None:
-            self._t0 = t
+        cmp = compare_numbers(onb, ref_q, ref_b, ref_P)
+        susp = self._suspended
+        diverged = bool(onb.status & EST_DIVERGED)  # the payload says its own filter has diverged
+        ra, rb, rc, worst = rules.compare_rule(self.state, self.flag_state, self.constants, cmp, t, diverged, susp)
         (angle, dx, dy, dz, att_d2, att_ok, bx, by, bz, bnorm, bias_d2, bias_ok,
-         *sr) = compare_numbers(onb, ref_q, ref_b, ref_P)
+         *sr) = cmp.tolist()
         if not att_ok:
             att_d2 = None
         if not bias_ok:
             bias_d2 = None
         ratios = [sr[i] if sr[6 + i] else None for i in range(6)]
-        o = onb.cov
-
         events: list[Event] = []
-        susp = self._suspended
-        P = self._p
-        ac, bc, cc = self._ac, self._bc, self._cc
-        if ac.enabled:
-            diverged = bool(onb.status & EST_DIVERGED)  # the payload says its own filter has diverged
-            bad = True if diverged else \
-                None if susp or att_d2 is None else (att_d2 > ac.threshold and angle > ac.min_diff)
-            r = P["ATTITUDE_DIVERGENCE"].update(t, bad, att_d2 or 0.0)
-            if r:
-                events.append(self._step(
-                    "ATTITUDE_DIVERGENCE", t, r,
-                    {"att_d2": att_d2, "threshold": ac.threshold, "diff_angle_deg": angle * _R2D,
-                     "min_diff_deg": ac.min_diff * _R2D, "peak_att_d2": P["ATTITUDE_DIVERGENCE"].peak,
-                     "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D], "payload_reports_diverged": diverged},
-                    f"attitude D2 {att_d2 if att_d2 is not None else float('nan'):.2f} vs {ac.threshold:g}, "
-                    f"difference {angle * _R2D:.3f} deg" + ("; payload reports EST_DIVERGED" if diverged else "")))
-        if bc.enabled:
-            bad = None if susp or bias_d2 is None else (bias_d2 > bc.threshold and bnorm > bc.min_diff)
-            r = P["BIAS_DIVERGENCE"].update(t, bad, bias_d2 or 0.0)
-            if r:
-                events.append(self._step(
-                    "BIAS_DIVERGENCE", t, r,
-                    {"bias_d2": bias_d2, "threshold": bc.threshold,
-                     "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D], "bias_diff_norm_dps": bnorm * _R2D,
-                     "min_diff_dps": bc.min_diff * _R2D, "peak_bias_d2": P["BIAS_DIVERGENCE"].peak},
-                    f"bias D2 {bias_d2:.2f} vs {bc.threshold:g}, |db| {bnorm * _R2D:.4f} deg/s"))
-        if cc.enabled:
-            hi = cc.threshold
+        fl = self.flag_state
+        if ra:
+            ac = self.config.attitude_divergence
+            events.append(self._step(
+                "ATTITUDE_DIVERGENCE", t, ra,
+                {"att_d2": att_d2, "threshold": ac.threshold, "diff_angle_deg": angle * _R2D,
+                 "min_diff_deg": ac.min_diff * _R2D, "peak_att_d2": float(fl[rules.F_ATT]["peak"]),
+                 "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D], "payload_reports_diverged": diverged},
+                f"attitude D2 {att_d2 if att_d2 is not None else float('nan'):.2f} vs {ac.threshold:g}, "
+                f"difference {angle * _R2D:.3f} deg" + ("; payload reports EST_DIVERGED" if diverged else "")))
+        if rb:
+            bc = self.config.bias_divergence
+            events.append(self._step(
+                "BIAS_DIVERGENCE", t, rb,
+                {"bias_d2": bias_d2, "threshold": bc.threshold,
+                 "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D], "bias_diff_norm_dps": bnorm * _R2D,
+                 "min_diff_dps": bc.min_diff * _R2D, "peak_bias_d2": float(fl[rules.F_BIAS]["peak"])},
+                f"bias D2 {bias_d2:.2f} vs {bc.threshold:g}, |db| {bnorm * _R2D:.4f} deg/s"))
+        if rc:
+            hi = self.config.covariance_mismatch.threshold
             lo = 1.0 / hi
-            if susp:
-                bad, worst = None, 0.0
-            elif None in ratios:  # a negative/NaN onboard variance is a mismatch; a bad reference one is not
-                bad = any(not o[i] >= 0.0 for i in _TRI_DIAG) or None
-                worst = math.inf if bad else 0.0
-            else:
-                rmax, rmin = max(ratios), min(ratios)
-                bad = rmax > hi or rmin < lo
-                worst = max(rmax, 1.0 / rmin if rmin > 0.0 else math.inf)
-            r = P["COVARIANCE_MISMATCH"].update(t, bad, worst)
-            if r:
-                events.append(self._step(
-                    "COVARIANCE_MISMATCH", t, r,
-                    {"sigma_ratio": list(ratios), "bounds": [lo, hi], "threshold": hi,
-                     "axes_outside": [a for a, q in zip(_AXES, ratios) if q is not None and not lo <= q <= hi],
-                     "worst_factor": worst if math.isfinite(worst) else None},
-                    f"sigma ratios {[round(q, 3) for q in ratios if q is not None]} vs [{lo:g}, {hi:g}]"))
+            events.append(self._step(
+                "COVARIANCE_MISMATCH", t, rc,
+                {"sigma_ratio": list(ratios), "bounds": [lo, hi], "threshold": hi,
+                 "axes_outside": [a for a, q in zip(_AXES, ratios) if q is not None and not lo <= q <= hi],
+                 "worst_factor": worst if math.isfinite(worst) else None},
+                f"sigma ratios {[round(q, 3) for q in ratios if q is not None]} vs [{lo:g}, {hi:g}]"))
 
-        par = self._parity
+        m = self.state[0]
+        has_par = bool(m["has_parity"])
         metrics = {
             "time_us": t,
             "system_id": onb.system_id,
@@ -614,47 +417,33 @@ class Monitor:
             "bias_diff_norm_dps": bnorm * _R2D,
             "bias_d2": bias_d2,
             "sigma_ratio": ratios,
-            "ref_nis": self._last_nis,
-            "parity_dps": float(par) * _R2D if par is not None else None,
-            "parity_chi2": float(self._parity_chi2) if par is not None else None,
+            "ref_nis": float(m["last_nis"]) if m["has_last_nis"] else None,
+            "parity_dps": float(m["parity"]) * _R2D if has_par else None,
+            "parity_chi2": float(m["parity_chi2"]) if has_par else None,
             "suspended": susp,
-            "flags": [n for n in FLAG_NAMES if P[n].raised],
+            "flags": self._raised_list(),
         }
         return metrics, events
 
     # ---------------------------------------------------------------------------------------------------- link
     def on_link(self, time_us: int, stats: LinkStats) -> list[Event]:
-        """A link-statistics snapshot (totals since the decoder started), about once a second of payload time.
-
-        Over the last ``window_s``: loss = Δlost / (Δframes + Δlost), bad = Δ(crc_failures + malformed) /
-        (Δframes + Δlost). LINK_DEGRADED when either is above its limit; not evaluated before two snapshots or while
-        fewer than ``min_packets`` packets were expected in the window.
-        """
-        self._tick(time_us)
-        lc = self.config.link_degraded
-        if not lc.enabled:
+        """A link-statistics snapshot (totals since the decoder started), about once a second of payload time
+        (LINK_DEGRADED; ``rules.link_rule``)."""
+        if not self.config.link_degraded.enabled:
+            self._tick(time_us)
             return []
-        snap = (time_us, stats.frames_in, stats.lost_packets, stats.crc_failures + stats.malformed)
-        q = self._link
-        q.append(snap)
-        horizon = time_us - int(round(lc.window_s * 1e6))
-        while len(q) >= 2 and q[1][0] <= horizon:
-            q.popleft()
-        if len(q) < 2:
-            return []
-        t0, f0, l0, b0 = q[0]
-        df, dl, db = snap[1] - f0, snap[2] - l0, snap[3] - b0
-        expected = df + dl
-        if expected < lc.min_packets:
-            bad = None
-            loss = badf = 0.0
-        else:
-            loss = dl / expected
-            badf = db / expected
-            bad = loss > lc.threshold or badf > lc.bad_fraction
-        r = self._p["LINK_DEGRADED"].update(time_us, bad, loss)
+        if self.state[0]["link_n"] >= len(self.link_window):  # room for one more snapshot
+            self.link_window = np.concatenate((self.link_window, np.zeros_like(self.link_window)))
+        bad_frames = stats.crc_failures + stats.malformed
+        r, loss = rules.link_rule(self.state, self.flag_state, self.constants, self.link_window, time_us,
+                                  stats.frames_in, stats.lost_packets, bad_frames)
         if not r:
             return []
+        lc = self.config.link_degraded
+        n = int(self.state[0]["link_n"])
+        (t0, f0, l0, b0), (_, f1, l1, b1) = self.link_window[0].tolist(), self.link_window[n - 1].tolist()
+        df, dl, db = f1 - f0, l1 - l0, b1 - b0
+        badf = db / (df + dl) if df + dl else 0.0
         win = (time_us - t0) * 1e-6
         return [self._step(
             "LINK_DEGRADED", time_us, r,
@@ -665,23 +454,16 @@ class Monitor:
 
     # ---------------------------------------------------------------------------------------------------- time
     def on_time(self, time_us: int) -> list[Event]:
-        """Payload time advanced to ``time_us``: STALE_DATA when a stream (gyro, acs, estimate) has not been seen
-        for more than its limit (``threshold`` nominal periods, at least ``min_s``). A stream never seen counts from
-        the first time the monitor saw."""
-        if self._t0 is None:
-            self._t0 = time_us
-        if not self._stale_enabled:
-            return []
-        t0 = self._t0
-        lg, la, le = self._stale_limit
-        sg, sa, se = self._seen_gyro, self._seen_acs, self._seen_est
-        bad = (time_us - (t0 if sg is None else sg) > lg or time_us - (t0 if sa is None else sa) > la
-               or time_us - (t0 if se is None else se) > le)
-        r = self._p["STALE_DATA"].update(time_us, bad, 1.0 if bad else 0.0)
+        """Payload time advanced to ``time_us``: STALE_DATA (``rules.stale_rule``) when a stream (gyro, acs,
+        estimate) has not been seen for more than its limit (``threshold`` nominal periods, at least ``min_s``)."""
+        r = rules.stale_rule(self.state, self.flag_state, self.constants, time_us)
         if not r:
             return []
-        seen = {"gyro": sg, "acs": sa, "estimate": se}
-        limit = dict(zip(seen, self._stale_limit))
+        m, c = self.state[0], self.constants[0]
+        t0 = int(m["t0_us"])
+        seen = {n: (int(m[f"seen_{k}_us"]) if m[f"has_seen_{k}"] else None)
+                for n, k in (("gyro", "gyro"), ("acs", "acs"), ("estimate", "est"))}
+        limit = {"gyro": int(c["stale_gyro_us"]), "acs": int(c["stale_acs_us"]), "estimate": int(c["stale_est_us"])}
         age = {n: time_us - (t0 if v is None else v) for n, v in seen.items()}
         stale = [n for n in seen if age[n] > limit[n]]
         ev = {"stale": stale, "threshold": self.config.stale_data.threshold,
@@ -691,6 +473,11 @@ class Monitor:
         msg = (f"stream(s) {', '.join(stale)} not seen within their limits" if stale
                else "all streams seen within their limits")
         return [self._step("STALE_DATA", time_us, r, ev, msg)]
+
+    def _tick(self, t_us: int) -> None:
+        m = self.state[0]
+        if not m["has_t0"]:
+            m["t0_us"], m["has_t0"] = t_us, 1
 
     # ---------------------------------------------------------------------------------------------------- end
     def finish(self, time_us: int) -> list[Event]:
@@ -716,8 +503,7 @@ class Monitor:
 
     # ---------------------------------------------------------------------------------------------------- state
     def _raised_list(self) -> list[str]:
-        p = self._p
-        return [n for n in FLAG_NAMES if p[n].raised]
+        return [FLAG_NAMES[i] for i in np.flatnonzero(self.flag_state["raised"]).tolist()]
 
     @property
     def flags(self) -> list[FlagRecord]:
@@ -738,7 +524,7 @@ class Monitor:
         """JSON-ready monitor totals for summary.json (beyond ``flags`` and ``verdict``)."""
         return {"suspensions": self._suspensions, "suspended_s": self._suspended_us * 1e-6,
                 "missing_inputs": dict(sorted(self._gap_totals.items())), "gaps_not_suspending": self._gaps_ignored,
-                "parity_offset_dps": float(self._offset) * _R2D, "raised": self._raised_list(),
+                "parity_offset_dps": float(self.state[0]["offset"]) * _R2D, "raised": self._raised_list(),
                 "verdict": self.verdict()}
 
     def verdict(self) -> str:
@@ -748,7 +534,14 @@ class Monitor:
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) the comparison for the types a run gives it: float tuples from the
-    decoders, float64 arrays from the reference."""
-    compare_numbers(OnboardEstimate(1, 0, (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (1e-6,) * 21, 15, 0),
-                    np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-6)
+    """Compile (or load from the cache) the comparison and every rule for the types a run gives them (float tuples
+    from the decoders, float64 arrays from the reference), through a throw-away monitor."""
+    m = Monitor(MonitorConfig())
+    m.on_gyro(GyroSample(1, 0, 0, (0.0, 0.0, 0.0, 0.0), 0, 20.0))
+    m.on_reference_update(0, 3.0, True)
+    m.on_compare(OnboardEstimate(1, 0, (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (1e-6,) * 21, 15, 0),
+                 np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-6)
+    m.on_link(0, LinkStats())
+    m.on_time(0)
+    m.on_invalid_estimates(0, 1)
+    rules.missing_between(0, 1, 32)

@@ -25,10 +25,11 @@ import numpy as np
 
 from decoders.samples import AcsAttitude, GyroSample
 
-from .geometry import Geometry
 from . import kernel
+from .geometry import Geometry
 from .kernel import KernelMekf
 from .mekf import Mekf
+from .rules import missing_between
 
 _TRIU3 = np.triu_indices(3)
 _TRIU6 = np.triu_indices(6)
@@ -75,8 +76,8 @@ def _gap(what: str, counter: int, last: int | None, bits: int, time_us: int) -> 
     step backwards — a repeat or a counter reset — is not a gap)."""
     if last is None:
         return None
-    missing = (counter - last - 1) & ((1 << bits) - 1)
-    return Gap(what, missing, time_us) if 0 < missing < (1 << (bits - 1)) else None
+    missing = missing_between(last, counter, bits)
+    return Gap(what, missing, time_us) if missing else None
 
 
 class ReferenceFilter:

@@ -19,7 +19,6 @@ import pytest
 from decoders.bulk_sources import BulkTlogSource
 from gse import block_station as BS
 from gse.config import StationConfig
-from gse.monitor import Persistence
 from gse.run import run_station
 from replay.payload import simulate
 from replay.recordings import write_tlog
@@ -141,28 +140,6 @@ def test_config_variants_same_bytes(tmp_path):
     d["monitor"]["gyro_fault"]["stuck_samples"] = 0
     cfg = StationConfig.from_json(d)
     assert_same(tmp_path, path, 2500, cfg)
-
-
-def test_persistence_port_matches_persistence():
-    """``_pupdate`` (compiled) against ``monitor.Persistence`` over random evaluations, state after each step."""
-    rng = np.random.default_rng(5)
-    for _ in range(20):
-        ps = Persistence(float(rng.uniform(0, 2)), float(rng.uniform(0, 2)))
-        pi = np.zeros((1, 8), np.int64)
-        pf = np.zeros(1)
-        pi[0] = (0, BS.NONE, 0, 0, 0, 0, ps.persist_us, ps.clear_us)
-        t = 0
-        for _ in range(400):
-            t += int(rng.choice([0, 1, 100_000, 700_000, -50]))
-            bad = [True, False, None][int(rng.integers(3))]
-            v = float(rng.normal())
-            want = ps.update(t, bad, v)
-            got = BS._pupdate(pi, pf, 0, t, BS.NONE if bad is None else int(bad), v)
-            assert got == want
-            assert (bool(pi[0, BS.P_RAISED]), None if pi[0, BS.P_RUNBAD] == BS.NONE else bool(pi[0, BS.P_RUNBAD]),
-                    int(pi[0, BS.P_START]), int(pi[0, BS.P_HELD]),
-                    int(pi[0, BS.P_LAST]) if pi[0, BS.P_HASLAST] else None, float(pf[0])) == \
-                (ps.raised, ps.run_bad, ps.run_start_us, ps.held_us, ps._last_us, ps.peak)
 
 
 @pytest.mark.parametrize("name", ["static", "onboard_bias_sign"])

@@ -14,7 +14,8 @@ from decoders.samples import EST_INITIALISED, GyroSample, OnboardEstimate, AcsAt
 from decoders.stats import LinkStats
 from gse import quaternion as Q
 from gse.geometry import Geometry
-from gse.monitor import COMPARISON, Event, Monitor, Persistence
+from gse import rules
+from gse.monitor import COMPARISON, Event, Monitor
 from gse.monitor_config import (
     DEFAULT_FAIL_ON,
     FLAG_NAMES,
@@ -83,17 +84,22 @@ def kinds(events, flag=None):
 
 # ------------------------------------------------------------------------------------------------ persistence
 def test_persistence_counts_time_of_consecutive_evaluations_and_skips_suspended_ones():
-    p = Persistence(1.0, 2.0)
-    out = [p.update(t * DT_US, True) for t in range(11)]  # bad from 0.0 s to 1.0 s
-    assert out == [0] * 10 + [1] and p.raised
+    fl = rules.flag_states([(1.0, 2.0)])
+    BAD, GOOD, NONE = rules.BAD, rules.GOOD, rules.NOT_EVALUATED
+
+    def upd(t, bad):
+        return rules.persist(fl, 0, t * DT_US, bad, 0.0)
+
+    out = [upd(t, BAD) for t in range(11)]  # bad from 0.0 s to 1.0 s
+    assert out == [0] * 10 + [1] and fl[0]["raised"]
     # good for 1.9 s: nothing; a bad evaluation restarts the good run
-    assert [p.update(t * DT_US, False) for t in range(11, 31)] == [0] * 20
-    assert p.update(31 * DT_US, True) == 0 and p.raised
+    assert [upd(t, GOOD) for t in range(11, 31)] == [0] * 20
+    assert upd(31, BAD) == 0 and fl[0]["raised"]
     # suspended evaluations count neither way: 1 s good, 5 s suspended, 1 s good → clears at 2 s credited
-    assert [p.update(t * DT_US, False) for t in range(32, 43)] == [0] * 11
-    assert all(p.update(t * DT_US, None) == 0 for t in range(43, 93))
-    out = [p.update(t * DT_US, False) for t in range(93, 104)]
-    assert out == [0] * 10 + [-1] and not p.raised
+    assert [upd(t, GOOD) for t in range(32, 43)] == [0] * 11
+    assert all(upd(t, NONE) == 0 for t in range(43, 93))
+    out = [upd(t, GOOD) for t in range(93, 104)]
+    assert out == [0] * 10 + [-1] and not fl[0]["raised"]
 
 
 # ------------------------------------------------------------------------------------------------ comparison
@@ -293,7 +299,7 @@ def test_healthy_parity_over_1e4_samples_raises_nothing_and_is_chi2_1():
     chi2, events = [], []
     for s in samples:
         events += m.on_gyro(s)
-        chi2.append(m._parity_chi2)
+        chi2.append(float(m.state[0]["parity_chi2"]))
     assert events == []
     # after the offset has settled, e²/σ² is χ²(1): mean 1 within 4 standard errors (√(2/n))
     tail = np.array(chi2[1000:])

@@ -277,10 +277,10 @@ def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, 
 
 
 def test_compiled_comparison_equals_its_python_code_bit_for_bit():
-    """The monitor's compiled comparison (gse.monitor._compare_numbers) gives exactly the numbers of the same code
+    """The monitor's compiled comparison (gse.rules.comparison_numbers) gives exactly the numbers of the same code
     run by Python, on random states and on the edge cases: negative, zero and NaN variances, a covariance that is
     not positive definite, a quaternion with a negative scalar part."""
-    from gse.monitor import _compare_numbers
+    from gse.rules import comparison_numbers as _compare_numbers
 
     rng = np.random.default_rng(7)
     cases = []
@@ -304,11 +304,11 @@ def test_compiled_comparison_equals_its_python_code_bit_for_bit():
         cases.append((tuple(oq.tolist()), tuple(rng.normal(scale=1e-3, size=3).tolist()), tuple(oc), rq,
                       rng.normal(scale=1e-3, size=3), np.ascontiguousarray(P)))
     for oq, ob, oc, rq, rb, P in cases:
-        a, b = np.zeros(24), np.zeros(24)
+        a, b = np.zeros(25), np.zeros(25)
         _compare_numbers(oq, ob, oc, rq, rb, P, a)
         _compare_numbers.py_func(oq, ob, oc, rq, rb, P, b)
         assert a.tobytes() == b.tobytes()  # bit for bit, NaNs included
-    flags = np.array([[_compare_numbers(*c, np.zeros(24))[i] for i in (5, 11, 18, 21)] for c in cases])
+    flags = np.array([[_compare_numbers(*c, np.zeros(25))[i] for i in (5, 11, 18, 21, 24)] for c in cases])
     assert flags.min() == 0.0 and flags.max() == 1.0  # the edge cases were really exercised
 
 
