@@ -58,7 +58,7 @@ class LogInfo:
     error: str | None = None
 
 
-def _check_magic(path: str) -> bool:
+def check_magic(path: str) -> bool:
     """True if the file starts with the MCAP magic, False if it ends inside it; ``LogReadError`` otherwise."""
     with open(path, "rb") as f:
         head = f.read(MAGIC_SIZE)
@@ -75,7 +75,7 @@ def _records(path: str | os.PathLike, state) -> Iterator:
     ``state`` gets ``truncated``/``error`` set when the end was not a clean footer, and ``chunks`` counted.
     """
     path = os.fspath(path)
-    if not _check_magic(path):
+    if not check_magic(path):
         state.truncated, state.error = True, "file ends inside the MCAP magic"
         return
     with open(path, "rb") as f:
@@ -112,7 +112,7 @@ class LogIterator(Generic[T]):
     def __init__(self, path: str | os.PathLike, convert: Callable[[Channel, Message], T | None],
                  topics: set[str] | None) -> None:
         self.path = os.fspath(path)
-        _check_magic(self.path)  # a missing file or a non-MCAP file fails here, not at the first next()
+        check_magic(self.path)  # a missing file or a non-MCAP file fails here, not at the first next()
         self.truncated = False
         self.error: str | None = None
         self.chunks = 0

@@ -47,7 +47,7 @@ from numba import njit
 
 from decoders.source import CanFrame, Received
 
-from .logread import MCAP_MAGIC, RAW_TOPICS, _check_magic, raw_to_received
+from .logread import MCAP_MAGIC, RAW_TOPICS, check_magic, raw_to_received
 
 try:
     import zstandard
@@ -430,7 +430,7 @@ class BulkRawIterator:
 
     def __init__(self, path: str | os.PathLike, *, block_size: int = BLOCK) -> None:
         self.path = os.fspath(path)
-        _check_magic(self.path)
+        check_magic(self.path)
         self.truncated = False
         self.error: str | None = None
         self.chunks = 0
@@ -470,7 +470,7 @@ class BulkRawIterator:
             yield out
 
     def _run(self) -> Iterator[Received]:
-        if not _check_magic(self.path):
+        if not check_magic(self.path):
             self.truncated, self.error = True, "file ends inside the MCAP magic"
             return
         with open(self.path, "rb") as f:
