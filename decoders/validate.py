@@ -25,12 +25,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+from numba import njit
+
 from .samples import AcsAttitude, AcsStimulus, GyroSample, OnboardEstimate, PayloadStatus
 
 DEFAULT_GYRO_FULL_SCALE_RAD_S = math.radians(300.0)
 
-_DIAG3 = (0, 3, 5)
-_DIAG6 = (0, 6, 11, 15, 18, 20)
+#: ``value_reason`` codes: index into this tuple (0: accepted).
+VALUE_REASONS = (None, "non_finite", "quaternion_norm", "rate_beyond_full_scale", "covariance_negative")
+#: Sample kinds of a value row (``value_reason``): the row's layout per kind is the sample's float fields in order.
+GYRO, ATTITUDE, ESTIMATE, STATUS = 0, 1, 2, 3
 
 
 @dataclass
@@ -51,14 +56,48 @@ def window_us(limits: Limits) -> int:
     return int(limits.reorder_window_s * 1e6)
 
 
-def _finite(values) -> bool:
-    # A NaN or infinity anywhere makes the sum non-finite, so a finite sum settles it in one C call (fast path
-    # for the decoders); a non-finite sum (a bad value, or an overflow of huge finite ones) is checked one by one.
-    return math.isfinite(sum(values)) or all(math.isfinite(v) for v in values)
+@njit(cache=True)
+def value_reason(kind, row, full_scale_rad_s, quaternion_norm_tol):
+    """The value checks of one sample as a row of its float fields (``kind``: GYRO rates(4) + temperature;
+    ATTITUDE q(4) + cov(6); ESTIMATE q(4) + bias(3) + cov(21); STATUS cpu_load): 0 if acceptable, else the
+    ``VALUE_REASONS`` code. The one implementation of the rule: ``Validator`` calls it per sample and the block
+    station's kernel per row."""
+    n = 5 if kind == GYRO else 10 if kind == ATTITUDE else 28 if kind == ESTIMATE else 1
+    for j in range(n):
+        if not math.isfinite(row[j]):
+            return 1
+    if kind == GYRO:
+        fs = full_scale_rad_s * (1.0 + 1e-6)
+        for j in range(4):
+            if abs(row[j]) > fs:
+                return 3
+        return 0
+    if kind == STATUS:
+        return 0
+    if not abs(math.sqrt(row[0] * row[0] + row[1] * row[1] + row[2] * row[2] + row[3] * row[3]) - 1.0) \
+            <= quaternion_norm_tol:
+        return 2
+    if kind == ATTITUDE:
+        if row[4] < 0.0 or row[7] < 0.0 or row[9] < 0.0:
+            return 4
+    else:
+        for j in (0, 6, 11, 15, 18, 20):
+            if row[7 + j] < 0.0:
+                return 4
+    return 0
 
 
-def _qnorm_ok(q, tol: float) -> bool:
-    return abs(math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]) - 1.0) <= tol
+def value_row(s) -> tuple[int, tuple] | None:
+    """``(kind, row)`` of a sample for ``value_reason`` (None for a sample with no value checks)."""
+    if isinstance(s, GyroSample):
+        return GYRO, (*s.rates, s.temperature_c)
+    if isinstance(s, (AcsAttitude, AcsStimulus)):
+        return ATTITUDE, (*s.q, *s.cov)
+    if isinstance(s, OnboardEstimate):
+        return ESTIMATE, (*s.q, *s.bias, *s.cov)
+    if isinstance(s, PayloadStatus):
+        return STATUS, (s.cpu_load,)
+    return None
 
 
 @dataclass
@@ -106,31 +145,12 @@ class Validator:
         return reason
 
     def _check_values(self, s) -> str | None:
+        kr = value_row(s)
+        if kr is None:
+            return None
         lim = self.limits
-        if isinstance(s, GyroSample):
-            if not _finite(s.rates) or not math.isfinite(s.temperature_c):
-                return "non_finite"
-            fs = lim.gyro_full_scale_rad_s * (1.0 + 1e-6)
-            if max(map(abs, s.rates), default=0.0) > fs:  # the rates are finite here
-                return "rate_beyond_full_scale"
-            return None
-        if isinstance(s, (AcsAttitude, AcsStimulus)):
-            if not _finite(s.q) or not _finite(s.cov):
-                return "non_finite"
-            if not _qnorm_ok(s.q, lim.quaternion_norm_tol):
-                return "quaternion_norm"
-            if any(s.cov[i] < 0.0 for i in _DIAG3):
-                return "covariance_negative"
-            return None
-        if isinstance(s, OnboardEstimate):
-            if not _finite(s.q) or not _finite(s.bias) or not _finite(s.cov):
-                return "non_finite"
-            if not _qnorm_ok(s.q, lim.quaternion_norm_tol):
-                return "quaternion_norm"
-            if any(s.cov[i] < 0.0 for i in _DIAG6):
-                return "covariance_negative"
-            return None
-        if isinstance(s, PayloadStatus):
-            if not math.isfinite(s.cpu_load):
-                return "non_finite"
-        return None
+        try:
+            row = np.array(kr[1], np.float64)
+        except (OverflowError, TypeError, ValueError):  # a hand-made sample with a value that is no float
+            return "non_finite"
+        return VALUE_REASONS[value_reason(kr[0], row, lim.gyro_full_scale_rad_s, lim.quaternion_norm_tol)]

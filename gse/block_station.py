@@ -27,6 +27,7 @@ from numba import njit
 
 from decoders.bulk_sources import NO_SAMPLE
 from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.validate import value_reason
 
 from . import block_record as BR
 from . import kernel as K
@@ -144,14 +145,6 @@ def _heap_pop(heap, n, rt, rr, rs):
 
 
 @njit(cache=True)
-def _finite_row(f, r, n):
-    for j in range(n):
-        if not math.isfinite(f[r, j]):
-            return False
-    return True
-
-
-@njit(cache=True)
 def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                si, sf, ci, cf, ms, fl, mc, hc, q, b, P, u, qdiag, pinv, nisw, linkq, heap, nheap,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
@@ -190,34 +183,9 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
         if t_rx <= 0:
             return 3, k, m, ncmp, nlk, nheap
         t = rt[r]
-        # -- the decoder's value checks (decoders.validate), then the stream's time check
-        if kd == 0:
-            if not _finite_row(rf, r, 5):
-                return 4, k, m, ncmp, nlk, nheap
-            big = 0.0
-            for j in range(4):
-                a = abs(rf[r, j])
-                if a > big:
-                    big = a
-            if big > cf[D_FS]:
-                return 4, k, m, ncmp, nlk, nheap
-        elif kd == 1 or kd == 2:
-            nf = 10 if kd == 1 else 28
-            if not _finite_row(rf, r, nf):
-                return 4, k, m, ncmp, nlk, nheap
-            q0, q1, q2, q3 = rf[r, 0], rf[r, 1], rf[r, 2], rf[r, 3]
-            if not abs(math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3) - 1.0) <= cf[D_QTOL]:
-                return 4, k, m, ncmp, nlk, nheap
-            if kd == 1:
-                if rf[r, 4] < 0.0 or rf[r, 7] < 0.0 or rf[r, 9] < 0.0:
-                    return 4, k, m, ncmp, nlk, nheap
-            else:
-                for j in (0, 6, 11, 15, 18, 20):
-                    if rf[r, 7 + j] < 0.0:
-                        return 4, k, m, ncmp, nlk, nheap
-        else:
-            if not math.isfinite(rf[r, 0]):
-                return 4, k, m, ncmp, nlk, nheap
+        # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check
+        if value_reason(kd, rf[r], cf[D_FS], cf[D_QTOL]) != 0:
+            return 4, k, m, ncmp, nlk, nheap
         hv = I_HAS_V0 + 2 * kd
         if si[hv]:
             dt = t - si[hv + 1]
@@ -707,7 +675,7 @@ class BlockRunner:
             h0.n_bins
         cf = np.zeros(NCF, np.float64)
         cf[D_GATE], cf[D_MAXSTEP] = f._gate, f.max_step_s
-        cf[D_FS] = lim.gyro_full_scale_rad_s * (1.0 + 1e-6)
+        cf[D_FS] = lim.gyro_full_scale_rad_s
         cf[D_QTOL], cf[D_JUMP] = lim.quaternion_norm_tol, lim.max_time_jump_s * 1e6
         cf[D_HLO], cf[D_HPD], cf[D_R2D] = h0.lo, h0.per_decade, _R2D
         heap = np.zeros(HEAP_CAP, np.int64)

@@ -25,8 +25,8 @@ from pathlib import Path
 from decoders.compile_cache import cache_dir
 
 #: Modules that hold numba functions (their sources key the stamp).
-COMPILED_MODULES = ("decoders.bulk_mavlink", "decoders.bulk_can", "gse.kernel", "gse.rules", "gse.chunk_builder",
-                    "gse.block_record", "gse.raw_reader", "gse.block_station")
+COMPILED_MODULES = ("decoders.validate", "decoders.bulk_mavlink", "decoders.bulk_can", "gse.kernel", "gse.rules",
+                    "gse.chunk_builder", "gse.block_record", "gse.raw_reader", "gse.block_station")
 
 _done = False
 _compiles = [0]  # machine-code compilations (cache misses) in this process since prepare() finished
