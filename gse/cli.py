@@ -41,48 +41,106 @@ def _ci_reports(args, res, command: str) -> int:
 
 
 def _cmd_montecarlo(args) -> int:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-    from replay.montecarlo import run_study
-    from replay.montecarlo_plots import write_plots
+    from replay import montecarlo as mc
+    from replay.montecarlo_plots import write_plots, write_sweep_plot
     from replay.scenario import ScenarioError, load_scenario
 
     from .outputs import OutputExistsError, prepare_out_dir, write_json
 
     if args.runs < 1:
         raise UsageError("--runs must be at least 1")
+    if args.chunk is not None and args.chunk < 1:
+        raise UsageError("--chunk must be at least 1")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError("--workers must be at least 1")
     try:
         scn = load_scenario(args.scenario)
+        axes = (mc.parse_sweep(args.sweep) if args.sweep
+                else mc.load_sweep_file(args.sweep_file) if args.sweep_file else None)
+        points = mc.sweep_points(axes) if axes else [{}]
+        scenarios = [mc.scenario_with(scn, p) for p in points]
     except (ScenarioError, OSError) as e:
         raise UsageError(str(e)) from None
     try:
         out = prepare_out_dir(args.out, args.force)
     except OutputExistsError as e:
         raise UsageError(str(e)) from None
+    chunk = args.chunk or mc.CHUNK_RUNS
+    plans = [mc.plan_study(s, args.runs, args.seed, chunk) for s in scenarios]
 
-    with Progress(TextColumn("[bold]montecarlo[/] " + scn.name), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                  TimeRemainingColumn(), transient=True, disable=args.quiet or not interactive()) as bar:
-        task = bar.add_task("runs", total=1)
+    if args.workers or args.scheduler:
+        from replay.montecarlo_dask import ClusterError, connect, describe, run_plans
 
-        def progress(k, K):
-            bar.update(task, total=K, completed=k)
+        try:
+            with connect(workers=args.workers, scheduler=args.scheduler) as client:
+                if not args.quiet:
+                    print(f"gse montecarlo: {describe(client)}", file=sys.stderr, flush=True)
+                results = run_plans(client, plans, progress_bar=not args.quiet and interactive())
+        except ClusterError as e:
+            raise UsageError(str(e)) from None
+    else:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-        res = run_study(scn, args.runs, seed=args.seed, progress=progress)
-    summary = res.summary
-    lo, hi = summary["nees_bounds_95"]
-    checks = {
-        "nees_in_bounds": lo <= summary["nees_mean"] <= hi,
-    }
-    summary["checks"] = checks
-    summary["verdict"] = "pass" if all(checks.values()) else "fail"
-    plots = [] if args.no_plots else write_plots(res, out)
-    summary["outputs"] = {"summary": str(out / "summary.json"), "plots": [str(p) for p in plots]}
-    write_json(out / "summary.json", summary)
+        with Progress(TextColumn("[bold]montecarlo[/] " + scn.name), BarColumn(),
+                      TextColumn("{task.percentage:>3.0f}%"), TimeRemainingColumn(), transient=True,
+                      disable=args.quiet or not interactive()) as bar:
+            task = bar.add_task("runs", total=1)
+            results = mc.run_plans(plans, lambda k, K: bar.update(task, total=K, completed=k))
+
+    dirs = [out] if axes is None else [out / "points" / str(i) for i in range(len(points))]
+    summaries = []
+    for values, res, d in zip(points, results, dirs):
+        d.mkdir(parents=True, exist_ok=True)
+        summary = res.summary
+        lo, hi = summary["nees_bounds_95"]
+        checks = {
+            "nees_in_bounds": lo <= summary["nees_mean"] <= hi,
+        }
+        summary["checks"] = checks
+        summary["verdict"] = "pass" if all(checks.values()) else "fail"
+        if axes is not None:
+            summary["sweep_point"] = values
+        plots = [] if args.no_plots else write_plots(res, d)
+        summary["outputs"] = {"summary": str(d / "summary.json"), "plots": [str(p) for p in plots]}
+        write_json(d / "summary.json", summary)
+        summaries.append(summary)
+    if axes is None:
+        if not args.quiet:
+            print_montecarlo(summaries[0])
+        return EXIT_PASS if summaries[0]["verdict"] == "pass" else EXIT_FAIL
+
+    sweep = mc.sweep_summary(axes, points, summaries, [d.relative_to(out).as_posix() for d in dirs])
+    plot = None if args.no_plots else write_sweep_plot(sweep, out / "sweep.png")
+    sweep["outputs"] = {"sweep": str(out / "sweep.json"), "plot": str(plot) if plot else None}
+    write_json(out / "sweep.json", sweep)
     if not args.quiet:
-        print_montecarlo(summary)
-    return EXIT_PASS if summary["verdict"] == "pass" else EXIT_FAIL
+        _print_sweep(sweep)
+    return EXIT_PASS if sweep["verdict"] == "pass" else EXIT_FAIL
 
 
+def _print_sweep(sweep: dict) -> None:
+    """One row per sweep point: its values, the steady errors pooled over the axes against Farrenkopf's, the NEES."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    from .terminal import console
+
+    t = Table(title=escape(f"Monte Carlo sweep: {sweep['scenario']} — {len(sweep['points'])} points × "
+                           f"{sweep['runs']} runs (seed {sweep['seed']})"))
+    for k in sweep["keys"]:
+        t.add_column(escape(k))
+    for label in ("attitude RMS [deg]", "Farrenkopf [deg]", "bias RMS [deg/s]", "Farrenkopf [deg/s]", "NEES",
+                  "verdict"):
+        t.add_column(escape(label), justify="right")
+    for r in sweep["points"]:
+        t.add_row(*[escape(str(r["values"][k])) for k in sweep["keys"]],
+                  f"{r['attitude_rms_pooled_deg']:.3f}", f"{r['farrenkopf_attitude_pooled_deg']:.3f}",
+                  f"{r['bias_rms_pooled_dps']:.4f}", f"{r['farrenkopf_bias_pooled_dps']:.4f}",
+                  f"{r['nees_mean']:.3f}", escape(str(r["verdict"])))
+    c = console()
+    c.print(t)
+    lo, hi = sweep["points"][0]["nees_bounds_95"]
+    c.print(f"NEES (6 dof) 95 % bounds [{lo:.3f}, {hi:.3f}]   sweep verdict {escape(sweep['verdict'])}")
 def signing_key(args):
     """The MAVLink signing key from ``--signing-key-file`` or the ``GSE_SIGNING_KEY`` environment variable (hex);
     never from a visible command-line argument, never printed."""
@@ -396,14 +454,33 @@ def build_parser() -> argparse.ArgumentParser:
         "montecarlo",
         help="reproduce the seed paper's Monte Carlo study on a scenario",
         description="Run N Monte Carlo runs of a scenario through the reference MEKF (vectorised over runs) and "
-        "write summary.json and plots (bias error, quaternion error, attitude error, NEES). Exit 0 when the "
-        "filter is consistent (NEES inside its 95 % bounds), 1 otherwise.",
-        epilog="Example: gse montecarlo static --runs 100 --out out/static",
+        "write summary.json and plots (bias error, quaternion error, attitude error, NEES). The runs go in "
+        "fixed-size chunks with their own seeds (numpy SeedSequence(seed).spawn), in this process or as Dask tasks "
+        "(--workers, --scheduler): the summary is the same bit for bit wherever the chunks run. A sweep runs the "
+        "study at every point of a parameter grid: one summary per point, sweep.json and sweep.png. Exit 0 when "
+        "the filter is consistent (NEES inside its 95 %% bounds; for a sweep at every point), 1 otherwise.",
+        epilog="Examples: gse montecarlo static --runs 100 --out out/static   |   gse montecarlo static --runs 100000 "
+        "--workers 2 --out out/big   |   gse montecarlo static --sweep gyro.noise_dps=1,2,3,5 --out out/sweep",
     )
     mc.add_argument("scenario", nargs="?", default="static",
                     help="scenario file or bundled name (default: static)")
-    mc.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
+    mc.add_argument("--runs", type=int, default=100, help="number of runs (default 100; per point of a sweep)")
     mc.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    mc.add_argument("--chunk", type=int, default=None, metavar="RUNS",
+                    help="runs per chunk (default 2000); part of the study, like the seed: the same seed and chunk "
+                    "size give the same summary on any number of workers")
+    where = mc.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="run the chunks on a Dask LocalCluster of N single-threaded worker processes")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run the chunks on the running Dask cluster at ADDRESS (tcp://HOST:PORT)")
+    sweep = mc.add_mutually_exclusive_group()
+    sweep.add_argument("--sweep", action="append", metavar="KEY=V1,V2,...",
+                       help="sweep a scenario key (a dotted path into its TOML tables, with its unit suffix: "
+                       "gyro.noise_dps=1,2,3,5); repeated: the grid of every combination")
+    sweep.add_argument("--sweep-file", metavar="FILE",
+                       help="a TOML file of keys and lists of values (gyro.noise_dps = [1, 2, 3]); several keys: "
+                       "the grid of every combination")
     mc.add_argument("--out", required=True, help="output directory (must be empty unless --force)")
     mc.add_argument("--force", action="store_true", help="write into a non-empty output directory")
     mc.add_argument("--no-plots", action="store_true", help="skip the PNG plots")

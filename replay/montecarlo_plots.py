@@ -108,3 +108,63 @@ def write_plots(res: StudyResult, out: Path) -> list[Path]:
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
     return paths
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def write_sweep_plot(sweep: dict, path: Path) -> Path:
+    """``sweep.png``: the steady attitude and bias error (RMS over runs, pooled over the axes; Farrenkopf's value
+    dashed) and the NEES with its 95 % bounds against the sweep's first key; one line per combination of the other
+    keys. A first key with non-numeric values is drawn at its positions, labelled with the values."""
+    plt = _plt()
+    keys = sweep["keys"]
+    rows = sweep["points"]
+    x_key, others = keys[0], keys[1:]
+    values = [r["values"][x_key] for r in rows]
+    numeric = all(_is_number(v) for v in values)
+    distinct = []
+    for v in values:
+        if v not in distinct:
+            distinct.append(v)
+
+    def xpos(v):
+        return float(v) if numeric else float(distinct.index(v))
+
+    groups: dict[tuple, list] = {}
+    for r in rows:
+        groups.setdefault(tuple(str(r["values"][k]) for k in others), []).append(r)
+    fig, axs = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    fig.suptitle(f"Sweep of {', '.join(keys)} — {sweep['scenario']}, {sweep['runs']} runs per point "
+                 f"(seed {sweep['seed']})")
+    panels = (
+        (axs[0], "attitude_rms_pooled_deg", "farrenkopf_attitude_pooled_deg", "attitude RMS after update\n(axes pooled) [deg]"),
+        (axs[1], "bias_rms_pooled_dps", "farrenkopf_bias_pooled_dps", "bias RMS\n(axes pooled) [deg/s]"),
+    )
+    for n, (label, grp) in enumerate(groups.items()):
+        grp = sorted(grp, key=lambda r: xpos(r["values"][x_key]))
+        x = [xpos(r["values"][x_key]) for r in grp]
+        name = ", ".join(f"{k}={v}" for k, v in zip(others, label))
+        color = f"C{n % 10}"
+        for ax, key, theory, _ylabel in panels:
+            ax.plot(x, [r[key] for r in grp], "o-", color=color, label=f"RMS over runs {name}".strip())
+            ax.plot(x, [r[theory] for r in grp], "--", color=color, lw=1.0, label=f"Farrenkopf {name}".strip())
+        axs[2].plot(x, [r["nees_mean"] for r in grp], "o-", color=color, label=f"NEES (6 dof) {name}".strip())
+    for ax, _key, _theory, ylabel in panels:
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    lo, hi = rows[0]["nees_bounds_95"]
+    axs[2].axhspan(lo, hi, color="C3", alpha=0.12, label="95 % bounds")
+    axs[2].axhline(6.0, color="k", lw=0.8)
+    axs[2].set_ylabel("NEES, second half")
+    axs[2].grid(alpha=0.3)
+    axs[2].legend(loc="best", fontsize=8)
+    axs[2].set_xlabel(x_key)
+    if not numeric:
+        axs[2].set_xticks(range(len(distinct)), [str(v) for v in distinct])
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
