@@ -50,14 +50,14 @@ TOPICS = ("/raw/mavlink", "/payload/gyro", "/payload/acs_attitude", "/payload/ac
 # The station's and the reference's state in the kernel: integers ``si``, floats ``sf`` (indices). The monitor's
 # state is the monitor's own (``gse.rules`` records, passed as they are).
 (I_TIME, I_HAS_GC, I_GC, I_HAS_AC, I_AC, I_GUSED, I_AUSED, I_UPD, I_REJ, I_HAS_LNIS_R, I_LACC,
- I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_HN0, I_HN1, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
- I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(34)
-NSI = 34
-(S_NISF, S_LNIS_R, S_H0SS, S_H0MAX, S_H1SS, S_H1MAX) = range(6)
-NSF = 6
+ I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
+ I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(32)
+NSI = 32
+(S_NISF, S_LNIS_R) = range(2)
+NSF = 2
 # Constants ``ci`` / ``cf`` of the station, the validator and the reference (each set by ``_import``).
-(C_SID, C_LINK_PER, C_WINDOW, C_NBINS) = range(4)
-NCI = 4
+(C_SID, C_LINK_PER, C_WINDOW) = range(3)
+NCI = 3
 (D_GATE, D_MAXSTEP, D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(8)
 NCF = 8
 
@@ -69,24 +69,6 @@ RETRY = 32
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
         6: "late", 7: "gyro gap", 8: "gyro not ahead", 9: "ACS gap", 10: "flag transition", 11: "link window",
         12: "reorder heap full"}
-
-
-@njit(cache=True)
-def _hist_add(hc, sf, si, h, x, cf, ci):
-    """``Histogram.add`` of histogram ``h`` (0 diff angle, 1 bias difference)."""
-    if not math.isfinite(x):
-        return
-    x = abs(x)
-    si[I_HN0 + h] += 1
-    sf[S_H0SS + 2 * h] += x * x
-    if x > sf[S_H0MAX + 2 * h]:
-        sf[S_H0MAX + 2 * h] = x
-    lo = cf[D_HLO]
-    if x <= lo:
-        i = 0
-    else:
-        i = min(ci[C_NBINS] - 1, int(math.log10(x / lo) * cf[D_HPD]) + 1)
-    hc[h, i] += 1
 
 
 @njit(cache=True)
@@ -146,7 +128,7 @@ def _heap_pop(heap, n, rt, rr, rs):
 
 @njit(cache=True)
 def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
-               si, sf, ci, cf, ms, fl, mc, hc, q, b, P, u, qdiag, pinv, nisw, linkq, heap, nheap,
+               si, sf, ci, cf, ms, fl, mc, hc, hs, q, b, P, u, qdiag, pinv, nisw, linkq, heap, nheap,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
     """Items ``k0..k1-1`` of a block (rows ``nc + k`` of the row table; rows ``0..nc-1`` are the carried, not yet
     released samples, already in ``heap``). Returns ``(code, k, n_out, n_cmp, n_link, nheap)``: code 0 when
@@ -331,8 +313,8 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 out_pub[m] = th * 1000
                 m += 1
                 ncmp += 1
-                _hist_add(hc, sf, si, 0, angle * r2d, cf, ci)
-                _hist_add(hc, sf, si, 1, bnorm * r2d, cf, ci)
+                rules.histogram_add(hc[0], hs, 0, angle * r2d, cf[D_HLO], cf[D_HPD])
+                rules.histogram_add(hc[1], hs, 1, bnorm * r2d, cf[D_HLO], cf[D_HPD])
             # every sample: PayloadChannel.last_time_us, Monitor.on_time (STALE_DATA), the link check
             if si[I_HAS_LT] == 0 or th > si[I_LT]:
                 si[I_HAS_LT] = 1
@@ -590,7 +572,7 @@ class BlockRunner:
             rs_run = rs.copy()
             code, k, m, ncmp, nlk, nheap = run_kernel(
                 k0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
-                s["si"], s["sf"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["hc"], s["q"], s["b"], s["P"],
+                s["si"], s["sf"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["hc"], s["hs"], s["q"], s["b"], s["P"],
                 s["u"], s["qdiag"], s["pinv"], s["nisw"], s["linkq"], s["heap"], s["nheap"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
             if code == 0:
@@ -661,8 +643,6 @@ class BlockRunner:
             if v is not None:
                 si[has], si[at] = 1, v
         hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
-        si[I_HN0], si[I_HN1] = h0.n, h1.n
-        sf[S_H0SS], sf[S_H0MAX], sf[S_H1SS], sf[S_H1MAX] = h0.sum_sq, h0.max, h1.sum_sq, h1.max
         si[I_NEWEST], si[I_RU], si[I_SEQ] = ro._newest, ro.released_until, ro._seq
         si[I_RAW], si[I_LASTRX] = station.raw_units, station._last_rx_ns
         for c, name in enumerate(_NAMES):
@@ -671,8 +651,7 @@ class BlockRunner:
                 si[I_HAS_V0 + 2 * c], si[I_V0 + 2 * c] = 1, last
 
         ci = np.zeros(NCI, np.int64)
-        ci[C_SID], ci[C_LINK_PER], ci[C_WINDOW], ci[C_NBINS] = sid, station._link_period_us, station._window_us, \
-            h0.n_bins
+        ci[C_SID], ci[C_LINK_PER], ci[C_WINDOW] = sid, station._link_period_us, station._window_us
         cf = np.zeros(NCF, np.float64)
         cf[D_GATE], cf[D_MAXSTEP] = f._gate, f.max_step_s
         cf[D_FS] = lim.gyro_full_scale_rad_s
@@ -682,6 +661,7 @@ class BlockRunner:
         heap[:nc] = np.arange(nc)  # sorted rows: a valid heap
         return {"si": si, "sf": sf, "ci": ci, "cf": cf, "ms": mon.state, "fl": mon.flag_state,
                 "mc": mon.constants, "hc": hc,
+                "hs": np.concatenate((h0.totals, h1.totals)),
                 "q": f._q0.copy(), "b": f._b0.copy(), "P": f._P0.copy(), "u": np.array(ref._u, np.float64),
                 "qdiag": f._qdiag, "pinv": np.ascontiguousarray(ref._pinv, np.float64),
                 "nisw": mon.nis_window, "linkq": mon.link_window, "heap": heap, "nheap": nc,
@@ -716,8 +696,7 @@ class BlockRunner:
         ch.next_link_us = si[I_NL] if si[I_HAS_NL] else None
         for h, hist in enumerate((ch.diff_angle, ch.bias_diff)):
             hist.counts[:] = s["hc"][h]
-            hist.n = si[I_HN0 + h]
-            hist.sum_sq, hist.max = sf[S_H0SS + 2 * h], sf[S_H0MAX + 2 * h]
+            hist.totals[0] = s["hs"][h]
         if len(cmp_f):
             ch.last_metrics = _metrics_dict(cmp_i[-1].tolist(), cmp_f[-1].tolist(), list(self._raised))
 
@@ -858,7 +837,8 @@ def warm_up_kernel() -> None:
     i1, f1 = np.zeros(1, np.int64), np.zeros(1, np.float64)
     i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
     run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, f1, i1, f1, mon.state, mon.flag_state, mon.constants,
-               i2, f1, f1, f2, f1, f1, f2, mon.nis_window, mon.link_window, i1, 0, i1, i1, i1, i1, i2, f2, i2)
+               i2, np.zeros(2, rules.HISTOGRAM_STATE), f1, f1, f2, f1, f1, f2, mon.nis_window, mon.link_window, i1, 0,
+               i1, i1, i1, i1, i2, f2, i2)
 
 
 def warm_up_parts() -> None:

@@ -27,6 +27,7 @@ from decoders.samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, 
 from decoders.source import Received
 from decoders.stats import LinkStats
 
+from . import rules
 from .config import StationConfig
 from .monitor import Event, FlagRecord, Monitor
 from .reference import ReferenceFilter
@@ -80,20 +81,23 @@ class Histogram:
         self.per_decade = per_decade
         self.n_bins = int(math.ceil(math.log10(hi / lo) * per_decade)) + 1
         self.counts = np.zeros(self.n_bins, dtype=np.int64)
-        self.n = 0
-        self.sum_sq = 0.0
-        self.max = 0.0
+        self.totals = np.zeros(1, rules.HISTOGRAM_STATE)  # n, sum_sq, max
+
+    n = property(lambda self: int(self.totals[0]["n"]), doc="values added")
+    sum_sq = property(lambda self: float(self.totals[0]["sum_sq"]), doc="their sum of squares")
+    max = property(lambda self: float(self.totals[0]["max"]), doc="their largest magnitude")
 
     def add(self, x: float) -> None:
-        if not math.isfinite(x):
-            return
-        x = abs(x)
-        self.n += 1
-        self.sum_sq += x * x
-        if x > self.max:
-            self.max = x
-        i = 0 if x <= self.lo else min(self.n_bins - 1, int(math.log10(x / self.lo) * self.per_decade) + 1)
-        self.counts[i] += 1
+        """Add ``|x|`` (``rules.histogram_add``; a non-finite value is ignored)."""
+        rules.histogram_add(self.counts, self.totals, 0, float(x), self.lo, float(self.per_decade))
+
+    def merge(self, other: "Histogram") -> None:
+        """Add another histogram of the same bins."""
+        self.counts += other.counts
+        t, o = self.totals[0], other.totals[0]
+        t["n"] += o["n"]
+        t["sum_sq"] += o["sum_sq"]
+        t["max"] = max(t["max"], o["max"])
 
     def percentile(self, p: float) -> float | None:
         """The upper edge of the bin holding the p-th percentile (never above the exact max)."""
@@ -428,11 +432,8 @@ class Station:
         flags = []
         for sid in sorted(self.channels):
             ch = self.channels[sid]
-            for h, agg in ((ch.diff_angle, da), (ch.bias_diff, bd)):
-                agg.counts += h.counts
-                agg.n += h.n
-                agg.sum_sq += h.sum_sq
-                agg.max = max(agg.max, h.max)
+            da.merge(ch.diff_angle)
+            bd.merge(ch.bias_diff)
             ch_flags = [
                 {"name": f.name, "raised_s": f.raised_s, "cleared_s": f.cleared_s, "evidence": f.evidence,
                  "system_id": sid}

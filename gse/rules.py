@@ -437,6 +437,28 @@ def invalid_estimate_rule(fl, mc, t_us, count):
     return persist(fl, F_ATT, t_us, BAD, float(count))
 
 
+# ------------------------------------------------------------------------------------------------ statistics
+#: A streaming histogram's exact totals (``gse.pipeline.Histogram``): count, sum of squares, max.
+HISTOGRAM_STATE = np.dtype([("n", _i8), ("sum_sq", _f8), ("max", _f8)])
+
+
+@njit(cache=True)
+def histogram_add(counts, hs, i, x, lo, per_decade):
+    """Add ``|x|`` (ignored if not finite) to histogram ``i`` (``hs[i]`` its totals, ``counts`` its log-spaced bins
+    from ``lo``, ``per_decade`` per decade; below ``lo`` in the first bin, beyond the last in the last)."""
+    if not math.isfinite(x):
+        return
+    x = abs(x)
+    h = hs[i]
+    h.n += 1
+    h.sum_sq += x * x
+    if x > h.max:
+        h.max = x
+    nb = counts.shape[0]
+    b = 0 if x <= lo else min(nb - 1, int(math.log10(x / lo) * per_decade) + 1)
+    counts[b] += 1
+
+
 # ------------------------------------------------------------------------------------------------ the reference's inputs
 @njit(cache=True)
 def missing_between(last, counter, bits):
