@@ -524,13 +524,15 @@ def metrics_template(flags: tuple[str, ...]) -> Template:
 # -- the recorder's chunking of a block ---------------------------------------------------------------------------
 
 @njit(cache=True)
-def block_plan(cids, logs, lens, counts, has_t0, t0, queued, interval, chunk_size, head):
+def block_plan(cids, logs, lens, counts, has_t0, t0, queued, empty, interval, chunk_size, head):
     """What ``Recorder._write`` does, message by message, to a block: each message's sequence number and where
     chunks close. ``counts`` (int64, indexed by channel id) are the channels' message counts, updated in place;
-    ``has_t0``/``t0`` the open chunk's first log time, ``queued`` its queued bytes (``head`` + data length per
-    message), ``interval``/``chunk_size`` the recorder's limits. Returns ``(seqs, at, kind, has_t0, t0, queued)``:
-    u32 sequence numbers and, in order, the chunk closes — ``kind`` 0: ``_close_chunk()`` before message ``at``
-    (the log-time rule), 1: ``_finalize()`` after message ``at - 1`` (the size rule) — and the state after."""
+    ``has_t0``/``t0`` the open chunk's first log time, ``queued`` the bytes of its records (``head`` + data length
+    per message, and the Schema and Channel records it holds), ``empty`` whether it holds no message yet (a close
+    then leaves it as it is), ``interval``/``chunk_size`` the recorder's limits. Returns
+    ``(seqs, at, kind, has_t0, t0, queued)``: u32 sequence numbers and, in order, the chunk closes — ``kind`` 0:
+    ``_close_chunk()`` before message ``at`` (the log-time rule), 1: ``_finalize()`` after message ``at - 1`` (the
+    size rule) — and the state after."""
     n = cids.shape[0]
     seqs = np.empty(n, dtype=np.uint32)
     at = np.empty(2 * n, dtype=np.int64)
@@ -545,17 +547,20 @@ def block_plan(cids, logs, lens, counts, has_t0, t0, queued, interval, chunk_siz
             at[m] = j
             kind[m] = 0
             m += 1
-            queued = 0
+            if not empty:
+                queued = 0
             t0 = lg
         c = cids[j]
         seqs[j] = counts[c] & 0xFFFFFFFF
         counts[c] += 1
         queued += head + lens[j]
+        empty = False
         if queued > chunk_size:
             at[m] = j + 1
             kind[m] = 1
             m += 1
             queued = 0
+            empty = True
     return seqs, at[:m].copy(), kind[:m].copy(), has_t0, t0, queued
 
 

@@ -1,17 +1,29 @@
-"""A batch MCAP chunk builder: messages are queued as Python tuples and packed into the chunk's records in one
-compiled pass when the chunk closes.
+"""The recorder's MCAP file writer: the file layout of the MCAP spec written with mcap's public record classes, and
+a chunk builder that queues messages as Python tuples and packs a chunk's records in one compiled pass.
 
-``BatchChunkBuilder`` stands in for ``mcap._chunk_builder.ChunkBuilder`` inside an ``mcap.writer.Writer``: the
-writer's own ``__finalize_chunk`` still compresses the chunk, writes the Chunk record, the Message Index records
-and the Chunk Index, so the file is the one mcap writes message by message — byte for byte
-(``tests/test_recorder.py::test_fast_record_packing_gives_the_same_bytes``). What changes is the cost per message:
-one ``list.append`` instead of a ``Message`` object, a ``struct`` call and two buffer writes.
+``McapWriter`` writes what ``mcap.writer.Writer(stream, chunk_size=..., compression=CompressionType.ZSTD)`` writes
+with its other options at their defaults (every index, repeated schemas and channels, statistics, summary offsets,
+CRCs; no data-section CRC), record for record and byte for byte at the same zstd level
+(``tests/test_recorder.py`` writes the same run through both and compares the files): the magic and Header; the
+Metadata and Attachment records where they are added; Schema and Channel records inside the open chunk; each
+closed chunk as a zstd Chunk record followed by its Message Index records; at the end DataEnd, the summary section
+(Schema, Channel, Statistics, Chunk Index, Attachment Index and Metadata Index groups, then Summary Offsets) and the
+Footer with the summary CRC. Records come from ``mcap.records`` (written through ``mcap.data_stream.RecordBuilder``)
+except the three per-message and per-chunk ones, which are packed here to the same bytes: Message and Message Index
+(compiled, ``pack_messages``/``pack_index``), Chunk and Chunk Index (one ``struct`` call each). What changes is the
+cost: per message one ``list.append`` of ``(channel id, sequence, log time, publish time, data)`` instead of a
+``Message`` object, a ``struct`` call and two buffer writes; one reused zstd compressor (at ``ZSTD_LEVEL``) instead
+of a new one per chunk; Chunk Index records kept packed and spilled to a temporary file in a long run; the summary
+written group by group, never built whole in memory; and, ``threaded``, chunks compressed and written on a writer
+thread.
 
-Records (MCAP spec): Message = opcode 0x05, u64 record length, u16 channel id, u32 sequence, u64 log time,
-u64 publish time, data; Message Index = opcode 0x07, u64 record length, u16 channel id, u32 byte length of the
-(u64 log time, u64 offset) pairs, the pairs in the order the messages were added. All integers little-endian.
-The builder also keeps the writer's file statistics (message count, start/end time, per-channel counts), which
-``Writer.add_message`` would otherwise update per message.
+Records (MCAP spec, all integers little-endian): Message = opcode 0x05, u64 record length, u16 channel id,
+u32 sequence, u64 log time, u64 publish time, data; Message Index = opcode 0x07, u64 record length, u16 channel id,
+u32 byte length of the (u64 log time, u64 offset) pairs, the pairs in the order the messages were added; Chunk =
+opcode 0x06, u64 length, u64 start and end time, u64 uncompressed size, u32 uncompressed CRC, compression string,
+u64 data length, data; Chunk Index = opcode 0x08, u64 length, u64 start and end time, u64 chunk offset and length,
+the (u16 channel id, u64 offset) of each Message Index, u64 message index length, compression string, u64
+compressed and uncompressed size.
 """
 
 from __future__ import annotations
@@ -20,11 +32,15 @@ import struct
 import zlib
 
 import numpy as np
-from mcap._chunk_builder import ChunkBuilder
-from mcap.records import MessageIndex
 from llvmlite import ir
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (Attachment, AttachmentIndex, Channel, DataEnd, Footer, Header, Metadata, MetadataIndex,
+                          Schema, Statistics, SummaryOffset)
 from numba import njit, types
 from numba.extending import intrinsic
+
+from .logread import MCAP_MAGIC
 
 MESSAGE_HEAD = 31  # bytes of a Message record before its data
 _EMPTY = np.zeros(0, dtype=np.uint8)
@@ -192,51 +208,41 @@ def _span(logs, lens):
     return int(t0), int(t1), -1 if bad else total
 
 
-class _PackedIndex(MessageIndex):
-    """One channel's Message Index record, already packed (what ``MessageIndex.write`` would write)."""
 
-    def __init__(self, channel_id: int, data: memoryview) -> None:
-        self.channel_id = channel_id
-        self.records = ()  # not kept: the packed bytes are the index
-        self._data = data
+class BatchChunkBuilder:
+    """The open chunk: its Schema and Channel records (written by mcap's record classes), its messages queued as
+    tuples (``queue``: ``(channel id, sequence, log time, publish time, data)``; callers may append directly) or
+    given as arrays (``add_packed``, ``add_parts``), packed onto the chunk's records in order with
+    ``pack_messages`` (before a Schema or Channel record and at ``end``); ``end`` gives the chunk's records and
+    builds its Message Index records with ``pack_index``."""
 
-    def write(self, stream) -> None:
-        stream.write(self._data)
-
-
-class BatchChunkBuilder(ChunkBuilder):
-    """``ChunkBuilder`` that queues messages (``add``) and packs them with ``pack_messages`` (before a Schema or
-    Channel record and at ``end()``) and ``pack_index`` (at ``end()``).
-
-    ``statistics``: the writer's ``Statistics`` record, kept up to date at each chunk's end (``Writer.finish``
-    closes the open chunk before it writes the statistics, so the summary is complete).
-    """
-
-    def __init__(self, statistics) -> None:
-        super().__init__()
-        self._stats = statistics
-        #: queued ``(channel id, sequence, log time, publish time, data)`` tuples; callers may append directly
+    def __init__(self) -> None:
+        self.records = RecordBuilder()  # the chunk's records so far (packed messages, schemas, channels)
         self.queue: list = []
         self._packed: list = []  # (channel ids, log times, offsets) of the messages packed so far in this chunk
         self._n_packed = 0
+        self.message_start_time = 0
+        self.message_end_time = 0
+        #: after ``end``: the Message Index records of every channel of the chunk, in order of its first message (u8),
+        #: those channel ids, where each one's record starts in ``index`` (one more entry: the end), its messages
+        self.index = _EMPTY
+        self.order: list[int] = []
+        self.starts: list[int] = [0]
+        self.counts: list[int] = []
 
-    def add_message(self, message) -> None:
-        """Queue one ``mcap.records.Message`` (what ``Writer.add_message`` calls; the recorder appends to ``queue``)."""
-        self.queue.append((message.channel_id, message.sequence, message.log_time, message.publish_time, message.data))
-
-    # -- what the writer reads ---------------------------------------------------------------------------------------
     @property
     def count(self) -> int:
-        """Bytes of the chunk's records so far."""
-        return self.record_writer.count + sum(MESSAGE_HEAD + len(m[4]) for m in self.queue)
+        """Bytes of the chunk's records so far (what mcap's writer compares with ``chunk_size``)."""
+        return self.records.count + sum(MESSAGE_HEAD + len(m[4]) for m in self.queue)
 
     @property
     def num_messages(self) -> int:
         return self._n_packed + len(self.queue)
 
-    @num_messages.setter
-    def num_messages(self, value) -> None:  # ChunkBuilder.__init__/reset assign it; the queue is the count
-        pass
+    def add_record(self, record) -> None:
+        """A Schema or Channel record (``mcap.records``) at this point of the chunk."""
+        self._pack_queue()
+        record.write(self.records)
 
     def _pack_queue(self) -> None:
         """Pack the queued messages onto the chunk's records (before a Schema or Channel record, and at the end)."""
@@ -249,15 +255,8 @@ class BatchChunkBuilder(ChunkBuilder):
         lens = np.fromiter(map(len, datas), dtype=np.int64, count=len(datas))
         data = np.frombuffer(b"".join(datas), dtype=np.uint8) if lens.sum() else _EMPTY
         records, offsets = pack_messages(cid, np.array(seqs, dtype=np.uint32), log, np.array(pubs, dtype=np.uint64),
-                                         lens, data, self.record_writer.count)
-        self.record_writer.write(records)
-        self._packed.append((cid, log, offsets))
-        t0, t1 = min(logs), max(logs)
-        if self._n_packed == 0 or t0 < self.message_start_time:
-            self.message_start_time = t0
-        if self._n_packed == 0 or t1 > self.message_end_time:
-            self.message_end_time = t1
-        self._n_packed += len(q)
+                                         lens, data, self.records.count)
+        self._took(records, offsets, cid, log, min(logs), max(logs))
         q.clear()
 
     def add_packed(self, cids, seqs, logs, pubs, data, lens) -> None:
@@ -284,7 +283,7 @@ class BatchChunkBuilder(ChunkBuilder):
         if size != buf.shape[0]:
             raise ValueError("add_packed: data must be exactly the messages' bytes (len(data) == lens.sum())")
         self._pack_queue()
-        records, offsets = pack_messages(cid, seq, log, pub, ln, buf, self.record_writer.count)
+        records, offsets = pack_messages(cid, seq, log, pub, ln, buf, self.records.count)
         self._took(records, offsets, cid, log, t0, t1)
 
     def add_parts(self, cids, seqs, logs, pubs, lens, datas, offs, which, row) -> None:
@@ -300,12 +299,12 @@ class BatchChunkBuilder(ChunkBuilder):
         records, offsets = pack_parts(cid, np.ascontiguousarray(seqs, dtype=np.uint32), log,
                                       np.ascontiguousarray(pubs, dtype=np.uint64), datas, offs,
                                       np.ascontiguousarray(which, dtype=np.int64),
-                                      np.ascontiguousarray(row, dtype=np.int64), self.record_writer.count)
+                                      np.ascontiguousarray(row, dtype=np.int64), self.records.count)
         self._took(records, offsets, cid, log, t0, t1)
 
     def _took(self, records, offsets, cid, log, t0, t1) -> None:
         """Packed records of messages (channel ids ``cid``, log times ``log`` spanning ``t0..t1``) onto the chunk."""
-        self.record_writer.write(records)
+        self.records.write(records)
         self._packed.append((cid, log, offsets))
         if self._n_packed == 0 or t0 < self.message_start_time:
             self.message_start_time = t0
@@ -313,41 +312,24 @@ class BatchChunkBuilder(ChunkBuilder):
             self.message_end_time = t1
         self._n_packed += cid.shape[0]
 
-    def add_schema(self, schema) -> None:
-        self._pack_queue()
-        super().add_schema(schema)
-
-    def add_channel(self, channel) -> None:
-        self._pack_queue()
-        super().add_channel(channel)
-
     def end(self) -> bytes:
+        """The chunk's records (uncompressed); ``index``, ``order``, ``starts`` and ``counts`` describe its
+        Message Index records. ``reset`` before the next chunk."""
         self._pack_queue()
-        self.message_indices = {}
         if self._packed:
             parts = self._packed
             cid, log, offsets = (np.concatenate(x) for x in zip(*parts)) if len(parts) > 1 else parts[0]
-            index, order, starts = pack_index(cid, log, offsets)
-            view = memoryview(index)
-            order = order.tolist()
-            self.message_indices = {c: _PackedIndex(c, view[starts[j]:starts[j + 1]]) for j, c in enumerate(order)}
-            st = self._stats
-            t0, t1 = self.message_start_time, self.message_end_time
-            if st.message_count == 0 or t0 < st.message_start_time:
-                st.message_start_time = t0
-            if t1 > st.message_end_time:
-                st.message_end_time = t1
-            st.message_count += self._n_packed
-            counts = st.channel_message_counts
-            for c, k in zip(order, np.bincount(cid)[order].tolist()):
-                counts[c] += k
-        return self.record_writer.end()
+            self.index, order, starts = pack_index(cid, log, offsets)
+            self.order = order.tolist()
+            self.starts = starts.tolist()
+            self.counts = np.bincount(cid)[order].tolist()
+        return self.records.end()
 
     def reset(self) -> None:
         self.queue.clear()  # in place: the recorder holds this list
         self._packed = []
         self._n_packed = 0
-        self.message_indices = {}
+        self.index, self.order, self.starts, self.counts = _EMPTY, [], [0], []
         self.message_start_time = 0
         self.message_end_time = 0
 
@@ -357,16 +339,17 @@ class BatchChunkBuilder(ChunkBuilder):
 ZSTD_LEVEL = 1
 
 _CHUNK_HEAD = struct.Struct("<BQQQQII4sQ")  # opcode, length, start, end, uncompressed size, crc, "zstd", data length
+_CHUNK_HEAD_SIZE = _CHUNK_HEAD.size  # 53
 _INDEX_HEAD = struct.Struct("<BQQQQQI")  # opcode, length, start, end, chunk offset, chunk length, offsets' length
 _INDEX_TAIL = struct.Struct("<QI4sQQ")  # message index length, "zstd", compressed size, uncompressed size
+_INDEX_OFFSET = struct.Struct("<HQ")  # channel id, message index offset
 
 
 class PackedChunkIndexes:
-    """The Chunk Index records of every closed chunk, already packed (the bytes ``ChunkIndex.write`` gives), as
-    the single item of the writer's chunk-index list (``Writer.finish`` only calls ``write`` on its items).
+    """The Chunk Index records of every closed chunk, already packed (the bytes ``ChunkIndex.write`` gives).
 
     About 230 bytes a one-second chunk — 20 MB a day — so past ``spill_bytes`` they go to an anonymous temporary
-    file (deleted when closed) and memory stays flat however long a run is; ``finish_streaming`` copies them from
+    file (deleted when closed) and memory stays flat however long a run is; ``McapWriter.finish`` copies them from
     there to the summary section without holding them in memory."""
 
     __slots__ = ("data", "_spill", "_spill_bytes")
@@ -375,6 +358,11 @@ class PackedChunkIndexes:
         self.data = bytearray()  # records not yet spilled
         self._spill = None
         self._spill_bytes = spill_bytes
+
+    @property
+    def spilled(self) -> bool:
+        """True while some records are in the temporary file."""
+        return self._spill is not None
 
     def add(self, record: bytes) -> None:
         self.data += record
@@ -399,42 +387,50 @@ class PackedChunkIndexes:
         if self.data:
             yield bytes(self.data)
 
-    def write(self, stream) -> None:
-        for piece in self.pieces():
-            stream.write(piece)
-
     def close(self) -> None:
+        """Remove the temporary file; idempotent."""
         if self._spill is not None:
             self._spill.close()
             self._spill = None
 
 
-class ChunkFinalizer:
-    """Stands in for ``writer``'s private ``__finalize_chunk`` (used by ``add_message``, ``flush`` and ``finish``):
-    the same steps and the same records — Chunk, Message Indexes, Chunk Index, file statistics — but the Chunk and
-    Chunk Index records packed with one ``struct`` call each, the Chunk Index kept packed (``PackedChunkIndexes``),
-    and one reused ``zstandard.ZstdCompressor`` at ``level`` (default ``ZSTD_LEVEL``) instead of a new compressor at
-    zstd's default level 3 per chunk. Use ``install_finalizer``, which checks the writer's private layout first.
+class McapWriter:
+    """Writes an MCAP file to ``stream`` (binary, seekable position: ``tell``) as mcap's ``Writer`` with zstd chunks
+    of ``chunk_size`` does (the module docstring), with the same methods for what the recorder uses — ``start``,
+    ``add_metadata``, ``add_attachment``, ``register_schema``, ``register_channel``, ``flush``, ``finish`` — and the
+    fast path for messages: ``queue`` (append ``(channel id, sequence, log time, publish time, data)`` tuples; the
+    caller keeps the chunk-size rule, ``close_chunk`` when ``chunk_bytes`` passes ``chunk_size``, as
+    ``Writer.add_message`` does), ``add_packed`` and ``add_parts`` (arrays), ``close_chunk`` and ``flush``.
 
-    ``threaded``: compression and writing happen on one writer thread, chunk after chunk, while the caller goes on
-    (zstd releases the GIL; ``drain`` before anything else writes to the stream). With one-second chunks and the
-    per-item station holding the GIL this cost more than it saved (18.7k against 20.2k msg/s, 2026-12-15); a
-    recorded file's run has 60-s / 1 MiB chunks and a compiled station, and uses it (docs/performance.md).
+    ``level``: zstd level of the chunks (default ``ZSTD_LEVEL``; mcap's writer uses zstd's default, 3).
+    ``threaded``: compression and writing of each closed chunk happen on one writer thread, chunk after chunk, while
+    the caller goes on (zstd releases the GIL; at most two closed chunks wait); every other record waits for it
+    (``drain``), so the file is the same byte for byte. With one-second chunks and the per-item station holding the
+    GIL this cost more than it saved (18.7k against 20.2k msg/s, 2026-12-15); a recorded file's run has 60-s / 1 MiB
+    chunks and a compiled station, and uses it (docs/performance.md). ``stop`` (after ``finish``, or on an error)
+    ends the thread and removes the chunk indexes' temporary file. Not thread-safe otherwise: one caller thread.
     """
 
-    def __init__(self, writer, builder: BatchChunkBuilder, level: int | None, threaded: bool = False) -> None:
+    def __init__(self, stream, *, chunk_size: int = 1024 * 1024, level: int | None = None,
+                 threaded: bool = False) -> None:
         import zstandard
 
-        w = "_Writer__"
-        self._builder = builder
-        self._stats = getattr(writer, w + "statistics")
-        self._stream = getattr(writer, w + "stream")
-        self._rb = getattr(writer, w + "record_builder")
-        self._flush = getattr(writer, w + "flush")
+        self._stream = stream
+        self._rb = RecordBuilder()  # records outside chunks, written to the stream by _flush
+        self._builder = BatchChunkBuilder()
+        self.queue = self._builder.queue
+        self.add_packed = self._builder.add_packed
+        self.add_parts = self._builder.add_parts
+        self._chunk_size = chunk_size
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self.statistics = Statistics(attachment_count=0, channel_count=0, channel_message_counts={}, chunk_count=0,
+                                     message_count=0, message_end_time=0, message_start_time=0, metadata_count=0,
+                                     schema_count=0)
         self.indexes = PackedChunkIndexes()
-        getattr(writer, w + "chunk_indices").append(self.indexes)
         self._compress = zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
-        setattr(writer, w + "finalize_chunk", self)
         self._jobs = None  # threaded: the queue of closed chunks the writer thread compresses and writes, in order
         self._error: BaseException | None = None
         if threaded:
@@ -445,15 +441,89 @@ class ChunkFinalizer:
             self._thread = threading.Thread(target=self._work, name="gse-mcap-chunks", daemon=True)
             self._thread.start()
 
-    def __call__(self) -> None:
-        """Close the open chunk (nothing if it is empty): its records and indexes now, its compression and writing
-        now or, threaded, on the writer thread (in order; ``drain`` waits for them)."""
+    # -- records outside chunks -----------------------------------------------------------------------------------
+    def _flush(self) -> None:
+        self._stream.write(self._rb.end())
+
+    def start(self, profile: str = "", library: str = "") -> None:
+        """The magic and the Header record."""
+        self._stream.write(MCAP_MAGIC)
+        Header(profile=profile, library=library).write(self._rb)
+        self._flush()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A Metadata record here (after every chunk closed so far) and its index."""
+        self.drain()
+        offset = self._stream.tell()
+        self.statistics.metadata_count += 1
+        Metadata(name=name, metadata=data).write(self._rb)
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=self._rb.count, name=name))
+        self._flush()
+
+    def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
+        """An Attachment record here and its index."""
+        self.drain()
+        offset = self._stream.tell()
+        self.statistics.attachment_count += 1
+        Attachment(create_time=create_time, log_time=log_time, name=name, media_type=media_type,
+                   data=data).write(self._rb)
+        self._attachment_indexes.append(AttachmentIndex(offset=offset, length=self._rb.count,
+                                                        create_time=create_time, log_time=log_time,
+                                                        data_size=len(data), name=name, media_type=media_type))
+        self._flush()
+
+    # -- records inside chunks ------------------------------------------------------------------------------------
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """A Schema record in the open chunk; its id (1, 2, ...)."""
+        schema = Schema(id=len(self._schemas) + 1, data=data, encoding=encoding, name=name)
+        self._schemas.append(schema)
+        self.statistics.schema_count += 1
+        self._builder.add_record(schema)
+        if self._builder.count > self._chunk_size:  # as Writer.register_schema
+            self.close_chunk()
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: dict[str, str] | None = None) -> int:
+        """A Channel record in the open chunk; its id (1, 2, ...)."""
+        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=message_encoding,
+                          metadata=metadata or {}, schema_id=schema_id)
+        self._channels.append(channel)
+        self.statistics.channel_count += 1
+        self._builder.add_record(channel)
+        if self._builder.count > self._chunk_size:  # as Writer.register_channel
+            self.close_chunk()
+        return channel.id
+
+    @property
+    def chunk_bytes(self) -> int:
+        """Bytes of the open chunk's records (what mcap's writer compares with ``chunk_size``)."""
+        return self._builder.count
+
+    @property
+    def chunk_messages(self) -> int:
+        """Messages in the open chunk."""
+        return self._builder.num_messages
+
+    def close_chunk(self) -> None:
+        """Close the open chunk (nothing if it has no message): its records, indexes and statistics now, its
+        compression and writing now or, threaded, on the writer thread (in order; ``drain`` waits for them)."""
         b = self._builder
         if b.num_messages == 0:
             return
-        self._stats.chunk_count += 1
         data = b.end()
-        job = (data, b.message_start_time, b.message_end_time, list(b.message_indices.items()))
+        t0, t1 = b.message_start_time, b.message_end_time
+        st = self.statistics
+        st.chunk_count += 1
+        if st.message_count == 0 or t0 < st.message_start_time:
+            st.message_start_time = t0
+        if t1 > st.message_end_time:
+            st.message_end_time = t1
+        st.message_count += b.num_messages
+        counts = st.channel_message_counts
+        for c, k in zip(b.order, b.counts):
+            counts[c] = counts.get(c, 0) + k
+        job = (data, t0, t1, b.index, b.order, b.starts)
         b.reset()
         if self._jobs is None:
             self._write_chunk(*job)
@@ -462,26 +532,27 @@ class ChunkFinalizer:
             self._raise()
         self._jobs.put(job)
 
-    def _write_chunk(self, data, t0, t1, indices) -> None:
-        rb, stream, flush = self._rb, self._stream, self._flush
+    def flush(self) -> None:
+        """Close the open chunk and flush the stream to the OS (threaded: the writer thread flushes after each
+        chunk it writes), as ``Writer.flush``."""
+        self.close_chunk()
+        if self._jobs is None:
+            self._stream.flush()
+
+    def _write_chunk(self, data, t0, t1, index, order, starts) -> None:
+        stream = self._stream
         packed = self._compress(data)
-        flush()
         start = stream.tell()
-        chunk_length = 53 + len(packed)
-        rb.write(_CHUNK_HEAD.pack(0x06, chunk_length - 9, t0, t1, len(data), zlib.crc32(data), 4, b"zstd",
-                                  len(packed)))
-        rb.write(packed)
-        flush()
-        base = stream.tell()
-        offsets = []
-        for cid, mi in indices:
-            offsets.append(struct.pack("<HQ", cid, base + rb.count))
-            mi.write(rb)
-        index_length = rb.count
-        flush()
-        k = 10 * len(offsets)
-        self.indexes.add(_INDEX_HEAD.pack(0x08, 68 + k, t0, t1, start, chunk_length, k) + b"".join(offsets)
-                         + _INDEX_TAIL.pack(index_length, 4, b"zstd", len(packed), len(data)))
+        chunk_length = _CHUNK_HEAD_SIZE + len(packed)
+        stream.write(_CHUNK_HEAD.pack(Opcode.CHUNK, chunk_length - 9, t0, t1, len(data), zlib.crc32(data), 4, b"zstd",
+                                      len(packed)))
+        stream.write(packed)
+        base = start + chunk_length  # the Message Index records follow the chunk
+        stream.write(index)
+        offsets = b"".join(_INDEX_OFFSET.pack(c, base + s) for c, s in zip(order, starts))
+        k = len(offsets)
+        self.indexes.add(_INDEX_HEAD.pack(Opcode.CHUNK_INDEX, 68 + k, t0, t1, start, chunk_length, k) + offsets
+                         + _INDEX_TAIL.pack(len(index), 4, b"zstd", len(packed), len(data)))
 
     # -- threaded -------------------------------------------------------------------------------------------------
     def _work(self) -> None:
@@ -494,7 +565,7 @@ class ChunkFinalizer:
                 if self._error is None:
                     self._write_chunk(*job)
                     self._stream.flush()  # to the OS, as Writer.flush does for a live run's chunk
-            except BaseException as e:  # noqa: BLE001 - handed to the recorder's thread (disk full, ...)
+            except BaseException as e:  # noqa: BLE001 - handed to the caller's thread (disk full, ...)
                 self._error = e
             finally:
                 jobs.task_done()
@@ -511,103 +582,68 @@ class ChunkFinalizer:
             if self._error is not None:
                 self._raise()
 
+    @property
+    def thread_running(self) -> bool:
+        """True while the writer thread (``threaded``) runs: until ``stop``."""
+        return self._jobs is not None
+
     def stop(self) -> None:
-        """End the writer thread (after ``drain``); idempotent."""
+        """End the writer thread (what it has is written first) and remove the chunk indexes' temporary file;
+        idempotent. Does not close the stream."""
         if self._jobs is not None:
             self._jobs.put(None)
             self._thread.join()
             self._jobs = None
+        self.indexes.close()
 
+    # -- the end --------------------------------------------------------------------------------------------------
+    def finish(self) -> None:
+        """Close the open chunk and write DataEnd, the summary section, the Footer and the magic (``Writer.finish``'s
+        records in its order). The summary is written group by group and the Chunk Index records are copied from
+        ``PackedChunkIndexes`` piece by piece, so a long run's indexes are never all in memory (``Writer.finish``
+        builds the whole summary in one buffer first). Does not close the stream (``stop`` ends the thread)."""
+        self.close_chunk()
+        self.drain()
+        stream = self._stream
+        DataEnd(data_section_crc=0).write(self._rb)
+        self._flush()
+        summary_start = stream.tell()
+        crc = 0
+        length = 0
 
-def install_finalizer(writer, builder: BatchChunkBuilder, level: int | None = None,
-                      threaded: bool = False) -> ChunkFinalizer | None:
-    """A ``ChunkFinalizer`` installed in ``writer``, or None (nothing changed) if the writer's private layout is not
-    the expected one or it does not write zstd chunks with message indexes and CRCs."""
-    from mcap.writer import CompressionType, IndexType
-
-    w = "_Writer__"
-    names = ("statistics", "stream", "record_builder", "chunk_indices", "flush", "enable_crcs", "index_types",
-             "compression", "chunk_builder", "finalize_chunk",  # and what finish_streaming reads:
-             "data_section_crc", "schemas", "channels", "repeat_schemas", "repeat_channels", "use_statistics",
-             "attachment_indexes", "metadata_indexes", "use_summary_offsets", "summary_offsets")
-    if not all(hasattr(writer, w + n) for n in names):
-        return None
-    if (getattr(writer, w + "compression") != CompressionType.ZSTD or getattr(writer, w + "chunk_builder") is not builder
-            or not getattr(writer, w + "enable_crcs") or getattr(writer, w + "index_types") != IndexType.ALL
-            or getattr(writer, w + "chunk_indices")):
-        return None
-    return ChunkFinalizer(writer, builder, level, threaded)
-
-
-def finish_streaming(writer, finalizer: ChunkFinalizer) -> None:
-    """``writer.finish()`` with a ``ChunkFinalizer`` installed: the same records in the same order (DataEnd, the
-    summary section — schemas, channels, statistics, chunk indexes, attachment and metadata indexes, summary
-    offsets —, footer with the summary CRC, magic), but the summary is written to the file group by group and the
-    chunk indexes are copied from ``PackedChunkIndexes`` piece by piece, so a long run's indexes are never all in
-    memory (``Writer.finish`` builds the whole summary in one buffer first). Does not close the stream."""
-    from mcap.data_stream import RecordBuilder
-    from mcap.opcode import Opcode
-    from mcap.records import DataEnd, Footer, SummaryOffset
-    from mcap.writer import MCAP0_MAGIC, IndexType
-
-    w = "_Writer__"
-    g = lambda name: getattr(writer, w + name)  # noqa: E731
-    finalizer()
-    finalizer.drain()
-    rb, stream = g("record_builder"), g("stream")
-    DataEnd(g("data_section_crc")).write(rb)
-    g("flush")()
-    summary_start = stream.tell()
-    crc = 0
-    length = 0
-    crcs = g("enable_crcs")
-
-    def emit(data) -> None:
-        nonlocal crc, length
-        if crcs:
+        def emit(data) -> None:
+            nonlocal crc, length
             crc = zlib.crc32(data, crc)
-        length += len(data)
-        stream.write(data)
+            length += len(data)
+            stream.write(data)
 
-    offsets = g("summary_offsets")
+        offsets: list[SummaryOffset] = []
 
-    def group(opcode, records=None, pieces=None) -> None:
-        start = summary_start + length
-        if records is not None:
-            builder = RecordBuilder()
-            for r in records:
-                r.write(builder)
-            emit(builder.end())
-        else:
-            for piece in pieces:
-                emit(piece)
-        offsets.append(SummaryOffset(group_opcode=opcode, group_start=start,
-                                     group_length=summary_start + length - start))
+        def group(opcode, records=None, pieces=None) -> None:
+            start = summary_start + length
+            if records is not None:
+                builder = RecordBuilder()
+                for r in records:
+                    r.write(builder)
+                emit(builder.end())
+            else:
+                for piece in pieces:
+                    emit(piece)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=start,
+                                         group_length=summary_start + length - start))
 
-    index_types = g("index_types")
-    if g("repeat_schemas"):
-        group(Opcode.SCHEMA, g("schemas").values())
-    if g("repeat_channels"):
-        group(Opcode.CHANNEL, g("channels").values())
-    if g("use_statistics"):
-        group(Opcode.STATISTICS, [g("statistics")])
-    if index_types & IndexType.CHUNK:
-        group(Opcode.CHUNK_INDEX, pieces=finalizer.indexes.pieces())
-    if index_types & IndexType.ATTACHMENT:
-        group(Opcode.ATTACHMENT_INDEX, g("attachment_indexes"))
-    if index_types & IndexType.METADATA:
-        group(Opcode.METADATA_INDEX, g("metadata_indexes"))
-    offset_start = summary_start + length if g("use_summary_offsets") else 0
-    if g("use_summary_offsets"):
+        group(Opcode.SCHEMA, self._schemas)
+        group(Opcode.CHANNEL, self._channels)
+        group(Opcode.STATISTICS, [self.statistics])
+        group(Opcode.CHUNK_INDEX, pieces=self.indexes.pieces())
+        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        offset_start = summary_start + length
         builder = RecordBuilder()
         for o in offsets:
             o.write(builder)
         emit(builder.end())
-    summary_crc = 0
-    if crcs:
-        summary_crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, 0 if length == 0 else summary_start,
-                                             offset_start), crc)
-    Footer(summary_start=0 if length == 0 else summary_start, summary_offset_start=offset_start,
-           summary_crc=summary_crc).write(rb)
-    g("flush")()
-    stream.write(MCAP0_MAGIC)
+        summary_crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, offset_start), crc)
+        Footer(summary_start=summary_start, summary_offset_start=offset_start, summary_crc=summary_crc).write(self._rb)
+        self._flush()
+        stream.write(MCAP_MAGIC)

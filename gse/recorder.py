@@ -1,9 +1,11 @@
 """The MCAP recorder: every raw unit, sample, reference estimate, metric and event of a run in one indexed file.
 
-The file is zstd-chunked and indexed (mcap ``Writer``). A chunk is closed as soon as the next message's log time is
-``chunk_interval_s`` or more past the chunk's first message (and, as the writer does anyway, when a chunk exceeds
-``chunk_size`` bytes), and the stream is flushed to the OS then, so a crash loses at most about one interval of data;
-``gse.logread`` reads such a cut file up to its last complete chunk.
+The file is zstd-chunked and indexed, the file mcap's ``Writer`` writes: ``gse.chunk_builder.McapWriter`` writes
+it with mcap's public record classes and a compiled chunk packer (``fast=False``: mcap's ``Writer`` itself, message
+by message, the oracle the tests compare with). A chunk is closed as soon as the next message's log time is
+``chunk_interval_s`` or more past the chunk's first message (and, as mcap's writer does, when a chunk's records
+exceed ``chunk_size`` bytes), and the stream is flushed to the OS then, so a crash loses at most about one interval
+of data; ``gse.logread`` reads such a cut file up to its last complete chunk.
 
 Times: ``log_time`` of every message is the ground receive time, ns since the Unix epoch (``Received.rx_time_ns``);
 ``publish_time`` is the payload time ``time_us × 1000`` where the message has one (``acs_time_us`` for a stimulus),
@@ -28,13 +30,12 @@ import os
 import time
 from typing import Any
 
-from mcap._chunk_builder import ChunkBuilder
 from mcap.writer import CompressionType, Writer
 
 from decoders.source import CanFrame, Received
 
 from . import mcap_schemas as MS
-from .chunk_builder import MESSAGE_HEAD, BatchChunkBuilder, finish_streaming, install_finalizer
+from .chunk_builder import MESSAGE_HEAD, McapWriter
 
 
 def _default(o: Any):
@@ -103,18 +104,6 @@ def encode_json(obj: Any) -> bytes:
         return _encode_fast(_sanitize(obj)).encode()
 
 
-def _install_fast_builder(writer: Writer) -> BatchChunkBuilder | None:
-    """Swap the writer's (empty, fresh) chunk builder for a ``BatchChunkBuilder``; None if mcap's layout differs."""
-    slot = "_Writer__chunk_builder"
-    stats = getattr(writer, "_Writer__statistics", None)
-    if (type(getattr(writer, slot, None)) is ChunkBuilder and stats is not None
-            and callable(getattr(writer, "_Writer__finalize_chunk", None))):
-        builder = BatchChunkBuilder(stats)
-        setattr(writer, slot, builder)
-        return builder
-    return None
-
-
 _POSE = (b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"inertial",'
          b'"pose":{"position":{"x":0.0,"y":0.0,"z":0.0},"orientation":{"x":%s,"y":%s,"z":%s,"w":%s}}}')
 
@@ -143,8 +132,9 @@ class Recorder:
     ``force``: overwrite an existing file; otherwise ``FileExistsError``.
     ``threaded``: compress and write each closed chunk on a writer thread (zstd releases the GIL), in order — the
     same file byte for byte; for runs whose chunks are large (a recorded file's), where the hand-over is rare.
-    ``fast``: pack a chunk's records in one pass and close chunks with ``gse.chunk_builder.ChunkFinalizer`` (the
-    same records; False uses mcap's own builder and finaliser).
+    ``fast``: write the file with ``gse.chunk_builder.McapWriter`` (messages queued as tuples, a chunk's records
+    packed in one pass when it closes, zstd at ``chunk_builder.ZSTD_LEVEL``); False: with mcap's ``Writer``, message
+    by message (the same records; zstd at mcap's level, 3; no writer thread).
     """
 
     def __init__(
@@ -173,8 +163,8 @@ class Recorder:
         try:
             self._setup(metadata, attachments, chunk_size, chunk_interval_s, fast, threaded)
         except BaseException:  # e.g. a metadata value that is not JSON-able: leave no half-written file
-            if getattr(self, "_finalizer", None) is not None:
-                self._finalizer.stop()
+            if isinstance(getattr(self, "_writer", None), McapWriter):
+                self._writer.stop()
             self._stream.close()
             os.unlink(self.path)
             raise
@@ -182,20 +172,21 @@ class Recorder:
     def _setup(self, metadata, attachments, chunk_size: int, chunk_interval_s: float, fast: bool,
                threaded: bool) -> None:
         transport = self.transport
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        builder = _install_fast_builder(self._writer) if fast else None
-        finalize = install_finalizer(self._writer, builder, threaded=threaded) if builder is not None else None
-        self._finalizer = finalize
-        self.fast_path = finalize is not None
+        self.fast_path = bool(fast)
+        if fast:
+            self._writer = McapWriter(self._stream, chunk_size=chunk_size, threaded=threaded)
+            self._queue = self._writer.queue  # (channel id, sequence, log time, publish time, data) of the open chunk
+            self._finalize = self._writer.close_chunk  # the size rule's close, as Writer.add_message's
+        else:
+            self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+            self._queue = None
+            self._finalize = None
         self._chunk_size = chunk_size
-        self._queue = builder.queue if builder is not None else None
-        # what Writer.add_message does past chunk_size; the writer's own flush() and finish() call it too
-        self._finalize = finalize or getattr(self._writer, "_Writer__finalize_chunk", None)
-        # closes the open chunk and flushes the stream to the OS (mcap >= 1.6); threaded, the writer thread does both
-        self._close_chunk = self._writer.flush if finalize is None or not threaded else finalize
+        # closes the open chunk and flushes the stream to the OS (mcap >= 1.6; threaded, the writer thread flushes)
+        self._close_chunk = self._writer.flush
         self._writer.start(profile="", library="gse.recorder")
         self._interval_ns = int(chunk_interval_s * 1e9)
-        self._queued = 0  # bytes of Message records queued in the open chunk (fast path)
+        self._queued = 0  # bytes of the open chunk's records, as mcap's writer counts them (fast path)
         self._chunk_t0: int | None = None  # log time of the first message of the open chunk
         self._closed = False
         self._live = None  # a live stream (attach_live), else None
@@ -237,6 +228,8 @@ class Recorder:
                 sid = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
                 self._schema_ids[name] = sid
             cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            if self._queue is not None:  # the records are in the open chunk (which they may have closed)
+                self._queued = self._writer.chunk_bytes
             self._channels[topic] = cid
             self._counts[topic] = 0
             self._schemas[topic] = (name, data)
@@ -273,7 +266,7 @@ class Recorder:
             self._chunk_t0 = log_time_ns
         elif log_time_ns - t0 >= self._interval_ns:
             self._close_chunk()
-            self._queued = 0
+            self._queued = self._open_bytes()
             self._chunk_t0 = log_time_ns
         if publish_time_ns < 0:  # a payload clock before its epoch: MCAP times are unsigned
             publish_time_ns = 0
@@ -288,6 +281,11 @@ class Recorder:
         if self._queued > self._chunk_size:  # as Writer.add_message: close a chunk once it is over chunk_size
             self._finalize()
             self._queued = 0
+
+    def _open_bytes(self) -> int:
+        """Bytes of the open chunk's records right after a close: 0, or (a chunk without a message is not closed)
+        the Schema and Channel records it holds."""
+        return self._writer.chunk_bytes if self._queue is not None else 0
 
     def _add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
         self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
@@ -422,7 +420,7 @@ class Recorder:
         numbers, chunk closes by log time and by size at the same messages, publish times below 0 written as 0 —
         the same file, byte for byte. The sequence numbers and the closes are worked out in one compiled pass
         (``block_record.block_plan``); the messages between two closes go to the chunk builder as arrays
-        (``BatchChunkBuilder.add_packed``). Without the fast path, the per-message loop.
+        (``McapWriter.add_packed``). Without the fast path, the per-message loop.
 
         Checked before anything is written (ValueError): a closed recorder, arrays of one length, ``data`` of
         ``lens.sum()`` bytes, known channel ids, log times in 0..2**63-1. If the file write fails part way (an
@@ -455,9 +453,8 @@ class Recorder:
         if cid.min() < 0 or int(cid.max()) >= known.shape[0] or not known[cid].all():
             raise ValueError("write_block: a channel id the recorder has not registered (use channel_id)")
         t0 = self._chunk_t0
-        builder = getattr(self._writer, "_Writer__chunk_builder", None)  # the BatchChunkBuilder of self._queue
-        if (self._queue is None or getattr(builder, "queue", None) is not self._queue
-                or (t0 is not None and not 0 <= t0 < 1 << 63)):
+        writer = self._writer
+        if self._queue is None or (t0 is not None and not 0 <= t0 < 1 << 63):
             if buf is None:  # the per-message loop needs the messages themselves
                 from .block_record import assemble
 
@@ -474,7 +471,7 @@ class Recorder:
         for c, t in topics.items():
             counts[c] = self._counts[t]
         seqs, at, kind, has_t0, t1, queued = block_plan(
-            cid, log, ln, counts, t0 is not None, 0 if t0 is None else t0, self._queued,
+            cid, log, ln, counts, t0 is not None, 0 if t0 is None else t0, self._queued, writer.chunk_messages == 0,
             min(self._interval_ns, (1 << 63) - 1), min(self._chunk_size, (1 << 63) - 1), MESSAGE_HEAD)
         for c, t in topics.items():
             self._counts[t] = int(counts[c])
@@ -487,10 +484,10 @@ class Recorder:
         for k, what in zip(at.tolist() + [n], kind.tolist() + [-1]):
             if k > a:
                 if parts is None:
-                    builder.add_packed(cid[a:k], seqs[a:k], log[a:k], pub[a:k], buf[off[a]:off[k]], ln[a:k])
+                    writer.add_packed(cid[a:k], seqs[a:k], log[a:k], pub[a:k], buf[off[a]:off[k]], ln[a:k])
                 else:
-                    builder.add_parts(cid[a:k], seqs[a:k], log[a:k], pub[a:k], ln[a:k], parts[0], parts[1],
-                                      parts[2][a:k], parts[3][a:k])
+                    writer.add_parts(cid[a:k], seqs[a:k], log[a:k], pub[a:k], ln[a:k], parts[0], parts[1],
+                                     parts[2][a:k], parts[3][a:k])
                 a = k
             if what == 0:
                 self._close_chunk()
@@ -504,7 +501,7 @@ class Recorder:
     def write_parts(self, cids, log_ns, pub_ns, parts, which, row) -> None:
         """``write_block`` of messages that are rows of rendered parts (``gse.block_record``: a list of
         ``(data u8, offsets int64)``): message j is row ``row[j]`` of part ``which[j]``. The records are packed
-        straight from the parts (``BatchChunkBuilder.add_parts``) — no assembled copy of the messages; the same
+        straight from the parts (``McapWriter.add_parts``) — no assembled copy of the messages; the same
         file as ``write_block(cids, log_ns, pub_ns, *block_record.assemble(parts, which, row))``."""
         import numpy as np
 
@@ -523,9 +520,7 @@ class Recorder:
 
     def add_metadata(self, name: str, record: dict) -> None:
         """Add a metadata record during the run (e.g. the run's result at its end); values as in ``metadata``."""
-        if not self._closed and self._finalizer is not None:
-            self._finalizer.drain()  # the writer thread's chunks first: one writer of the stream at a time
-        if not self._closed:
+        if not self._closed:  # after the chunks closed so far (McapWriter waits for its writer thread)
             self._writer.add_metadata(name, {str(k): v if isinstance(v, str) else encode_json(v).decode()
                                              for k, v in record.items()})
 
@@ -533,7 +528,7 @@ class Recorder:
         """Close the open chunk now and flush to the OS (e.g. from a live display timer when data is sparse)."""
         if not self._closed:
             self._close_chunk()
-            self._queued = 0
+            self._queued = self._open_bytes()
             self._chunk_t0 = None
 
     @property
@@ -551,14 +546,10 @@ class Recorder:
             return
         self._closed = True
         try:
-            if self._finalizer is not None:
-                finish_streaming(self._writer, self._finalizer)  # Writer.finish's records, the summary streamed
-            else:
-                self._writer.finish()
+            self._writer.finish()
         finally:
-            if self._finalizer is not None:
-                self._finalizer.stop()
-                self._finalizer.indexes.close()
+            if self._queue is not None:
+                self._writer.stop()  # the writer thread, the chunk indexes' temporary file
             self._stream.close()
 
     def __enter__(self) -> "Recorder":

@@ -487,7 +487,7 @@ def test_threaded_chunk_writer_gives_the_same_file(tmp_path, monkeypatch, kw):
     rows = message_sequence(np.random.default_rng(9), 8000, 5000)
     (a, b), _ = write_both(tmp_path, monkeypatch, rows, seed=4, tag="s", **kw)
     (c, d), recs = write_both(tmp_path, monkeypatch, rows, seed=4, tag="t", threaded=True, **kw)
-    assert recs[0]._finalizer._jobs is None  # the writer thread ended at close
+    assert not recs[0]._writer.thread_running  # the writer thread ended at close
     assert a == b == c == d
 
 

@@ -371,32 +371,35 @@ def test_fast_record_packing_gives_the_same_bytes(tmp_path, monkeypatch):
     assert len(a) == len(b)
 
 
-def test_streamed_summary_and_spilled_chunk_indexes_give_writer_finish_bytes(tmp_path, monkeypatch):
-    """The recorder's own finish (summary written group by group, chunk indexes spilled to a temporary file during
-    the run and copied from it) gives the file ``Writer.finish`` gives from the same chunks, byte for byte:
-    summary, summary offsets, footer CRC and all. The file reads back with its indexes."""
+@pytest.mark.parametrize("kw", [{}, {"chunk_size": 3000, "chunk_interval_s": 0.35},
+                                {"chunk_size": 2000, "threaded": True}])
+def test_recorder_writes_the_file_mcaps_writer_writes(tmp_path, monkeypatch, kw):
+    """The recorder's own MCAP writer (gse.chunk_builder.McapWriter: batch chunk packing, chunk indexes spilled to a
+    temporary file during the run and copied from it, the summary written group by group, the writer thread) gives
+    the file mcap's ``Writer`` gives message by message (``fast=False``), byte for byte at the same zstd level:
+    header, metadata, attachments, chunks (closed by log time and by size; channels registered mid-run in
+    them), message indexes, summary, summary offsets, footer CRC and all. The file reads back with its indexes."""
     import time as time_mod
 
     from mcap.reader import make_reader
     from gse import chunk_builder
     monkeypatch.setattr(time_mod, "time_ns", lambda: 1_700_000_000_000_000_000)  # the metadata's start time
+    monkeypatch.setattr(chunk_builder, "ZSTD_LEVEL", 3)  # mcap's writer: zstd's default level
     monkeypatch.setattr(chunk_builder.PackedChunkIndexes.__init__, "__defaults__", (512,))  # spill early
     files = []
-    for streamed in (True, False):
-        path = tmp_path / f"streamed_{streamed}.mcap"
-        rec, _ = write_run(path, seconds=30.0)
-        assert rec.fast_path
-        spill = rec._finalizer.indexes._spill
-        assert spill is not None  # the chunk indexes really went to the temporary file
-        fin = rec._finalizer
-        if not streamed:
-            rec._finalizer = None  # close() calls Writer.finish() itself (which writes the same index pieces)
+    for fast in (True, False):
+        path = tmp_path / f"fast_{fast}.mcap"
+        rec, _ = write_run(path, seconds=30.0, fast=fast, **kw)
+        assert rec.fast_path is fast
+        if fast:
+            indexes = rec._writer.indexes
+            assert indexes.spilled  # the chunk indexes really went to the temporary file
         rec.close()
-        assert spill.closed is streamed  # the recorder's finish removes its temporary file
-        fin.indexes.close()
+        if fast:
+            assert not indexes.spilled  # the recorder's finish removes its temporary file
         files.append(path.read_bytes())
     assert files[0] == files[1]
-    with open(tmp_path / "streamed_True.mcap", "rb") as f:
+    with open(tmp_path / "fast_True.mcap", "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         assert len(summary.chunk_indexes) >= 25 and summary.statistics.message_count > 2000
