@@ -52,14 +52,6 @@ class WarmUp(WorkerPlugin):
         montecarlo.warm_up()
 
 
-def _have_bokeh() -> bool:
-    try:
-        import bokeh  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 @contextlib.contextmanager
 def connect(workers: int | None = None, scheduler: str | None = None, timeout_s: float | None = None) -> Iterator:
     """A ``distributed.Client``: of a new ``LocalCluster`` of ``workers`` single-threaded processes, or of the
@@ -81,9 +73,10 @@ def connect(workers: int | None = None, scheduler: str | None = None, timeout_s:
         else:
             montecarlo.warm_up()  # compile here once, so that the workers load the cache instead of all compiling
             try:
+                # the scheduler's HTTP server (the dashboard with bokeh, a page saying it is missing without) on
+                # any free port: Dask's default 8787 may be another cluster's
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                       dashboard_address=":0" if _have_bokeh() else None,
-                                       silence_logs=logging.ERROR)
+                                       dashboard_address=":0", silence_logs=logging.ERROR)
             except (OSError, TimeoutError, RuntimeError) as e:
                 raise ClusterError(f"cannot start a LocalCluster of {workers} workers: {e}") from None
             client = Client(cluster)
