@@ -43,7 +43,7 @@ _SPIN = ("rpm", "dps", "rad_s")
 _RW = ("dps_rts", "rad_s_rts")
 
 RESERVED_SECTIONS = ("link", "onboard", "monitor", "expect")
-FAULT_KINDS = ("stuck", "bias_step", "noise_burst")
+FAULT_KINDS = ("stuck", "bias_step", "noise_burst", "ramp", "scale_factor", "spikes")
 MOTION_KINDS = ("static", "spin", "profile")
 
 
@@ -74,13 +74,19 @@ class MotionConfig:
 @dataclass(frozen=True, eq=False)
 class GyroFault:
     """A gyro failure active for ``start_s ≤ t < start_s + duration_s``. ``kind``: "stuck" (output frozen at its
-    value when the fault began), "bias_step" (+magnitude rad/s), "noise_burst" (white noise × magnitude)."""
+    value when the fault began), "bias_step" (+magnitude rad/s), "noise_burst" (white noise × magnitude), "ramp"
+    (a bias growing linearly from 0 at ``start_s`` to ``magnitude`` rad/s at ``start_s + ramp_s``, then held),
+    "scale_factor" (the sensed rate × (1 + magnitude)), "spikes" (in each sample, with probability
+    ``rate_hz / gyro rate``, +magnitude rad/s for that one sample; drawn from the unit's fault stream)."""
 
     kind: str
     gyro: int  # 0..3
     start_s: float
     duration_s: float = math.inf
-    magnitude: float = 0.0  # rad/s (bias_step) | multiplier (noise_burst) | unused (stuck)
+    # rad/s (bias_step, ramp, spikes) | multiplier (noise_burst) | fraction (scale_factor) | unused (stuck)
+    magnitude: float = 0.0
+    ramp_s: float = 0.0  # ramp: time from 0 to magnitude, s
+    rate_hz: float = 0.0  # spikes: mean spikes per second
 
 
 @dataclass(frozen=True, eq=False)
@@ -340,26 +346,40 @@ _FAULT = {
     "gyro": (None, _p_int(0, 3), _REQUIRED),
     "start": (("s",), _p_num(minimum=0.0), _REQUIRED),
     "duration": (("s",), _p_num(minimum=0.0, exclusive=True, allow_inf=True), math.inf),
-    "magnitude": (_RATE, _p_num(), None),  # bias_step
+    "magnitude": (_RATE, _p_num(), None),  # bias_step, ramp, spikes
     "multiplier": (None, _p_num(minimum=0.0), None),  # noise_burst
+    "ramp": (("s",), _p_num(minimum=0.0, exclusive=True), None),  # ramp
+    "scale_error": (None, _p_num(), None),  # scale_factor
+    "rate": (("hz",), _p_num(minimum=0.0, exclusive=True), None),  # spikes
+}
+
+#: the optional fault keys, as written in a file (with the preferred unit)
+_FAULT_KEY = {"magnitude": "magnitude_dps", "multiplier": "multiplier", "ramp": "ramp_s", "scale_error": "scale_error",
+              "rate": "rate_hz"}
+
+#: per fault kind: the optional keys it needs (and the only ones it takes), besides kind, gyro, start_s, duration_s
+_FAULT_TAKES = {
+    "stuck": {},
+    "bias_step": {"magnitude": "magnitude_dps (or magnitude_rad_s)"},
+    "noise_burst": {"multiplier": "multiplier (noise × multiplier)"},
+    "ramp": {"magnitude": "magnitude_dps (or magnitude_rad_s, the bias reached)", "ramp": "ramp_s (> 0)"},
+    "scale_factor": {"scale_error": "scale_error (the rate × (1 + scale_error))"},
+    "spikes": {"magnitude": "magnitude_dps (or magnitude_rad_s, each spike)", "rate": "rate_hz (spikes per s)"},
 }
 
 
 def _build_fault(ctx, key, d) -> GyroFault:
     kind = d["kind"]
-    if kind == "bias_step":
-        if d["magnitude"] is None or d["multiplier"] is not None:
-            raise ctx.err(key, "a bias_step fault takes magnitude_dps (or magnitude_rad_s) and no multiplier")
-        mag = d["magnitude"]
-    elif kind == "noise_burst":
-        if d["multiplier"] is None or d["magnitude"] is not None:
-            raise ctx.err(key, "a noise_burst fault takes multiplier (noise × multiplier) and no magnitude")
-        mag = d["multiplier"]
-    else:
-        if d["magnitude"] is not None or d["multiplier"] is not None:
-            raise ctx.err(key, "a stuck fault takes neither magnitude nor multiplier")
-        mag = 0.0
-    return GyroFault(kind=kind, gyro=d["gyro"], start_s=d["start"], duration_s=d["duration"], magnitude=float(mag))
+    takes = _FAULT_TAKES[kind]
+    given = {name for name in _FAULT_KEY if d[name] is not None}
+    if given != set(takes):
+        others = ", ".join(_FAULT_KEY[n] for n in _FAULT_KEY if n not in takes)
+        if takes:
+            raise ctx.err(key, f"a {kind} fault takes {' and '.join(takes.values())} and no {others}")
+        raise ctx.err(key, f"a {kind} fault takes none of {others}")
+    mag = {"noise_burst": d["multiplier"], "scale_factor": d["scale_error"], "stuck": 0.0}.get(kind, d["magnitude"])
+    return GyroFault(kind=kind, gyro=d["gyro"], start_s=d["start"], duration_s=d["duration"], magnitude=float(mag),
+                     ramp_s=float(d["ramp"] or 0.0), rate_hz=float(d["rate"] or 0.0))
 
 
 _SCHEMA: dict[str, dict] = {
@@ -461,6 +481,10 @@ def parse_scenario(data: dict, file: str = "<scenario>", path: Path | None = Non
         segments=tuple((float(a), _ro(r)) for a, r in m["segments"]),
     )
     g = p["gyro"]
+    for i, fault in enumerate(g["faults"]):
+        if fault.kind == "spikes" and fault.rate_hz > g["rate"]:
+            raise ctx.err(f"gyro.faults[{i}].rate_hz", f"must be ≤ the gyro rate ({g['rate']:g} Hz): it is the mean "
+                          f"number of spikes per second, at most one per sample; got {fault.rate_hz:g}")
     gyro = GyroConfig(
         layout=_ro(g["layout"]),
         rate_hz=g["rate"],

@@ -168,6 +168,27 @@ def test_faults(tmp_path):
     assert "gyro.faults[0].magnitude_ms" in msg and "magnitude_dps" in msg
 
 
+def test_new_fault_kinds(tmp_path):
+    f = load_scenario(_fault_file(tmp_path, "ramp", 1, "magnitude_dps = 9.0\nramp_s = 90.0")).gyro.faults[0]
+    assert f.kind == "ramp" and math.isclose(f.magnitude, 9 * DEG) and f.ramp_s == 90.0
+    f = load_scenario(_fault_file(tmp_path, "scale_factor", 2, "scale_error = 0.2\nduration_s = 5")).gyro.faults[0]
+    assert f.kind == "scale_factor" and f.magnitude == 0.2 and f.duration_s == 5.0
+    f = load_scenario(_fault_file(tmp_path, "spikes", 3, "magnitude_dps = -30.0\nrate_hz = 1.0")).gyro.faults[0]
+    assert f.kind == "spikes" and math.isclose(f.magnitude, -30 * DEG) and f.rate_hz == 1.0
+    for kind, extra, words in (
+        ("ramp", "magnitude_dps = 9.0", "ramp_s"),  # no ramp time
+        ("ramp", "ramp_s = 10.0", "magnitude_dps"),
+        ("ramp", "magnitude_dps = 9.0\nramp_s = 0.0", "ramp_s"),
+        ("bias_step", "magnitude_dps = 1.0\nramp_s = 3.0", "no multiplier, ramp_s"),
+        ("scale_factor", "magnitude_dps = 1.0", "scale_error"),
+        ("spikes", "magnitude_dps = 1.0", "rate_hz"),
+        ("spikes", "magnitude_dps = 1.0\nrate_hz = 20.0", "gyro rate"),  # more than one per sample
+        ("stuck", "scale_error = 0.1", "none of"),
+    ):
+        msg = _error(_fault_file(tmp_path, kind, 0, extra))
+        assert "gyro.faults[0]" in msg and words in msg, (kind, extra, msg)
+
+
 def test_profile_motion(tmp_path):
     seg = '\n[[motion.segments]]\nstart_s = {t}\nrate_dps = [0.0, 0.0, {r}]\n'
     text = STATIC.read_text().replace('kind = "static"', 'kind = "profile"')

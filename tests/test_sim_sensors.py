@@ -137,6 +137,65 @@ def test_stuck_freezes_the_output_at_fault_start():
     assert np.std(s0[on][:, :, 3], axis=0).min() > 0  # the healthy output would have moved
 
 
+def test_ramp_grows_linearly_then_holds():
+    f = GyroFault("ramp", gyro=1, start_s=1.0, duration_s=2.5, magnitude=0.4, ramp_s=2.0)
+    t, s0, s1, _ = _faulted(f)
+    d = (s1 - s0)[:, :, 1]
+    want = np.where((t >= 1.0) & (t < 3.5), 0.4 * np.clip((t - 1.0) / 2.0, 0.0, 1.0), 0.0)
+    assert np.allclose(d, want[:, None])  # 0 at the start, 0.4 from 3 s, held until the end at 3.5 s
+    assert np.allclose((s1 - s0)[:, :, [0, 2, 3]], 0.0)
+
+
+def test_scale_factor_fault_multiplies_the_sensed_rate_only():
+    f = GyroFault("scale_factor", gyro=0, start_s=1.5, magnitude=0.25)
+    cfg = _quiet(noise=0.01, bias_sigma=0.01)
+    omega = np.array([0.2, -0.1, 0.4])
+    g, s0, _, _ = _run(cfg, 6, 4, 40, omega)
+    t = np.arange(40) / cfg.rate_hz
+    _, s1, _, _ = _run(dataclasses.replace(cfg, faults=(f,)), 6, 4, 40, omega)
+    on = t >= 1.5
+    d = s1 - s0
+    assert np.allclose(d[on][:, :, 0], 0.25 * g.ideal(omega)[:, 0])  # bias and noise untouched
+    assert np.allclose(d[~on], 0.0) and np.allclose(d[:, :, 1:], 0.0)
+
+
+def test_spikes_rate_sign_and_their_own_stream():
+    cfg = _quiet(noise=0.01, bias_sigma=0.01, rate_hz=10.0)
+    f = GyroFault("spikes", gyro=2, start_s=10.0, duration_s=200.0, magnitude=-0.5, rate_hz=2.0)
+    n, batch = 2500, 8
+    omega = np.array([0.2, -0.1, 0.4])
+    _, s0, _, _ = _run(cfg, 11, batch, n, omega)
+    _, s1, _, _ = _run(dataclasses.replace(cfg, faults=(f,)), 11, batch, n, omega)
+    t = np.arange(n) / cfg.rate_hz
+    on = (t >= 10.0) & (t < 210.0)
+    d = s1 - s0
+    assert np.allclose(d[:, :, [0, 1, 3]], 0.0) and np.allclose(d[~on], 0.0)  # the other gyros: same draws
+    hits = np.isclose(d[on][:, :, 2], -0.5)
+    assert np.all(hits | np.isclose(d[on][:, :, 2], 0.0))
+    # Binomial(n_on·B, rate·dt = 0.2): the count within its two-sided P bounds
+    m, p = hits.size, 2.0 * cfg.dt
+    lo, hi = stats.binom.ppf(P / 2, m, p), stats.binom.ppf(1 - P / 2, m, p)
+    assert lo <= hits.sum() <= hi, (hits.sum(), lo, hi)
+    # seeded: the same pattern again; and it does not depend on a second, unrelated fault
+    _, s2, _, _ = _run(dataclasses.replace(cfg, faults=(f,)), 11, batch, n, omega)
+    assert np.array_equal(s1, s2)
+    step = GyroFault("bias_step", gyro=0, start_s=5.0, magnitude=0.1)
+    _, s3, _, _ = _run(dataclasses.replace(cfg, faults=(step, f)), 11, batch, n, omega)
+    assert np.array_equal(s3[:, :, 1:], s1[:, :, 1:])
+
+
+def test_fault_stream_is_seeded_apart_from_the_unit():
+    from replay.sensors import FAULT_STREAM_KEY, fault_stream
+
+    rng = np.random.default_rng([4, 1])
+    fs = fault_stream(rng)
+    assert np.array_equal(rng.standard_normal(3), np.random.default_rng([4, 1]).standard_normal(3))  # not drawn
+    want = np.random.default_rng(np.random.SeedSequence([4, 1], spawn_key=(FAULT_STREAM_KEY,))).random(4)
+    assert np.array_equal(fs.random(4), want)
+    assert np.array_equal(fault_stream(np.random.default_rng([4, 1])).random(4), want)  # the same every time
+    assert not np.array_equal(fault_stream(np.random.default_rng([5, 1])).random(4), want)
+
+
 def test_saturation_clips_and_sets_the_bit():
     cfg = _quiet(full_scale=300 * DEG, noise=0.01)
     omega = np.array([0.0, 0.0, -400 * DEG])  # gyro 0 (h = z) reads −400 °/s; the others +133 °/s
