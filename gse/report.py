@@ -48,7 +48,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from . import logread
-from .terminal import NO_RECORDED_RESULT, evidence_text, number, no_recorded_result
+from .terminal import NO_RECORDED_RESULT, evidence_text, no_recorded_result, number, truth_lines
 
 #: Upper-triangle (row-major) indices of the diagonal of the 6×6 covariance [δθ; Δb]:
 #: index(i, i) = 6 i − i (i − 1) / 2 → 0, 6, 11 (attitude), 15, 18, 20 (bias).
@@ -1218,6 +1218,13 @@ def _expectation_detail(e: dict) -> tuple[str, str, list[str]]:
         items.append("<li class='warn'>too late: " + ", ".join(
             f"{_e(n)} raised {_e(number(t, 4))} s after the fault start" for n, t in late.items())
             + f" (limit {_e(number(limit, 4))} s)</li>")
+    exceeded = e.get("truth_exceeded")
+    if isinstance(exceeded, dict):
+        for key, x in exceeded.items():
+            got = "nothing to check" if x.get("value") is None else number(x["value"], 4)
+            at = f" at {number(x['at_s'], 4)} s" if x.get("at_s") is not None else ""
+            items.append(f"<li class='warn'>truth bound exceeded: {_e(key)} {_e(got)} &gt; "
+                         f"{_e(number(x.get('limit'), 4))}{_e(at)}</li>")
     lat = e.get("latency_s")
     if isinstance(lat, dict) and lat and not late:
         items.append("<li>latency from the fault start: " + ", ".join(
@@ -1261,6 +1268,7 @@ def _headline(summary: dict) -> tuple[str, str]:
     parts = []
     if isinstance(exp, dict) or isinstance(chk, dict):
         head, cls, items = _expectation_detail(exp) if isinstance(exp, dict) else _replay_check_detail(chk)
+        items += [f"<li>{_e(line)}</li>" for line in truth_lines(summary)]  # a replay's errors against the truth
         if isinstance(exp, dict) and vcls == "inconclusive":
             head, cls = "EXPECTATION NOT CHECKED", "inconclusive"
         rp = summary.get("replay")

@@ -142,13 +142,44 @@ def _flags(x) -> str:
     return ", ".join(str(n) for n in x) if x else "no flags"
 
 
+def truth_lines(summary: dict) -> list[str]:
+    """A replay's errors against the truth (``summary["truth"]``), one plain line per estimate source: the
+    attitude error (max, the filter's own 1σ there, RMS, last) and the bias error; empty without a truth block."""
+    tr = summary.get("truth")
+    if not isinstance(tr, dict):
+        return []
+    if tr.get("error"):
+        return [f"truth: not computed ({tr['error']})"]
+    out = []
+    for src in ("onboard", "reference"):
+        b = tr.get(src)
+        if not isinstance(b, dict):
+            continue
+        a, sa = b.get("attitude_error_deg") or {}, b.get("attitude_sigma_deg") or {}
+        be = b.get("bias_error_dps") or {}
+        if a.get("max") is None:
+            out.append(f"truth, {src}: no estimate from {number(tr.get('after_s', 0), 4)} s")
+            continue
+        out.append(f"truth, {src} (from {number(tr.get('after_s', 0), 4)} s): attitude error max "
+                   f"{number(a['max'], 4)}° at {number(a.get('max_at_s'), 4)} s (its 1σ {number(sa.get('at_max'), 4)}°), "
+                   f"RMS {number(a.get('rms'), 4)}°, last {number(a.get('last'), 4)}°; bias error max "
+                   f"{number(be.get('max'), 4)} °/s, RMS {number(be.get('rms'), 4)}, last {number(be.get('last'), 4)}")
+    return out
+
+
 def print_expectation(summary: dict, c=None) -> None:
-    """The scenario replay's expectation. An inconclusive run is not said to match or not: it could not be
-    checked (exit 3)."""
+    """The scenario replay's expectation, then its errors against the truth. An inconclusive run is not said to
+    match or not: it could not be checked (exit 3)."""
     e = summary.get("expectation")
     if not e:
         return
     c = c or console()
+    _print_expectation(summary, e, c)
+    for line in truth_lines(summary):
+        c.print(_esc(line))
+
+
+def _print_expectation(summary: dict, e: dict, c) -> None:
     got = e.get("verdict", summary.get("verdict"))
     expected = f"expected {_esc(e.get('expected_verdict'))} with {_esc(_flags(e.get('expected_flags')))}"
     if got == "inconclusive" or summary.get("verdict") == "inconclusive":
@@ -166,6 +197,10 @@ def print_expectation(summary: dict, c=None) -> None:
         limit = e.get("latency_limit_s")
         items = ", ".join(f"{n} {number(t, 4)} s" for n, t in late.items())
         c.print(f"  too late (after the fault start; limit {number(limit, 4)} s): {_esc(items)}")
+    for key, x in (e.get("truth_exceeded") or {}).items():
+        at = f" at {number(x['at_s'], 4)} s" if x.get("at_s") is not None else ""
+        got = "nothing to check" if x.get("value") is None else number(x["value"], 4)
+        c.print(f"  truth bound exceeded: {_esc(key)} {_esc(got)} > {number(x.get('limit'), 4)}{at}")
 
 
 #: What the log replay says when the log holds no recorded result.

@@ -1,7 +1,8 @@
 """The scenario sections that configure replay beyond the sensors: ``[onboard]`` (the payload's filter and its
 injected faults), ``[link]`` (loss, bursts, delay, corruption), ``[monitor]`` (the station's thresholds) and
-``[expect]`` (the verdict and flags the scenario must give). Strict like the rest of the scenario: unknown keys
-are rejected with the key path; key names carry units. Every key is listed in docs/replay.md.
+``[expect]`` (the verdict and flags the scenario must give, and bounds on the errors against the truth). Strict
+like the rest of the scenario: unknown keys are rejected with the key path; key names carry units. Every key is
+listed in docs/replay.md.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from gse.monitor_config import FLAG_NAMES, MonitorConfig
 from .onboard import FAULT_KINDS as ONBOARD_FAULT_KINDS
 from .onboard import OnboardFault
 from .scenario import Scenario, ScenarioError
+from .truth_errors import TRUTH_BOUNDS
 
 
 def _where(scn: Scenario, section: str) -> str:
@@ -102,15 +104,20 @@ def link_settings(scn: Scenario) -> LinkSettings:
 @dataclass(frozen=True)
 class Expectation:
     """What a scenario must give: the verdict, flags that must be raised (each within ``latency_s`` of the first
-    injected fault, when there is one), and flags that must not be."""
+    injected fault, when there is one), and flags that must not be; and bounds on the onboard and the reference
+    errors against the truth (``truth_bounds``: (key, limit) pairs of ``replay.truth_errors.TRUTH_BOUNDS``, deg or
+    deg/s as the key says), over the estimates from ``after_s`` on."""
 
     verdict: str = "pass"
     flags: tuple[str, ...] = ()
     absent: tuple[str, ...] | None = None  # None: every fail-on flag not in ``flags``
     latency_s: float | None = None
+    truth_bounds: tuple[tuple[str, float], ...] = ()
+    after_s: float = 0.0
 
 
-_EXPECT = {"verdict": str, "flags": list, "absent": list, "latency_s": float}
+_EXPECT = {"verdict": str, "flags": list, "absent": list, "latency_s": float, "after_s": float,
+           **{k: float for k in TRUTH_BOUNDS}}
 
 
 def expectation(scn: Scenario) -> Expectation:
@@ -130,8 +137,10 @@ def expectation(scn: Scenario) -> Expectation:
         return tuple(v)
 
     lat = d.get("latency_s")
+    bounds = tuple((k, _number(where, k, d[k])) for k in TRUTH_BOUNDS if k in d)
     return Expectation(verdict=verdict, flags=names("flags") or (), absent=names("absent"),
-                       latency_s=None if lat is None else _number(where, "latency_s", lat))
+                       latency_s=None if lat is None else _number(where, "latency_s", lat),
+                       truth_bounds=bounds, after_s=_number(where, "after_s", d.get("after_s", 0.0)))
 
 
 def monitor_config(scn: Scenario) -> MonitorConfig:

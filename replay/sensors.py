@@ -89,6 +89,18 @@ class GyroArray:
         """Current true per-sensor bias ``b_s`` (B, 4), rad/s (turn-on bias + random walk; faults not included)."""
         return self._bias.copy()
 
+    def bias_history(self, n: int) -> np.ndarray:
+        """The true per-sensor bias ``b_s`` (n, B, 4) at each of the next ``n`` samples, as ``sensor_bias()`` would
+        give it before each ``sample`` call, without sampling: the unit's Generator advances exactly as by ``n``
+        samples (the same draws in the same order, one block), so a fresh unit with the run's seed recomputes the
+        bias a run had (replay.truth_errors). Faults are not bias and are not included."""
+        n = int(n)
+        z = self.rng.standard_normal((n, 2, self.batch, 4))  # = n draws of (2, B, 4), in order
+        # b_{k+1} = b_k + σ_u √dt z: accumulated in the same order as sample() adds, so bit for bit the same
+        walk = np.add.accumulate(np.concatenate([self._bias[None], self._rw_step * z[:, 1]]), axis=0)
+        self._bias = walk[-1]
+        return walk[:-1]
+
     def body_bias(self) -> np.ndarray:
         """Body-frame bias the filter estimates: nominal ``W⁺ b_s`` (B, 3), rad/s."""
         return self._bias @ self.nominal.pinv.T

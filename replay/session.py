@@ -1,8 +1,10 @@
 """One replay run of a scenario: link pair, station, stimulator and simulated payload; then the expectation check.
 
 ``replay_scenario`` returns the station's RunResult; its summary gains ``replay`` (link, speed, seed, what the
-payload sent and the link conditions did) and ``expectation`` (the scenario's expected verdict and flags, what
-happened, and whether it matched). The exit code is 0 when the outcome matched the expectation, 1 when not.
+payload sent and the link conditions did), ``truth`` (the onboard and the reference errors against the true
+attitude and bias, read back from the run's MCAP: ``replay.truth_errors``) and ``expectation`` (the scenario's
+expected verdict and flags, its bounds on the truth errors, what happened, and whether it matched). The exit code
+is 0 when the outcome matched the expectation, 1 when not.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from .runner import Pacer, PayloadRunner, Stimulator, open_link_pair
 from .scenario import Scenario
 from .scenario_sections import (Expectation, expectation, first_fault_s, link_settings, monitor_config,
                                 onboard_settings)
+from .truth_errors import check_truth_bounds, truth_errors
 
 
 def station_config_for(scn: Scenario) -> StationConfig:
@@ -48,7 +51,8 @@ def station_config_for(scn: Scenario) -> StationConfig:
 
 
 def check_expectation(summary: dict, exp: Expectation, fail_on, fault_s: float | None) -> dict:
-    """Compare a run's verdict and flags with what the scenario declares."""
+    """Compare a run's verdict and flags with what the scenario declares, and its ``truth`` block (when there is
+    one) with the scenario's bounds on the errors against the truth."""
     raised: dict[str, float] = {}
     for f in summary["flags"]:
         raised.setdefault(f["name"], f["raised_s"])
@@ -61,7 +65,8 @@ def check_expectation(summary: dict, exp: Expectation, fail_on, fault_s: float |
             if n in raised and raised[n] - fault_s > exp.latency_s:
                 late[n] = raised[n] - fault_s
     latency = {n: raised[n] - fault_s for n in exp.flags if n in raised and fault_s is not None}
-    ok = summary["verdict"] == exp.verdict and not missing and not unexpected and not late
+    exceeded = check_truth_bounds(summary.get("truth"), exp.truth_bounds)
+    ok = summary["verdict"] == exp.verdict and not missing and not unexpected and not late and not exceeded
     return {
         "expected_verdict": exp.verdict,
         "verdict": summary["verdict"],
@@ -74,6 +79,9 @@ def check_expectation(summary: dict, exp: Expectation, fail_on, fault_s: float |
         "latency_s": latency,
         "latency_limit_s": exp.latency_s,
         "too_late": late,
+        "truth_bounds": dict(exp.truth_bounds),  # key → limit (deg, deg/s), over the estimates from truth_after_s
+        "truth_after_s": exp.after_s,
+        "truth_exceeded": exceeded,  # key → value, limit (and at_s for a max)
         "matched": ok,
         "checked": True,  # replay_scenario: False when the run could not be the scenario's (interrupted, ...)
     }
@@ -166,6 +174,10 @@ def replay_scenario(
             "payload_error": repr(payload.error) if payload.error else None,
             "stimulator_error": repr(stim.error) if stim.error else None,
         }
+        try:
+            summary["truth"] = truth_errors(paths["mcap"], scn, seed, after_s=exp.after_s)
+        except Exception as err:  # noqa: BLE001 - a truth bound then has nothing to check: it is not met
+            summary["truth"] = {"error": f"{type(err).__name__}: {err}", "after_s": exp.after_s}
         e = summary["expectation"] = check_expectation(summary, exp, config.monitor.fail_on, fault_s)
         untested = {"interrupted", "stimuli_late", "replay_error"}
         if any(r["reason"] in untested for r in summary["verdict_reasons"]):
