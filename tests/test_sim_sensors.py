@@ -184,6 +184,20 @@ def test_spikes_rate_sign_and_their_own_stream():
     assert np.array_equal(s3[:, :, 1:], s1[:, :, 1:])
 
 
+def test_bias_history_is_the_walk_sample_gives():
+    """``bias_history(n)`` gives, bit for bit, the bias ``sensor_bias()`` has before each of n samples, and leaves
+    the unit where n samples would (what replay.truth_errors recomputes a run's true bias with)."""
+    cfg = GyroConfig()
+    _, _, _, bias = _run(cfg, 12, 3, 120)
+    h = GyroArray(cfg, np.random.default_rng(12), 3)
+    got = np.concatenate([h.bias_history(70), h.bias_history(50)])
+    assert np.array_equal(got, bias)
+    g = GyroArray(cfg, np.random.default_rng(12), 3)
+    for k in range(120):
+        g.sample(k * cfg.dt, np.zeros(3))
+    assert np.array_equal(h.sensor_bias(), g.sensor_bias()) and np.array_equal(h.rng.random(3), g.rng.random(3))
+
+
 def test_fault_stream_is_seeded_apart_from_the_unit():
     from replay.sensors import FAULT_STREAM_KEY, fault_stream
 
