@@ -10,7 +10,8 @@
 - Many payloads: three simulated payloads with different system ids (one of them faulty) interleaved on one link,
   each decoded and monitored apart (``payloads`` has one entry per system id with its own verdict).
 
-Figures are printed at the end of the module (``pytest -s``) and quoted in docs/reliability.md.
+The figures each test measures are written down for ``bench/reliability_figures.py`` (``tests/figures.py``),
+which prints them; docs/reliability.md quotes them.
 """
 
 from __future__ import annotations
@@ -36,11 +37,11 @@ from replay.payload import simulate
 from replay.recordings import PAYLOAD_COMPONENT, write_tlog
 
 sys.path.insert(0, str(Path(__file__).parent))
+from figures import record  # noqa: E402
 from reliability_helpers import short_scenario  # noqa: E402
 
 SENDER = Path(__file__).parent / "load_sender.py"
 SOAK_S = float(os.environ.get("GSE_SOAK_S", "60")) if os.environ.get("GSE_SOAK") == "1" else 5.0
-FIGURES: dict = {}
 _BLOCK_CACHE: dict = {}
 
 
@@ -140,7 +141,7 @@ def _capacity(d: Path, block: bool) -> float:
 def capacity(tmp_path_factory):
     """The station's capacity on a clean stream: the block path, as a UDP link runs it."""
     best = _capacity(tmp_path_factory.mktemp("cap"), True)
-    FIGURES["capacity_pkt_s"] = round(best)
+    record("load", "capacity_pkt_s", round(best))
     return best
 
 
@@ -148,7 +149,7 @@ def capacity(tmp_path_factory):
 def capacity_per_item(tmp_path_factory):
     """The per-item station's capacity: what a stream the block kernel hands over often (a noisy link) runs at."""
     best = _capacity(tmp_path_factory.mktemp("cap_item"), False)
-    FIGURES["capacity_per_item_pkt_s"] = round(best)
+    record("load", "capacity_per_item_pkt_s", round(best))
     return best
 
 
@@ -163,9 +164,9 @@ def test_below_capacity_nothing_is_lost(tmp_path, capacity):
     assert link["lost_packets"] == 0 and link["crc_failures"] == 0 and link["bytes_skipped"] == 0
     assert sum(s["counts"].values()) == n and not link["rejected"] and link["dropped"] == 0
     assert s["ordering"] == {"late": 0, "duplicate": 0, "bad_receive_times": 0}
-    FIGURES.setdefault("below", []).append({"target_rate": round(rate), "achieved_rate": round(snd["rate"]),
-                                            "seconds": round(snd["seconds"], 1), "sent": n,
-                                            "recorded": s["raw_units"], "lost_packets": link["lost_packets"]})
+    record("load", "below", {"target_rate": round(rate), "achieved_rate": round(snd["rate"]),
+                             "seconds": round(snd["seconds"], 1), "sent": n, "recorded": s["raw_units"],
+                             "lost_packets": link["lost_packets"]})
 
 
 @pytest.mark.parametrize("factor", [3.0, 0.0], ids=["3x_capacity", "sender_max"])
@@ -185,10 +186,10 @@ def test_above_capacity_every_drop_is_counted(tmp_path, capacity, factor):
     gaps = s["payloads"]["1"]["reference"]["gaps"].get("gyro", 0)
     assert s["counts"]["gyro"] + gaps == gyro_sent
     assert s["raw_units"] == got == s["recorded"]["/raw/mavlink"]  # what arrived was recorded, all of it
-    FIGURES.setdefault("above", []).append({"offered_rate": round(snd["rate"]), "sent": n, "received": got,
-                        "lost_by_sequence": lost_seq, "unaccounted_by_sequence": n - got - lost_seq,
-                        "gyro_sent": gyro_sent, "gyro_received": s["counts"]["gyro"], "gyro_gaps": gaps,
-                        "seconds": round(snd["seconds"], 2)})
+    record("load", "above", {"offered_rate": round(snd["rate"]), "sent": n, "received": got,
+                             "lost_by_sequence": lost_seq, "unaccounted_by_sequence": n - got - lost_seq,
+                             "gyro_sent": gyro_sent, "gyro_received": s["counts"]["gyro"], "gyro_gaps": gaps,
+                             "seconds": round(snd["seconds"], 2)})
 
 
 def test_garbage_mixed_with_frames_at_rate_every_intact_frame_decoded(tmp_path, capacity_per_item):
@@ -220,9 +221,9 @@ def test_garbage_mixed_with_frames_at_rate_every_intact_frame_decoded(tmp_path, 
     assert link["frames_in"] == len(frames) and sum(s["counts"].values()) == len(frames)
     assert link["bytes_skipped"] == garbage_bytes and link["lost_packets"] == 0
     assert link["bytes_in"] == garbage_bytes + sum(len(f) for f in frames)
-    FIGURES["garbage"] = {"datagrams": len(datagrams), "frames": len(frames), "decoded": link["frames_in"],
-                          "garbage_bytes": garbage_bytes, "skipped": link["bytes_skipped"],
-                          "crc_failures": link["crc_failures"], "unknown_ids": link["unknown_ids"]}
+    record("load", "garbage", {"datagrams": len(datagrams), "frames": len(frames), "decoded": link["frames_in"],
+                               "garbage_bytes": garbage_bytes, "skipped": link["bytes_skipped"],
+                               "crc_failures": link["crc_failures"], "unknown_ids": link["unknown_ids"]})
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SO_RXQ_OVFL is Linux only")
@@ -258,7 +259,7 @@ def test_kernel_drop_counter_would_count_every_overflow(tmp_path):
     rx.close()
     sent = json.loads(out)["sent"]
     assert dropped > 0 and got + dropped == sent
-    FIGURES["so_rxq_ovfl"] = {"sent": sent, "received": got, "kernel_dropped": dropped}
+    record("load", "so_rxq_ovfl", {"sent": sent, "received": got, "kernel_dropped": dropped})
 
 
 GYRO_ID = None
@@ -290,10 +291,6 @@ def test_many_payloads_on_one_link(tmp_path, capacity):
     for sid, src in (("1", a), ("2", b), ("3", c)):
         assert p[sid]["reference"]["gyro_used"] == sum(1 for x in src if isinstance(x, GyroSample))
     assert set(s["link"]["lost_by_stream"]) <= {"1/191", "2/191", "3/191"}
-    FIGURES["many_payloads"] = {"payloads": 3, "packets": len(packets), "rate": round(snd["rate"]),
-                                "verdicts": {k: v["verdict"] for k, v in p.items()}}
+    record("load", "many_payloads", {"payloads": 3, "packets": len(packets), "rate": round(snd["rate"]),
+                                     "verdicts": {k: v["verdict"] for k, v in p.items()}})
 
-
-def test_zz_print_figures():
-    FIGURES["soak_seconds"] = SOAK_S
-    print("\nLOAD FIGURES", json.dumps(FIGURES, sort_keys=True))

@@ -28,10 +28,8 @@ from gse.logread import read_info
 from gse.recover import RecoverError, recover
 
 sys.path.insert(0, str(Path(__file__).parent))
+from figures import record  # noqa: E402
 from reliability_helpers import make_mcap  # noqa: E402
-
-#: Figures of this module, printed at the end (docs/reliability.md quotes them).
-FIGURES: dict = {}
 
 
 def _key(topic: str, m) -> tuple:
@@ -128,8 +126,8 @@ def test_truncated_at_many_cut_points(log, tmp_path):
             assert sorted(a.name for a in r.iter_attachments()) == att, cut
         tried += 1
         recovered_exact += 1
-    FIGURES["cut_points"] = {"tried": tried, "recovered_exactly": recovered_exact, "file_bytes": len(log["blob"]),
-                             "chunks": len(log["chunks"])}
+    record("recovery", "cut_points", {"tried": tried, "recovered_exactly": recovered_exact,
+                                      "file_bytes": len(log["blob"]), "chunks": len(log["chunks"])})
     assert tried >= 150
 
 
@@ -230,9 +228,6 @@ def test_kill_9_mid_run_loses_only_the_open_chunk(tmp_path):
     last = max(k[1] for k in got)  # log time = ground receive time (wall clock)
     lag_s = (kill_ns - last) / 1e9
     assert -0.1 < lag_s < 2.5, lag_s
-    FIGURES["kill9"] = {"messages_recovered": res["messages"], "chunks": res["chunks"],
-                        "seconds_lost_before_kill": round(lag_s, 2), "file_bytes": mcap.stat().st_size}
+    record("recovery", "kill9", {"messages_recovered": res["messages"], "chunks": res["chunks"],
+                                 "seconds_lost_before_kill": round(lag_s, 2), "file_bytes": mcap.stat().st_size})
 
-
-def test_zz_print_figures():
-    print("\nRECOVERY FIGURES", json.dumps(FIGURES, sort_keys=True))

@@ -29,11 +29,11 @@ from replay.runner import STATION_COMPONENT, STATION_SYSTEM_ID, encoder_for, ope
 from replay.session import replay_scenario
 
 sys.path.insert(0, str(Path(__file__).parent))
+from figures import record  # noqa: E402
 from reliability_helpers import samples, short_scenario  # noqa: E402
 
 KEY = bytes.fromhex("5b1e3f0a9c8d7e6f5a4b3c2d1e0f112233445566778899aabbccddeeff001122")
 WRONG = bytes(32)
-FIGURES: dict = {}
 
 
 def key_forms(key: bytes) -> list[bytes]:
@@ -119,7 +119,7 @@ def test_forged_unsigned_and_replayed_packets_never_reach_the_filter(tmp_path):
     # the key is neither in the log nor in the summary
     assert_no_key(Path(res.paths["mcap"]).read_bytes())
     assert_no_key(Path(res.paths["summary"]).read_bytes())
-    FIGURES["signing"] = {"sent": len(plan), **want, "accepted": sig.get("accepted")}
+    record("security", "signing", {"sent": len(plan), **want, "accepted": sig.get("accepted")})
 
 
 def _resys(s, sid):
@@ -297,7 +297,7 @@ def test_nothing_loads_pickles_or_evaluates_code():
                     hits.append(f"{rel}:{ln}: {what}: {line.strip()[:100]}")
     assert hits == []
     # and the readers parse only JSON / TOML: a log whose metadata holds Python is data, never code
-    FIGURES["source_files_scanned"] = len(files)
+    record("security", "source_files_scanned", len(files))
 
 
 def test_code_in_a_log_or_scenario_is_only_data(tmp_path):
@@ -373,6 +373,3 @@ def test_a_scenario_or_log_named_like_a_path_writes_only_into_out(tmp_path):
         assert all(out in p.parents or p in (out, out.parent) or (work / "deep" / "again") in p.parents
                    or p == work / "deep" / "again" for p in made), made
 
-
-def test_zz_print_figures():
-    print("\nSECURITY FIGURES", json.dumps(FIGURES, sort_keys=True))
