@@ -13,7 +13,7 @@ exactly (see ``decoders.mavlink``):
   reference's order (incompat flags, completeness, known id, X.25 CRC with crc_extra), MAVLink 1 frames too, a
   failed candidate gives up its marker byte only. It returns per CRC-valid frame offset, length, msgid, sysid,
   compid, seq, flags, and per segment the cumulative frame, CRC-failure and unknown-id counts.
-- With a signing key each CRC-valid frame is verified in Python by ``MavlinkDecoder._check_signature`` itself
+- With a signing key each CRC-valid frame is verified in Python by ``MavlinkDecoder.check_signature`` itself
   (same reasons, same replay rules); without one every CRC-valid frame is accepted.
 - ``_seq_gaps`` (numba) counts the sequence gaps per (sysid, compid) over the accepted frames.
 - Per message id the accepted frames' payloads are gathered into one zero-extended / cut ``(N, size)`` uint8 block
@@ -563,7 +563,7 @@ def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
 
 
 class FrameState:
-    """What carries from one buffer to the next: signing state (a ``MavlinkDecoder``, whose ``_check_signature``
+    """What carries from one buffer to the next: signing state (a ``MavlinkDecoder``, whose ``check_signature``
     decides), the last sequence number per (sysid, compid), the validator."""
 
     def __init__(self, decoder: MavlinkDecoder) -> None:
@@ -576,11 +576,11 @@ class FrameState:
         None without a key, sequence gap per frame)."""
         n = len(tab)
         dec = self.decoder
-        if dec._key is None:
+        if not dec.signs:
             accepted = np.ones(n, np.bool_)
             reasons = None
         else:
-            check = dec._check_signature
+            check = dec.check_signature
             reasons = [check(data, i, i + ln, fl, s, c) for i, ln, fl, s, c in
                        zip(tab.offset.tolist(), tab.length.tolist(), tab.flags.tolist(), tab.sysid.tolist(),
                            tab.compid.tolist())]
@@ -624,34 +624,36 @@ class BulkMavlinkDecoder:
         self._ref = MavlinkDecoder(limits, signing_key, validator=validator)  # signing state and the validator
         self.stats = self._ref.stats
         self.validator = self._ref.validator
-        self._state = FrameState(self._ref)
-        self._buf = b""
+        #: what carries from one buffer to the next (signing, sequence numbers), and the bytes held for an
+        #: incomplete frame: a stream scanned elsewhere (``bulk_sources.StreamBatched``) keeps both up to date
+        self.frame_state = FrameState(self._ref)
+        self.held = b""
 
     def __repr__(self) -> str:  # never show the key
-        return "BulkMavlinkDecoder(signing=%s)" % ("on" if self._ref._key else "off")
+        return "BulkMavlinkDecoder(signing=%s)" % ("on" if self._ref.signs else "off")
 
     @property
     def pending(self) -> int:
         """Bytes held for an incomplete frame."""
-        return len(self._buf)
+        return len(self.held)
 
     def feed(self, data: bytes, rx_time_ns: int = 0) -> list:
         """Decode ``data``; returns the accepted samples. An incomplete frame at the end is held."""
         self.stats.bytes_in += len(data)
         if type(data) is not bytes:
             data = bytes(data)
-        return self._decode(self._buf + data if self._buf else data, False)
+        return self._decode(self.held + data if self.held else data, False)
 
     def flush(self) -> list:
         """End of stream: decode what can be decoded from held bytes, count the rest as skipped."""
-        return self._decode(self._buf, True)
+        return self._decode(self.held, True)
 
     def _decode(self, buf: bytes, final: bool) -> list:
         st = self.stats
         arr = np.frombuffer(buf, np.uint8)
         tab, _, _, _ = scan_segments(arr, np.zeros(1, np.int64), np.full(1, len(arr), np.int64), final)
         pos = len(buf) if tab.held < 0 else tab.held
-        accepted, reasons, gaps = self._state.accept(buf, tab)
+        accepted, reasons, gaps = self.frame_state.accept(buf, tab)
         decoded = int(tab.length[accepted].sum())
         st.crc_failures += tab.crc_failures
         st.unknown_ids += tab.unknown_ids
@@ -663,8 +665,8 @@ class BulkMavlinkDecoder:
         _count_gaps(st, tab, gaps)
         out: list = []
         validate_frames(st, self.validator.check, samples_of(arr, tab, accepted), tab.sysid.tolist(), 0, len(tab), out)
-        self._buf = buf[pos:]
-        st.bytes_pending = len(self._buf)
+        self.held = buf[pos:]
+        st.bytes_pending = len(self.held)
         return out
 
 

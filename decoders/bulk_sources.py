@@ -326,16 +326,16 @@ class StreamBatched(Batched):
         except OverflowError:  # a recorded time that is no time: the block station hands it to Python
             rx_arr = np.array([t if -(1 << 63) <= t < (1 << 63) else -1 for t in rx], np.int64)
         dec = self.decoder
-        held = dec._buf
+        held = dec.held
         data = held + b"".join(datas) if held else b"".join(datas)
         arr = np.frombuffer(data, np.uint8)
         lens = np.fromiter(map(len, datas), np.int64, len(datas))
         ends = len(held) + np.cumsum(lens)
         starts = ends - lens
         tab, sf, sc, su, consumed = scan_stream(arr, ends)
-        accepted, reasons, gaps = dec._state.accept(data, tab)
+        accepted, reasons, gaps = dec.frame_state.accept(data, tab)
         self._take(data, arr, tab, sf, sc, su, accepted, reasons, gaps, rx_arr, starts, ends, consumed, rx)
-        dec._buf = data[int(consumed[-1]):]
+        dec.held = data[int(consumed[-1]):]
 
 
 class BulkUdpSource(StreamBatched, UdpSource):

@@ -294,7 +294,7 @@ class MavlinkDecoder:
                 st.frames_in += 1
                 frame_end = i + flen
                 if self._key is not None:
-                    reason = self._check_signature(buf, i, frame_end, flags, sysid, compid)
+                    reason = self.check_signature(buf, i, frame_end, flags, sysid, compid)
                     st.signing[reason] += 1
                     if reason != "accepted":
                         skipped += flen
@@ -331,7 +331,15 @@ class MavlinkDecoder:
             st.bytes_decoded += decoded
         return pos
 
-    def _check_signature(self, buf: bytes, i: int, end: int, flags: int, sysid: int, compid: int) -> str:
+    @property
+    def signs(self) -> bool:
+        """True if the decoder holds a signing key (and so checks every frame's signature)."""
+        return self._key is not None
+
+    def check_signature(self, buf: bytes, i: int, end: int, flags: int, sysid: int, compid: int) -> str:
+        """Rule 3 for the CRC-valid frame ``buf[i:end]`` of ``sysid``/``compid`` (``flags``: its incompat flags),
+        with a key: ``"accepted"`` (its time stamp then becomes the stream's last), ``"unsigned"``,
+        ``"bad_signature"`` or ``"replayed"``."""
         if not flags:
             return "unsigned"
         sig = buf[end - 6:end]
