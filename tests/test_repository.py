@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -175,7 +176,7 @@ def test_the_private_name_check_sees_each_spelling(tmp_path, monkeypatch):
     (pkg / "b.py").write_text("from gse.a import _x, y\nfrom .a import _x as z\nfrom . import a as A\n"
                               "import gse.a\nA._x\ngse.a._x\nA.y\n")
     (pkg / "c.py").write_text("from .c import _own\n_own = 1\n")
-    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path)
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     got = [h.split(":", 1)[1] for h in _cross_module_private_uses(pkg / "b.py")]
     assert got == ["1: from gse.a import _x", "2: from gse.a import _x", "5: A._x", "6: gse.a._x"]
     assert _cross_module_private_uses(pkg / "c.py") == []
@@ -228,7 +229,7 @@ def test_the_internals_check_sees_each_spelling(tmp_path, monkeypatch):
         "from mcap._chunk_builder import ChunkBuilder\nimport mcap._message_queue\nfrom mcap.writer import Writer\n"
         "w._Writer__stream\ngetattr(w, '_Writer__' + 'flush')\nsetattr(w, f'_Writer__{n}', 1)\nw.__dict__\n"
         "from mcap.stream_reader import MAGIC_SIZE, _private\nfrom __future__ import annotations\n")
-    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path)
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     got = [h.split(":", 1)[1] for h in _library_internals(mod / "m.py")]
     assert got == ["2: import of mcap._chunk_builder", "3: import of mcap._message_queue", "5: _Writer__stream",
                    "6: _Writer__", "7: _Writer__", "9: import of mcap.stream_reader._private"], got
