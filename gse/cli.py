@@ -222,41 +222,58 @@ def recorded_config(path: str) -> dict | None:
                          "give --config to analyse it with an explicit configuration") from None
 
 
-def _cmd_analyze(args) -> int:
-    from decoders.bulk_sources import SampleBlock
+def analysis_config(path: str, config_path: str | None):
+    """The station configuration ``gse analyze`` runs ``path`` with: ``--config``'s file, else a gse ``.mcap`` log's
+    recorded configuration, else the defaults. ``UsageError`` for a bad file or recorded configuration."""
+    from types import SimpleNamespace
 
+    recorded = recorded_config(path) if path.lower().endswith(".mcap") and not config_path else None
+    return _station_config(SimpleNamespace(config=config_path), recorded)
+
+
+def analyze_file(path: str, out, config, *, signing_key=None, force: bool = False, on_item=None,
+                 write_report: bool = True, block: bool = True, chunk_interval_s: float | None = None):
+    """One recorded log through the station into ``out`` (run.mcap, summary.json, report.html): what ``gse analyze``
+    does, and each task of ``gse campaign``. ``config``: ``analysis_config``'s. Returns the ``RunResult``;
+    ``UsageError`` for an unreadable input or an existing output without ``force``."""
     from .outputs import OutputExistsError
     from .run import run_station
 
-    path = args.file
-    _check_ci_reports(args)
-    recorded = recorded_config(path) if path.lower().endswith(".mcap") and not args.config else None
-    config = _station_config(args, recorded)
-    source = open_input(path, config, signing_key(args))
-    import os
-
-    size = os.path.getsize(path) if os.path.isfile(path) else 0
-    from rich.progress import BarColumn, Progress, TextColumn
-
+    source = open_input(path, config, signing_key)
     try:
-        with Progress(TextColumn("[bold]analyze[/] {task.description}"), BarColumn(),
-                      TextColumn("{task.fields[n]} raw units"), transient=True,
-                      disable=args.quiet or not interactive()) as bar:
-            task = bar.add_task(os.path.basename(path), total=None, n=0)
-            tick = [0]
-
-            def on_item(station, item):
-                tick[0] += 1
-                if item is None or isinstance(item, SampleBlock) or tick[0] % 2000 == 0:
-                    done = station.link_stats.bytes_in
-                    bar.update(task, n=station.raw_units, total=size or None, completed=min(done, size))
-
-            res = run_station(source, args.out, config, force=args.force, source_desc=path, on_item=on_item,
-                              write_report=not args.no_report, block=not args.per_item,
-                              chunk_interval_s=args.chunk_interval)
+        return run_station(source, out, config, force=force, source_desc=path, on_item=on_item,
+                           write_report=write_report, block=block, chunk_interval_s=chunk_interval_s)
     except OutputExistsError as e:
         source.close()
         raise UsageError(str(e)) from None
+
+
+def _cmd_analyze(args) -> int:
+    import os
+
+    from decoders.bulk_sources import SampleBlock
+    from rich.progress import BarColumn, Progress, TextColumn
+
+    path = args.file
+    _check_ci_reports(args)
+    config = analysis_config(path, args.config)
+    key = signing_key(args)
+    size = os.path.getsize(path) if os.path.isfile(path) else 0
+    with Progress(TextColumn("[bold]analyze[/] {task.description}"), BarColumn(),
+                  TextColumn("{task.fields[n]} raw units"), transient=True,
+                  disable=args.quiet or not interactive()) as bar:
+        task = bar.add_task(os.path.basename(path), total=None, n=0)
+        tick = [0]
+
+        def on_item(station, item):
+            tick[0] += 1
+            if item is None or isinstance(item, SampleBlock) or tick[0] % 2000 == 0:
+                done = station.link_stats.bytes_in
+                bar.update(task, n=station.raw_units, total=size or None, completed=min(done, size))
+
+        res = analyze_file(path, args.out, config, signing_key=key, force=args.force, on_item=on_item,
+                           write_report=not args.no_report, block=not args.per_item,
+                           chunk_interval_s=args.chunk_interval)
     if not args.quiet:
         print_run(res.summary)
     return _ci_reports(args, res, "analyze")
@@ -548,6 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(rp)
     rp.set_defaults(func=_cmd_replay)
     from .recover import add_parser as _add_recover; _add_recover(sub)
+    from .campaign import add_parser as _add_campaign; _add_campaign(sub)
     from replay.standalone import add_parser as _add_simulate; _add_simulate(sub)
     from replay.examples import add_parser as _add_example; _add_example(sub)
     return p

@@ -1388,3 +1388,12 @@ def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os
     tmp.write_text("\n".join(head + body), encoding="utf-8")
     os.replace(tmp, out)
     return out
+
+
+# -- the page kit: what another page in this report's look builds with (gse campaign's campaign.html) ----------------
+#: The page's style sheet (verdict badges ``pass``/``fail``/``inconclusive``/``unknown``, tables, notes).
+CSS = _CSS
+#: ``figure(rows, height)`` panels sharing an x axis with the fixed margins and legend column; ``legend(ax)`` in that
+#: column; ``png(fig)`` the figure as a data URI; ``badge(text, cls, small)``; ``verdict_class(v)``; ``image(uri, alt,
+#: missing)`` and ``safe_plot(fn, *args)``: a plot that raised is said on the page, not the end of it.
+figure, legend, png, badge, verdict_class, image, safe_plot = _figure, _legend, _png, _badge, _vclass, _img, _safe_plot
