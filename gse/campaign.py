@@ -140,19 +140,25 @@ def end_estimates(mcap_path: str | os.PathLike, system_id: int) -> dict[str, dic
     return out
 
 
-#: The payload's telemetry topics of a run.mcap: their first and last log time are the pass's ground time span.
+#: The payload's telemetry topics of a run.mcap.
 TELEMETRY_TOPICS = ("/payload/gyro", "/payload/acs_attitude", "/payload/estimate", "/payload/status")
 
 
-def ground_span(mcap_path: str | os.PathLike) -> tuple[float | None, float | None]:
-    """Receive time (s since the Unix epoch) of the first and the last telemetry sample of a station run.mcap (the
-    log times of its ``/payload/*`` messages, through its index); None without telemetry."""
+def ground_span(mcap_path: str | os.PathLike, exact: bool = False) -> tuple[float | None, float | None]:
+    """Receive time (s since the Unix epoch) of the first and the last raw unit of a station run.mcap: its messages'
+    first and last log time (its statistics record). ``exact``: of its first and last telemetry sample instead,
+    found through the index (decodes a chunk at each end; for a log with bad receive time stamps, recorded at the
+    last good one or, before any, at 0)."""
     from mcap.reader import make_reader
 
-    topics = list(TELEMETRY_TOPICS)
     try:
         with open(mcap_path, "rb") as f:
             r = make_reader(f)
+            if not exact:
+                st = r.get_summary().statistics
+                return (None, None) if not st.message_count else (st.message_start_time * 1e-9,
+                                                                  st.message_end_time * 1e-9)
+            topics = list(TELEMETRY_TOPICS)
             first = next(r.iter_messages(topics=topics), None)
             last = next(r.iter_messages(topics=topics, reverse=True), None)
     except Exception:  # noqa: BLE001 - a run.mcap that cannot be read back: no ground span
@@ -227,8 +233,9 @@ def row_of(path: str, key: str, rel_dir: str, summary: dict, mcap_path: str | os
                         row[f"{who}_bias_{a}_dps"] = _float(v) * R2D if _float(v) is not None else None
             t = (ref or onb or {}).get("time_us")
             row["bias_time_s"] = t * 1e-6 if isinstance(t, int) else None
-    if mcap_path is not None:
-        t0, t1 = ground_span(mcap_path)
+    telemetry = sum(row[f"n_{k}"] or 0 for k in ("gyro", "acs_attitude", "estimate", "status"))
+    if mcap_path is not None and telemetry:
+        t0, t1 = ground_span(mcap_path, exact=bool(row["bad_receive_times"]))
         row["start_unix_s"], row["end_unix_s"] = t0, t1
         if t0 is not None:
             row["start_utc"] = datetime.datetime.fromtimestamp(t0, datetime.timezone.utc).isoformat(
@@ -757,8 +764,8 @@ def write_outputs(out: Path, rows: list[dict], totals: dict, exit_code: int, *, 
 
 # ---------------------------------------------------------------------------------------------------- the report
 def _x(rows: list[dict]) -> tuple[list, list[dict], bool]:
-    """The trend plots' x values and the rows they are of: each pass's start (UTC, the receive time of its first
-    telemetry) for the rows that have one, when any has; else every row at its place in time order."""
+    """The trend plots' x values and the rows they are of: each pass's start (UTC, ground receive time) for the rows
+    that have one, when any has; else every row at its place in time order."""
     timed = [r for r in rows if isinstance(r.get("start_unix_s"), float)]
     if timed:
         return [datetime.datetime.fromtimestamp(r["start_unix_s"], datetime.timezone.utc) for r in timed], timed, True
@@ -772,7 +779,7 @@ def _time_axis(ax, dates: bool) -> None:
         loc = mdates.AutoDateLocator()
         ax.xaxis.set_major_locator(loc)
         ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
-        ax.set_xlabel("pass start (UTC: receive time of its first telemetry)")
+        ax.set_xlabel("pass start (UTC, ground receive time)")
     else:
         ax.set_xlabel("pass, in time order")
 
