@@ -68,7 +68,7 @@ RETRY = 32
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
         6: "late", 7: "gyro gap", 8: "gyro not ahead", 9: "ACS gap", 10: "flag transition", 11: "link window",
-        12: "reorder heap full"}
+        12: "reorder heap full", 13: "saturated gyro"}
 
 
 @njit(cache=True)
@@ -128,7 +128,7 @@ def _heap_pop(heap, n, rt, rr, rs):
 
 @njit(cache=True)
 def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
-               si, sf, ci, cf, ms, fl, mc, hc, hs, q, b, P, u, qdiag, pinv, nisw, linkq, heap, nheap,
+               si, sf, ci, cf, ms, fl, mc, gw, cp, hc, hs, q, b, P, u, qdiag, pinv, nisw, linkq, heap, nheap,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
     """Items ``k0..k1-1`` of a block (rows ``nc + k`` of the row table; rows ``0..nc-1`` are the carried, not yet
     released samples, already in ``heap``). Returns ``(code, k, n_out, n_cmp, n_link, nheap)``: code 0 when
@@ -215,6 +215,8 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
             hk = rr[h]
             log_ns = rlink[h, 4]
             if hk == 0:  # gyro: ReferenceFilter.on_gyro, Monitor.on_gyro
+                if ri[h, 2] & rules.SATURATED:  # the reference leaves a saturated gyro out: ReferenceFilter
+                    return 13, k, m, ncmp, nlk, nheap
                 if _counter_gap(si, I_HAS_GC, ri[h, 1], 32):
                     return 7, k, m, ncmp, nlk, nheap
                 if not th > si[I_TIME]:
@@ -224,7 +226,8 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 u[0], u[1], u[2] = u_next[0], u_next[1], u_next[2]
                 si[I_TIME] = th
                 si[I_GUSED] += 1
-                if rules.gyro_rule(ms, fl, mc, th, rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], ri[h, 2]) != 0:
+                rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], ri[h, 2])
+                if rg != 0 or rsat != 0:
                     return 10, k, m, ncmp, nlk, nheap
             elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
                 if _counter_gap(si, I_HAS_AC, ri[h, 2], 16):
@@ -238,6 +241,7 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                     if dtp > 0.0:
                         K.propagate(q, b, P, u, dtp, qdiag, cf[D_MAXSTEP])
                     si[I_TIME] = th
+                rules.checkpoint(cp, si[I_AUSED] % cp.shape[0], th, q, b, P, u, qm, R)
                 nis, code = K.update(q, b, P, qm, R, cf[D_GATE], True)
                 if code == 1:
                     si[I_UPD] += 1
@@ -572,7 +576,7 @@ class BlockRunner:
             rs_run = rs.copy()
             code, k, m, ncmp, nlk, nheap = run_kernel(
                 k0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
-                s["si"], s["sf"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["hc"], s["hs"], s["q"], s["b"], s["P"],
+                s["si"], s["sf"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["gw"], s["cp"], s["hc"], s["hs"], s["q"], s["b"], s["P"],
                 s["u"], s["qdiag"], s["pinv"], s["nisw"], s["linkq"], s["heap"], s["nheap"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
             if code == 0:
@@ -660,7 +664,7 @@ class BlockRunner:
         heap = np.zeros(HEAP_CAP, np.int64)
         heap[:nc] = np.arange(nc)  # sorted rows: a valid heap
         return {"si": si, "sf": sf, "ci": ci, "cf": cf, "ms": mon.state, "fl": mon.flag_state,
-                "mc": mon.constants, "hc": hc,
+                "mc": mon.constants, "gw": mon.gyro_window, "cp": ref.checkpoints, "hc": hc,
                 "hs": np.concatenate((h0.totals, h1.totals)),
                 "q": f._q0.copy(), "b": f._b0.copy(), "P": f._P0.copy(), "u": np.array(ref._u, np.float64),
                 "qdiag": f._qdiag, "pinv": np.ascontiguousarray(ref._pinv, np.float64),
@@ -692,6 +696,8 @@ class BlockRunner:
         mon.flag_state[:] = s["fl"]
         mon.nis_window[:] = s["nisw"]
         mon.link_window[:] = s["linkq"]
+        mon.gyro_window[:] = s["gw"]
+        ref.checkpoints[:] = s["cp"]
         ch.last_time_us = si[I_LT] if si[I_HAS_LT] else None
         ch.next_link_us = si[I_NL] if si[I_HAS_NL] else None
         for h, hist in enumerate((ch.diff_angle, ch.bias_diff)):
@@ -837,7 +843,7 @@ def warm_up_kernel() -> None:
     i1, f1 = np.zeros(1, np.int64), np.zeros(1, np.float64)
     i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
     run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, f1, i1, f1, mon.state, mon.flag_state, mon.constants,
-               i2, np.zeros(2, rules.HISTOGRAM_STATE), f1, f1, f2, f1, f1, f2, mon.nis_window, mon.link_window, i1, 0,
+               mon.gyro_window, np.zeros(1, rules.CHECKPOINT), i2, np.zeros(2, rules.HISTOGRAM_STATE), f1, f1, f2, f1, f1, f2, mon.nis_window, mon.link_window, i1, 0,
                i1, i1, i1, i1, i2, f2, i2)
 
 

@@ -27,11 +27,16 @@ from decoders.stats import LinkStats
 
 from . import rules
 from .geometry import Geometry
-from .monitor_config import FLAG_NAMES, MonitorConfig
+from .monitor_config import FLAG_NAMES, MonitorConfig, cusum_threshold
 from .reference import sym_from_upper
 from .rules import comparison_numbers
 
 _R2D = 180.0 / math.pi
+
+#: Isolation: the span of raw samples before the change time that gives the readings' mean (s), and the χ²(3)
+#: 99.9 % point a faulty gyro's hypothesis must stay under (and every other one exceed).
+ISOLATION_BEFORE_S = 10.0
+ISOLATION_CHI2_3 = 16.27
 
 #: Pseudo-flag name of the info events that suspend and resume the onboard/reference comparison.
 COMPARISON = "COMPARISON"
@@ -106,11 +111,6 @@ def compare_numbers(onb: OnboardEstimate, ref_q, ref_b, ref_P) -> np.ndarray:
         return _COMPARE_OUT
 
 
-def _flt(v):
-    """A numpy vector as a list of floats; tuples and lists pass as they are (numpy float64 is a float)."""
-    return v.tolist() if isinstance(v, np.ndarray) else v
-
-
 def _s(t_us: int) -> float:
     return t_us * 1e-6
 
@@ -141,6 +141,9 @@ class Monitor:
             gyro_enabled=g.enabled, skip_saturated=g.skip_saturated, parity_vector=v,
             parity_inv_var=1.0 / (self._sigma_e * self._sigma_e), gyro_threshold=g.threshold,
             offset_n_max=max(1, int(round(g.offset_tau_s * config.gyro_rate_hz))), stuck_samples=g.stuck_samples or 0,
+            cusum_k=g.cusum_k, cusum_h=cusum_threshold(g.cusum_k, g.cusum_arl0),
+            saturation_enabled=config.gyro_saturated.enabled,
+            saturation_min_gyros=max(1, int(math.ceil(config.gyro_saturated.threshold))),
             ref_enabled=rc.enabled, ref_window=rc.window, ref_threshold=rc.threshold,
             ref_max_rejections=rc.max_rejections,
             link_enabled=lc.enabled, link_window_us=int(round(lc.window_s * 1e6)), link_min_packets=lc.min_packets,
@@ -155,6 +158,7 @@ class Monitor:
         self.state[0]["offset"] = g.offset  # rad/s, the tracked v·b_s
         self.nis_window = np.zeros((max(rc.window, 1), 2))
         self.link_window = np.zeros((16, rules.LINK_COLUMNS), np.int64)
+        self.gyro_window = np.zeros((rules.GYRO_WINDOW_ROWS, rules.GYRO_WINDOW_COLUMNS))
 
         # Comparison suspension.
         self._settle = config.settle_updates
@@ -200,45 +204,55 @@ class Monitor:
         return bool(self.flag_state[FLAG_NAMES.index(name)]["raised"])
 
     # ---------------------------------------------------------------------------------------------------- gyro
-    def on_gyro(self, s: GyroSample, predicted_rate=None) -> list[Event]:
-        """Parity and stuck-output test of one raw sample (GYRO_FAULT; ``rules.gyro_rule``).
-
-        ``predicted_rate`` (optional, rad/s, body): the rate the gyros should read, ``ω̂ + b̂``, from a source
-        independent of this sample (e.g. the reference before the fault); used to isolate the faulty gyro in the
-        raise evidence (``Geometry.isolate``).
-        """
+    def on_gyro(self, s: GyroSample) -> list[Event]:
+        """The tests of one raw sample (``rules.gyro_rule``): GYRO_FAULT (parity: single-sample test and CUSUM; stuck
+        output), with the faulty gyro isolated in the raise evidence (``isolate``); GYRO_SATURATED."""
         r0, r1, r2, r3 = s.rates
-        r = rules.gyro_rule(self.state, self.flag_state, self.constants, s.time_us, float(r0), float(r1), float(r2),
-                            float(r3), s.status)
-        if not r:
-            return []
-        m = self.state[0]
-        e, chi2 = float(m["parity"]), float(m["parity_chi2"])
-        stuck = bool(self.constants[0]["stuck_samples"]) and max(m["runs"]) >= self.constants[0]["stuck_samples"]
-        return [self._step("GYRO_FAULT", s.time_us, r, self._gyro_evidence(s, e, chi2, stuck, predicted_rate),
-                           self._gyro_message(chi2, stuck))]
+        rg, rs = rules.gyro_rule(self.state, self.flag_state, self.constants, self.gyro_window, s.time_us,
+                                 float(r0), float(r1), float(r2), float(r3), s.status)
+        events = []
+        if rg:
+            m, c = self.state[0], self.constants[0]
+            chi2 = float(m["parity_chi2"])
+            stuck = bool(c["stuck_samples"]) and max(m["runs"]) >= c["stuck_samples"]
+            events.append(self._step("GYRO_FAULT", s.time_us, rg, self._gyro_evidence(s, chi2, stuck, rg > 0),
+                                     self._gyro_message(chi2, stuck)))
+        if rs:
+            sat = [i for i in range(4) if s.status & (1 << i)]
+            counts = [int(x) for x in self.state[0]["saturated"]]
+            msg = (f"gyro {sat} at full scale: not measurements, left out by the reference" if rs > 0
+                   else "no gyro at full scale")
+            events.append(self._step("GYRO_SATURATED", s.time_us, rs,
+                                     {"gyros": sat, "gyro": sat[0] if len(sat) == 1 else None,
+                                      "saturated_samples": counts}, msg))
+        return events
 
     def _gyro_message(self, chi2: float, stuck: bool) -> str:
-        thr = float(self.constants[0]["gyro_threshold"])
+        c, m = self.constants[0], self.state[0]
+        thr, h = float(c["gyro_threshold"]), float(c["cusum_h"])
+        cus = max(float(m["cusum_pos"]), float(m["cusum_neg"]))
         if self.is_raised("GYRO_FAULT"):
             if stuck:
-                n = self.constants[0]["stuck_samples"]
-                return f"gyro {[i for i in range(4) if self.state[0]['runs'][i] >= n]} output stuck"
-            return f"parity chi2 {chi2:.1f} > {thr:g}"
-        return f"parity chi2 {chi2:.2f} <= {thr:g} and no stuck output"
+                n = c["stuck_samples"]
+                return f"gyro {[i for i in range(4) if m['runs'][i] >= n]} output stuck"
+            return f"parity chi2 {chi2:.1f} (test {thr:g}), CUSUM {cus:.1f} (threshold {h:.2f})"
+        return f"parity chi2 {chi2:.2f} <= {thr:g}, CUSUM {cus:.1f} <= {h:.2f} and no stuck output"
 
-    def _gyro_evidence(self, s: GyroSample, e: float, chi2: float, stuck: bool, predicted_rate) -> dict:
-        n = int(self.constants[0]["stuck_samples"])
-        runs = [int(x) for x in self.state[0]["runs"]]
+    def _gyro_evidence(self, s: GyroSample, chi2: float, stuck: bool, raised: bool) -> dict:
+        c, m = self.constants[0], self.state[0]
+        n = int(c["stuck_samples"])
+        runs = [int(x) for x in m["runs"]]
         stuck_gyros = [i for i in range(4) if n and runs[i] >= n]
-        thr = float(self.constants[0]["gyro_threshold"])
         ev = {
-            "parity_dps": float(e) * _R2D,
+            "parity_dps": float(m["parity"]) * _R2D,
             "parity_chi2": float(chi2),
-            "threshold": thr,
+            "threshold": float(c["gyro_threshold"]),
+            "cusum": [float(m["cusum_pos"]), float(m["cusum_neg"])],
+            "cusum_threshold": float(c["cusum_h"]),
+            "cusum_k": float(c["cusum_k"]),
             "peak_parity_chi2": float(self.flag_state[rules.F_GYRO]["peak"]),
             "sigma_dps": self._sigma_e * _R2D,
-            "offset_dps": float(self.state[0]["offset"]) * _R2D,
+            "offset_dps": float(m["offset"]) * _R2D,
             "rates_dps": [float(x) * _R2D for x in s.rates],
             "stuck_gyros": stuck_gyros,
             "stuck_runs": runs if n else [],
@@ -246,22 +260,59 @@ class Monitor:
             "payload_fault_bits": [i for i in range(4) if s.status & (0x10 << i)],
             "saturated": [i for i in range(4) if s.status & (0x01 << i)],
             "gyro": None,
-            "isolation": "none: parity detects a fault but cannot isolate it without a predicted rate",
+            "isolation": "none",
         }
         if len(stuck_gyros) == 1:
             ev["gyro"] = stuck_gyros[0]
             ev["isolation"] = "stuck output"
-        elif predicted_rate is not None:
-            res = [float(x) for x in self.geometry.isolate(s.rates, _flt(predicted_rate))]
-            ev["isolation_residuals_dps"] = [x * _R2D for x in res]
-            order = sorted(range(4), key=lambda i: -abs(res[i]))
-            big, second = abs(res[order[0]]), abs(res[order[1]])
-            if big > math.sqrt(thr) * self.config.gyro_noise and big > 2.0 * second:
-                ev["gyro"] = order[0]
-                ev["isolation"] = "largest residual against the predicted rate"
-            else:
-                ev["isolation"] = "ambiguous: residuals against the predicted rate do not single out one gyro"
+        elif raised:
+            ev.update(self.isolate())
         return ev
+
+    def isolate(self) -> dict:
+        """Which gyro changed, from the raw samples around the change time the alarming CUSUM gives.
+
+        Δm = (mean reading after the change) − (mean over up to ``ISOLATION_BEFORE_S`` before it), per gyro. Under
+        "gyro i is faulty" the other three measure the change of the body rate, ``Δω̂ᵢ = W₋ᵢ⁻¹ Δm₋ᵢ``; with the
+        body rate steady across the change only the faulty gyro's hypothesis shows no rate change.
+        ``Jᵢ = |Δω̂ᵢ|²/σᵢ²`` (σᵢ² the mean variance of a Δω̂ᵢ component from the sample noise) is about χ²(3) for the
+        true gyro: it is named when its J is under the χ²(3) 99.9 % point and every other J above it; else the
+        isolation is "ambiguous". The evidence gives the four J, the rate changes, the fault estimates and the
+        sample counts."""
+        m = self.state[0]
+        pos = m["cusum_pos"] >= m["cusum_neg"]
+        change = int(m["cusum_pos_start_us"] if pos else m["cusum_neg_start_us"])
+        n = min(int(m["gyro_n"]), len(self.gyro_window))
+        rows = self.gyro_window[:n]
+        good = (rows[:, 5].astype(np.int64) & rules.SATURATED) == 0
+        t = rows[:, 0]
+        after = good & (t >= change)
+        before = good & (t < change) & (t >= change - ISOLATION_BEFORE_S * 1e6)
+        na, nb = int(after.sum()), int(before.sum())
+        out = {"change_s": _s(change), "samples_after": na, "samples_before": nb}
+        if na < 1 or nb < 2:
+            out["isolation"] = "ambiguous: too few samples around the change"
+            return out
+        dm = rows[after, 1:5].mean(axis=0) - rows[before, 1:5].mean(axis=0)
+        sigma2 = self.config.gyro_noise ** 2 * (1.0 / na + 1.0 / nb)
+        geo = self.geometry
+        J, dw, fhat = [], [], []
+        for i in range(4):
+            w = geo.body_rate(dm, exclude=i)  # the body-rate change the other three see
+            var = sigma2 * float(np.mean(geo.rate_noise_factor(exclude=i) ** 2))
+            J.append(float(w @ w) / var)
+            dw.append(float(np.linalg.norm(w)) * _R2D)
+            fhat.append(float(dm[i] - geo.W[i] @ w) * _R2D)
+        order = sorted(range(4), key=lambda i: J[i])
+        out.update(isolation_chi2=J, isolation_rate_change_dps=dw, fault_estimate_dps=fhat,
+                   isolation_limit=ISOLATION_CHI2_3)
+        if J[order[0]] <= ISOLATION_CHI2_3 < J[order[1]]:
+            out["gyro"] = order[0]
+            out["isolation"] = ("the only gyro whose exclusion leaves the body rate steady across the change "
+                                "(CUSUM change time; mean readings before and after)")
+        else:
+            out["isolation"] = "ambiguous: no single gyro explains the change with a steady body rate"
+        return out
 
     # ---------------------------------------------------------------------------------------------------- acs
     def on_acs(self, a: AcsAttitude) -> list[Event]:
@@ -538,6 +589,7 @@ def warm_up() -> None:
     from the decoders, float64 arrays from the reference), through a throw-away monitor."""
     m = Monitor(MonitorConfig())
     m.on_gyro(GyroSample(1, 0, 0, (0.0, 0.0, 0.0, 0.0), 0, 20.0))
+    m.on_gyro(GyroSample(1, 100_000, 1, (0.0, 0.0, 0.0, 0.0), 1, 20.0))  # saturated: GYRO_SATURATED raises
     m.on_reference_update(0, 3.0, True)
     m.on_compare(OnboardEstimate(1, 0, (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (1e-6,) * 21, 15, 0),
                  np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(6) * 1e-6)

@@ -35,6 +35,7 @@ FLAG_NAMES = (
     "GYRO_FAULT",
     "LINK_DEGRADED",
     "STALE_DATA",
+    "GYRO_SATURATED",
 )
 
 DEFAULT_FAIL_ON = ("ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH", "GYRO_FAULT")
@@ -128,18 +129,47 @@ class ReferenceConfig(FlagConfig):
 
 @dataclass(frozen=True)
 class GyroFaultConfig(FlagConfig):
-    """GYRO_FAULT: normalised parity residual ``(e − offset)²/σ²`` (χ²(1)) above ``threshold``, or a gyro whose raw
-    reading repeats exactly for ``stuck_samples`` consecutive samples (0 = off). ``offset_tau_s``: time constant of
-    the tracked parity offset ``v·b_s``; ``offset`` (rad/s) its initial value (a calibration); samples with a
-    saturation bit set are not tested when ``skip_saturated``."""
+    """GYRO_FAULT: the normalised parity residual ``z = (e − offset)/σ`` fails the single-sample test
+    ``z² > threshold`` (χ²(1); the default 15.14 is the 1e-4 point) or the two-sided CUSUM on ``z`` (reference
+    value ``cusum_k``, in σ; threshold from the in-control average run length ``cusum_arl0`` samples, Siegmund's
+    approximation: ``cusum_threshold``), or a gyro's raw reading repeats exactly for ``stuck_samples`` consecutive
+    samples (0 = off). ``offset_tau_s``: time constant of the tracked parity offset ``v·b_s``; ``offset`` (rad/s) its
+    initial value (a calibration); samples with a saturation bit set are not tested when ``skip_saturated``."""
 
-    threshold: float = 23.93
+    threshold: float = 15.14
     persistence_s: float = 0.5
     clear_s: float = 5.0
     stuck_samples: int = 10
     offset_tau_s: float = 60.0
     offset: float = _rate(0.0)
     skip_saturated: bool = True
+    cusum_k: float = 0.75
+    cusum_arl0: float = 1e5
+
+
+@dataclass(frozen=True)
+class SaturationConfig(FlagConfig):
+    """GYRO_SATURATED: a gyro sample with at least ``threshold`` saturation bits set (a gyro read at full scale: not
+    a measurement of that gyro; the reference leaves it out for that sample). Raised at the first such sample
+    (``persistence_s`` 0), cleared after ``clear_s`` without one; informational by default (not in ``fail_on``)."""
+
+    threshold: float = 1.0
+    persistence_s: float = 0.0
+    clear_s: float = 1.0
+
+
+def cusum_threshold(k: float, arl0: float) -> float:
+    """The threshold ``h`` (in σ) of a two-sided CUSUM with reference value ``k`` on N(0, 1) samples whose
+    in-control average run length is ``arl0`` samples: each one-sided CUSUM gets ``2·arl0`` (the two alarm
+    independently), by Siegmund's approximation ``ARL = (exp(2kb) − 2kb − 1) / (2k²)``, ``b = h + 1.166``."""
+    target = 2.0 * arl0
+    lo, hi = 0.0, 100.0
+    for _ in range(200):
+        h = 0.5 * (lo + hi)
+        x = 2.0 * k * (h + 1.166)
+        arl = (math.exp(x) - x - 1.0) / (2.0 * k * k)
+        lo, hi = (h, hi) if arl < target else (lo, h)
+    return 0.5 * (lo + hi)
 
 
 @dataclass(frozen=True)
@@ -175,6 +205,7 @@ _FLAG_TABLES = {
     "gyro_fault": "GYRO_FAULT",
     "link_degraded": "LINK_DEGRADED",
     "stale_data": "STALE_DATA",
+    "gyro_saturated": "GYRO_SATURATED",
 }
 
 
@@ -189,6 +220,7 @@ class MonitorConfig:
     gyro_fault: GyroFaultConfig = field(default_factory=GyroFaultConfig)
     link_degraded: LinkConfig = field(default_factory=LinkConfig)
     stale_data: StaleConfig = field(default_factory=StaleConfig)
+    gyro_saturated: SaturationConfig = field(default_factory=SaturationConfig)
     #: flags whose raise makes the verdict "fail"
     fail_on: tuple[str, ...] = DEFAULT_FAIL_ON
     #: accepted reference updates after an input gap (and at start) before the comparison runs; 0 = never suspend
@@ -260,11 +292,12 @@ _FLAG_CLASSES = {
     "gyro_fault": GyroFaultConfig,
     "link_degraded": LinkConfig,
     "stale_data": StaleConfig,
+    "gyro_saturated": SaturationConfig,
 }
 
 # Fields that must be > 0 (others that are numbers must be ≥ 0).
 _POSITIVE = {"gyro_rate_hz", "acs_rate_hz", "estimate_rate_hz", "offset_tau_s", "window", "window_s",
-             "gyro_noise", "min_gap_gyro", "min_gap_acs"}
+             "gyro_noise", "min_gap_gyro", "min_gap_acs", "cusum_k", "cusum_arl0"}
 
 
 def _parse(spec: dict, d: dict, where: str) -> dict:

@@ -345,12 +345,11 @@ class Station:
         t = s.time_us
         cls = type(s)
         if cls is GyroSample:
-            predicted = ref.held_rate if ref.initialised else None  # from the previous sample, not this one
             gap = ref.on_gyro(s)
             if gap is not None:
                 ch.gaps["gyro"] += gap.count
                 events += mon.on_input_gap(gap.time_us, gap.what, gap.count)
-            events += mon.on_gyro(s, predicted)
+            events += mon.on_gyro(s)
         elif cls is AcsAttitude:
             nis, accepted, gap = ref.on_acs(s)
             if gap is not None:
@@ -396,10 +395,19 @@ class Station:
 
     def _emit(self, ch: PayloadChannel, events: list[Event], log_time_ns: int) -> None:
         for e in events:
-            if ch is not None and e.flag == "GYRO_FAULT" and e.kind in ("raise", "clear"):
+            if ch is not None and e.flag == "GYRO_FAULT" and e.kind == "clear":
+                ch.reference.exclude_gyro(None)  # the fault is gone: all four again
+            elif ch is not None and e.flag == "GYRO_FAULT" and e.kind == "raise":
                 g = e.evidence.get("gyro") if isinstance(e.evidence, dict) else None
                 if isinstance(g, int) and 0 <= g < 4:
-                    ch.reference.exclude_gyro(g if e.kind == "raise" else None)
+                    # from the change time the isolation found, as if it had been excluded then
+                    mon = ch.monitor
+                    change = e.evidence.get("change_s")
+                    done = None if change is None else ch.reference.rewind_without(
+                        g, int(round(change * 1e6)), mon.gyro_window, int(mon.state[0]["gyro_n"]))
+                    if done is None:
+                        ch.reference.exclude_gyro(g)
+                    e.evidence["reference_rewind"] = done
             d = e.as_dict()
             self.events.append(d)
             if self.recorder is not None:
@@ -451,6 +459,8 @@ class Station:
                     "acs_used": ref.acs_used,
                     "acs_rejected": int(ref.filter.rejected[0]) if ref.initialised else 0,
                     "excluded_gyro": ref.excluded_gyro,
+                    "saturated_samples": ref.saturated_samples,
+                    "rate_unobservable_samples": ref.unobservable_samples,
                     "gaps": dict(sorted(ch.gaps.items())),
                 },
                 "time_s": None if ch.first_time_us is None else [ch.first_time_us * 1e-6, ch.last_time_us * 1e-6],

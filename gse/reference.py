@@ -29,7 +29,7 @@ from . import kernel
 from .geometry import Geometry
 from .kernel import KernelMekf
 from .mekf import Mekf
-from .rules import missing_between
+from .rules import CHECKPOINT, CHECKPOINT_ROWS, SATURATED, checkpoint, missing_between
 
 _TRIU3 = np.triu_indices(3)
 _TRIU6 = np.triu_indices(6)
@@ -94,6 +94,10 @@ class ReferenceFilter:
         self._last_gyro_counter: int | None = None
         self._last_acs_counter: int | None = None
         self.excluded_gyro: int | None = None
+        self.checkpoints = np.zeros(CHECKPOINT_ROWS, CHECKPOINT)  # row acs_used % rows: before each ACS update
+        self.rewinds: list[dict] = []  # each rewind_without: when, from where, what it replayed
+        self.saturated_samples = 0  # gyro samples with a saturation bit: that gyro left out for the sample
+        self.unobservable_samples = 0  # samples with two or more gyros unusable: the previous rate held
         self.gyro_used = 0
         self.acs_used = 0
         self.last_nis: float | None = None
@@ -114,12 +118,20 @@ class ReferenceFilter:
         """Use only the other three gyros from now on (``None``: all four again)."""
         self.excluded_gyro = i
 
-    def body_rate(self, rates) -> np.ndarray:
-        """Body rate (rad/s) from the four sense-axis rates, honouring an excluded gyro."""
+    def body_rate(self, rates, saturated: int = 0) -> np.ndarray:
+        """Body rate (rad/s) from the four sense-axis rates, leaving out the excluded gyro and the gyros whose bit is
+        set in ``saturated`` (a reading at full scale is no measurement). With two or more left out the rate is
+        unobservable: the previous held rate is kept (``unobservable_samples`` counts it)."""
         s = np.asarray(rates, dtype=float)
-        if self.excluded_gyro is None:
+        out = {i for i in range(4) if saturated & (1 << i)}
+        if self.excluded_gyro is not None:
+            out.add(self.excluded_gyro)
+        if not out:
             return self._pinv @ s
-        return self.geometry.body_rate(s, exclude=self.excluded_gyro)
+        if len(out) == 1:
+            return self.geometry.body_rate(s, exclude=out.pop())
+        self.unobservable_samples += 1
+        return self._u
 
     def propagate_to(self, time_us: int) -> None:
         """Advance the filter to ``time_us`` with the held rate (no-op before start or for times not ahead)."""
@@ -133,7 +145,10 @@ class ReferenceFilter:
         gap = _gap("gyro", s.counter, self._last_gyro_counter, 32, s.time_us)
         self._last_gyro_counter = s.counter
         f = self.filter
-        if (gap is None and self.excluded_gyro is None and f.__class__ is kernel.KernelMekf
+        sat = s.status & 0x0F
+        if sat:
+            self.saturated_samples += 1
+        if (gap is None and self.excluded_gyro is None and not sat and f.__class__ is kernel.KernelMekf
                 and self.time_us is not None and s.time_us > self.time_us):
             # the common case in one kernel call: the same steps as below
             self._u = f.propagate_hold(self._u, (s.time_us - self.time_us) * 1e-6, self._pinv, s.rates)
@@ -145,7 +160,7 @@ class ReferenceFilter:
             self._inflate_for_held_rate(gap.count)
         if self.filter is None:
             self.time_us = s.time_us
-        self._u = self.body_rate(s.rates)
+        self._u = self.body_rate(s.rates, sat)
         self.gyro_used += 1
         return gap
 
@@ -176,12 +191,61 @@ class ReferenceFilter:
             self.last_nis, self.last_accepted = None, True
             return None, True, gap
         self.propagate_to(a.time_us)
+        f = self.filter
+        if f.__class__ is KernelMekf:
+            checkpoint(self.checkpoints, self.acs_used % CHECKPOINT_ROWS, a.time_us, f._q0, f._b0, f._P0,
+                       np.asarray(self._u, dtype=float), q, R)
         nis = float(self.filter.update(q, R)[0])
         gate = self.filter.nis_gate
         accepted = bool(np.isfinite(nis) and (gate is None or nis <= gate))
         self.acs_used += 1
         self.last_nis, self.last_accepted = nis, accepted
         return nis, accepted, gap
+
+    def rewind_without(self, gyro: int, change_us: int, gyro_window: np.ndarray, gyro_n: int) -> dict | None:
+        """Exclude ``gyro`` from the time ``change_us`` on, as if it had been excluded then: restart from the last
+        checkpoint before the change and replay what followed — the raw gyro samples of ``gyro_window`` (the
+        monitor's: rows ``t_us, r0..r3, status``, ``gyro_n`` written) with the gyro left out, and the ACS updates of
+        the checkpoints — to the filter's present time, so a fault isolated late leaves no transient in the
+        reference. Returns what it did (None when no checkpoint before the change is kept: then only the
+        exclusion, from now)."""
+        self.exclude_gyro(gyro)
+        f = self.filter
+        if f.__class__ is not KernelMekf or self.time_us is None:
+            return None
+        cp = self.checkpoints
+        n = min(self.acs_used, CHECKPOINT_ROWS)
+        rows = sorted((cp[i] for i in range(n) if int(cp[i]["t_us"]) < change_us and cp[i]["t_us"] > 0),
+                      key=lambda c: int(c["t_us"]))
+        if not rows:
+            return None
+        start = rows[-1]
+        t0 = int(start["t_us"])
+        now = self.time_us
+        g = gyro_window[:min(gyro_n, len(gyro_window))]
+        g = g[(g[:, 0] > t0) & (g[:, 0] <= now)]
+        if len(g) and gyro_n > len(gyro_window) and g[:, 0].min() > t0 + 2 * self._period_us:
+            return None  # the gyro window no longer reaches back to the checkpoint
+        acs = sorted((cp[i] for i in range(n) if t0 <= int(cp[i]["t_us"]) <= now), key=lambda c: int(c["t_us"]))
+        f._q0[:], f._b0[:], f._P0[:] = start["q"], start["b"], start["P"]
+        self._u = np.array(start["u"], dtype=float)
+        self.time_us = t0
+        # replay in payload-time order; at equal times a gyro sample before the ACS update (the station's rank)
+        events = [(int(r[0]), 0, r) for r in g] + [(int(c["t_us"]), 1, c) for c in acs]
+        events.sort(key=lambda e: (e[0], e[1]))
+        counters = (f.updates.copy(), f.rejected.copy(), f.nis.copy(), self.unobservable_samples)
+        for t, kind, x in events:
+            self.propagate_to(t)
+            if kind == 0:
+                self._u = self.body_rate(x[1:5], int(x[5]) & SATURATED)
+            else:
+                f.update(np.array(x["qm"]), np.array(x["R"]))
+        self.propagate_to(now)
+        (f.updates[:], f.rejected[:], f.nis[:]), self.unobservable_samples = counters[:3], counters[3]  # counted once
+        done = {"gyro": gyro, "change_s": change_us * 1e-6, "from_s": t0 * 1e-6, "to_s": now * 1e-6,
+                "gyro_samples": len(g), "acs_updates": len(acs)}
+        self.rewinds.append(done)
+        return done
 
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Current (q (4,), b (3,) rad/s, P (6, 6)); only valid once initialised."""

@@ -29,9 +29,9 @@ from numba import njit
 from .monitor_config import FLAG_NAMES
 
 BAD, GOOD, NOT_EVALUATED = 1, 0, -1
-F_ATT, F_BIAS, F_COV, F_REF, F_GYRO, F_LINK, F_STALE = (FLAG_NAMES.index(n) for n in (
+F_ATT, F_BIAS, F_COV, F_REF, F_GYRO, F_LINK, F_STALE, F_SAT = (FLAG_NAMES.index(n) for n in (
     "ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH", "REFERENCE_INCONSISTENT", "GYRO_FAULT",
-    "LINK_DEGRADED", "STALE_DATA"))
+    "LINK_DEGRADED", "STALE_DATA", "GYRO_SATURATED"))
 
 _i8, _f8 = np.int64, np.float64
 
@@ -49,6 +49,10 @@ MONITOR_STATE = np.dtype([
     ("offset", _f8), ("offset_n", _i8),  # the parity offset (rad/s) and the samples in its running mean
     ("runs", _i8, 4), ("last_rates", _f8, 4), ("has_last_rates", _i8),  # stuck detector: repeats per gyro
     ("parity", _f8), ("parity_chi2", _f8), ("has_parity", _i8),  # the last parity residual (rad/s) and its χ²(1)
+    ("cusum_pos", _f8), ("cusum_neg", _f8),  # the two-sided CUSUM of z = parity/σ (in σ)
+    ("cusum_pos_start_us", _i8), ("cusum_neg_start_us", _i8),  # first sample since each last sat at 0: the change
+    ("gyro_n", _i8),  # raw gyro samples written to the gyro window (its row: gyro_n mod its length)
+    ("saturated", _i8, 4),  # samples with each gyro's saturation bit
     ("nis_n", _i8), ("last_nis", _f8), ("has_last_nis", _i8),  # the NIS window's fill and the last finite NIS
     ("link_n", _i8),  # the link window's fill
 ])
@@ -56,7 +60,8 @@ MONITOR_STATE = np.dtype([
 #: The monitor's constants (``monitor_constants``): rad, rad/s, µs, χ² values.
 MONITOR_CONSTANTS = np.dtype([
     ("gyro_enabled", _i8), ("skip_saturated", _i8), ("parity_vector", _f8, 4), ("parity_inv_var", _f8),
-    ("gyro_threshold", _f8), ("offset_n_max", _i8), ("stuck_samples", _i8),
+    ("gyro_threshold", _f8), ("offset_n_max", _i8), ("stuck_samples", _i8), ("cusum_k", _f8), ("cusum_h", _f8),
+    ("saturation_enabled", _i8), ("saturation_min_gyros", _i8),
     ("ref_enabled", _i8), ("ref_window", _i8), ("ref_threshold", _f8), ("ref_max_rejections", _i8),
     ("link_enabled", _i8), ("link_window_us", _i8), ("link_min_packets", _i8), ("link_threshold", _f8),
     ("link_bad_fraction", _f8),
@@ -68,6 +73,10 @@ MONITOR_CONSTANTS = np.dtype([
 
 #: Columns of ``link_window``: payload time (µs), frames, lost packets, bad frames (CRC failures + malformed).
 LINK_COLUMNS = 4
+#: Rows of ``gyro_window`` (the last raw gyro samples, for isolating a fault: 51 s at 10 Hz) and its columns:
+#: payload time (µs), the four rates (rad/s), the status bits.
+GYRO_WINDOW_ROWS = 512
+GYRO_WINDOW_COLUMNS = 6
 #: Saturation bits of a gyro sample's status (bit i: gyro i at full scale).
 SATURATED = 0x0F
 
@@ -138,21 +147,46 @@ def _saw(m, t_us):
 
 # ------------------------------------------------------------------------------------------------ GYRO_FAULT
 @njit(cache=True)
-def gyro_rule(ms, fl, mc, t_us, r0, r1, r2, r3, status):
-    """Parity and stuck-output test of one raw gyro sample (rates rad/s, ``status`` its bits); GYRO_FAULT.
+def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
+    """The tests of one raw gyro sample (rates rad/s, ``status`` its bits): GYRO_FAULT and GYRO_SATURATED.
 
-    Parity residual ``e = v·s − offset``, ``χ² = e²/σ²`` (χ²(1) when healthy); bad above ``gyro_threshold``. The
-    offset tracks ``v·b_s`` (a running mean over the first ``offset_n_max`` samples, then an exponential average
-    with that length), learned only from samples that pass, follow a passing one and arrive while the flag is not
-    raised. A gyro whose reading repeats exactly for ``stuck_samples`` samples is stuck. A saturated sample is not
-    parity-tested (``skip_saturated``), and a saturated gyro's repeats do not count as stuck."""
+    GYRO_SATURATED is bad while at least ``saturation_min_gyros`` saturation bits are set. GYRO_FAULT is bad when the parity residual
+    ``e = v·s − offset``, normalised ``z = e/σ``, fails the single-sample test ``z² > gyro_threshold`` (a large
+    step, at once) or the two-sided CUSUM ``g± = max(0, g± ± z − k)`` exceeds ``cusum_h`` (evidence accumulated:
+    small steps and ramps), or a gyro is stuck (its reading repeats exactly ``stuck_samples`` times; a saturated
+    gyro's repeats do not count). Each CUSUM is capped at 2h so it falls below h within about h/k samples once a
+    fault is gone, and remembers where it last left 0 (the change time). A saturated sample is not
+    parity-tested (``skip_saturated``). The offset tracks ``v·b_s`` (a running mean over the first
+    ``offset_n_max`` samples, then an exponential average with that length), learned only from samples that pass,
+    while both CUSUMs are below h/2, the flag is not raised and no bad run is open: a fault is never learned.
+    Every sample goes into ``gyro_window`` (the isolation's evidence). Returns the transitions of
+    ``(GYRO_FAULT, GYRO_SATURATED)``."""
     m = ms[0]
     c = mc[0]
     m.seen_gyro_us = t_us
     m.has_seen_gyro = 1
     _saw(m, t_us)
+    row = m.gyro_n % gyro_window.shape[0]
+    gyro_window[row, 0] = t_us
+    gyro_window[row, 1] = r0
+    gyro_window[row, 2] = r1
+    gyro_window[row, 3] = r2
+    gyro_window[row, 4] = r3
+    gyro_window[row, 5] = status
+    m.gyro_n += 1
+    sat = status & SATURATED
+    r_sat = 0
+    if c.saturation_enabled:
+        nsat = 0
+        for j in range(4):
+            if sat & (1 << j):
+                m.saturated[j] += 1
+                nsat += 1
+        ps = fl[F_SAT]
+        if sat or ps.raised or ps.run_bad != GOOD:
+            r_sat = persist(fl, F_SAT, t_us, BAD if nsat >= c.saturation_min_gyros else GOOD, float(nsat))
     if not c.gyro_enabled:
-        return 0
+        return 0, r_sat
     stuck = False
     n = c.stuck_samples
     if n:
@@ -167,7 +201,7 @@ def gyro_rule(ms, fl, mc, t_us, r0, r1, r2, r3, status):
         m.has_last_rates = 1
         last[0], last[1], last[2], last[3] = r0, r1, r2, r3
         for j in range(4):
-            if status & (1 << j):  # a clipped (saturated) reading repeats legitimately
+            if sat & (1 << j):  # a clipped (saturated) reading repeats legitimately
                 runs[j] = 0
         stuck = max(max(runs[0], runs[1]), max(runs[2], runs[3])) >= n
     v = c.parity_vector
@@ -177,18 +211,28 @@ def gyro_rule(ms, fl, mc, t_us, r0, r1, r2, r3, status):
     m.parity_chi2 = chi2
     m.has_parity = 1
     p = fl[F_GYRO]
-    if c.skip_saturated and status & SATURATED:
+    if c.skip_saturated and sat:
         bad = BAD if stuck else NOT_EVALUATED
     else:
-        bad = BAD if (stuck or chi2 > c.gyro_threshold) else GOOD
-        if bad == GOOD and p.raised == 0 and p.run_bad != BAD:
+        z = e * math.sqrt(c.parity_inv_var)
+        h = c.cusum_h
+        if m.cusum_pos == 0.0:
+            m.cusum_pos_start_us = t_us
+        if m.cusum_neg == 0.0:
+            m.cusum_neg_start_us = t_us
+        m.cusum_pos = min(2.0 * h, max(0.0, m.cusum_pos + z - c.cusum_k))
+        m.cusum_neg = min(2.0 * h, max(0.0, m.cusum_neg - z - c.cusum_k))
+        alarm = m.cusum_pos > h or m.cusum_neg > h
+        bad = BAD if (stuck or alarm or chi2 > c.gyro_threshold) else GOOD
+        if (bad == GOOD and p.raised == 0 and p.run_bad != BAD and m.cusum_pos < 0.5 * h
+                and m.cusum_neg < 0.5 * h):
             k = m.offset_n + 1
             if k <= c.offset_n_max:
                 m.offset_n = k
             m.offset += e / m.offset_n
     if bad == GOOD and p.run_bad == GOOD and p.raised == 0:
-        return 0  # healthy and steady: nothing the persistence could change that matters
-    return persist(fl, F_GYRO, t_us, bad, chi2)
+        return 0, r_sat  # healthy and steady: nothing the persistence could change that matters
+    return persist(fl, F_GYRO, t_us, bad, chi2), r_sat
 
 
 @njit(cache=True)
@@ -457,6 +501,34 @@ def histogram_add(counts, hs, i, x, lo, per_decade):
     nb = counts.shape[0]
     b = 0 if x <= lo else min(nb - 1, int(math.log10(x / lo) * per_decade) + 1)
     counts[b] += 1
+
+
+# ------------------------------------------------------------------------------------------------ the reference's history
+#: The reference's state just before an ACS update (after propagating to its time) and the measurement it then
+#: took: what a rewind restarts from (``ReferenceFilter.rewind_without``). q scalar-last, b and u rad/s, P of
+#: [δθ; Δb], R rad².
+CHECKPOINT = np.dtype([("t_us", _i8), ("q", _f8, 4), ("b", _f8, 3), ("P", _f8, (6, 6)), ("u", _f8, 3),
+                       ("qm", _f8, 4), ("R", _f8, (3, 3))])
+#: Checkpoints kept (one per ACS update: 64 s at 1 Hz, longer than the gyro window the rewind replays from).
+CHECKPOINT_ROWS = 64
+
+
+@njit(cache=True)
+def checkpoint(cp, row, t_us, q, b, P, u, qm, R):
+    """Row ``row`` of the checkpoint ring ``cp``: the state at ``t_us`` before the update with ``qm``, ``R``."""
+    c = cp[row]
+    c.t_us = t_us
+    for j in range(4):
+        c.q[j] = q[j]
+        c.qm[j] = qm[j]
+    for j in range(3):
+        c.b[j] = b[j]
+        c.u[j] = u[j]
+        for k in range(3):
+            c.R[j, k] = R[j, k]
+    for j in range(6):
+        for k in range(6):
+            c.P[j, k] = P[j, k]
 
 
 # ------------------------------------------------------------------------------------------------ the reference's inputs

@@ -313,21 +313,21 @@ def test_20_sigma_bias_step_on_one_gyro_raises_within_half_a_second_and_is_isola
     sigma = MonitorConfig().gyro_noise
     k0 = 5000
     m = started()
-    samples, pred = gyro_stream(6000, seed=4, fault=(k0, 1, 20.0 * sigma))
-    events = []
-    for s in samples:
-        events += m.on_gyro(s, predicted_rate=pred)
+    samples, _ = gyro_stream(6000, seed=4, fault=(k0, 1, 20.0 * sigma))
+    events = [e for s in samples for e in m.on_gyro(s)]
     assert [e.kind for e in events] == ["raise"] and events[0].flag == "GYRO_FAULT"
     t_step = samples[k0].time_us
+    # the single-sample test fails at the step (z ≈ 10, z² ≫ 15.14), then the 0.5 s persistence
     assert t_step + 500_000 <= events[0].time_us <= t_step + 500_000 + DT_US
     ev = events[0].evidence
-    assert ev["gyro"] == 1 and ev["isolation"].startswith("largest residual")
-    assert ev["parity_chi2"] > 23.93 and ev["threshold"] == 23.93
+    assert ev["gyro"] == 1 and ev["isolation"].startswith("the only gyro")
+    # the change time is the step's sample; the faulty gyro's hypothesis is χ²(3)-small, the others' huge
+    assert ev["change_s"] == pytest.approx(t_step * 1e-6) and ev["samples_after"] == 6
+    J = ev["isolation_chi2"]
+    assert J[1] <= 16.27 and min(J[i] for i in (0, 2, 3)) > 16.27
+    assert ev["fault_estimate_dps"][1] == pytest.approx(math.degrees(20.0 * sigma), rel=0.2)
+    assert ev["parity_chi2"] > 15.14 and ev["threshold"] == pytest.approx(15.14)
     assert m.verdict() == "fail"
-    # without a predicted rate parity detects but says it cannot isolate
-    m = started()
-    events = [e for s in samples for e in m.on_gyro(s)]
-    assert events[0].evidence["gyro"] is None and "cannot isolate" in events[0].evidence["isolation"]
 
 
 def test_stuck_output_raises_with_the_gyro_index():
@@ -352,7 +352,9 @@ def test_parity_fault_clears_after_it_is_removed():
                                          0, 20.0) for s in samples[2000:]]
     events = [e for s in fixed for e in m.on_gyro(s)]
     assert [e.kind for e in events] == ["raise", "clear"]
-    assert events[1].time_us == fixed[2000].time_us + 5 * US
+    # the CUSUM, capped at 2h, falls below h about h/k ≈ 9 samples after the fault ends; then 5 s clear time
+    late = events[1].time_us - (fixed[2000].time_us + 5 * US)
+    assert 0 < late <= 25 * DT_US
 
 
 # ------------------------------------------------------------------------------------------------ link, reference
@@ -470,7 +472,7 @@ def test_config_units_defaults_and_round_trip(tmp_path):
         assert MonitorConfig().flag(name).threshold > 0
     # theory behind the defaults
     assert MonitorConfig().attitude_divergence.threshold == pytest.approx(stats.chi2.ppf(0.9973, 3), abs=0.01)
-    assert MonitorConfig().gyro_fault.threshold == pytest.approx(stats.chi2.isf(1e-6, 1), abs=0.01)
+    assert MonitorConfig().gyro_fault.threshold == pytest.approx(stats.chi2.isf(1e-4, 1), abs=0.01)
     # TOML
     p = tmp_path / "mon.toml"
     p.write_text('[other]\nx = 1\n[monitor]\nfail_on = ["GYRO_FAULT"]\n[monitor.bias_divergence]\npersistence_s = 2\n')
@@ -510,7 +512,10 @@ def test_saturated_samples_are_not_parity_tested_and_settle_zero_never_suspends(
     m = started()
     samples, _ = gyro_stream(200, seed=9, fault=(50, 0, 30.0 * sigma))
     sat = [GyroSample(1, s.time_us, s.counter, s.rates, 0x01 if k >= 50 else 0, 20.0) for k, s in enumerate(samples)]
-    assert [e for s in sat for e in m.on_gyro(s)] == []
+    events = [e for s in sat for e in m.on_gyro(s)]  # no GYRO_FAULT: only the saturation is reported, with the gyro
+    assert [(e.kind, e.flag, e.time_us) for e in events] == [("raise", "GYRO_SATURATED", samples[50].time_us)]
+    assert events[0].evidence["gyro"] == 0 and events[0].evidence["saturated_samples"] == [1, 0, 0, 0]
+    assert m.state[0]["saturated"].tolist() == [150, 0, 0, 0]
     m = started(MonitorConfig(settle_updates=0))
     assert m.on_input_gap(0, "gyro", 3) == []
     events, met = run_compare(m, 0, 4 * US, b_fn=lambda t: np.array([1.0 * DEG, 0, 0]))
