@@ -528,10 +528,10 @@ class BlockRunner:
         before = np.where(valid, rx, 0)
         at = np.maximum.accumulate(np.where(valid, np.arange(len(rx)), -1))  # last valid item up to k
         prev = np.empty(len(rx), np.int64)
-        prev[0] = station._last_rx_ns
+        prev[0] = station.last_rx_ns
         if len(rx) > 1:
             j = at[:-1]
-            prev[1:] = np.where(j >= 0, before[np.maximum(j, 0)], station._last_rx_ns)
+            prev[1:] = np.where(j >= 0, before[np.maximum(j, 0)], station.last_rx_ns)
         ends = valid & (prev > 0) & (rx - prev > station.silence_ns) if station.recorded else np.zeros(len(rx), bool)
         if station.silent and valid.any():
             ends[int(np.argmax(valid))] = True  # the first unit heard while LINK_SILENT is raised clears it
@@ -648,7 +648,7 @@ class BlockRunner:
                 si[has], si[at] = 1, v
         hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
         si[I_NEWEST], si[I_RU], si[I_SEQ] = ro._newest, ro.released_until, ro._seq
-        si[I_RAW], si[I_LASTRX] = station.raw_units, station._last_rx_ns
+        si[I_RAW], si[I_LASTRX] = station.raw_units, station.last_rx_ns
         for c, name in enumerate(_NAMES):
             last = self._validator._last.get((sid, name))
             if last is not None:
@@ -733,7 +733,7 @@ class BlockRunner:
                 key = (sid, _NAMES[c])
                 self._validator._last[key] = si[I_V0 + 2 * c]
                 self._validator._pending.pop(key, None)
-        station.raw_units, station._last_rx_ns = si[I_RAW], si[I_LASTRX]
+        station.raw_units, station.last_rx_ns = si[I_RAW], si[I_LASTRX]
         src.commit_block(k0, end, counts)
 
     # ---------------------------------------------------------------------------------------------- records

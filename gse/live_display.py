@@ -90,7 +90,7 @@ class LiveDisplay:
         for name in FLAG_NAMES:
             on = any(name in ch.monitor.raised for ch in station.channels.values())
             flags.add_row(name, "[bold red]RAISED[/]" if on else "[green]ok[/]")
-        quiet_s = (time.time_ns() - station._last_rx_ns) * 1e-9 if station._last_rx_ns else None
+        quiet_s = (time.time_ns() - station.last_rx_ns) * 1e-9 if station.last_rx_ns else None
         flags.add_row("LINK_SILENT", f"[bold red]RAISED[/] (nothing for {quiet_s:.0f} s)" if station.silent
                       else "[green]ok[/]")
         ev = "\n".join(escape(f"{e.get('time_s', 0):9.2f} s  {e.get('flag', '')} {e.get('kind', '')}: "

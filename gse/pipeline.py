@@ -214,7 +214,7 @@ class Station:
         self._ref_settings = config.reference_settings()
         self._window_us = int(config.station.reorder_window_s * 1e6)
         self._link_period_us = int(config.station.link_stats_period_s * 1e6)
-        self._last_rx_ns = 0
+        self.last_rx_ns = 0  # the last valid receive time (ns): the ground clock of the run
         self.first_rx_ns = 0  # the first valid receive time (ns): with the last, the run's span on the ground clock
         #: LINK_SILENT (ground clock): ns without a received raw unit that raise it; its raises (with the payload
         #: last heard); whether it is raised
@@ -230,14 +230,14 @@ class Station:
     def quiet(self, now_ns: int) -> None:
         """Nothing arrived on a live link up to ``now_ns`` (host clock): raises LINK_SILENT once the silence
         has lasted ``link_silence_s``. A recording's silences are found from its receive times (``process``)."""
-        last = self._last_rx_ns
+        last = self.last_rx_ns
         if not self.silent and last and now_ns - last > self.silence_ns:
             self._silence_raise()
 
     def _heard(self, rx: int) -> None:
-        """A raw unit received at ``rx`` (ns), before ``_last_rx_ns`` moves to it: ends a silence, or finds one in
+        """A raw unit received at ``rx`` (ns), before ``last_rx_ns`` moves to it: ends a silence, or finds one in
         a recording's receive times."""
-        last = self._last_rx_ns
+        last = self.last_rx_ns
         if not self.silent and self.recorded and last and rx - last > self.silence_ns:
             self._silence_raise()
         if self.silent:
@@ -256,7 +256,7 @@ class Station:
         return 0 if ch is None or ch.last_time_us is None else ch.last_time_us
 
     def _silence_raise(self) -> None:
-        last = self._last_rx_ns
+        last = self.last_rx_ns
         thr_s = self.silence_ns * 1e-9
         t_us = self._silence_time_us()
         sid = 0 if self._last_sid is None else self._last_sid
@@ -275,15 +275,15 @@ class Station:
         log_at = None  # the raw unit's log time if not its own receive time
         if not 0 <= rx < RX_TIME_LIMIT_NS:  # a file's time stamp that is no time (MCAP times are u64 ns)
             self.bad_receive_times += 1
-            rx = log_at = self._last_rx_ns
+            rx = log_at = self.last_rx_ns
         elif rx:
-            if self.silent or (self.recorded and self._last_rx_ns and rx - self._last_rx_ns > self.silence_ns):
+            if self.silent or (self.recorded and self.last_rx_ns and rx - self.last_rx_ns > self.silence_ns):
                 self._heard(rx)
             if not self.first_rx_ns:
                 self.first_rx_ns = rx
-            self._last_rx_ns = rx
+            self.last_rx_ns = rx
         else:
-            rx = self._last_rx_ns
+            rx = self.last_rx_ns
         if rec is not None and item.raw:
             rec.raw(item, log_at)
         st = self.link_stats
@@ -425,7 +425,7 @@ class Station:
                 events = ch.monitor.on_link(ch.last_time_us, self.link_stats)
                 events += ch.monitor.finish(ch.last_time_us)
                 if events:
-                    self._emit(ch, events, self._last_rx_ns)
+                    self._emit(ch, events, self.last_rx_ns)
         return self.summary()
 
     def verdict(self) -> str:

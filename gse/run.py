@@ -251,7 +251,7 @@ def run_station(
             station.process(tail)
         summary = station.finish()
         if length_s is None and station.first_rx_ns:
-            end_ns = station._last_rx_ns if source.is_file else time.time_ns()
+            end_ns = station.last_rx_ns if source.is_file else time.time_ns()
             length_s = max(0.0, (end_ns - station.first_rx_ns) * 1e-9)
         spans = {sid: tuple(p["time_s"]) for sid, p in summary["payloads"].items() if p.get("time_s")}
         reasons = inconclusive_reasons(summary, interrupted=interrupted, length_s=length_s,
