@@ -693,8 +693,8 @@ def _run_jobs(jobs: list[Job], *, scheduler, workers, quiet, client, progress, i
         if link:
             _say(quiet, f"Dask dashboard: {link}")
         token = uuid.uuid4().hex[:8]
-        futures = [client.submit(analyse, j, key=f"gse-analyse-{j.dir_name}-{token}", pure=False,
-                                 retries=TASK_RETRIES) for j in jobs]
+        futures = client.map(analyse, jobs, key=[f"gse-analyse-{j.dir_name}-{token}" for j in jobs], pure=False,
+                             retries=TASK_RETRIES)
         by_key = {f.key: j for f, j in zip(futures, jobs)}
         if progress:
             from distributed import progress as dask_progress

@@ -241,7 +241,6 @@ def test_exit_codes_and_usage(archive, client, tmp_path):
     assert run(["tlog/static.tlog", "can/static-2.log"], "pass").exit_code == 0
     assert run(["tlog/static.tlog", "odd/garbage.tlog"], "inconclusive").exit_code == 3
     assert run(["tlog/static.tlog", "odd/garbage.tlog", "tlog/gyro_bias_step.tlog"], "fail").exit_code == 1
-    assert run(["tlog/static.tlog", "odd/notmcap.mcap"], "error").exit_code == 1
     # bad usage: exit 2 from the command line, with one line on stderr
     full = tmp_path / "full"
     full.mkdir()
@@ -258,10 +257,14 @@ def test_exit_codes_and_usage(archive, client, tmp_path):
                  ["campaign", static, "--out", static]):
         assert gse_main(argv) == 2, argv
     assert not (full / C.MARKER).exists() and sorted(os.listdir(full)) == ["mine.txt"]
-    # --force writes into it (nothing of it removed); from then on it is a campaign's directory
-    assert C.run_campaign([static], full, client=client, quiet=True, write_report=False, force=True).exit_code == 0
+    # --force writes into it (nothing of it removed); from then on it is a campaign's directory. A log that cannot
+    # be analysed fails the campaign (exit 1) even when all the others pass
+    res = C.run_campaign([static, str(a / "odd" / "notmcap.mcap")], full, client=client, quiet=True,
+                         write_report=False, force=True)
+    assert res.exit_code == 1 and res.totals["pass"] == 1 and res.totals["error"] == 1
     assert (full / "mine.txt").exists() and (full / C.MARKER).exists()
-    assert C.run_campaign([static], full, client=client, quiet=True, write_report=False).totals["reused"] == 1
+    res = C.run_campaign([static], full, client=client, quiet=True, write_report=False)
+    assert res.exit_code == 0 and res.totals["reused"] == 1 and res.cluster["tasks"] == 0
 
 
 def test_workers_share_the_compile_cache_and_prepare_once(client, first):
