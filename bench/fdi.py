@@ -64,7 +64,7 @@ Usage::
                         [--path file|udp] [--no-udp-check] [--label before] [--commit TEXT]
                         [--json bench/fdi_result.json] [--md bench/fdi_result.md] [--keep DIR]
 
-The default is 528 runs, 49,200 s of payload time: about 12 minutes with 2 jobs on the 2-core development machine
+The default is 430 runs (and 7 over UDP), 49,200 s of payload time: about 12 minutes with 2 jobs on the 2-core development machine
 (shared). ``--quick``: 10 seeds per case and per sweep size, 4 nominal runs (2,400 s), 12,300 s in all: about
 3 minutes — a sanity check.
 """
@@ -428,6 +428,14 @@ def _num(x, fmt=".1f") -> str:
     return "–" if x is None else format(x, fmt)
 
 
+def _deg(x) -> str:
+    return "–" if x is None else f"{x:.1f}°"
+
+
+def _sec(x) -> str:
+    return "–" if x is None else f"{x:.1f} s"
+
+
 def _median(xs):
     xs = [x for x in xs if x is not None]
     return statistics.median(xs) if xs else None
@@ -502,15 +510,16 @@ def markdown(res: dict) -> str:
              + ("" if not m.get("udp_check") else f" Seed 1 of each case over UDP too: "
                 f"{m['udp_check']['identical']} of {m['udp_check']['runs']} identical."), "",
              "| case | runs | GYRO_FAULT ≤ 1 s | ≤ 10 s | ever | median latency | gyro named right | saturation "
-             "flag ≤ 1 s | verdicts | pass with an estimate > 10° off | onboard / reference max error (median; worst) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "flag ≤ 1 s | verdicts | pass with an estimate > 10° off | pass, onboard overconfident > 5 s | "
+             "onboard / reference max error (median; worst) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for case in CASES:
         a = res["cases"][case]["aggregate"]
         right = "–" if a["correct_gyro"] is None else f"{_pct(a['correct_gyro'])} ({a['named_none']} unnamed)"
         lines.append(
             f"| {LABELS[case]} | {a['runs']} | {_pct(a['pd_1s'])} | {_pct(a['pd_10s'])} | {_pct(a['pd_ever'])} | "
-            f"{_num(a['median_latency_s'])} s | {right} | {_pct(a['saturation_1s'])} | {_verdicts(a['verdicts'])} | "
-            f"{a['pass_off_truth']} | {_num(a['onboard_max_deg_median'], '.0f')}° / "
+            f"{_sec(a['median_latency_s'])} | {right} | {_pct(a['saturation_1s'])} | {_verdicts(a['verdicts'])} | "
+            f"{a['pass_off_truth']} | {a['pass_overconfident']} | {_num(a['onboard_max_deg_median'], '.0f')}° / "
             f"{_num(a['reference_max_deg_median'], '.0f')}° ; {_num(a['onboard_max_deg_max'], '.0f')}° / "
             f"{_num(a['reference_max_deg_max'], '.0f')}° |")
     counted = [c for c in CASES if res["cases"][c]["aggregate"]["saturation_counted"]]
@@ -518,6 +527,8 @@ def markdown(res: dict) -> str:
               + (", ".join(f"{c} {_pct(res['cases'][c]['aggregate']['saturation_counted'])}" for c in counted)
                  if counted else "in no run") + "."]
     before = {c: res["cases"][c]["aggregate"]["raised_before_fault"] for c in CASES}
+    lines += ["Overconfident: the onboard attitude error above both 2° and 5 × the payload's own σ for more than "
+              "5 s (replay.truth_errors' overconfident_s; the issue's property test), while the verdict is pass."]
     lines += [f"Runs with a flag raised before the fault start: {sum(before.values())} "
               f"({', '.join(f'{c} {n}' for c, n in before.items() if n) or 'none'})."]
     lines += ["", "| nominal | runs | seconds | flags raised | false flags per 1000 s | runs with a flag | verdicts "
@@ -527,7 +538,7 @@ def markdown(res: dict) -> str:
         by = ", ".join(f"{k} {v}" for k, v in a["by_flag"].items())
         lines.append(f"| {key} | {a['runs']} | {a['seconds']:,.0f} | {a['flags']}{' (' + by + ')' if by else ''} | "
                      f"{_num(a['per_1000_s'], '.3f')} | {a['runs_with_a_flag']} | {_verdicts(a['verdicts'])} | "
-                     f"{_num(a['onboard_max_deg_max'])}° / {_num(a['reference_max_deg_max'])}° |")
+                     f"{_deg(a['onboard_max_deg_max'])} / {_deg(a['reference_max_deg_max'])} |")
     th = res["theory"]
     cus = th.get("cusum")
     head = ("| step | f | runs | P_D ≤ 1 s | ≤ 10 s | median latency | theory χ²(1) > 15.14: ≤ 1 s | ≤ 10 s | "
@@ -541,10 +552,10 @@ def markdown(res: dict) -> str:
         a = res["sweep"][str(s)]["aggregate"]
         t = th["sizes"][str(s)]
         row = (f"| {s}σ | {s * NOISE_DPS:g} °/s | {a['runs']} | {_pct(a['pd_1s'])} | {_pct(a['pd_10s'])} | "
-               f"{_num(a['median_latency_s'])} s | {_pct(t['single_1s'])} | {_pct(t['single_10s'])} | "
-               f"{_num(t['single_median_s'])} s | {_pct(t['old_1s'])} | {_pct(t['old_10s'])} |")
+               f"{_sec(a['median_latency_s'])} | {_pct(t['single_1s'])} | {_pct(t['single_10s'])} | "
+               f"{_sec(t['single_median_s'])} | {_pct(t['old_1s'])} | {_pct(t['old_10s'])} |")
         if cus:
-            row += f" {_pct(t['cusum_1s'])} | {_pct(t['cusum_10s'])} | {_num(t['cusum_median_s'])} s |"
+            row += f" {_pct(t['cusum_1s'])} | {_pct(t['cusum_10s'])} | {_sec(t['cusum_median_s'])} |"
         lines.append(row)
     lines += ["", "Theory: the parity residual shifts by f/2 = μσ (μ = k/2 for a kσ step); the raw test alone, no "
               "flag persistence; within 1 s = 11 samples (30.0 … 31.0 s), 10 s = 101."]
@@ -555,6 +566,30 @@ def markdown(res: dict) -> str:
     else:
         lines.append("CUSUM: the station's GyroFaultConfig has no cusum_k: no CUSUM column.")
     return "\n".join(lines) + "\n"
+
+
+def rounded(x, digits: int = 5):
+    """``x`` (a JSON-ready structure) with every float to ``digits`` significant digits: the result file stays
+    small and readable (the measurements are not that precise)."""
+    if isinstance(x, float):
+        return float(f"{x:.{digits}g}") if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: rounded(v, digits) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [rounded(v, digits) for v in x]
+    return x
+
+
+def dump_json(x, ind: int = 0) -> str:
+    """JSON with the tables indented and each run (a dict in a list of dicts) on one compact line."""
+    pad = " " * ind
+    if isinstance(x, dict) and x:
+        items = [f"{pad} {json.dumps(k)}: {dump_json(v, ind + 1)}" for k, v in x.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(x, list) and x and all(isinstance(v, dict) for v in x):
+        rows = [pad + " " + json.dumps(v, separators=(",", ":"), ensure_ascii=False) for v in x]
+        return "[\n" + ",\n".join(rows) + "\n" + pad + "]"
+    return json.dumps(x, separators=(",", ":"), ensure_ascii=False)
 
 
 def _git(*args) -> str | None:
@@ -644,7 +679,7 @@ def main() -> None:
     res = {"meta": {"label": args.label, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(started)),
                     "commit": args.commit or _git("rev-parse", "--short", "HEAD") or "unknown",
                     "station_dirty": bool(dirty) if dirty is not None else None,
-                    "gse_package": os.path.dirname(gse.__file__), "path": args.path, "jobs": args.jobs,
+                    "gse_package": os.path.dirname(os.path.realpath(gse.__file__)), "path": args.path, "jobs": args.jobs,
                     "seeds": args.seeds, "sweep_seeds": sweep_seeds, "nominal_runs": args.nominal_seeds,
                     "fault_s": FAULT_S, "gyro": GYRO, "truth_after_s": AFTER_S, "wall_s": wall,
                     "runs": len(results), "payload_s": sum(r.get("duration_s", 0) for r in results),
@@ -653,7 +688,7 @@ def main() -> None:
     md = markdown(res)
     print(md)
     Path(args.md).write_text(md, encoding="utf-8")
-    Path(args.json).write_text(json.dumps(res, indent=1, default=float) + "\n", encoding="utf-8")
+    Path(args.json).write_text(dump_json(rounded(res)) + "\n", encoding="utf-8")
     print(f"wrote {args.md} and {args.json} ({len(results)} runs, {res['meta']['payload_s']:,.0f} s of payload "
           f"time, {wall / 60:.1f} min)", file=sys.stderr)
 
