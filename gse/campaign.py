@@ -687,7 +687,8 @@ def _run_jobs(jobs: list[Job], *, scheduler, workers, quiet, client, progress, i
                 client = stack.enter_context(Client(cluster))
         nworkers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         info.update(scheduler=client.scheduler.address, workers=nworkers)
-        where = f"the cluster at {scheduler}" if scheduler else f"{nworkers} local workers"
+        where = f"the cluster at {scheduler}" if scheduler else \
+            f"{nworkers} local worker{'s' if nworkers != 1 else ''}"
         _say(quiet, f"analysing {len(jobs)} log{'s' if len(jobs) != 1 else ''} on {where} ({client.scheduler.address})")
         link = dashboard(client)
         if link:
@@ -968,7 +969,8 @@ def print_campaign(res: CampaignResult, c=None) -> None:
     counts += f", [{'bold red' if t['error'] else 'bold'}]{t['error']} error[/]"
     ran = ""
     if res.cluster.get("tasks"):
-        ran = f" on {res.cluster.get('workers')} workers in {res.cluster.get('wall_s', 0):.1f} s"
+        n = res.cluster.get("workers")
+        ran = f" on {n} worker{'s' if n != 1 else ''} in {res.cluster.get('wall_s', 0):.1f} s"
     c.print(f"campaign {t['logs']} logs: {counts}; {t['reused']} reused, {t['analysed']} analysed{ran}")
     bad = [r for r in res.rows if r.get("verdict") != "pass"]
     for r in bad[:MAX_LINES]:
