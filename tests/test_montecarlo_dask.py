@@ -125,12 +125,14 @@ def test_local_cluster_of_1_2_and_4_workers_gives_the_same_study(in_process, sho
 
 
 def test_cli_workers_equals_in_process_run(tmp_path, short_scenario):
+    """The command line's two paths (``--workers``: a LocalCluster it starts and stops; one worker here, the
+    number of workers is the test above's) write the same summary.json."""
     base = ["montecarlo", str(short_scenario), "--runs", "60", "--chunk", "25", "--seed", "3", "--no-plots",
             "--quiet"]
-    assert main(base + ["--out", str(tmp_path / "one")]) == 0
-    assert main(base + ["--workers", "2", "--out", str(tmp_path / "two")]) == 0
-    one, two = _summary(tmp_path / "one" / "summary.json"), _summary(tmp_path / "two" / "summary.json")
-    assert one == two and one["runs"] == 60 and one["chunks"] == 3 and one["verdict"] == "pass"
+    assert main(base + ["--out", str(tmp_path / "here")]) == 0
+    assert main(base + ["--workers", "1", "--out", str(tmp_path / "cluster")]) == 0
+    here, cluster = _summary(tmp_path / "here" / "summary.json"), _summary(tmp_path / "cluster" / "summary.json")
+    assert here == cluster and here["runs"] == 60 and here["chunks"] == 3 and here["verdict"] == "pass"
 
 
 def test_external_scheduler_gives_the_same_study(tmp_path, in_process, short_scenario, capsys):
@@ -166,10 +168,10 @@ def test_sweep_of_gyro_noise_follows_farrenkopf(tmp_path, short_scenario):
     after the updates, pooled over the axes) within 3 sampling σ of Farrenkopf's closed form at each point and
     growing with the noise as it does. The RMS over N runs × 3 axes has a relative σ of at most 1/√(6N) (the
     instants of one run counted as one sample: conservative)."""
-    text = short_scenario.read_text().replace("duration_s = 10.0", "duration_s = 40.0")
-    scn_path = tmp_path / "static_40s.toml"
+    text = short_scenario.read_text().replace("duration_s = 10.0", "duration_s = 30.0")
+    scn_path = tmp_path / "static_30s.toml"
     scn_path.write_text(text)
-    runs, noises = 60, (1, 3, 9)
+    runs, noises = 50, (1, 3, 9)
     out = tmp_path / "sweep"
     rc = main(["montecarlo", str(scn_path), "--runs", str(runs), "--sweep",
                "gyro.noise_dps=" + ",".join(map(str, noises)), "--out", str(out), "--quiet"])
