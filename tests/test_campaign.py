@@ -303,7 +303,7 @@ def test_the_command_on_its_own_local_cluster(archive, tmp_path):
     a = archive["dir"]
     out = tmp_path / "camp"
     logs = [str(a / "tlog" / "gyro_bias_step.tlog"), str(a / "can" / "static-3.asc"), str(a / "odd" / "garbage.tlog")]
-    cmd = [sys.executable, "-m", "gse.cli", "campaign", *logs, "--out", str(out), "--workers", "2"]
+    cmd = [sys.executable, "-m", "gse.cli", "campaign", *logs, "--out", str(out), "--workers", "2", "--no-report"]
     env = dict(os.environ, COLUMNS="200")
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert p.returncode == 1, p.stderr
@@ -314,8 +314,7 @@ def test_the_command_on_its_own_local_cluster(archive, tmp_path):
     for name in ("campaign.html", "campaign.parquet", "campaign.csv", "campaign.json"):
         assert (out / name).is_file()
     dirs = sorted((out / C.LOGS_DIR).iterdir())
-    assert len(dirs) == 3 and all((d / "report.html").is_file() and (d / "run.mcap").is_file() for d in dirs)
-    assert (out / "campaign.html").read_text().count("/report.html'>report</a>") == 3
+    assert len(dirs) == 3 and all((d / "run.mcap").is_file() and not (d / "report.html").exists() for d in dirs)
     # again: everything reused, no cluster started
     p2 = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert p2.returncode == 1 and "3 reused, 0 analysed" in p2.stdout and "analysing" not in p2.stderr, p2.stderr
@@ -364,6 +363,7 @@ def test_a_separate_scheduler_and_a_worker_killed_mid_campaign(archive, first, t
     assert kept == sorted(r["dir"].split("/")[1] for r in res.rows)  # one directory each, no half or temporary one
     for r in res.rows:
         assert C.complete(out / r["dir"]) is not None  # run.mcap, summary.json, report.html
+    assert (out / "campaign.html").read_text().count("/report.html'>report</a>") == len(logs)
     killed = {k.split("gse-analyse-")[1].rsplit("-", 1)[0] for k in victim[1]}
     assert killed <= set(kept)  # what the killed worker held was analysed again, elsewhere
     local = {r["path"]: r for r in first.rows}
