@@ -37,9 +37,8 @@ from gse.kernel import BatchKernelMekf
 from gse.mekf import initial_covariance
 from gse.steady_state import dlqe_steady_state, farrenkopf
 
-from . import scenario as scenario_mod
 from .acs import AcsModel
-from .scenario import Scenario, ScenarioError, parse_scenario
+from .scenario import UNITS, Scenario, ScenarioError, parse_scenario
 from .sensors import GyroArray
 from .truth import Motion
 
@@ -540,6 +539,16 @@ def _scenario_data(scn: Scenario) -> dict:
         raise ScenarioError(f"{scn.path}: cannot read the scenario again: {e}") from None
 
 
+def _unit_variants(key: str) -> list[str]:
+    """``noise_dps`` → ``["noise_hz", "noise_rad_s", …]``: the key with each other unit suffix of
+    ``replay.scenario.UNITS`` (none for a key without one)."""
+    for unit in sorted(UNITS, key=len, reverse=True):
+        if key.endswith("_" + unit):
+            base = key[: -len(unit) - 1]
+            return [f"{base}_{u}" for u in UNITS if u != unit]
+    return []
+
+
 def scenario_with(scn: Scenario, overrides: dict[str, Any]) -> Scenario:
     """``scn`` with keys of its file replaced, ``{"gyro.noise_dps": 2.0}`` (a dotted path into its TOML tables,
     the key with its unit suffix), then parsed and checked as the file is (``replay.scenario.parse_scenario``):
@@ -561,13 +570,8 @@ def scenario_with(scn: Scenario, overrides: dict[str, Any]) -> Scenario:
             if not isinstance(table, dict):
                 raise ScenarioError(f"sweep key {key!r}: {'.'.join(parts[:i + 1])} is not a table")
         name = parts[-1]
-        fields = scenario_mod._SCHEMA.get(parts[0], {}) if len(parts) == 2 else {}
-        for fname, (units, _p, _d) in fields.items():  # the same quantity under another unit suffix
-            variants = [f"{fname}_{u}" for u in units] if units else [fname]
-            if name in variants:
-                for other in variants:
-                    if other != name:
-                        table.pop(other, None)
+        for other in _unit_variants(name):  # the same quantity under another unit suffix
+            table.pop(other, None)
         table[name] = value
     label = ", ".join(f"{k}={v}" for k, v in overrides.items())
     return parse_scenario(data, f"{scn.path} with {label}", scn.path)
