@@ -39,6 +39,8 @@ SCENARIOS = (
     "static", "spin_40rpm", "gyro_stuck", "onboard_bias_sign", "link_loss", "acs_outage",
     "onboard_skip_acs", "onboard_wrong_dt", "link_corruption", "gyro_bias_step", "covariance_blowup",
     "onboard_bit_flip", "onboard_state_nan",
+    "gyro_step_10sigma", "gyro_step_3sigma", "gyro_ramp", "gyro_saturation_tumble", "gyro_scale_factor",
+    "gyro_noise_increase", "gyro_spikes", "gyro_fault_payload_excludes", "gyro_fault_payload_keeps",
 )
 FAULTS = tuple(n for n in SCENARIOS if first_fault_s(load_scenario(n)) is not None)
 #: scenarios without link conditions: the link must make no difference at all
