@@ -44,11 +44,13 @@ from .truth import Motion
 
 #: How many runs are kept whole for the faint lines of the plots.
 KEEP_RUNS = 50
-#: Runs per chunk by default. A chunk's cost is a fixed Python part per gyro step (the truth, the gyro model's
-#: calls, the kernel calls: about 0.4 ms per step here) plus about 0.6 µs per run and step, so small chunks spend
-#: most of their time in the fixed part (1000 runs: ~60 % of the asymptotic throughput, 2000: ~75 %); the chunk's
-#: memory (the filter state, about 0.5 KiB per run) and its result (14 floats per gyro step) stay small either way.
-#: docs/performance.md ("Distributed Monte Carlo") has the measured figures.
+#: Runs per chunk by default (whatever runs the chunks: the chunk size is part of the study, like the seed). A
+#: chunk's cost is a fixed Python part per gyro step (the truth, the gyro model's calls, the kernel calls: about
+#: 0.41 ms per step on the test machine) plus about 0.65 µs per run and step, so small chunks spend most of their
+#: time in the fixed part (1000 runs: 60 % of the asymptotic throughput, 2000: 76 %, 4000: 86 %); a chunk of 2000
+#: is about 2 s of a 100-s scenario, long against the scheduler's ~2 ms per task; its memory (the filter state,
+#: about 0.5 KiB per run) and its result (14 floats per gyro step) stay small. docs/performance.md ("Distributed
+#: Monte Carlo") has the measured figures, docs/scale.md what they mean on a cluster.
 CHUNK_RUNS = 2000
 
 

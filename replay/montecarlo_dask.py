@@ -70,6 +70,10 @@ def connect(workers: int | None = None, scheduler: str | None = None, timeout_s:
                 client = Client(scheduler, timeout=timeout_s)
             except (OSError, TimeoutError, ValueError) as e:
                 raise ClusterError(f"cannot connect to the Dask scheduler at {scheduler}: {e}") from None
+            try:
+                client.wait_for_workers(1, timeout=timeout_s)
+            except TimeoutError:
+                raise ClusterError(f"the Dask scheduler at {scheduler} has no worker (waited {timeout_s:g} s)") from None
         else:
             montecarlo.warm_up()  # compile here once, so that the workers load the cache instead of all compiling
             try:
@@ -111,7 +115,7 @@ def describe(client) -> str:
     info = client.scheduler_info()
     n = len(info.get("workers", {}))
     link = dashboard(client)
-    board = f"dashboard {link}" if link else "no dashboard (the scheduler has no bokeh)"
+    board = f"dashboard {link}" if link else "no dashboard (the scheduler runs none: it needs bokeh)"
     return f"{n} Dask worker{'s' if n != 1 else ''} at {client.scheduler.address}; {board}"
 
 
