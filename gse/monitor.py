@@ -275,8 +275,8 @@ class Monitor:
         Δm = (mean reading after the change) − (mean over up to ``ISOLATION_BEFORE_S`` before it), per gyro. Under
         "gyro i is faulty" the other three measure the change of the body rate, ``Δω̂ᵢ = W₋ᵢ⁻¹ Δm₋ᵢ``; with the
         body rate steady across the change only the faulty gyro's hypothesis shows no rate change.
-        ``Jᵢ = |Δω̂ᵢ|²/σᵢ²`` (σᵢ² the mean variance of a Δω̂ᵢ component from the sample noise) is about χ²(3) for the
-        true gyro: it is named when its J is under the χ²(3) 99.9 % point and every other J above it; else the
+        ``Jᵢ = Δω̂ᵢᵀ Cov(Δω̂ᵢ)⁻¹ Δω̂ᵢ = Σⱼ≠ᵢ Δmⱼ²/σ²`` (σ² the variance of a Δmⱼ from the sample noise) is χ²(3) for
+        the true gyro: it is named when its J is under the χ²(3) 99.9 % point and every other J above it; else the
         isolation is "ambiguous". The evidence gives the four J, the rate changes, the fault estimates and the
         sample counts."""
         m = self.state[0]
@@ -294,13 +294,13 @@ class Monitor:
             out["isolation"] = "ambiguous: too few samples around the change"
             return out
         dm = rows[after, 1:5].mean(axis=0) - rows[before, 1:5].mean(axis=0)
-        sigma2 = self.config.gyro_noise ** 2 * (1.0 / na + 1.0 / nb)
+        sigma2 = self.config.gyro_noise ** 2 * (1.0 / na + 1.0 / nb)  # variance of each Δmⱼ from the noise
         geo = self.geometry
         J, dw, fhat = [], [], []
         for i in range(4):
             w = geo.body_rate(dm, exclude=i)  # the body-rate change the other three see
-            var = sigma2 * float(np.mean(geo.rate_noise_factor(exclude=i) ** 2))
-            J.append(float(w @ w) / var)
+            # Jᵢ = Δω̂ᵢᵀ Cov(Δω̂ᵢ)⁻¹ Δω̂ᵢ with Cov = σ² W₋ᵢ⁻¹W₋ᵢ⁻ᵀ: |W₋ᵢ Δω̂ᵢ|²/σ² = Σⱼ≠ᵢ Δmⱼ²/σ², χ²(3)
+            J.append(float(sum(dm[j] ** 2 for j in range(4) if j != i)) / sigma2)
             dw.append(float(np.linalg.norm(w)) * _R2D)
             fhat.append(float(dm[i] - geo.W[i] @ w) * _R2D)
         order = sorted(range(4), key=lambda i: J[i])

@@ -77,6 +77,8 @@ LINK_COLUMNS = 4
 #: payload time (µs), the four rates (rad/s), the status bits.
 GYRO_WINDOW_ROWS = 512
 GYRO_WINDOW_COLUMNS = 6
+#: Samples in the parity offset's running mean before the CUSUM runs (its standard error then 0.1σ).
+CUSUM_START_SAMPLES = 100
 #: Saturation bits of a gyro sample's status (bit i: gyro i at full scale).
 SATURATED = 0x0F
 
@@ -153,7 +155,8 @@ def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
     GYRO_SATURATED is bad while at least ``saturation_min_gyros`` saturation bits are set. GYRO_FAULT is bad when the parity residual
     ``e = v·s − offset``, normalised ``z = e/σ``, fails the single-sample test ``z² > gyro_threshold`` (a large
     step, at once) or the two-sided CUSUM ``g± = max(0, g± ± z − k)`` exceeds ``cusum_h`` (evidence accumulated:
-    small steps and ramps), or a gyro is stuck (its reading repeats exactly ``stuck_samples`` times; a saturated
+    small steps and ramps; it starts once the offset's running mean holds ``CUSUM_START_SAMPLES``), or a gyro is
+    stuck (its reading repeats exactly ``stuck_samples`` times; a saturated
     gyro's repeats do not count). Each CUSUM is capped at 2h so it falls below h within about h/k samples once a
     fault is gone, and remembers where it last left 0 (the change time). A saturated sample is not
     parity-tested (``skip_saturated``). The offset tracks ``v·b_s`` (a running mean over the first
@@ -220,8 +223,9 @@ def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
             m.cusum_pos_start_us = t_us
         if m.cusum_neg == 0.0:
             m.cusum_neg_start_us = t_us
-        m.cusum_pos = min(2.0 * h, max(0.0, m.cusum_pos + z - c.cusum_k))
-        m.cusum_neg = min(2.0 * h, max(0.0, m.cusum_neg - z - c.cusum_k))
+        if m.offset_n >= min(CUSUM_START_SAMPLES, c.offset_n_max):  # the offset has settled to 0.1σ
+            m.cusum_pos = min(2.0 * h, max(0.0, m.cusum_pos + z - c.cusum_k))
+            m.cusum_neg = min(2.0 * h, max(0.0, m.cusum_neg - z - c.cusum_k))
         alarm = m.cusum_pos > h or m.cusum_neg > h
         bad = BAD if (stuck or alarm or chi2 > c.gyro_threshold) else GOOD
         if (bad == GOOD and p.raised == 0 and p.run_bad != BAD and m.cusum_pos < 0.5 * h

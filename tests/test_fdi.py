@@ -50,7 +50,7 @@ def test_cusum_threshold_gives_the_in_control_run_length_it_promises():
 
 def test_the_rule_runs_the_documented_cusum_on_the_normalised_parity():
     """The monitor's CUSUM state after every sample equals a numpy recursion of ``g± = min(2h, max(0, g± ± z − k))``
-    on ``z = (v·s − offset)/σ`` (the oracle), including through a 3σ step."""
+    on ``z = (v·s − offset)/σ`` (the oracle), from the offset's 100th sample on, including through a 3σ step."""
     m = started()
     samples, _ = gyro_stream(1500, seed=11, fault=(1000, 2, 3.0 * 3.0 * DEG))
     c = m.constants[0]
@@ -59,10 +59,12 @@ def test_the_rule_runs_the_documented_cusum_on_the_normalised_parity():
     gp = gn = 0.0
     for s in samples:
         off = float(m.state[0]["offset"])  # the offset the rule subtracts is the one before the sample
+        settled = int(m.state[0]["offset_n"]) >= rules.CUSUM_START_SAMPLES  # the CUSUM runs once it has settled
         m.on_gyro(s)
         z = (float(np.dot(v, s.rates)) - off) / sig
-        gp = min(2 * h, max(0.0, gp + z - k))
-        gn = min(2 * h, max(0.0, gn - z - k))
+        if settled:
+            gp = min(2 * h, max(0.0, gp + z - k))
+            gn = min(2 * h, max(0.0, gn - z - k))
         assert (m.state[0]["cusum_pos"], m.state[0]["cusum_neg"]) == pytest.approx((gp, gn), abs=1e-9)
 
 
