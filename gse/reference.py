@@ -191,10 +191,9 @@ class ReferenceFilter:
             self.last_nis, self.last_accepted = None, True
             return None, True, gap
         self.propagate_to(a.time_us)
-        f = self.filter
-        if f.__class__ is KernelMekf:
-            checkpoint(self.checkpoints, self.acs_used % CHECKPOINT_ROWS, a.time_us, f._q0, f._b0, f._P0,
-                       np.asarray(self._u, dtype=float), q, R)
+        f = self.filter  # a KernelMekf or a batch-of-one Mekf: q (1, 4), b (1, 3), P (1, 6, 6)
+        checkpoint(self.checkpoints, self.acs_used % CHECKPOINT_ROWS, a.time_us, f.q[0], f.b[0], f.P[0],
+                   np.asarray(self._u, dtype=float), q, R)
         nis = float(self.filter.update(q, R)[0])
         gate = self.filter.nis_gate
         accepted = bool(np.isfinite(nis) and (gate is None or nis <= gate))
@@ -211,7 +210,7 @@ class ReferenceFilter:
         exclusion, from now)."""
         self.exclude_gyro(gyro)
         f = self.filter
-        if f.__class__ is not KernelMekf or self.time_us is None:
+        if f is None or self.time_us is None:
             return None
         cp = self.checkpoints
         n = min(self.acs_used, CHECKPOINT_ROWS)
@@ -227,7 +226,7 @@ class ReferenceFilter:
         if len(g) and gyro_n > len(gyro_window) and g[:, 0].min() > t0 + 2 * self._period_us:
             return None  # the gyro window no longer reaches back to the checkpoint
         acs = sorted((cp[i] for i in range(n) if t0 <= int(cp[i]["t_us"]) <= now), key=lambda c: int(c["t_us"]))
-        f._q0[:], f._b0[:], f._P0[:] = start["q"], start["b"], start["P"]
+        f.q[0], f.b[0], f.P[0] = start["q"], start["b"], start["P"]
         self._u = np.array(start["u"], dtype=float)
         self.time_us = t0
         # replay in payload-time order; at equal times a gyro sample before the ACS update (the station's rank)

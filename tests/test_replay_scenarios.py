@@ -43,8 +43,14 @@ SCENARIOS = (
     "gyro_noise_increase", "gyro_spikes", "gyro_fault_payload_excludes", "gyro_fault_payload_keeps",
 )
 FAULTS = tuple(n for n in SCENARIOS if first_fault_s(load_scenario(n)) is not None)
+#: the gyro-fault scenarios of issue 15 run over UDP only: what they test is the monitor and the reference, which the
+#: other scenarios show the link does not change (test_same_seed_same_metrics_on_every_link)
+GYRO_FDI = tuple(n for n in SCENARIOS if n.startswith("gyro_") and n not in ("gyro_stuck", "gyro_bias_step"))
 #: scenarios without link conditions: the link must make no difference at all
-CLEAN_LINK = tuple(n for n in SCENARIOS if link_settings(load_scenario(n)) == link_settings(load_scenario("static")))
+CLEAN_LINK = tuple(n for n in SCENARIOS if n not in GYRO_FDI
+                   and link_settings(load_scenario(n)) == link_settings(load_scenario("static")))
+#: (scenario, link) pairs replayed for the expectation, each with every seed
+RUNS = tuple((n, link) for n in SCENARIOS for link in (("udp",) if n in GYRO_FDI else LINKS))
 
 _RUNS: dict = {}
 
@@ -139,8 +145,7 @@ def test_bundled_by_name_from_another_directory(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------------------------------------- outcome per link
 @pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("link", LINKS)
-@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("name,link", RUNS)
 def test_expected_verdict_and_flags(replay, name, link, seed):
     res = replay(name, link, seed)
     s = res.summary
@@ -153,6 +158,16 @@ def test_expected_verdict_and_flags(replay, name, link, seed):
     assert e["matched"], json.dumps(e, indent=1)
     assert res.exit_code == 0
     assert s["verdict"] == expectation(load_scenario(name)).verdict
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_far_off_and_overconfident_never_passes_on_the_tested_seeds(replay, name, seed):
+    """Issue 15's property (tests/test_truth_property.py) on this file's own UDP runs of seeds 1 and 2."""
+    from test_truth_property import assert_never_passes_far_off, onboard_truth
+
+    s, onb = onboard_truth(replay(name, "udp", seed), load_scenario(name), seed)
+    assert_never_passes_far_off(name, seed, s, onb)
 
 
 def test_link_conditions_are_seen_by_the_station(replay):
@@ -180,7 +195,7 @@ def test_fault_flags_raise_within_stated_latency(replay, name):
     scn = load_scenario(name)
     exp = expectation(scn)
     t0 = first_fault_s(scn)
-    for link in LINKS:
+    for link in (("udp",) if name in GYRO_FDI else LINKS):
         for seed in SEEDS:
             s = replay(name, link, seed).summary
             raised = _raised(s)

@@ -1,6 +1,6 @@
 """A payload far off the truth while its own covariance claims otherwise never passes (issue 15's property).
 
-Every bundled scenario is replayed with three seeds as ``gse replay NAME --seed S --speed max`` does
+Every bundled scenario is replayed with a seed of its own here, as ``gse replay NAME --seed S --speed max`` does
 (``replay.session.replay_scenario``: the simulated payload on one end of a UDP link, the station on the other, at
 max speed), and its errors against the truth are computed over the whole run (``replay.truth_errors`` on its
 ``run.mcap`` from 0 s; the summary's ``truth`` starts at the scenario's ``[expect] after_s``): ``overconfident_s`` of
@@ -10,13 +10,14 @@ stretch is longer than 5 s, the verdict must not be ``pass``: the station has to
 through an ACS outage and knows it (its covariance growing with its error) is behaving correctly and does not
 count; one that is 100° off while claiming 1° does.
 
-The seeds are 3, 4 and 5, not the scenarios' own 1 and the 2 that tests/test_replay_scenarios.py checks the
-expected outcomes with, so the property is tried on runs nobody has looked at. Only the property is asserted here,
-not each scenario's expectation (a scenario's expected flags and latencies are stated for its tested seeds).
+The seed here is 3, not the scenarios' own 1 and the 2 that tests/test_replay_scenarios.py checks the expected
+outcomes with, so the property is tried on runs nobody has looked at; tests/test_replay_scenarios.py asserts the
+same property (``assert_never_passes_far_off``) on its own UDP runs of seeds 1 and 2, which it has anyway, so every
+bundled scenario is covered with three seeds. Only the property is asserted here, not each scenario's expectation
+(a scenario's expected flags and latencies are stated for its tested seeds).
 
-22 scenarios × 3 seeds, 5,100 s of payload time in all: about 2.5 minutes on one core of the development machine
-(the suite's xdist workers take a file each). Each case records ``overconfident_s`` and the verdict as test
-properties (``--junitxml``).
+22 scenarios, 1,700 s of payload time: under a minute on one core of the development machine. Each case records
+``overconfident_s`` and the verdict as test properties (``--junitxml``).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from replay.scenario import bundled_scenarios, load_scenario, parse_scenario
 from replay.session import replay_scenario
 from replay.truth_errors import OVERCONFIDENT_DEG, OVERCONFIDENT_NSIGMA, truth_errors
 
-SEEDS = (3, 4, 5)
+SEEDS = (3,)
 #: longer than this (s) far off and overconfident, the verdict must not be pass
 LONGEST_S = 5.0
 
@@ -46,7 +47,11 @@ def test_every_bundled_scenario_is_covered():
 
 def _run(scn, out, seed):
     """The replay of ``scn`` with ``seed`` at max speed over UDP, and its onboard truth over the whole run."""
-    res = replay_scenario(scn, out, seed=seed, speed=math.inf, write_report=False)
+    return onboard_truth(replay_scenario(scn, out, seed=seed, speed=math.inf, write_report=False), scn, seed)
+
+
+def onboard_truth(res, scn, seed):
+    """A replay's summary and its onboard errors against the truth over the whole run."""
     s = res.summary
     r = s["replay"]
     assert r["seed"] == seed and r["payload_error"] is None and r["stimulator_error"] is None, r
@@ -76,6 +81,11 @@ def test_far_off_and_overconfident_never_passes(tmp_path, record_property, name,
     record_property("overconfident_s", onb["overconfident_s"])
     record_property("verdict", s["verdict"])
     record_property("flags", " ".join(sorted({f["name"] for f in s["flags"]})))
+    assert_never_passes_far_off(name, seed, s, onb)
+
+
+def assert_never_passes_far_off(name, seed, s, onb) -> None:
+    """The property: more than ``LONGEST_S`` far off and overconfident, and the verdict is not pass."""
     if onb["overconfident_s"] > LONGEST_S:
         assert s["verdict"] != "pass", (
             f"{name} seed {seed}: the onboard attitude was > {OVERCONFIDENT_DEG:g}° and > {OVERCONFIDENT_NSIGMA:g}σ "
