@@ -14,7 +14,8 @@ Rules, stated once (docs/architecture.md):
   attitude covariance is widened by what holding one noisy sample for the whole gap adds (see
   ``_inflate_for_held_rate``); missing ACS attitudes (a jump in their counter) are simply absent. Both are reported as gaps, so the monitor can suspend
   the comparison instead of reading a lossy link as a wrong onboard filter.
-- When the monitor isolates a faulty gyro, ``exclude_gyro(i)`` makes the reference use the other three (``W₃⁻¹``).
+- When the monitor isolates a faulty gyro, ``rewind_without(i, ...)`` restarts from the last checkpoint before the
+  change and continues on the other three (``W₃⁻¹``); a saturated gyro is left out for its sample.
 """
 
 from __future__ import annotations
@@ -107,7 +108,7 @@ class ReferenceFilter:
     @property
     def held_rate(self) -> np.ndarray:
         """The body rate held from the last gyro sample (rad/s): ``ω̂ + b̂`` as the reference predicts it until the
-        next sample, for isolating a faulty gyro (``Geometry.isolate``)."""
+        next sample."""
         return self._u
 
     @property

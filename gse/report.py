@@ -596,9 +596,9 @@ FIG_W = 10.0
 MARGIN_L, MARGIN_B, MARGIN_T, GAP_H = 1.5, 0.55, 0.35, 0.42
 
 
-def _figure(rows: int, height: float, **kw):
+def figure(rows: int, height: float, **kw):
     """A figure of ``rows`` panels sharing the payload-time x axis, with fixed margins wide enough for the labels
-    (``MARGIN_*``) and a fixed column right of the axes for legends (``_legend``)."""
+    (``MARGIN_*``) and a fixed column right of the axes for legends (``legend``)."""
     plt = _plt()
     fig, axes = plt.subplots(rows, 1, figsize=(FIG_W, height), sharex=True, squeeze=False, **kw)
     panel = (height - MARGIN_B - MARGIN_T - GAP_H * (rows - 1)) / rows
@@ -607,7 +607,7 @@ def _figure(rows: int, height: float, **kw):
     return fig, axes[:, 0]
 
 
-def _legend(ax, **kw) -> None:
+def legend(ax, **kw) -> None:
     """The legend outside the axes, right of them (never over the curves); only when something is labelled."""
     if ax.get_legend_handles_labels()[0]:
         kw.setdefault("fontsize", 8)
@@ -659,7 +659,7 @@ def _log_axis(ax, lim: tuple[float, float] | None, clipped: int) -> None:
             ax.plot([], [], ls="none", label=f"{what} below {lim[0] * CLIP_ABOVE:.2g}\ndrawn at the bottom")
 
 
-def _png(fig) -> str:
+def png(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     _plt().close(fig)
@@ -718,14 +718,14 @@ def _d2_panel(ax, d2, what: str, thr, spans) -> None:
     ax.set_ylabel(f"{what} D²")
     ax.set_xlabel("payload time [s]")
     ax.grid(alpha=0.3, which="both")
-    _legend(ax)
+    legend(ax)
 
 
 def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
     da, d2 = p.series.get("diff_angle_deg"), p.series.get("att_d2")
     if (da is None or da.count == 0) and (d2 is None or d2.count == 0):
         return None
-    fig, (a1, a2) = _figure(2, 5.6)
+    fig, (a1, a2) = figure(2, 5.6)
     susp = p.suspended.spans(p.t_last)
     if da is not None and da.count:
         t, v = da.series()
@@ -739,16 +739,16 @@ def _plot_attitude(p: PayloadData, thresholds: Any) -> str | None:
     _shade(a1, susp, "comparison\nsuspended")
     a1.set_ylabel("difference angle [deg]")
     a1.grid(alpha=0.3)
-    _legend(a1)
+    legend(a1)
     _d2_panel(a2, d2, "attitude", _threshold(thresholds, "ATTITUDE_DIVERGENCE"), susp)
     _xlim(a2, p.t_first, p.t_last)
-    return _png(fig)
+    return png(fig)
 
 
 def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
     if not any(p.series.get(f"{w}_b0") is not None for w in ("onb", "ref")) and "bias_d2" not in p.series:
         return None
-    fig, axes = _figure(4, 9.0)
+    fig, axes = figure(4, 9.0)
     styles = {"onb": ("C0", "onboard"), "ref": ("C2", "reference")}
     for k, ax in enumerate(axes[:3]):
         for who, (color, label) in styles.items():
@@ -765,11 +765,11 @@ def _plot_bias(p: PayloadData, thresholds: Any) -> str | None:
                 ax.plot(*_gapped(t, v), lw=0.8, color=color, label=label)
         ax.set_ylabel(f"bias {'xyz'[k]} [deg/s]")
         ax.grid(alpha=0.3)
-        _legend(ax)
+        legend(ax)
     _d2_panel(axes[3], p.series.get("bias_d2"), "bias", _threshold(thresholds, "BIAS_DIVERGENCE"),
               p.suspended.spans(p.t_last))
     _xlim(axes[3], p.t_first, p.t_last)
-    return _png(fig)
+    return png(fig)
 
 
 def _plot_health(p: PayloadData, thresholds: Any) -> str | None:
@@ -785,7 +785,7 @@ def _plot_health(p: PayloadData, thresholds: Any) -> str | None:
         rows.append(("sigma_ratio", "σ ratio\nonboard / reference", "COVARIANCE_MISMATCH", "limits"))
     if not rows:
         return None
-    fig, axes = _figure(len(rows), 1.0 + 1.9 * len(rows))
+    fig, axes = figure(len(rows), 1.0 + 1.9 * len(rows))
     for ax, (key, label, flag, thr_label) in zip(axes, rows):
         names = ("sigma_ratio_max", "sigma_ratio_min") if key == "sigma_ratio" else (key,)
         thr = _threshold(thresholds, flag)
@@ -814,10 +814,10 @@ def _plot_health(p: PayloadData, thresholds: Any) -> str | None:
         ax.grid(alpha=0.3, which="both")
     for ax in axes:
         _shade(ax, p.suspended.spans(p.t_last), "comparison\nsuspended")
-        _legend(ax)
+        legend(ax)
     axes[-1].set_xlabel("payload time [s]")
     _xlim(axes[-1], p.t_first, p.t_last)
-    return _png(fig)
+    return png(fig)
 
 
 def _has(p: PayloadData, name: str) -> bool:
@@ -836,7 +836,7 @@ def _plot_flags(p: PayloadData, fail_on: set[str]) -> str | None:
         rows.insert(0, ("(comparison suspended)", susp, "0.55", False))
     if not rows:
         return None
-    fig, (ax,) = _figure(1, 1.3 + 0.45 * len(rows))
+    fig, (ax,) = figure(1, 1.3 + 0.45 * len(rows))
     any_open = False
     for row, (_, spans, color, mark_open) in enumerate(rows):
         for a, b, still_open in spans:
@@ -865,7 +865,7 @@ def _plot_flags(p: PayloadData, fail_on: set[str]) -> str | None:
     ax.set_ylim(-0.6, len(rows) - 0.4)
     ax.set_xlabel("payload time [s]")
     ax.grid(alpha=0.3, axis="x")
-    return _png(fig)
+    return png(fig)
 
 
 LINK_LABELS = {"lost_packets": "lost packets", "crc_failures": "CRC failures", "bytes_skipped": "bytes skipped",
@@ -884,7 +884,7 @@ def _plot_link(c: _Collector, span: tuple[float | None, float | None] = (None, N
     series, moved, _, base = _link_counters(c)
     if not moved:
         return None
-    fig, axes = _figure(len(moved), 1.2 + 1.9 * len(moved))
+    fig, axes = figure(len(moved), 1.2 + 1.9 * len(moved))
     for ax, name in zip(axes, moved):
         t, v = series[name].series()
         ax.step(t, v, where="post", lw=1, label=LINK_LABELS[name] + (" (total)" if name == "rejected" else ""))
@@ -897,7 +897,7 @@ def _plot_link(c: _Collector, span: tuple[float | None, float | None] = (None, N
         ax.set_ylim(0.0, max(1.0, top * 1.08))
         ax.set_ylabel(LINK_LABELS[name])
         ax.grid(alpha=0.3)
-        _legend(ax)
+        legend(ax)
     if base == "payload":
         who = "" if c.link_sid is None else f" (system_id {c.link_sid})"
         axes[-1].set_xlabel(f"payload time{who} [s] (cumulative counters)")
@@ -905,12 +905,12 @@ def _plot_link(c: _Collector, span: tuple[float | None, float | None] = (None, N
     else:
         axes[-1].set_xlabel("receive time since the start of the log [s] (cumulative counters; the snapshots "
                             "carry no payload time)")
-    return _png(fig)
+    return png(fig)
 
 
 # -- HTML ----------------------------------------------------------------------------------------------------------
 
-_CSS = """
+CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:1.5em auto;max-width:1100px;
 color:#222;padding:0 1em}
 h1{margin-bottom:.2em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
@@ -1085,7 +1085,7 @@ def _events_table(c: _Collector) -> str:
     return "<table>" + "".join(rows) + "</table>" + tail
 
 
-def _safe_plot(fn, *args) -> str | None | Exception:
+def safe_plot(fn, *args) -> str | None | Exception:
     """A plot's data URI, None when there is nothing to plot, or the exception: one bad plot must not cost the
     whole report."""
     try:
@@ -1095,7 +1095,7 @@ def _safe_plot(fn, *args) -> str | None | Exception:
         return e
 
 
-def _img(uri: str | None | Exception, alt: str, missing: str) -> str:
+def image(uri: str | None | Exception, alt: str, missing: str) -> str:
     if isinstance(uri, Exception):
         return f"<p class='warn'>The {_e(alt)} plot failed: {_e(type(uri).__name__)}: {_e(uri)}</p>"
     if uri is None:
@@ -1112,7 +1112,7 @@ def _payload_section(sid: Any, p: PayloadData, thresholds: Any, fail_on: set[str
     if isinstance(psum, dict):  # summary.json -> payloads[str(system_id)]
         v = str(psum.get("verdict", "")).lower()
         if v:
-            cls = _vclass(v)
+            cls = verdict_class(v)
             parts.append(f"<p>Verdict for this payload: <span class='verdict small {cls}'>{_e(v.upper())}</span></p>")
         if isinstance(psum.get("metrics"), dict):
             parts.append(_metrics_table(psum["metrics"]))
@@ -1127,16 +1127,16 @@ def _payload_section(sid: Any, p: PayloadData, thresholds: Any, fail_on: set[str
     if da is not None and da.count:
         parts.append(f"<p>Largest difference angle in the log: <b>{_fmt(da.max())}°</b>.</p>")
     parts.append("<h3>Difference angle and attitude D²</h3>")
-    parts.append(_img(_safe_plot(_plot_attitude, p, thresholds), "difference angle and attitude D2",
+    parts.append(image(safe_plot(_plot_attitude, p, thresholds), "difference angle and attitude D2",
                       "no monitor metrics for this payload"))
     parts.append("<h3>Gyro bias: onboard vs reference, ±3σ</h3>")
-    parts.append(_img(_safe_plot(_plot_bias, p, thresholds), "onboard and reference bias",
+    parts.append(image(safe_plot(_plot_bias, p, thresholds), "onboard and reference bias",
                       "no estimates for this payload"))
     parts.append("<h3>Reference NIS, gyro parity, covariance ratio</h3>")
-    parts.append(_img(_safe_plot(_plot_health, p, thresholds), "monitor health",
+    parts.append(image(safe_plot(_plot_health, p, thresholds), "monitor health",
                       "no NIS, parity or sigma-ratio metrics for this payload"))
     parts.append("<h3>Flags timeline</h3>")
-    parts.append(_img(_safe_plot(_plot_flags, p, fail_on), "flags timeline", "no flag was raised or cleared"))
+    parts.append(image(safe_plot(_plot_flags, p, fail_on), "flags timeline", "no flag was raised or cleared"))
     merged = sum(iv.merged for iv in p.flags.values())
     if merged:
         parts.append(f"<p class='note'>{merged} flag intervals were merged with a neighbour to bound memory.</p>")
@@ -1149,7 +1149,7 @@ def _link_section(c: _Collector, summary_link: Any) -> str:
     p = c.payloads.get(c.link_sid) if c.link_sid is not _UNSET else None
     span = (p.t_first, p.t_last) if p is not None else (None, None)
     if moved:
-        parts.append(_img(_safe_plot(_plot_link, c, span), "link statistics", ""))
+        parts.append(image(safe_plot(_plot_link, c, span), "link statistics", ""))
     if flat:
         parts.append("<p>" + "; ".join(f"{_e(LINK_LABELS[n])}: <b>none</b>" for n in flat)
                      + f" <span class='note'>(0 in all {c.link_n} snapshots, not plotted)</span></p>")
@@ -1171,12 +1171,12 @@ def _link_section(c: _Collector, summary_link: Any) -> str:
 _VERDICTS = ("pass", "fail", "inconclusive")
 
 
-def _vclass(v: Any) -> str:
+def verdict_class(v: Any) -> str:
     v = str(v).lower()
     return v if v in _VERDICTS else "unknown"
 
 
-def _badge(text: str, cls: str, small: bool = False) -> str:
+def badge(text: str, cls: str, small: bool = False) -> str:
     return f"<span class='verdict{' small' if small else ''} {cls}'>{_e(text)}</span>"
 
 
@@ -1263,7 +1263,7 @@ def _headline(summary: dict) -> tuple[str, str]:
     log replay with whether it reproduced the log, anything else with the station verdict; the station verdict
     (pass, fail, inconclusive) stands beside it, an inconclusive one with its reasons under it."""
     verdict = str(summary.get("verdict", "unknown")).lower()
-    vcls = _vclass(verdict)
+    vcls = verdict_class(verdict)
     exp, chk = summary.get("expectation"), summary.get("replay_check")
     parts = []
     if isinstance(exp, dict) or isinstance(chk, dict):
@@ -1278,12 +1278,12 @@ def _headline(summary: dict) -> tuple[str, str]:
             head, cls = "REPLAY ERROR", "fail"
             items += [f"<li class='warn'>{_e(x)}</li>" for x in errors]
         title = f"{head} (station {verdict.upper()})"
-        parts.append(f"<div class='headline'>{_badge(head, cls)}<span class='station'>station verdict "
-                     f"{_badge(verdict.upper(), vcls, small=True)}</span></div>")
+        parts.append(f"<div class='headline'>{badge(head, cls)}<span class='station'>station verdict "
+                     f"{badge(verdict.upper(), vcls, small=True)}</span></div>")
         parts.append("<ul class='detail'>" + "".join(items) + "</ul>")
     else:
         title = verdict.upper()
-        parts.append(f"<p>{_badge(verdict.upper(), vcls)}</p>")
+        parts.append(f"<p>{badge(verdict.upper(), vcls)}</p>")
     if vcls == "inconclusive":
         reasons = _reason_items(summary) or ["<li>no reason given in the summary</li>"]
         parts.append("<p>The station could not decide pass or fail:</p><ul class='detail'>" + "".join(reasons)
@@ -1314,7 +1314,7 @@ def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os
     title, headline = _headline(summary)
     head = ["<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
             "<meta name='viewport' content='width=device-width,initial-scale=1'>",
-            f"<title>gse report: {_e(title)}</title><style>{_CSS}</style></head><body>",
+            f"<title>gse report: {_e(title)}</title><style>{CSS}</style></head><body>",
             "<h1>gse run report</h1>", headline]
     info = {}
     for key in ("scenario", "replay", "source", "input", "mode", "transport", "started", "finished",
@@ -1388,12 +1388,3 @@ def write_report(mcap_path: str | os.PathLike, summary: dict, out_html: str | os
     tmp.write_text("\n".join(head + body), encoding="utf-8")
     os.replace(tmp, out)
     return out
-
-
-# -- the page kit: what another page in this report's look builds with (gse campaign's campaign.html) ----------------
-#: The page's style sheet (verdict badges ``pass``/``fail``/``inconclusive``/``unknown``, tables, notes).
-CSS = _CSS
-#: ``figure(rows, height)`` panels sharing an x axis with the fixed margins and legend column; ``legend(ax)`` in that
-#: column; ``png(fig)`` the figure as a data URI; ``badge(text, cls, small)``; ``verdict_class(v)``; ``image(uri, alt,
-#: missing)`` and ``safe_plot(fn, *args)``: a plot that raised is said on the page, not the end of it.
-figure, legend, png, badge, verdict_class, image, safe_plot = _figure, _legend, _png, _badge, _vclass, _img, _safe_plot

@@ -11,7 +11,8 @@ The monitor judges the payload from its data (``fail`` when a flag in ``fail_on`
   never started: no ACS attitudes);
 - ``interrupted``: a replay or an analysis was interrupted before the end of its data;
 - ``reference_degraded``: the reference filter was itself inconsistent (REFERENCE_INCONSISTENT raised) for more
-  than half of the run's payload time;
+  than half of the run's payload time, or had no body rate (two or more gyros saturated or excluded: the rate
+  held) for more than half of its gyro samples;
 - and what the caller adds (replay: ``stimuli_late``, ``replay_error``).
 
 A fail found in the data stays a fail (the payload failed while it was being watched), except when the reference
@@ -80,6 +81,14 @@ def inconclusive_reasons(summary: dict, *, interrupted: bool, length_s: float | 
         else:
             why = "the reference never settled"
         out.append(reason("no_comparison", f"the onboard estimate was never compared with the reference: {why}"))
+    for sid, p in sorted(summary.get("payloads", {}).items()):
+        ref = p.get("reference", {})
+        used, blind = ref.get("gyro_used", 0), ref.get("rate_unobservable_samples", 0)
+        if used and blind > MAX_DEGRADED * used:
+            out.append(reason("reference_degraded",
+                              f"the reference of payload {sid} had no body rate (two or more gyros unusable: "
+                              f"saturated or excluded) for {100.0 * blind / used:.0f} % of its gyro samples: its "
+                              "comparison with the onboard estimate is not evidence"))
     for sid, (t0, t1) in sorted(spans.items()):
         frac = _raised_fraction(summary.get("flags", []), "REFERENCE_INCONSISTENT", sid, t0, t1)
         if frac > MAX_DEGRADED:

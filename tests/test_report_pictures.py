@@ -3,7 +3,7 @@
 legends inside the figure and legends off the data, counters that never moved said as "none" instead of an
 empty plot, evidence as key / value / unit rows.
 
-The figures are inspected as matplotlib objects: ``gse.report._png`` is wrapped so that each figure, laid out
+The figures are inspected as matplotlib objects: ``gse.report.png`` is wrapped so that each figure, laid out
 and saved by the report, is kept for the test."""
 
 from __future__ import annotations
@@ -81,11 +81,11 @@ def write_lossy_run(path, seconds: float = 60.0, speedup: float = 10.0):
 
 
 class Figures:
-    """The report's figures, each kept when ``_png`` saves it (so laid out as on the page)."""
+    """The report's figures, each kept when ``png`` saves it (so laid out as on the page)."""
 
     def __init__(self, monkeypatch):
         self.figs = []
-        orig = R._png
+        orig = R.png
 
         def keep(fig):
             from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -95,7 +95,7 @@ class Figures:
             self.figs.append(fig)
             return uri
 
-        monkeypatch.setattr(R, "_png", keep)
+        monkeypatch.setattr(R, "png", keep)
 
     def by_label(self, ylabel: str):
         return [f for f in self.figs if any(ylabel in a.get_ylabel() for a in f.axes)]

@@ -94,6 +94,22 @@ def test_no_acs_means_no_comparison(tmp_path):
     assert "ACS" in s["verdict_reasons"][0]["message"]
 
 
+def test_a_reference_without_body_rate_is_degraded_never_a_pass(tmp_path):
+    """Two gyros flagged saturated from 5 s on: the reference cannot form a body rate (it holds the last one) for
+    most of the run, so its comparison is no evidence whatever the onboard estimate did: inconclusive."""
+    import dataclasses
+
+    samples = [dataclasses.replace(s, status=s.status | 0x03)
+               if type(s).__name__ == "GyroSample" and s.time_us > 5e6 else s for s in _static_samples(30.0)]
+    write_tlog(tmp_path / "blind.tlog", samples)
+    code = main(["analyze", str(tmp_path / "blind.tlog"), "--out", str(tmp_path / "out"), "--quiet"])
+    s = _summary(tmp_path / "out")
+    assert code == EXIT_INCONCLUSIVE and s["verdict"] == "inconclusive"
+    assert "reference_degraded" in [r["reason"] for r in s["verdict_reasons"]]
+    assert s["payloads"]["1"]["reference"]["rate_unobservable_samples"] > 0.5 * s["payloads"]["1"]["reference"][
+        "gyro_used"]
+
+
 def _gse(*args, **kw):
     return subprocess.Popen([sys.executable, "-m", "gse.cli", *args], cwd=kw.pop("cwd", ROOT),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
