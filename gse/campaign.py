@@ -284,10 +284,10 @@ _VERSION: dict | None = None
 def station_version() -> dict:
     """What decides a log's analysis besides the log and the configuration: the gse package version, the SHA-256
     of the station's source files (``sources``) and the versions of Python and the decoding libraries
-    (``gse.run.versions``); ``hash``: the SHA-256 of all that. Computed once per process."""
+    (``gse.versions``); ``hash``: the SHA-256 of all that. Computed once per process."""
     global _VERSION
     if _VERSION is None:
-        from .run import versions
+        from . import versions
 
         h = hashlib.sha256()
         for p in _source_files():

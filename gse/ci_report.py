@@ -293,7 +293,7 @@ def _times(summary: dict) -> tuple[float, float]:
 
 
 def _properties(summary: dict) -> dict[str, str]:
-    from .run import versions
+    from . import versions
 
     props = {"verdict": summary.get("verdict"), "data_verdict": summary.get("data_verdict"),
              "verdict_reasons": reasons_text(summary) or None,
@@ -350,7 +350,7 @@ def junit_xml(summary: dict, command: str | None = None) -> bytes:
 def ctrf_report(summary: dict, command: str | None = None) -> dict:
     """The CTRF report of a run (``{"reportFormat": "CTRF", "specVersion", "results": {tool, summary, tests,
     environment}}``), valid against the CTRF JSON schema."""
-    from .run import versions
+    from . import versions
 
     name = suite_name(summary, command)
     start, stop = _times(summary)

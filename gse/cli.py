@@ -564,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--foxglove", metavar="[HOST:]PORT", help=FOXGLOVE_HELP)
     _add_common(rp)
     rp.set_defaults(func=_cmd_replay)
-    from .recover import add_parser as _add_recover; _add_recover(sub)
+    from .recover_command import add_parser as _add_recover; _add_recover(sub)
     from .campaign import add_parser as _add_campaign; _add_campaign(sub)
     from replay.standalone import add_parser as _add_simulate; _add_simulate(sub)
     from replay.examples import add_parser as _add_example; _add_example(sub)

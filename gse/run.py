@@ -7,9 +7,7 @@ finished with its index, and the summary says ``interrupted``.
 
 from __future__ import annotations
 
-import importlib.metadata as md
 import json
-import platform
 import signal
 import threading
 import time
@@ -19,23 +17,13 @@ from typing import Callable
 
 from decoders.source import Source
 
+from . import versions
 from .config import StationConfig
 from .outputs import prepare_out_dir, write_json
 from .pipeline import Station
 from .recorder import Recorder
 from .verdict import EXIT_CODES, inconclusive_reasons, judge
 
-
-
-def versions() -> dict[str, str]:
-    """Versions of gse and the libraries that decide how data is decoded and recorded."""
-    out = {"python": platform.python_version()}
-    for name in ("gse", "pymavlink", "python-can", "cantools", "mcap", "numpy", "control"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            out[name] = "unknown"
-    return out
 
 
 def protocol_attachments() -> list[tuple[str, str, bytes]]:
