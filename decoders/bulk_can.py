@@ -36,20 +36,35 @@ from collections import deque
 from itertools import repeat
 from pathlib import Path
 
+import cantools
 import numpy as np
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
-from .can import NODE_MASK, SAMPLE_NAME, count_error_frame, load_database
 from .can_files import FILE_SUFFIXES, READERS, ends_cut, open_reader
 from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus,
                       fast_constructor)
 from .source import CanFrame, Received, Source, SourceError
 from .stats import LinkStats
-from .validate import Limits, Validator, window_us
+from .validate import ATTITUDE, ESTIMATE, GYRO, STATUS, VALUE_REASONS, Limits, Validator, value_reasons, window_us
 
 from numba import njit
 
 _JIT = dict(cache=True, nogil=True)
+
+DBC_PATH = Path(__file__).with_name("gse_payload.dbc")
+NODE_MASK = 0xFF  # low id bits: node id (system_id)
+
+#: DBC message name -> the sample type it carries, for every message the decoder takes (the encoder's table too).
+SAMPLE_TYPES = {"GSE_GYRO": GyroSample, "GSE_ACS_ATTITUDE": AcsAttitude, "GSE_ESTIMATE": OnboardEstimate,
+                "GSE_STATUS": PayloadStatus, "GSE_ACS_STIMULUS": AcsStimulus, "GSE_FILTER_RESET": FilterReset}
+#: DBC message name -> the name of the sample type it carries.
+SAMPLE_NAME = {name: t.__name__ for name, t in SAMPLE_TYPES.items()}
+
+
+@functools.lru_cache(maxsize=8)
+def load_database(path: str | Path = DBC_PATH) -> cantools.database.can.Database:
+    """The payload CAN database (cantools), loaded once per path from the DBC. Treat it as read-only."""
+    return cantools.database.load_file(str(path))
 
 #: payload bytes kept per frame in a FrameBlock beyond the longest DBC message (8-byte gathers need no bounds checks)
 _PAD = 8
@@ -261,15 +276,17 @@ def message_layouts(database=None) -> dict[int, MessageLayout]:
 
 class FrameBlock:
     """``N`` frames as arrays: ``ids`` (int64 arbitration ids), ``extended`` (bool), ``lengths`` (data bytes, int64),
-    ``data`` (``(N, W)`` uint8: the first ``W`` data bytes, zero-padded; ``W`` = longest DBC message + 8)."""
+    ``data`` (``(N, W)`` uint8: the first ``W`` data bytes, zero-padded; ``W`` = longest DBC message + 8),
+    ``error`` (bool: an error frame the bus or a file reported; None: no error frames)."""
 
-    __slots__ = ("ids", "extended", "lengths", "data")
+    __slots__ = ("ids", "extended", "lengths", "data", "error")
 
-    def __init__(self, ids, extended, lengths, data) -> None:
+    def __init__(self, ids, extended, lengths, data, error=None) -> None:
         self.ids = np.asarray(ids, dtype=np.int64)
         self.extended = np.asarray(extended, dtype=bool)
         self.lengths = np.asarray(lengths, dtype=np.int64)
         self.data = np.ascontiguousarray(data, dtype=np.uint8)
+        self.error = np.zeros(self.ids.shape[0], dtype=bool) if error is None else np.asarray(error, dtype=bool)
 
     def __len__(self) -> int:
         return self.ids.shape[0]
@@ -281,40 +298,37 @@ class FrameBlock:
         n = len(frames)
         ids = [f.arbitration_id for f in frames]
         ext = [f.is_extended_id for f in frames]
+        err = [f.is_error_frame for f in frames]
         datas = [f.data for f in frames]
         lengths = list(map(len, datas))
         buf = b"".join(d[:width].ljust(width, b"\0") for d in datas)
         data = np.frombuffer(buf, dtype=np.uint8).reshape(n, width) if n else np.zeros((0, width), np.uint8)
-        return cls(ids, ext, lengths, data)
+        return cls(ids, ext, lengths, data, err)
 
     @staticmethod
     def concat(a: "FrameBlock", b: "FrameBlock") -> "FrameBlock":
         return FrameBlock(np.concatenate([a.ids, b.ids]), np.concatenate([a.extended, b.extended]),
-                          np.concatenate([a.lengths, b.lengths]), np.concatenate([a.data, b.data]))
+                          np.concatenate([a.lengths, b.lengths]), np.concatenate([a.data, b.data]),
+                          np.concatenate([a.error, b.error]))
 
 
-# reason codes of the sequential pass (0 accepted, -1 no sample, -2 validated in Python)
-_REASONS = (None, "non_finite", "quaternion_norm", "covariance_negative", "rate_beyond_full_scale",
-            "time_backwards", "time_jump")
-_NF, _QN, _CN, _FS = 1, 2, 4, 8  # value-check flags; priority NF > QN > CN > FS, as in Validator._check_values
-_KIND_DECODED, _KIND_UNKNOWN, _KIND_MALFORMED = 0, 1, 2
+#: reason codes of a frame's sample: ``validate.VALUE_REASONS`` (0 accepted, 1..4), then the time checks
+_REASONS = VALUE_REASONS + ("time_backwards", "time_jump")
+_BACKWARDS, _JUMP = 5, 6
+_NO_SAMPLE, _IN_PYTHON = -1, -2  # no sample completed; a sample the Validator itself checks
+_KIND_DECODED, _KIND_UNKNOWN, _KIND_MALFORMED, _KIND_ERROR = 0, 1, 2, 3
 
 
 @njit(**_JIT)
-def _sequence_pass(stream, seq, is_est, part0, carry, vflags, has_time, pyval, times,
-                   has_last_seq, last_seq, pend_row, pend_seq,
-                   has_last_t, last_t, pcount, has_pprev, pprev, jmax, has_win, win, reset_after,
-                   gap, inc, res, pair):
-    """``CanDecoder.feed``'s sequential state over the decoded frames of a block, in order: ``seq`` gaps, the
-    estimate's part 0 / part 1 pairing, and ``Validator.check``'s time line (per stream; ``win``: the reorder
-    window in µs a time may lie behind the newest, if ``has_win``). Per-stream state arrays are updated in place;
-    per-frame outputs: ``gap``, ``inc`` (incomplete estimates), ``res`` (-1 no sample, -2 validate in Python,
-    0 accepted, else a reason code), ``pair`` (row of the part 0 of a completed estimate). ``carry`` rows are
-    part 0 frames still pending from the previous block. Returns the clock resets."""
-    resets = 0
+def _pair_pass(stream, seq, is_est, part0, carry, has_last_seq, last_seq, pend_row, pend_seq, gap, inc, pair,
+               done):
+    """The sequence rules over the decoded frames of a block, in order, per stream (one arbitration id): a ``seq``
+    step ``d`` with ``1 < d < 128`` loses ``d - 1`` frames (``gap``); the estimate's part 0 waits for the part 1
+    with the next ``seq`` (``pair``: the part 0's row; an unpaired part counts in ``inc``). ``done``: the frame
+    completes a sample. ``carry`` rows are part 0 frames still pending from the previous block (state only).
+    Per-stream state arrays are updated in place; ``pend_row`` holds each stream's pending part 0 at the end."""
     for i in range(stream.shape[0]):
         s = stream[i]
-        res[i] = -1
         pair[i] = -1
         if carry[i]:
             pend_row[s] = i
@@ -326,8 +340,6 @@ def _sequence_pass(stream, seq, is_est, part0, carry, vflags, has_time, pyval, t
                 gap[i] = g
         has_last_seq[s] = True
         last_seq[s] = q
-        fl = vflags[i]
-        trow = i
         if is_est[i]:
             pr = pend_row[s]
             pend_row[s] = -1
@@ -344,34 +356,34 @@ def _sequence_pass(stream, seq, is_est, part0, carry, vflags, has_time, pyval, t
                 inc[i] = 2
                 continue
             pair[i] = pr
-            fl |= vflags[pr]
-            trow = pr
-        if pyval[i]:
-            res[i] = -2
+        done[i] = True
+
+
+@njit(**_JIT)
+def _time_pass(stream, res, timed, times, has_last_t, last_t, pcount, has_pprev, pprev, jmax, has_win, win,
+               reset_after):
+    """``Validator.check``'s time line over the samples of a block that passed the value checks (``res == 0`` and
+    ``timed``), in order, per stream: ``res`` becomes a time reason where the time is refused. ``win``: the reorder
+    window in µs a time may lie behind the newest, if ``has_win``. Returns the clock resets."""
+    resets = 0
+    for i in range(stream.shape[0]):
+        if res[i] != 0 or not timed[i]:
             continue
-        if fl:
-            res[i] = 1 if fl & 1 else (2 if fl & 2 else (3 if fl & 4 else 4))
-            continue
-        if not has_time[i]:
-            res[i] = 0
-            continue
-        t = times[trow]
+        s = stream[i]
+        t = times[i]
         if not has_last_t[s]:
             has_last_t[s] = True
             last_t[s] = t
-            res[i] = 0
             continue
         lt = last_t[s]
         if t > lt and t - lt <= jmax:
             last_t[s] = t
             has_pprev[s] = False
             pcount[s] = 0
-            res[i] = 0
             continue
         if t <= lt and has_win and lt - t <= win:  # behind the newest, within the reorder window: passed on
             has_pprev[s] = False
             pcount[s] = 0
-            res[i] = 0
             continue
         res[i] = 5 if t <= lt else 6
         if has_pprev[s] and t > pprev[s] and t - pprev[s] <= jmax:
@@ -390,37 +402,20 @@ def _sequence_pass(stream, seq, is_est, part0, carry, vflags, has_time, pyval, t
     return resets
 
 
-def _all_finite(cols) -> np.ndarray:
-    ok = np.isfinite(cols[0])
-    for c in cols[1:]:
-        ok &= np.isfinite(c)
-    return ok
-
-
-def _qnorm_bad(c, tol: float) -> np.ndarray:
-    """``not (| |q| - 1 | <= tol)`` with Validator's operation order (q1² + q2² + q3² + q4², sqrt)."""
-    q1, q2, q3, q4 = c["q1"], c["q2"], c["q3"], c["q4"]
-    with np.errstate(invalid="ignore", over="ignore"):
-        return ~(np.abs(np.sqrt(q1 * q1 + q2 * q2 + q3 * q3 + q4 * q4) - 1.0) <= tol)
-
-
 _QUAT = ("q1", "q2", "q3", "q4")
 _COV3 = tuple(f"cov_{i}" for i in range(6))
 _COV6 = tuple(f"cov_{i}" for i in range(21))
-_DIAG3 = ("cov_0", "cov_3", "cov_5")
-_DIAG6 = ("cov_0", "cov_6", "cov_11", "cov_15", "cov_18", "cov_20")
 _BIAS = ("bias_x", "bias_y", "bias_z")
 _RATES = ("rate_0", "rate_1", "rate_2", "rate_3")
-_EST_PART0 = _QUAT + _BIAS + _COV6[:6]  # the estimate's checked fields in part 0 (cov 6..20: part 1)
 
-#: message -> (float fields Validator checks, has time_us); the estimate's fields are split by its parts at run time
+#: message -> (``validate`` value-row kind and the row's fields in ``validate.value_row``'s order, has time_us)
 _CHECKED = {
-    "GSE_GYRO": (_RATES + ("temperature_c",), True),
-    "GSE_ACS_ATTITUDE": (_QUAT + _COV3, True),
-    "GSE_ESTIMATE": (_QUAT + _BIAS + _COV6, True),
-    "GSE_STATUS": (("cpu_load",), True),
-    "GSE_ACS_STIMULUS": (_QUAT + _COV3, False),
-    "GSE_FILTER_RESET": ((), False),
+    "GSE_GYRO": (GYRO, _RATES + ("temperature_c",), True),
+    "GSE_ACS_ATTITUDE": (ATTITUDE, _QUAT + _COV3, True),
+    "GSE_ESTIMATE": (ESTIMATE, _QUAT + _BIAS + _COV6, True),
+    "GSE_STATUS": (STATUS, ("cpu_load",), True),
+    "GSE_ACS_STIMULUS": (ATTITUDE, _QUAT + _COV3, False),
+    "GSE_FILTER_RESET": (None, (), False),
 }
 
 _Frame = fast_constructor(CanFrame)
@@ -441,8 +436,8 @@ def _fill(cls, n: int, *columns) -> list:
 
 
 def _build(name: str, get, nodes: list) -> list:
-    """Samples of message ``name`` from columns: ``get(signal)`` is that signal's values (a list, one per sample),
-    fields as ``decoders.can`` maps the signals."""
+    """Samples of message ``name`` from columns: ``get(signal)`` is that signal's values (a list, one per sample);
+    the signals map to the sample's fields as the encoder (``decoders.can``) maps the fields to signals."""
     n = len(nodes)
     if name == "GSE_GYRO":
         return _fill(GyroSample, n, nodes, get("time_us"), get("counter"), zip(*map(get, _RATES)), get("status"),
@@ -463,7 +458,7 @@ def _build(name: str, get, nodes: list) -> list:
 
 
 class _MsgType:
-    """One decoded message type of the bulk decoder: layout, sample type name, whether checks run vectorised."""
+    """One decoded message type of the decoder: layout, sample type name, whether checks run on columns."""
 
     def __init__(self, index: int, message) -> None:
         self.index = index
@@ -472,54 +467,14 @@ class _MsgType:
         self.length = message.length
         self.type_name = SAMPLE_NAME[message.name]
         self.is_est = message.name == "GSE_ESTIMATE"
-        fields, self.has_time = _CHECKED[message.name]
+        self.value_kind, self.fields, self.has_time = _CHECKED[message.name]
         cols, _, _ = self.layout.decode(np.zeros((1, self.length), dtype=np.uint8))
         if cols["seq"].dtype.kind not in "iu" or (self.is_est and cols["part"].dtype.kind not in "iu"):
             raise NotImplementedError(f"{self.name}: seq/part are not integer signals")
-        # vectorised checks need float64 values, a uint64 time and (estimate) our DBC's split of the fields
-        # between the parts; any other layout is checked by the Validator itself
-        self.fast = all(cols[f].dtype == np.float64 for f in fields) and (
+        # checks on columns need float64 values and a uint64 time; any other layout (another DBC) is checked by
+        # the Validator itself, sample by sample (the same rules)
+        self.fast = all(cols[f].dtype == np.float64 for f in self.fields) and (
             not self.has_time or cols["time_us"].dtype == np.uint64)
-        if self.is_est:
-            part_of = {s.name: s.multiplexer_ids for s in message.signals if s.multiplexer_signal == "part"}
-            self.fast &= all(part_of.get(f) == [0] for f in _EST_PART0 + ("time_us",)) and all(
-                part_of.get(f) == [1] for f in _COV6[6:])
-
-    def flags(self, c: dict, limits: Limits, rows0=None) -> np.ndarray:
-        """Value-check flags (NF, QN, CN, FS bits) per row of columns ``c``; for the estimate, per part
-        (``rows0``: part 0 rows)."""
-        n = c["seq"].shape[0]
-        f = np.zeros(n, dtype=np.int64)
-        if not self.fast:
-            return f
-        name = self.name
-        if name == "GSE_GYRO":
-            nf = ~_all_finite([c[k] for k in _RATES + ("temperature_c",)])
-            a = [np.abs(c[k]) for k in _RATES]
-            fs = limits.gyro_full_scale_rad_s * (1.0 + 1e-6)
-            with np.errstate(invalid="ignore"):
-                beyond = np.maximum(np.maximum(a[0], a[1]), np.maximum(a[2], a[3])) > fs
-            f |= np.where(nf, _NF, np.where(beyond, _FS, 0))
-        elif name in ("GSE_ACS_ATTITUDE", "GSE_ACS_STIMULUS"):
-            nf = ~_all_finite([c[k] for k in _QUAT + _COV3])
-            cn = np.zeros(n, dtype=bool)
-            for k in _DIAG3:
-                cn |= c[k] < 0.0
-            f |= np.where(nf, _NF, 0) | np.where(_qnorm_bad(c, limits.quaternion_norm_tol), _QN, 0) \
-                | np.where(cn, _CN, 0)
-        elif name == "GSE_ESTIMATE":  # part 0: q, bias, cov 0..5; part 1: cov 6..20 (combined in the pass)
-            nf0 = ~_all_finite([c[k] for k in _EST_PART0])
-            nf1 = ~_all_finite([c[k] for k in _COV6[6:]])
-            cn0 = c["cov_0"] < 0.0
-            cn1 = np.zeros(n, dtype=bool)
-            for k in _DIAG6[1:]:
-                cn1 |= c[k] < 0.0
-            qn = _qnorm_bad(c, limits.quaternion_norm_tol)
-            f |= np.where(rows0, np.where(nf0, _NF, 0) | np.where(qn, _QN, 0) | np.where(cn0, _CN, 0),
-                          np.where(nf1, _NF, 0) | np.where(cn1, _CN, 0))
-        elif name == "GSE_STATUS":
-            f |= np.where(np.isfinite(c["cpu_load"]), 0, _NF)
-        return f
 
 
 def _time_limit(limits: Limits) -> int:
@@ -532,11 +487,20 @@ def _time_limit(limits: Limits) -> int:
     return int(math.floor(j))
 
 
+def count_error_frame(st: LinkStats, frame: CanFrame) -> None:
+    """An error frame fed to the decoder: one CRC failure (the bus's own frame check failed), its bytes skipped."""
+    n = len(frame.data)
+    st.bytes_in += n
+    st.bytes_skipped += n
+    st.crc_failures += 1
+
+
 class BlockResult:
-    """What ``BulkCanDecoder.decode`` found in one block, per frame (lists of Python values).
+    """What ``CanDecoder.decode`` found in one block, per frame (lists of Python values).
 
     ``samples[j]``: the sample frame ``j`` completed, or None. ``apply(stats, j)`` adds frame ``j``'s counts to
-    ``stats`` as ``CanDecoder.feed`` does; ``apply_all(stats)`` all frames at once (same result).
+    ``stats`` (so a source hands out items one at a time with the statistics of that moment); ``apply_all(stats)``
+    all frames at once (same result).
     """
 
     __slots__ = ("samples", "length", "kind", "gap", "inc", "res", "tname", "key", "rej", "_arrays")
@@ -549,15 +513,17 @@ class BlockResult:
         return len(self.samples)
 
     def apply(self, st: LinkStats, j: int) -> None:
-        """Frame ``j``'s counts, in ``CanDecoder.feed``'s order."""
+        """Frame ``j``'s counts."""
         n = self.length[j]
         st.bytes_in += n
         k = self.kind[j]
         if k:
             if k == _KIND_UNKNOWN:
                 st.unknown_ids += 1
-            else:
+            elif k == _KIND_MALFORMED:
                 st.malformed += 1
+            else:
+                st.crc_failures += 1
             st.bytes_skipped += n
             return
         st.frames_in += 1
@@ -589,6 +555,7 @@ class BlockResult:
         st.bytes_decoded += int(length[dec].sum())
         st.unknown_ids += int((kind == _KIND_UNKNOWN).sum())
         st.malformed += int((kind == _KIND_MALFORMED).sum())
+        st.crc_failures += int((kind == _KIND_ERROR).sum())
         st.bytes_skipped += int(length[~dec].sum())
         for j in np.flatnonzero((gap != 0) | (inc != 0) | (res > 0)).tolist():  # in frame order: key order kept
             g = self.gap[j]
@@ -610,9 +577,20 @@ class BlockResult:
 
 
 class BulkCanDecoder:
-    """``CanDecoder`` a block at a time: same samples, same ``stats``, same validator state. Never raises on frame
-    content. ``decode(block)`` advances the decoder and returns a ``BlockResult`` (counts not yet applied);
-    ``feed_many(frames)`` is ``[feed(f) for f in frames]`` with the counts applied; ``flush()`` at the end."""
+    """The CAN decoder: frames -> validated samples, with ``stats`` (docs/protocol-can.md, Accounting). Never raises
+    on frame content. Every rule runs a block of frames at a time — a file's block, the frames a bus had queued, or
+    a single frame:
+
+    - ``decode(block)`` advances the decoder over a ``FrameBlock`` and returns a ``BlockResult`` (counts not yet
+      applied, so a source can apply them item by item);
+    - ``feed_many(frames)`` gives one sample list per frame, counts applied; ``feed(frame)`` is a block of one;
+    - ``flush()`` at the end of a stream: estimates still waiting for their part 1 count as incomplete.
+
+    Signals are decoded per message type as numpy columns (``MessageLayout``, from cantools' layouts of the DBC),
+    the ``seq`` gaps and the estimate's pairing are one compiled pass (``_pair_pass``), the value checks
+    ``decoders.validate.value_reasons`` on the sample rows, and the validator's time line a second compiled pass
+    (``_time_pass``) on the validator's own state.
+    """
 
     def __init__(self, limits: Limits | None = None, *, database=None) -> None:
         self.db = database or load_database()
@@ -625,6 +603,7 @@ class BulkCanDecoder:
         self._base_type = np.array([self._base[b] for b in sorted(self._base)], dtype=np.int64)
         self._type_len = np.array([t.length for t in self._types], dtype=np.int64)
         self._tnames = np.array([t.type_name for t in self._types] + [None], dtype=object)
+        self._is_est_t = np.array([t.is_est for t in self._types], dtype=bool)
         self.width = max([t.length for t in self._types], default=0) + _PAD
         self._jmax = np.uint64(_time_limit(self.validator.limits))
         w = window_us(self.validator.limits)
@@ -671,24 +650,23 @@ class BulkCanDecoder:
         n = len(block)
         ids, lengths = block.ids, block.lengths
         if block.data.shape[1] < self.width:
-            block = FrameBlock(ids, block.extended, lengths, _padded(block.data, self.width - _PAD))
-        # unknown: a standard id, or a base not in the DBC; malformed: a length other than the DBC's
+            block = FrameBlock(ids, block.extended, lengths, _padded(block.data, self.width - _PAD), block.error)
+        # error frame; unknown: a standard id, or a base not in the DBC; malformed: a length other than the DBC's
         base = ids & ~NODE_MASK
         if len(self._bases):
             pos = np.minimum(np.searchsorted(self._bases, base), len(self._bases) - 1)
-            known = block.extended & (ids >= 0) & (self._bases[pos] == base)
+            known = block.extended & (ids >= 0) & (self._bases[pos] == base) & ~block.error
             tidx = np.where(known, self._base_type[pos], -1)
             len_ok = known & (lengths == self._type_len[np.maximum(tidx, 0)])
         else:
             known = len_ok = np.zeros(n, dtype=bool)
             tidx = np.full(n, -1, dtype=np.int64)
-        kind = np.where(known, np.where(len_ok, _KIND_DECODED, _KIND_MALFORMED), _KIND_UNKNOWN).astype(np.int8)
+        kind = np.where(known, np.where(len_ok, _KIND_DECODED, _KIND_MALFORMED),
+                        np.where(block.error, _KIND_ERROR, _KIND_UNKNOWN)).astype(np.int8)
 
-        # signals per message type; per-frame arrays for the sequential pass
+        # signals per message type (multiplexer values the DBC does not define: malformed)
         seq = np.zeros(n, dtype=np.int64)
         part0 = np.zeros(n, dtype=bool)
-        vflags = np.zeros(n, dtype=np.int64)
-        times = np.zeros(n, dtype=np.uint64)
         decoded_cols: dict[int, tuple] = {}
         for t in self._types:
             rows = np.flatnonzero(len_ok & (tidx == t.index))
@@ -705,70 +683,91 @@ class BulkCanDecoder:
                 continue
             seq[rows] = cols["seq"].astype(np.int64)
             if t.is_est:
-                p0 = cols["part"] == 0
-                part0[rows] = p0
-            else:
-                p0 = None
-            vflags[rows] = t.flags(cols, self.validator.limits, p0)
-            if t.has_time and t.fast:
-                times[rows] = cols["time_us"]
+                part0[rows] = cols["part"] == 0
             decoded_cols[t.index] = (rows, cols, present)
         kind[:ncarry] = _KIND_DECODED  # carried frames decoded before
         dec = np.flatnonzero(kind == _KIND_DECODED)
 
-        # the sequential pass over the decoded frames, in order
+        # the sequence rules over the decoded frames, in order
         m = dec.size
         stream = self._streams_of(ids[dec]) if m else np.zeros(0, dtype=np.int64)
-        is_est_t = np.array([t.is_est for t in self._types], dtype=bool)
-        has_time_t = np.array([t.has_time for t in self._types], dtype=bool)
-        pyval_t = np.array([not t.fast for t in self._types], dtype=bool)
-        td = tidx[dec] if m else np.zeros(0, dtype=np.int64)
+        td = tidx[dec]
         S = len(self._skey)
-        has_last_t, last_t, pcount, has_pprev, pprev = self._load_validator(S)
         pend_row = np.full(S, -1, dtype=np.int64)
         gap = np.zeros(m, dtype=np.int64)
         inc = np.zeros(m, dtype=np.int8)
-        res = np.full(m, -1, dtype=np.int8)
         pair = np.full(m, -1, dtype=np.int64)
+        done = np.zeros(m, dtype=bool)
         carry_mask = np.zeros(m, dtype=bool)
         carry_mask[:ncarry] = True  # the carried rows are the first decoded rows
         if m:
-            resets = _sequence_pass(stream, seq[dec], is_est_t[td], part0[dec], carry_mask, vflags[dec],
-                                    has_time_t[td], pyval_t[td], times[dec], self._has_last_seq, self._last_seq,
-                                    pend_row, self._pend_seq, has_last_t, last_t, pcount, has_pprev, pprev,
-                                    self._jmax, self._has_win, self._win, self._reset_after, gap, inc, res,
-                                    pair)
-            self.validator.clock_resets += int(resets)
-        self._store_validator(has_last_t, last_t, pcount, has_pprev, pprev)
+            _pair_pass(stream, seq[dec], self._is_est_t[td], part0[dec], carry_mask, self._has_last_seq,
+                       self._last_seq, pend_row, self._pend_seq, gap, inc, pair, done)
         for s in np.flatnonzero(pend_row >= 0).tolist():  # part 0 still pending: carried into the next block
             r = int(dec[pend_row[s]])
-            arb = int(ids[r])
-            self._carry[s] = (arb, block.data[r, :lengths[r]].tobytes())
+            self._carry[s] = (int(ids[r]), block.data[r, :lengths[r]].tobytes())
 
-        # samples of the accepted (and Python-validated) frames; rejection records
-        samples: list = [None] * n
-        rej: list = [None] * n
-        res_f = np.full(n, -1, dtype=np.int8)
-        res_f[dec] = res
+        # the samples' fields (an estimate's from both parts), value checks, then the time line
+        res_f = np.full(n, _NO_SAMPLE, dtype=np.int8)
         pair_f = np.full(n, -1, dtype=np.int64)
         pair_f[dec] = np.where(pair >= 0, dec[np.maximum(pair, 0)], -1)
-        check = self.validator.check
+        done_f = np.zeros(n, dtype=bool)
+        done_f[dec] = done
+        times = np.zeros(n, dtype=np.uint64)
+        timed = np.zeros(n, dtype=bool)
+        lim = self.validator.limits
+        getters: dict[int, tuple] = {}
         for t in self._types:
             got = decoded_cols.get(t.index)
             if got is None:
                 continue
             rows, cols, present = got
-            r = res_f[rows]
+            live = rows[done_f[rows]]
+            if not live.size:
+                continue
+            get = self._getter(t, rows, cols, present, live, pair_f)
+            getters[t.index] = (live, get)
+            if not t.fast:
+                res_f[live] = _IN_PYTHON
+                continue
+            if t.value_kind is None:
+                res_f[live] = 0
+            else:
+                values = np.empty((live.size, len(t.fields)), dtype=np.float64)
+                for c, name in enumerate(t.fields):
+                    values[:, c] = get(name)
+                res_f[live] = value_reasons(t.value_kind, values, lim.gyro_full_scale_rad_s, lim.quaternion_norm_tol)
+            if t.has_time:
+                times[live] = get("time_us")
+                timed[live] = True
+        if m:
+            has_last_t, last_t, pcount, has_pprev, pprev = self._load_validator(S)
+            res = res_f[dec]
+            resets = _time_pass(stream, res, timed[dec], times[dec], has_last_t, last_t, pcount, has_pprev, pprev,
+                                self._jmax, self._has_win, self._win, self._reset_after)
+            res_f[dec] = res
+            self.validator.clock_resets += int(resets)
+            self._store_validator(has_last_t, last_t, pcount, has_pprev, pprev)
+
+        # sample objects of the accepted frames (and of those the Validator checks); rejection records
+        samples: list = [None] * n
+        rej: list = [None] * n
+        check = self.validator.check
+        for t in self._types:
+            if t.index not in getters:
+                continue
+            live, get = getters[t.index]
+            r = res_f[live]
             tname = t.type_name
-            live = rows[(r == 0) | (r == -2)]  # sample objects only for these
-            if live.size:
-                get = self._getter(t, rows, cols, present, live, pair_f)
-                built = _build(t.name, get, (ids[live] & NODE_MASK).tolist())
+            ok = live[(r == 0) | (r == _IN_PYTHON)]
+            if ok.size:
+                sub = np.searchsorted(live, ok)
+                built = _build(t.name, lambda name: get(name, sub).tolist(), (ids[ok] & NODE_MASK).tolist())
                 if t.fast:
-                    for j, smp in zip(live.tolist(), built):
+                    for j, smp in zip(ok.tolist(), built):
                         samples[j] = smp
                 else:  # checked by the Validator itself, in frame order (its streams are independent)
-                    for j, smp in zip(live.tolist(), built):
+                    for j, smp in zip(ok.tolist(), built):
                         reason = check(smp)
                         if reason is None:
                             res_f[j] = 0
@@ -776,10 +775,10 @@ class BulkCanDecoder:
                         else:
                             res_f[j] = _REASONS.index(reason)
                             rej[j] = (tname, smp.system_id, getattr(smp, "time_us", None), reason)
-            bad = rows[r > 0]
-            if bad.size:  # rejected by the pass: the record only
-                get = self._getter(t, rows, cols, present, bad, pair_f)
-                tl = get("time_us") if t.has_time else repeat(None)
+            bad = live[r > 0]
+            if bad.size:  # rejected on the columns: the record only
+                sub = np.searchsorted(live, bad)
+                tl = get("time_us", sub).tolist() if t.has_time else repeat(None)
                 for j, node, tu, code in zip(bad.tolist(), (ids[bad] & NODE_MASK).tolist(), tl,
                                              res_f[bad].tolist()):
                     rej[j] = (tname, node, tu, _REASONS[code])
@@ -801,15 +800,19 @@ class BulkCanDecoder:
 
     @staticmethod
     def _getter(t, rows, cols, present, subset, pair_f):
-        """``get(signal) -> list`` of values for the frames ``subset`` of type ``t`` (an estimate: each signal from
-        part 0 where part 0 has it, else from part 1, as ``CanDecoder`` merges the two parts' signals)."""
+        """``get(signal, sub=None)``: that signal's values (numpy) for the frames ``subset`` of type ``t`` (or for
+        the positions ``sub`` of it); an estimate takes each signal from its part 0 where part 0 has it, else
+        from its part 1 (the two parts' signals merged)."""
         where = np.searchsorted(rows, subset)  # position of each frame in the type's columns
-        if not t.is_est:
-            return lambda name: cols[name][where].tolist()
-        where0 = np.searchsorted(rows, pair_f[subset])
+        where0 = np.searchsorted(rows, pair_f[subset]) if t.is_est else None
 
-        def get(name):
-            return np.where(present[name][where0], cols[name][where0], cols[name][where]).tolist()
+        def get(name, sub=None):
+            w = where if sub is None else where[sub]
+            col = cols[name]
+            if where0 is None:
+                return col[w]
+            w0 = where0 if sub is None else where0[sub]
+            return np.where(present[name][w0], col[w0], col[w])
 
         return get
 
@@ -850,10 +853,15 @@ class BulkCanDecoder:
                 v._pending.pop(key, None)  # noqa: SLF001
 
     def feed_many(self, frames) -> list[list]:
-        """``[CanDecoder.feed(f) for f in frames]`` (one sample list per frame); ``stats`` updated."""
+        """The samples each of ``frames`` (``CanFrame``, in arrival order) completed, one list per frame (0 or 1
+        sample); ``stats`` updated."""
         result = self.decode(FrameBlock.from_frames(frames, self.width))
         result.apply_all(self.stats)
         return [[s] if s is not None else [] for s in result.samples]
+
+    def feed(self, frame: CanFrame, rx_time_ns: int = 0) -> list:
+        """One frame (a block of one); returns the samples it completed (0 or 1). ``rx_time_ns`` is unused."""
+        return self.feed_many([frame])[0]
 
     def flush(self) -> list:
         """End of stream: estimates still waiting for their second part are counted as incomplete."""
@@ -863,22 +871,8 @@ class BulkCanDecoder:
         return []
 
 
-def supports(database=None) -> bool:
-    """True if the bulk decoder can decode ``database`` (default: the payload DBC, answered once)."""
-    return _supports_default() if database is None else _supports(database)
-
-
-def _supports(database) -> bool:
-    try:
-        BulkCanDecoder(database=database)
-    except NotImplementedError:  # a float of another width than 16/32/64, non-integer seq/part
-        return False
-    return True
-
-
-@functools.lru_cache(maxsize=1)
-def _supports_default() -> bool:
-    return _supports(None)
+#: The CAN decoder under its per-frame name (``feed``: a block of one frame).
+CanDecoder = BulkCanDecoder
 
 
 # ================================================================================================================

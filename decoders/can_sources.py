@@ -7,8 +7,9 @@ Specs (``open_can_source``):
   further keyword arguments go to ``can.Bus`` (``data_bitrate=...``). A bus source can ``send`` (the uplink, or a
   simulated payload on the other end of the same bus). ``rx_time_ns`` is the interface's receive time stamp
   when it is wall-clock time (within a day of the host clock), else the host clock at ``read``.
-- ``path.log`` / ``path.asc`` / ``path.blf`` (optionally prefixed ``can:``) — a recorded file, read with
-  python-can's readers; ``rx_time_ns`` is the file's time stamp (``.asc``: the header date plus the offset).
+- ``path.log`` / ``path.asc`` / ``path.blf`` (optionally prefixed ``can:``) — a recorded file
+  (``bulk_can.BulkCanFileSource``, also named ``CanFileSource`` here); ``rx_time_ns`` is the file's time stamp
+  (``.asc``: the header date plus the offset).
 
 Error frames reported by a bus or file are items like any frame (``CanFrame.is_error_frame``, so the station records
 them on ``/raw/can``) and the decoder counts them as ``crc_failures`` (the bus's own frame check failed); remote
@@ -17,17 +18,19 @@ frames count as ``malformed`` (the payload protocol uses none) and are skipped.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
 import can
 
-from .can import CanDecoder
-from .can_files import FILE_SUFFIXES, READERS, WRITERS, ends_cut, open_reader
+from .bulk_can import BLOCK_FRAMES, BulkCanDecoder, BulkCanFileSource, FrameBlock
+from .can_files import FILE_SUFFIXES, WRITERS
 from .source import CanFrame, Received, Source, SourceError
 
 _DAY_NS = 86_400 * 10**9
+
+#: A recorded CAN file (``.log``, ``.asc``, ``.blf``) as a source: the one file source, read a block at a time.
+CanFileSource = BulkCanFileSource
 
 
 def to_message(frame: CanFrame, rx_time_ns: int | None = None) -> can.Message:
@@ -44,57 +47,80 @@ def from_message(msg: can.Message) -> CanFrame:
                     msg.is_error_frame)
 
 
-class _CanSource(Source):
+class CanBusSource(Source):
+    """A live python-can bus. ``read`` blocks up to ``timeout`` s; ``send`` puts a frame on the same bus.
+
+    When a frame arrives, every frame already queued behind it is taken too (``recv(timeout=0)``, up to
+    ``max_block``) and decoded as one block; ``read`` then hands the items out one at a time, each with the
+    statistics of its moment."""
+
     transport = "can"
 
-    def __init__(self, limits=None) -> None:
+    def __init__(self, bus: can.BusABC, limits=None, name: str = "", *, max_block: int = BLOCK_FRAMES) -> None:
         super().__init__()
-        self.decoder = CanDecoder(limits)
+        self.decoder = BulkCanDecoder(limits)
         self.stats = self.decoder.stats
-
-    def _decode(self, msg: can.Message, rx_time_ns: int) -> Received | None:
-        """Feed one python-can message; ``None`` for a remote frame (counted, not decoded)."""
-        if msg.is_remote_frame and not msg.is_error_frame:
-            self.stats.malformed += 1
-            return None
-        frame = from_message(msg)
-        return Received(rx_time_ns, "can", frame, self.decoder.feed(frame, rx_time_ns))
-
-
-class CanBusSource(_CanSource):
-    """A live python-can bus. ``read`` blocks up to ``timeout`` s; ``send`` puts a frame on the same bus."""
-
-    def __init__(self, bus: can.BusABC, limits=None, name: str = "") -> None:
-        super().__init__(limits)
         self.bus = bus
         self.name = name
+        self.max_block = max(1, int(max_block))
+        self._queue: list = []  # (rx_time_ns, frame or None for a remote frame) of the block, in order
+        self._pos = 0
+        self._j = 0  # the next frame of the decoded block
+        self._result = None
 
     def read(self, timeout: float | None = None) -> Received | None:
+        while not self._stopped:
+            if self._pos < len(self._queue):
+                rx, frame = self._queue[self._pos]
+                self._pos += 1
+                if frame is None:  # a remote frame: counted, not decoded
+                    self.stats.malformed += 1
+                    continue
+                j = self._j
+                self._j = j + 1
+                self._result.apply(self.stats, j)
+                smp = self._result.samples[j]
+                return Received(rx, "can", frame, [] if smp is None else [smp])
+            if not self._receive(timeout):
+                return None
+        return None
+
+    def _recv(self, wait: float):
+        try:
+            return self.bus.recv(wait)
+        except (can.CanError, OSError, ValueError) as e:
+            if self._stopped:
+                return None
+            raise SourceError(f"CAN bus {self.name}: read failed: {e}") from None
+
+    def _receive(self, timeout: float | None) -> bool:
+        """Wait up to ``timeout`` for a frame, take every frame queued behind it, decode them as one block."""
         deadline = None if timeout is None else time.monotonic() + timeout
         first = True
-        while not self._stopped:
+        msg = None
+        while msg is None:
+            if self._stopped:
+                return False
             wait = 0.2 if deadline is None else min(0.2, deadline - time.monotonic())
             if wait < 0:
                 if not first:
-                    return None
+                    return False
                 wait = 0.0  # timeout=0 still takes a frame that is already waiting
             first = False
-            try:
-                msg = self.bus.recv(wait)
-            except (can.CanError, OSError, ValueError) as e:
-                if self._stopped:
-                    return None
-                raise SourceError(f"CAN bus {self.name}: read failed: {e}") from None
-            if msg is None:
-                continue
+            msg = self._recv(wait)
+        queue = []
+        while msg is not None:
             now = time.time_ns()
             rx = int(msg.timestamp * 1e9) if msg.timestamp else now
             if abs(rx - now) > _DAY_NS:  # an interface clock that is not the host's wall clock
                 rx = now
-            item = self._decode(msg, rx)
-            if item is not None:
-                return item
-        return None
+            remote = msg.is_remote_frame and not msg.is_error_frame
+            queue.append((rx, None if remote else from_message(msg)))
+            msg = self._recv(0.0) if len(queue) < self.max_block and not self._stopped else None
+        frames = [f for _, f in queue if f is not None]
+        self._result = self.decoder.decode(FrameBlock.from_frames(frames, self.decoder.width))
+        self._queue, self._pos, self._j = queue, 0, 0
+        return True
 
     def send(self, frame: CanFrame, timeout: float | None = 1.0) -> None:
         """Transmit ``frame`` (uplink: stimulus, reset; or a simulated payload's downlink)."""
@@ -107,65 +133,6 @@ class CanBusSource(_CanSource):
         if not getattr(self, "_closed", False):
             self._closed = True
             self.bus.shutdown()
-        super().close()
-
-
-class CanFileSource(_CanSource):
-    """A recorded CAN file (``.log``, ``.asc``, ``.blf``); iteration ends at the end of the file.
-
-    A file that stops parsing part way (truncated, corrupt record) ends there: ``error`` holds the reason and
-    ``stats.malformed`` counts it once. At the end ``truncated`` says whether the file was not read whole: it
-    stopped at an ``error``, or it ends in the middle of a record (``ends_cut``).
-    """
-
-    is_file = True
-
-    def __init__(self, path: str | Path, limits=None) -> None:
-        super().__init__(limits)
-        self.path = Path(path)
-        suffix = self.path.suffix.lower()
-        if suffix not in READERS:
-            raise SourceError(f"{path}: not a CAN log (expected {', '.join(FILE_SUFFIXES)})")
-        if not self.path.is_file():
-            raise SourceError(f"{path}: no such file")
-        try:
-            self._reader = open_reader(self.path)
-            self._it = iter(self._reader)
-        except Exception as e:  # noqa: BLE001 - python-can raises many kinds on a bad header
-            raise SourceError(f"{path}: cannot read CAN log: {e}") from None
-        self.error: str | None = None
-        self.truncated = False
-
-    def read(self, timeout: float | None = None) -> Received | None:
-        while not self._stopped:
-            try:
-                msg = next(self._it)
-            except StopIteration:
-                self._finish()
-                return None
-            except Exception as e:  # noqa: BLE001 - a corrupt or truncated record ends the file
-                self.error = f"{self.path}: {type(e).__name__}: {e}"
-                self.stats.malformed += 1
-                self._finish()
-                return None
-            ts = msg.timestamp
-            if not (isinstance(ts, (int, float)) and math.isfinite(ts) and abs(ts) < 1e11):
-                self.stats.malformed += 1  # a record whose time stamp is not a time: counted, skipped
-                continue
-            item = self._decode(msg, int(round(ts * 1e9)))
-            if item is not None:
-                return item
-        return None
-
-    def _finish(self) -> None:
-        self.truncated = self.error is not None or ends_cut(self.path, self._reader)
-        self.decoder.flush()
-        self.close()
-
-    def close(self) -> None:
-        if not getattr(self, "_closed", False):
-            self._closed = True
-            self._reader.stop()
         super().close()
 
 
@@ -211,12 +178,7 @@ def open_can_source(spec: str, *, limits=None, **kw) -> Source:
         path = _strip_scheme(spec)
         if kw:
             raise SourceError(f"{path}: unexpected options for a CAN file: {', '.join(sorted(kw))}")
-        if path.lower().endswith(".log"):  # CanFileSource's bulk twin: same items and stats (test_bulk_can.py)
-            from .bulk_can import BulkCanFileSource, supports
-
-            if supports():  # the bulk decoder takes the payload DBC (else the reference reads it)
-                return BulkCanFileSource(path, limits)
-        return CanFileSource(path, limits)
+        return BulkCanFileSource(path, limits)
     if spec[:4].lower() != "can:":
         raise SourceError(f"bad CAN spec {spec!r}: expected can:<interface>:<channel> or a .log/.asc/.blf file")
     return CanBusSource(open_can_bus(spec, **kw), limits, name=spec)

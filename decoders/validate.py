@@ -60,8 +60,8 @@ def window_us(limits: Limits) -> int:
 def value_reason(kind, row, full_scale_rad_s, quaternion_norm_tol):
     """The value checks of one sample as a row of its float fields (``kind``: GYRO rates(4) + temperature;
     ATTITUDE q(4) + cov(6); ESTIMATE q(4) + bias(3) + cov(21); STATUS cpu_load): 0 if acceptable, else the
-    ``VALUE_REASONS`` code. The one implementation of the rule: ``Validator`` calls it per sample and the block
-    station's kernel per row."""
+    ``VALUE_REASONS`` code. The one implementation of the rule: ``Validator`` calls it per sample, the CAN
+    decoder per block (``value_reasons``) and the block station's kernel per row."""
     n = 5 if kind == GYRO else 10 if kind == ATTITUDE else 28 if kind == ESTIMATE else 1
     for j in range(n):
         if not math.isfinite(row[j]):
@@ -85,6 +85,16 @@ def value_reason(kind, row, full_scale_rad_s, quaternion_norm_tol):
             if row[7 + j] < 0.0:
                 return 4
     return 0
+
+
+@njit(cache=True)
+def value_reasons(kind, rows, full_scale_rad_s, quaternion_norm_tol):
+    """``value_reason`` of every row of ``rows`` (an ``(N, fields)`` float64 array of samples of one ``kind``), as
+    int8 codes: the same rule, a block of samples at a time (the CAN decoder's columns)."""
+    out = np.zeros(rows.shape[0], dtype=np.int8)
+    for i in range(rows.shape[0]):
+        out[i] = value_reason(kind, rows[i], full_scale_rad_s, quaternion_norm_tol)
+    return out
 
 
 def value_row(s) -> tuple[int, tuple] | None:

@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import struct
+from pathlib import Path
 
 from decoders.can import CanEncoder
 from decoders.samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.source import CanFrame, Received, Source
 
 COV6 = tuple(1e-6 if i in (0, 6, 11, 15, 18, 20) else 1.234e-9 * (i + 1) for i in range(21))
 
@@ -62,3 +64,167 @@ def downlink(n_steps: int, system_id: int = 1, t0: int = 1_000_000) -> list:
 def encode_all(samples, system_id=None) -> list:
     enc = CanEncoder(system_id)
     return [f for s in samples for f in enc.encode(s)]
+
+
+# --- the oracles: cantools per frame, python-can's readers ---------------------------------------------------------
+#
+# The package has one CAN decoder (decoders.bulk_can.BulkCanDecoder, a block at a time) and one file source
+# (BulkCanFileSource). The tests compare them with these: every frame decoded by cantools' ``Message.decode`` on
+# its own, the accounting rules of docs/protocol-can.md written out frame by frame, the Validator's checks; files
+# read by python-can's readers message by message.
+
+def _cov(d, n):
+    return tuple(d[f"cov_{i}"] for i in range(n))
+
+
+def _quat(d):
+    return (d["q1"], d["q2"], d["q3"], d["q4"])
+
+
+_FROM_SIGNALS = {
+    "GSE_GYRO": lambda n, d: GyroSample(n, d["time_us"], d["counter"], tuple(d[f"rate_{i}"] for i in range(4)),
+                                        d["status"], d["temperature_c"]),
+    "GSE_ACS_ATTITUDE": lambda n, d: AcsAttitude(n, d["time_us"], d["acs_time_us"], _quat(d), _cov(d, 6),
+                                                 d["counter"]),
+    "GSE_ESTIMATE": lambda n, d: OnboardEstimate(n, d["time_us"], _quat(d), (d["bias_x"], d["bias_y"], d["bias_z"]),
+                                                 _cov(d, 21), d["gyros_in_use"], d["status"]),
+    "GSE_STATUS": lambda n, d: PayloadStatus(n, d["time_us"], d["mode"], d["gyro_count"], d["acs_accepted"],
+                                             d["acs_rejected"], d["resets"], d["cpu_load"]),
+    "GSE_ACS_STIMULUS": lambda n, d: AcsStimulus(n, d["acs_time_us"], _quat(d), _cov(d, 6), d["counter"]),
+    "GSE_FILTER_RESET": lambda n, d: FilterReset(n, d["what"]),
+}
+
+
+class ReferenceDecoder:
+    """The oracle decoder: cantools decodes each frame; docs/protocol-can.md's accounting rules frame by frame
+    (seq gaps per arbitration id, the estimate's part 0 / part 1 pairing); ``decoders.validate.Validator`` judges
+    each sample. ``feed(frame) -> [samples]``, ``flush()``, ``stats``, ``validator``."""
+
+    def __init__(self, limits=None, *, database=None) -> None:
+        from decoders.can import load_database
+        from decoders.stats import LinkStats
+        from decoders.validate import Limits, Validator
+
+        self.db = database or load_database()
+        self.stats = LinkStats()
+        self.validator = Validator(limits or Limits())
+        self._msgs = {m.frame_id: m for m in self.db.messages if m.name in _FROM_SIGNALS}
+        self._last_seq: dict = {}
+        self._pending: dict = {}  # arbitration id -> (seq, part-0 signals)
+
+    def feed(self, frame, rx_time_ns: int = 0) -> list:
+        from decoders.can import NODE_MASK, SAMPLE_NAME
+
+        st = self.stats
+        n = len(frame.data)
+        st.bytes_in += n
+        if frame.is_error_frame:
+            st.crc_failures += 1
+            st.bytes_skipped += n
+            return []
+        arb = frame.arbitration_id
+        msg = self._msgs.get(arb & ~NODE_MASK) if frame.is_extended_id and arb >= 0 else None
+        if msg is None:
+            st.unknown_ids += 1
+            st.bytes_skipped += n
+            return []
+        try:
+            if n != msg.length:
+                raise ValueError("length")
+            d = msg.decode(frame.data, decode_choices=False)
+        except Exception:  # noqa: BLE001 - a length or multiplexer value the DBC does not define
+            st.malformed += 1
+            st.bytes_skipped += n
+            return []
+        st.frames_in += 1
+        st.bytes_decoded += n
+        seq = d["seq"]
+        last = self._last_seq.get(arb)
+        self._last_seq[arb] = seq
+        if last is not None:
+            gap = (seq - last - 1) & 0xFF
+            if 0 < gap < 127:
+                st.lost_packets += gap
+                st.lost_by_stream[f"can:0x{arb:08X}"] += gap
+        if msg.name == "GSE_ESTIMATE":
+            pending = self._pending.pop(arb, None)
+            if d["part"] == 0:
+                if pending is not None:
+                    st.rejected["incomplete"] += 1
+                self._pending[arb] = (seq, d)
+                return []
+            if pending is None or (pending[0] + 1) & 0xFF != seq:
+                st.rejected["incomplete"] += 1 if pending is None else 2
+                return []
+            d.update(pending[1])
+        sample = _FROM_SIGNALS[msg.name](arb & NODE_MASK, d)
+        type_name = SAMPLE_NAME[msg.name]
+        reason = self.validator.check(sample)
+        if reason is not None:
+            st.rejected[reason] += 1
+            st.rejected_by_source[f"{type_name}/{sample.system_id}"] += 1
+            st.rejected_log.append((type_name, sample.system_id, getattr(sample, "time_us", None), reason))
+            return []
+        st.counts[type_name] += 1
+        return [sample]
+
+    def flush(self) -> list:
+        if self._pending:
+            self.stats.rejected["incomplete"] += len(self._pending)
+            self._pending.clear()
+        return []
+
+
+class ReferenceFileSource(Source):
+    """The oracle file source: python-can's reader of the file (``decoders.can_files.open_reader``), a message at
+    a time, each frame fed to a ``ReferenceDecoder``; the rules of docs/protocol-can.md (a time stamp that is not
+    a time and a remote frame count as malformed; a reader error ends the file, counted once)."""
+
+    transport = "can"
+    is_file = True
+
+    def __init__(self, path, limits=None) -> None:
+        from decoders.can_files import open_reader
+
+        super().__init__()
+        self.path = Path(path)
+        self.decoder = ReferenceDecoder(limits)
+        self.stats = self.decoder.stats
+        self._reader = open_reader(self.path)
+        self._it = iter(self._reader)
+        self.error = None
+        self.truncated = False
+
+    def read(self, timeout=None):
+        from decoders.can_files import ends_cut
+
+        while not self._stopped:
+            try:
+                msg = next(self._it)
+            except StopIteration:
+                break
+            except Exception as e:  # noqa: BLE001 - a corrupt or truncated record ends the file
+                self.error = f"{self.path}: {type(e).__name__}: {e}"
+                self.stats.malformed += 1
+                break
+            ts = msg.timestamp
+            if not (isinstance(ts, (int, float)) and math.isfinite(ts) and abs(ts) < 1e11):
+                self.stats.malformed += 1
+                continue
+            if msg.is_remote_frame and not msg.is_error_frame:
+                self.stats.malformed += 1
+                continue
+            frame = CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_fd,
+                             msg.bitrate_switch, msg.is_error_frame)
+            return Received(int(round(ts * 1e9)), "can", frame, self.decoder.feed(frame))
+        if not self._stopped:
+            self.truncated = self.error is not None or ends_cut(self.path, self._reader)
+            self.decoder.flush()
+            self.close()
+        return None
+
+    def close(self) -> None:
+        if not getattr(self, "_closed", False):
+            self._closed = True
+            self._reader.stop()
+        super().close()

@@ -1,6 +1,8 @@
-"""The bulk CAN path (decoders/bulk_can.py) against its references, on real frames: cantools' ``decode_message``
-value for value (type and bits), ``CanDecoder`` sample for sample and counter for counter after every frame,
-``CanFileSource`` item for item and counter for counter after every ``read()``, and ``run_station`` summaries."""
+"""The CAN decoder (decoders/bulk_can.py, a block at a time) against the oracles, on real frames: cantools'
+``decode_message`` value for value (type and bits); ``ReferenceDecoder`` (tests/can_helpers.py: cantools per frame,
+the accounting rules frame by frame, the Validator) sample for sample and counter for counter after every frame,
+with the blocks cut anywhere; ``ReferenceFileSource`` (python-can's readers) item for item and counter for counter
+after every ``read()``, and ``run_station`` summaries."""
 
 from __future__ import annotations
 
@@ -13,14 +15,14 @@ import struct
 import cantools
 import numpy as np
 import pytest
-from can_helpers import downlink, encode_all, one_of_each
+from can_helpers import ReferenceDecoder, ReferenceFileSource, downlink, encode_all, one_of_each
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from reliability_helpers import samples as simulated
 
 from decoders.bulk_can import BulkCanDecoder, BulkCanFileSource, FrameBlock, MessageLayout, parse_log_block
-from decoders.can import NODE_MASK, CanDecoder, CanEncoder, load_database
-from decoders.can_sources import CanFileSource, open_can_source, write_can_file
+from decoders.can import NODE_MASK, CanEncoder, load_database
+from decoders.can_sources import open_can_source, write_can_file
 from decoders.samples import GyroSample, OnboardEstimate
 from decoders.source import CanFrame
 from decoders.validate import Limits
@@ -189,12 +191,12 @@ def test_mixed_layouts_equal_cantools_on_generated_payloads(a, b):
         assert_layout_matches_cantools(MIXED, msg, np.frombuffer(data, dtype=np.uint8).reshape(1, -1))
 
 
-# --- (b) the bulk frame path against CanDecoder -----------------------------------------------------------------
+# --- (b) the decoder against the per-frame oracle (ReferenceDecoder) ------------------------------------------------
 
 def assert_same_as_can_decoder(frames, block_sizes=None, limits=None, per_frame=True):
     """Feed ``frames`` to CanDecoder one by one and to BulkCanDecoder in blocks; after every frame the samples and
     every LinkStats counter agree (``per_frame``), and at the end after ``flush``; the validators agree."""
-    ref = CanDecoder(limits)
+    ref = ReferenceDecoder(limits)
     bulk = BulkCanDecoder(limits)
     rng = random.Random(len(frames))
     i = 0
@@ -345,7 +347,7 @@ def test_value_and_time_rejections_and_clock_reset_match_can_decoder():
     stats, _ = assert_same_as_can_decoder(frames)
     assert {"non_finite", "rate_beyond_full_scale", "quaternion_norm", "covariance_negative", "time_jump",
             "time_backwards"} <= stats.rejected.keys()
-    ref = CanDecoder()
+    ref = ReferenceDecoder()
     for f in frames:
         ref.feed(f)
     assert ref.validator.clock_resets > 0
@@ -411,7 +413,7 @@ def test_other_layouts_of_the_same_messages_match_can_decoder():
     assert gyro.get_signal_by_name("status").byte_order == "big_endian"
     assert not gyro.get_signal_by_name("temperature_c").is_float  # an int32 now: not a float64 column
     remade, _ = _corrupt(list(sim_frames(5.0)), 4)
-    ref, bulk = CanDecoder(database=db), BulkCanDecoder(database=db)
+    ref, bulk = ReferenceDecoder(database=db), BulkCanDecoder(database=db)
     assert not bulk._types[[t.name for t in bulk._types].index("GSE_GYRO")].fast
     want = [ref.feed(f) for f in remade]
     assert bulk.feed_many(remade) == want
@@ -420,11 +422,11 @@ def test_other_layouts_of_the_same_messages_match_can_decoder():
     assert 0 not in {s.gyros_in_use for w in want for s in w if isinstance(s, OnboardEstimate)}  # part 0's
 
 
-# --- (c) the file source against CanFileSource ------------------------------------------------------------------
+# --- (c) the file source against python-can's readers (ReferenceFileSource) -----------------------------------------
 
 def assert_same_as_can_file_source(path, **kw) -> tuple[int, object]:
     """Read ``path`` with both sources in lock step: the same items and the same stats after every read."""
-    ref = CanFileSource(path)
+    ref = ReferenceFileSource(path)
     bulk = BulkCanFileSource(path, **kw)
     n = 0
     while True:
@@ -480,7 +482,7 @@ ODD_LINES = [
 
 def _odd_log(tmp_path, recordable: bool = False) -> object:
     """Simulated frames with ODD_LINES spread among them (and lowercase hex in some frames). ``recordable``: without
-    the line whose time (1e20 ns) CanFileSource accepts but an MCAP log_time (uint64 ns) cannot hold."""
+    the line whose time (1e20 ns) python-can accepts but an MCAP log_time (uint64 ns) cannot hold."""
     lines = list(_log_lines())
     rng = random.Random(3)
     out = []
@@ -619,7 +621,7 @@ def test_run_station_gives_the_same_summary_with_either_source(tmp_path):
     path = _odd_log(tmp_path, recordable=True)
     cfg = StationConfig()
     runs = {}
-    for name, cls in (("ref", CanFileSource), ("bulk", BulkCanFileSource)):
+    for name, cls in (("ref", ReferenceFileSource), ("bulk", BulkCanFileSource)):
         res = run_station(cls(path, cfg.limits()), tmp_path / name, cfg, source_desc=name, write_report=False)
         runs[name] = _summary_without_paths(res.summary)
     assert runs["ref"] == runs["bulk"]

@@ -1,13 +1,11 @@
-"""CAN codec: encoder -> cantools and -> our decoder give back what went in (float32), node ids, the fast path."""
+"""CAN codec: encoder -> cantools and -> our decoder give back what went in (float32), node ids, standard ids."""
 
 from __future__ import annotations
-
-import random
 
 import pytest
 from can_helpers import as_wire, downlink, encode_all, f32, one_of_each
 
-from decoders.can import NODE_MASK, CanDecoder, CanEncoder, _unpacker, load_database
+from decoders.can import NODE_MASK, CanDecoder, CanEncoder, load_database
 from decoders.samples import AcsStimulus, FilterReset, GyroSample, OnboardEstimate
 from decoders.source import CanFrame
 
@@ -95,34 +93,6 @@ def test_encoder_counts_seq_per_id_and_wraps_counters():
 def test_encoder_rejects_what_the_wire_cannot_carry(bad):
     with pytest.raises(ValueError):
         CanEncoder().encode(bad)
-
-
-def _nan_safe(d: dict) -> dict:
-    return {k: ("nan" if v != v else v) for k, v in d.items()}
-
-
-def test_fast_unpack_equals_cantools_decode():
-    """The decoder's unpack (cantools' compiled codec, scaling loop skipped) equals Message.decode."""
-    rng = random.Random(1)
-    for m in DB.messages:
-        unpack = _unpacker(m)
-        assert unpack is not None, m.name
-        muxes = [0, 1] if m.is_multiplexed() else [None]
-        for _ in range(200):
-            data = bytearray(rng.randbytes(m.length))
-            mux = rng.choice(muxes)
-            if mux is not None:
-                data[1] = mux
-            want = _nan_safe(m.decode(bytes(data)))
-            assert _nan_safe(unpack(bytes(data))) == want == _nan_safe(m.decode(bytes(data), False, False))
-
-
-def test_decoder_falls_back_to_message_decode(monkeypatch):
-    import decoders.can as can_mod
-    monkeypatch.setattr(can_mod, "_unpacker", lambda m: None)
-    samples = one_of_each()
-    dec = CanDecoder()
-    assert [x for f in encode_all(samples) for x in dec.feed(f)] == [as_wire(s) for s in samples]
 
 
 def test_standard_id_with_same_number_is_unknown():

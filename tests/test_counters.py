@@ -18,7 +18,7 @@ import pytest
 from decoders.bulk_can import BulkCanFileSource
 from decoders.bulk_sources import BulkTlogSource
 from decoders.can import CanDecoder, CanEncoder
-from decoders.can_sources import CanFileSource, CanFileWriter
+from decoders.can_sources import CanFileWriter
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
 from decoders.mavlink_sources import TlogSource, TlogWriter
 from decoders.samples import GyroSample
@@ -33,7 +33,7 @@ from replay.payload import simulate
 from replay.recordings import EPOCH_US, PAYLOAD_COMPONENT
 from replay.scenario import load_scenario
 
-from can_helpers import downlink
+from can_helpers import ReferenceFileSource, downlink
 from mavlink_helpers import every_sample
 
 
@@ -135,7 +135,7 @@ def test_can_file_truncated_in_both_sources(tmp_path, suffix):
     cut = tmp_path / ("cut" + suffix)
     cut.write_bytes(_cut_can(whole.read_bytes(), suffix))
     for p, want in ((whole, False), (cut, True)):
-        ref, ref_cut = _drain(CanFileSource(p))
+        ref, ref_cut = _drain(ReferenceFileSource(p))
         got, got_cut = _drain(BulkCanFileSource(p))
         assert ref_cut is want and got_cut is want, (suffix, p.name, ref_cut, got_cut)
         assert [(i.rx_time_ns, i.raw) for i in got] == [(i.rx_time_ns, i.raw) for i in ref]
@@ -280,7 +280,7 @@ def test_can_duplicate_and_swap(tmp_path):
     config = StationConfig()
     for path in (dup_path, swap_path):
         got = []
-        for src in (CanFileSource(path, config.limits()), BulkCanFileSource(path, config.limits())):
+        for src in (ReferenceFileSource(path, config.limits()), BulkCanFileSource(path, config.limits())):
             res = run_station(src, tmp_path / (path.stem + type(src).__name__), config, write_report=False)
             got.append(_summary_counts(res.summary))
         assert got[0] == got[1]
