@@ -598,8 +598,8 @@ class BlockRunner:
     # ---------------------------------------------------------------------------------------------- state in
     def _import(self, blk):
         """The station's state as the kernel's arrays, or None when the kernel cannot take over here (no single
-        initialised payload, a suspended comparison, an excluded gyro, a carried sample it does
-        not model)."""
+        initialised payload, a suspended comparison, an excluded gyro or a held 3-gyro rate (its process noise is
+        not the kernel's diagonal one), a carried sample it does not model)."""
         station = self.station
         if len(station.channels) != 1:
             return None
@@ -608,7 +608,7 @@ class BlockRunner:
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
         f = ref.filter
         if (f is None or type(f) is not K.KernelMekf or ref.time_us is None or ref.excluded_gyro is not None
-                or mon.suspended or not mon.state[0]["has_t0"] or ref.last_accepted is None):
+                or ref.three_gyro_noise or mon.suspended or not mon.state[0]["has_t0"] or ref.last_accepted is None):
             return None
         raised = mon.raised
         self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run

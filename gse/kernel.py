@@ -148,6 +148,32 @@ def step(q, b, P, u, h, qdiag, w):
 
 
 @njit(**_JIT)
+def step_full(q, b, P, u, h, qdiag, qoff, w):
+    """``step`` with a full continuous-time ``GQGᵀ = diag(qdiag) + qoff`` (``qoff`` (6, 6) symmetric, zero
+    diagonal: the 3-gyro rate noise ``σ²(W₃ᵀW₃)⁻¹`` is not diagonal). The trapezoid is linear in the noise, so
+    ``Φ(P + ½h·Q)Φᵀ + ½h·Q`` is ``step`` on ``P + ½h·qoff`` with the diagonal part, plus ``½h·qoff`` after."""
+    hh = 0.5 * h
+    for i in range(6):
+        for j in range(6):
+            P[i, j] += hh * qoff[i, j]
+    step(q, b, P, u, h, qdiag, w)
+    for i in range(6):
+        for j in range(6):
+            P[i, j] += hh * qoff[i, j]
+
+
+@njit(**_JIT)
+def propagate_full(q, b, P, u, dt, qdiag, qoff, max_step_s):
+    """``propagate`` with the full process noise ``diag(qdiag) + qoff`` (``step_full``)."""
+    if dt <= 0.0:
+        return
+    n, h = _substeps(dt, max_step_s)
+    w = np.empty((10, 3, 3))
+    for _ in range(n):
+        step_full(q, b, P, u, h, qdiag, qoff, w)
+
+
+@njit(**_JIT)
 def _substeps(dt, max_step_s):
     """The gap rule of ``Mekf.propagate``: ``ceil(dt / max_step_s − 1e-9)`` equal sub-steps (count, length)."""
     n = max(1, math.ceil(dt / max_step_s - 1e-9))
@@ -365,7 +391,8 @@ class KernelMekf:
         self.P = np.broadcast_to(np.asarray(P0, dtype=float), (1, 6, 6)).copy()
         sv = np.broadcast_to(np.asarray(sigma_v, dtype=float), (3,))
         su = np.broadcast_to(np.asarray(sigma_u, dtype=float), (3,))
-        self._qdiag = np.concatenate([sv * sv, su * su])
+        self._qdiag = np.concatenate([sv * sv, su * su])  # diag(GQGᵀ) of the model given (four gyros)
+        self._qd_now, self._qoff = self._qdiag, None  # the noise in use (set_process_noise)
         self.nis_gate = nis_gate
         self._gate = math.inf if nis_gate is None else float(nis_gate)
         self.max_step_s = float(max_step_s)
@@ -387,14 +414,29 @@ class KernelMekf:
             uu = self._u
             uu[:] = np.reshape(u, 3)
             u = uu
-        propagate(self._q0, self._b0, self._P0, u, float(dt), self._qdiag, self.max_step_s)
+        if self._qoff is None:
+            propagate(self._q0, self._b0, self._P0, u, float(dt), self._qd_now, self.max_step_s)
+        else:
+            propagate_full(self._q0, self._b0, self._P0, u, float(dt), self._qd_now, self._qoff, self.max_step_s)
+
+    def set_process_noise(self, gqg=None) -> None:
+        """Use the continuous-time ``GQGᵀ`` (6, 6; rad²/s for the rate block, rad²/s³ for the bias block) from now
+        on, e.g. the 3-gyro noise after an exclusion; ``None``: the diagonal model given at construction. As
+        ``Mekf.set_process_noise``."""
+        if gqg is None:
+            self._qd_now, self._qoff = self._qdiag, None
+            return
+        g = np.array(gqg, dtype=float).reshape(6, 6)
+        d = np.ascontiguousarray(np.diag(g).copy())
+        off = g - np.diag(d)
+        self._qd_now, self._qoff = d, (np.ascontiguousarray(off) if np.any(off) else None)
 
     def propagate_hold(self, u: np.ndarray, dt: float, pinv: np.ndarray, rates) -> np.ndarray:
         """``propagate(u, dt)`` and the next held rate ``W⁺ rates`` (a new (3,) array, rad/s) in one kernel call;
         ``u`` and ``pinv`` (3, 4) float64 arrays, ``rates`` the four sense-axis rates (rad/s)."""
         r0, r1, r2, r3 = rates
         u_next = np.empty(3)
-        propagate_hold(self._q0, self._b0, self._P0, u, float(dt), self._qdiag, self.max_step_s, pinv,
+        propagate_hold(self._q0, self._b0, self._P0, u, float(dt), self._qd_now, self.max_step_s, pinv,
                        float(r0), float(r1), float(r2), float(r3), u_next)
         return u_next
 
@@ -422,6 +464,7 @@ def warm_up() -> None:
     qd = np.full(6, 1e-8)
     propagate(q, b, P, np.zeros(3), 0.1, qd, 0.15)
     propagate_n(q, b, P, np.zeros(3), 0.1, qd, 1)
+    propagate_full(q, b, P, np.zeros(3), 0.1, qd, np.zeros((6, 6)), 0.15)
     propagate_hold(q, b, P, np.zeros(3), 0.1, qd, 0.15, np.zeros((3, 4)), 0.0, 0.0, 0.0, 0.0, np.empty(3))
     update(q, b, P, np.array([0.0, 0.0, 0.0, 1.0]), np.eye(3) * 1e-4, math.inf, True)
     qb, bb, Pb = q[None].copy(), b[None].copy(), P[None].copy()
@@ -447,6 +490,9 @@ class BatchKernelMekf(_mekf_base()):
 
     def propagate(self, u, dt: float) -> None:
         if dt <= 0.0:
+            return
+        if self._qoff is not None:  # a full Q (set_process_noise): the numpy steps
+            super().propagate(u, dt)
             return
         u = np.ascontiguousarray(np.broadcast_to(np.asarray(u, dtype=float), (self.batch, 3)))
         propagate_batch(self.q, self.b, self.P, u, float(dt), self._qdiag, self.max_step_s)

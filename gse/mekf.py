@@ -7,7 +7,7 @@ Seed paper's reduced-covariance form (Lefferts–Markley–Shuster), as written 
   body frame) and ``Δb = b − b̂``. One parametrisation everywhere: ``Ψ = −(Θ + I) Δt / 2``, ``G = diag(−I, I)``,
   ACS covariance R in rad² (full angle).
 - Gyro model ``u = ω + b + n_v``, ``ḃ = n_u``; ``Q = diag(σ_v² I, σ_u² I)`` (σ_v rad/√s, σ_u rad/s^{3/2}, body
-  frame, after W⁺).
+  frame, after W⁺), or a full ``Q`` (``set_process_noise``: three gyros give ``σ²(W₃ᵀW₃)⁻¹``).
 - Propagation over Δt with the held rate ``u``: ``ω̂ = u − b̂``, ``q̂ ← normalise(δq(ω̂Δt) ⊗ q̂)`` (= ``M(Δθ) q̂``),
   ``Φ = [[Θ, Ψ], [0, I]]``, ``Θ = A(q̂⁺) A(q̂)ᵀ``; trapezoidal noise (seed eq. 9)
   ``P ← Φ P Φᵀ + ½Δt (Φ GQGᵀ Φᵀ + GQGᵀ)``. A step longer than ``max_step_s`` (a gap) is split into equal sub-steps
@@ -54,7 +54,9 @@ class Mekf:
         self.P = np.broadcast_to(np.asarray(P0, dtype=float), (B, 6, 6)).copy()
         sv = np.broadcast_to(np.asarray(sigma_v, dtype=float), (3,))
         su = np.broadcast_to(np.asarray(sigma_u, dtype=float), (3,))
+        self._sigma = (sv.copy(), su.copy())
         self._qdiag = np.concatenate([sv * sv, su * su])  # diag(G Q Gᵀ), continuous time
+        self._qoff = None  # off-diagonal part of G Q Gᵀ (set_process_noise), None while it is diagonal
         self.nis_gate = nis_gate
         self.max_step_s = float(max_step_s)
         self.nis = np.full(B, np.nan)  # NIS of the last update attempt
@@ -89,9 +91,26 @@ class Mekf:
         pq = self.P.copy()
         idx = np.arange(6)
         pq[:, idx, idx] += half_q
+        if self._qoff is not None:
+            pq += 0.5 * dt * self._qoff
         P = phi @ pq @ np.swapaxes(phi, -1, -2)
         P[:, idx, idx] += half_q
+        if self._qoff is not None:
+            P += 0.5 * dt * self._qoff
         self.P = 0.5 * (P + np.swapaxes(P, -1, -2))
+
+    def set_process_noise(self, gqg: np.ndarray | None = None) -> None:
+        """Use the continuous-time ``G Q Gᵀ`` (6, 6: the rate-noise block rad²/s, the bias block rad²/s³, body frame)
+        from now on, for every run; ``None`` restores the diagonal ``diag(σ_v² I, σ_u² I)`` given at construction.
+        With three gyros the rate noise is ``σ²(W₃ᵀW₃)⁻¹``, not diagonal (docs/estimation.md)."""
+        if gqg is None:
+            sv, su = self._sigma
+            self._qdiag, self._qoff = np.concatenate([sv * sv, su * su]), None
+            return
+        g = np.array(gqg, dtype=float).reshape(6, 6)
+        self._qdiag = np.diag(g).copy()
+        off = g - np.diag(self._qdiag)
+        self._qoff = off if np.any(off) else None
 
     # ------------------------------------------------------------------ update
     def update(self, q_m: np.ndarray, R: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:

@@ -37,6 +37,11 @@ _R2D = 180.0 / math.pi
 #: 99.9 % point a faulty gyro's hypothesis must stay under (and every other one exceed).
 ISOLATION_BEFORE_S = 10.0
 ISOLATION_CHI2_3 = 16.27
+#: Isolation from the reference's bias estimate: the χ²(2) 99.9 % point the faulty gyro's hypothesis must stay
+#: under (and every other one exceed), and the bound on naming a wrong gyro of the two tests combined (each names
+#: a wrong gyro only when the true one's statistic exceeds its 99.9 % point: ≤ 1e-3 each, union bound).
+ISOLATION_CHI2_2 = 13.82
+FALSE_ISOLATION_RATE = 2e-3
 
 #: Pseudo-flag name of the info events that suspend and resume the onboard/reference comparison.
 COMPARISON = "COMPARISON"
@@ -125,8 +130,11 @@ class Monitor:
     ``tetra_z`` layout).
     """
 
-    def __init__(self, config: MonitorConfig, system_id: int = 1, geometry: Geometry | None = None):
+    def __init__(self, config: MonitorConfig, system_id: int = 1, geometry: Geometry | None = None,
+                 reference=None):
         self.config = config
+        #: the payload's ``ReferenceFilter`` (optional): its bias history is isolation evidence for slow faults
+        self.reference = reference
         self.system_id = system_id
         self.geometry = geometry if geometry is not None else Geometry.from_layout("tetra_z")
         self._records: list[FlagRecord] = []
@@ -270,6 +278,74 @@ class Monitor:
         return ev
 
     def isolate(self) -> dict:
+        """Which gyro is faulty: the raw-window test (``isolate_raw``) and, with a reference attached, the bias test
+        (``isolate_bias``), combined. A gyro is named when at least one test names it and neither names another;
+        two different names are "ambiguous" (contradiction). Each test names a wrong gyro with probability ≤ 1e-3
+        (its 99.9 % point), so the combination does with ≤ ``FALSE_ISOLATION_RATE`` (2e-3). The evidence keeps
+        both tests' statistics; ``isolation_from`` says which test(s) named the gyro."""
+        out = self.isolate_raw()
+        raw = out.get("gyro")
+        bias = self.isolate_bias() if self.reference is not None else None
+        named = None if bias is None else bias.get("gyro")
+        if bias is not None:
+            out.update({k: v for k, v in bias.items() if k not in ("gyro", "isolation")})
+            out["isolation_bias"] = bias["isolation"]
+        out["isolation_raw"] = out["isolation"]
+        out["false_isolation_rate"] = FALSE_ISOLATION_RATE
+        if raw is not None and named is not None and raw != named:
+            out.pop("gyro", None)
+            out["isolation"] = (f"ambiguous: the readings name gyro {raw}, the reference's bias estimate gyro "
+                                f"{named}")
+            out["isolation_from"] = []
+        elif raw is not None or named is not None:
+            g = raw if raw is not None else named
+            out["gyro"] = g
+            out["isolation_from"] = [n for n, x in (("readings", raw), ("bias", named)) if x == g]
+            if raw is None:
+                out["isolation"] = bias["isolation"]
+        else:
+            out["isolation_from"] = []
+        return out
+
+    def isolate_bias(self) -> dict | None:
+        """Which gyro, from how the reference's 4-gyro bias estimate moved over its checkpoint ring
+        (``ReferenceFilter.bias_change``: ``db`` and its no-fault covariance C). A fault growing by δf on gyro i
+        moves the body bias by δf·dᵢ, dᵢ = W⁺eᵢ (column i of W⁺). Under "gyro i", fitting δf leaves
+        ``Jᵢ = dbᵀC⁻¹db − (dᵢᵀC⁻¹db)²/(dᵢᵀC⁻¹dᵢ)``, χ²(2); gyro i is named when its J is under the χ²(2) 99.9 %
+        point (13.82) and every other J above it. Free of the readings' window, so it sees a slow fault the
+        window cannot (a ramp); a step raised within 0.5 s has not moved the bias yet (every J small: ambiguous).
+        None when the reference has no usable history."""
+        bc = self.reference.bias_change()
+        if bc is None:
+            return None
+        db, C = np.asarray(bc["db"], dtype=float), np.asarray(bc["cov"], dtype=float)
+        out = {"bias_change_dps": [float(x) * _R2D for x in db], "bias_from_s": _s(bc["from_us"]),
+               "bias_to_s": _s(bc["to_us"]), "isolation_bias_limit": ISOLATION_CHI2_2}
+        try:
+            np.linalg.cholesky(C)
+        except np.linalg.LinAlgError:
+            out["isolation"] = "ambiguous: the bias change's covariance is not positive definite"
+            return out
+        Ci = np.linalg.inv(C)
+        j0 = float(db @ Ci @ db)
+        pinv = self.geometry.pinv
+        J, fh = [], []
+        for i in range(4):
+            d = pinv[:, i]
+            a, c = float(d @ Ci @ db), float(d @ Ci @ d)
+            J.append(j0 - a * a / c)
+            fh.append(a / c * _R2D)
+        order = sorted(range(4), key=lambda i: J[i])
+        out.update(bias_change_chi2=j0, isolation_bias_chi2=J, bias_fault_estimate_dps=fh)
+        if J[order[0]] <= ISOLATION_CHI2_2 < J[order[1]]:
+            out["gyro"] = order[0]
+            out["isolation"] = (f"the only gyro along whose W⁺ column the reference's bias estimate moved "
+                                f"({fh[order[0]]:+.2f} °/s of fault over {out['bias_to_s'] - out['bias_from_s']:.0f} s)")
+        else:
+            out["isolation"] = "ambiguous: the bias estimate's change does not single out one gyro"
+        return out
+
+    def isolate_raw(self) -> dict:
         """Which gyro changed, from the raw samples around the change time the alarming CUSUM gives.
 
         Δm = (mean reading after the change) − (mean over up to ``ISOLATION_BEFORE_S`` before it), per gyro. Under

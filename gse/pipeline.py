@@ -327,10 +327,12 @@ class Station:
     def _channel(self, system_id: int) -> PayloadChannel:
         ch = self.channels.get(system_id)
         if ch is None:
+            ref = ReferenceFilter(self._ref_settings)
             ch = PayloadChannel(
                 system_id=system_id,
-                reference=ReferenceFilter(self._ref_settings),
-                monitor=Monitor(self.config.monitor, system_id=system_id, geometry=self._ref_settings.geometry),
+                reference=ref,
+                monitor=Monitor(self.config.monitor, system_id=system_id, geometry=self._ref_settings.geometry,
+                                reference=ref),  # its bias history is isolation evidence (Monitor.isolate_bias)
                 reorder=ReorderBuffer(self._window_us),
             )
             self.channels[system_id] = ch

@@ -15,7 +15,11 @@ Rules, stated once (docs/architecture.md):
   ``_inflate_for_held_rate``); missing ACS attitudes (a jump in their counter) are simply absent. Both are reported as gaps, so the monitor can suspend
   the comparison instead of reading a lossy link as a wrong onboard filter.
 - When the monitor isolates a faulty gyro, ``rewind_without(i, ...)`` restarts from the last checkpoint before the
-  change and continues on the other three (``W₃⁻¹``); a saturated gyro is left out for its sample.
+  change and continues on the other three (``W₃⁻¹``), its bias estimate carried to the 3-gyro body bias
+  (``b̂ + p̂ gᵢ``, ``gᵢ = W₋ᵢ⁻¹v₋ᵢ``, p̂ the parity at the checkpoint) and ``P_bb`` widened by that correction's
+  variance; a saturated gyro is left out for its sample.
+- The process noise follows the gyros the held rate came from: ``σ²(WᵀW)⁻¹`` with four, ``σ²(W₋ᵢᵀW₋ᵢ)⁻¹`` without
+  gyro i (rate noise and bias walk alike; docs/estimation.md).
 """
 
 from __future__ import annotations
@@ -81,6 +85,29 @@ def _gap(what: str, counter: int, last: int | None, bits: int, time_us: int) -> 
     return Gap(what, missing, time_us) if missing else None
 
 
+#: Rewind: the span of raw samples before the change time whose parity is fitted (a line) for the bias correction.
+REWIND_FIT_S = 20.0
+
+
+def three_gyro_noise(settings: ReferenceSettings) -> list[np.ndarray]:
+    """The continuous-time ``GQGᵀ`` (6, 6) of the reference without gyro i, for i = 0..3: rate noise
+    ``σ_s²(W₋ᵢᵀW₋ᵢ)⁻¹`` and bias walk ``σ_w²(W₋ᵢᵀW₋ᵢ)⁻¹``, with the per-sensor densities σ_s² (rad²/s) and σ_w²
+    (rad²/s³) recovered from the 4-gyro body values (``σ_v² = σ_s² diag((WᵀW)⁻¹)``, gse/config.py). For the regular
+    tetrahedron ``(W₋ᵢᵀW₋ᵢ)⁻¹ = ¾I + (9/4) hᵢhᵢᵀ`` (Sherman–Morrison on ``(4/3)I − hᵢhᵢᵀ``): √3 σ along hᵢ."""
+    W = settings.geometry.W
+    d4 = np.diag(np.linalg.inv(W.T @ W))
+    ss = float(np.mean(np.asarray(settings.sigma_v, dtype=float) ** 2 / d4))
+    sw = float(np.mean(np.asarray(settings.sigma_u, dtype=float) ** 2 / d4))
+    out = []
+    for i in range(4):
+        w3 = W[[k for k in range(4) if k != i]]
+        m = np.linalg.inv(w3.T @ w3)
+        g = np.zeros((6, 6))
+        g[:3, :3], g[3:, 3:] = ss * m, sw * m
+        out.append(g)
+    return out
+
+
 class ReferenceFilter:
     """One payload's reference estimate, advanced sample by sample in payload time."""
 
@@ -88,6 +115,16 @@ class ReferenceFilter:
         self.settings = settings
         self.geometry = settings.geometry
         self._pinv = settings.geometry.pinv
+        self._gqg3 = three_gyro_noise(settings)
+        W = settings.geometry.W
+        v = settings.geometry.parity
+        # gᵢ = W₋ᵢ⁻¹ v₋ᵢ: W₋ᵢ⁻¹ s₋ᵢ = W⁺s + (v·s) gᵢ for any readings s (−1.5 hᵢ for the regular tetrahedron)
+        self._g = [np.linalg.solve(W[[k for k in range(4) if k != i]], v[[k for k in range(4) if k != i]])
+                   for i in range(4)]
+        self._noise_out = -1  # the gyro the process noise leaves out (-1: none, the four-gyro model)
+        d4 = np.diag(np.linalg.inv(W.T @ W))
+        #: per-sample variance of one gyro's noise (rad²/s²), from the body-frame model (gse/config.py)
+        self._sample_var = float(np.mean(np.asarray(settings.sigma_v, dtype=float) ** 2 / d4)) * settings.gyro_rate_hz
         self.filter: KernelMekf | Mekf | None = None  # the compiled kernel; same interface as a Mekf of one
         kernel.warm_up()  # compile or load the kernel now, not at the first telemetry sample
         self.time_us: int | None = None  # filter time
@@ -118,6 +155,24 @@ class ReferenceFilter:
     def exclude_gyro(self, i: int | None) -> None:
         """Use only the other three gyros from now on (``None``: all four again)."""
         self.excluded_gyro = i
+
+    @property
+    def three_gyro_noise(self) -> bool:
+        """Whether the held rate, and so the process noise, is a 3-gyro one (an excluded or saturated gyro)."""
+        return self._noise_out >= 0
+
+    def _hold(self, rates, saturated: int) -> None:
+        """Hold the body rate of these readings (``body_rate``) and use the process noise of the gyros it came from
+        until the next sample (with two or more left out the previous rate, and its noise, are kept)."""
+        out = {i for i in range(4) if saturated & (1 << i)}
+        if self.excluded_gyro is not None:
+            out.add(self.excluded_gyro)
+        self._u = self.body_rate(rates, saturated)
+        if len(out) <= 1:
+            i = out.pop() if out else -1
+            if i != self._noise_out and self.filter is not None:
+                self.filter.set_process_noise(None if i < 0 else self._gqg3[i])
+            self._noise_out = i
 
     def body_rate(self, rates, saturated: int = 0) -> np.ndarray:
         """Body rate (rad/s) from the four sense-axis rates, leaving out the excluded gyro and the gyros whose bit is
@@ -150,7 +205,7 @@ class ReferenceFilter:
         if sat:
             self.saturated_samples += 1
         if (gap is None and self.excluded_gyro is None and not sat and f.__class__ is kernel.KernelMekf
-                and self.time_us is not None and s.time_us > self.time_us):
+                and self._noise_out < 0 and self.time_us is not None and s.time_us > self.time_us):
             # the common case in one kernel call: the same steps as below
             self._u = f.propagate_hold(self._u, (s.time_us - self.time_us) * 1e-6, self._pinv, s.rates)
             self.time_us = s.time_us
@@ -161,7 +216,7 @@ class ReferenceFilter:
             self._inflate_for_held_rate(gap.count)
         if self.filter is None:
             self.time_us = s.time_us
-        self._u = self.body_rate(s.rates, sat)
+        self._hold(s.rates, sat)
         self.gyro_used += 1
         return gap
 
@@ -187,6 +242,8 @@ class ReferenceFilter:
             P0[3:, 3:] = np.eye(3) * st.initial_bias_sigma**2
             self.filter = KernelMekf(q, np.zeros(3), P0, st.sigma_v, st.sigma_u, nis_gate=st.nis_gate,
                                      max_step_s=1.5 / st.gyro_rate_hz)
+            if self._noise_out >= 0:
+                self.filter.set_process_noise(self._gqg3[self._noise_out])
             self.time_us = a.time_us
             self.acs_used += 1
             self.last_nis, self.last_accepted = None, True
@@ -228,7 +285,24 @@ class ReferenceFilter:
             return None  # the gyro window no longer reaches back to the checkpoint
         acs = sorted((cp[i] for i in range(n) if t0 <= int(cp[i]["t_us"]) <= now), key=lambda c: int(c["t_us"]))
         f.q[0], f.b[0], f.P[0] = start["q"], start["b"], start["P"]
-        self._u = np.array(start["u"], dtype=float)
+        # The 4-gyro bias estimate holds W⁺(b_s + fault); the 3-gyro body bias is W⁺b_s' + (v·b_s') gᵢ. Carry it
+        # over with the parity p̂ at t0 (offset and fault alike, fitted from the raw readings before the change):
+        # b̂ ← b̂ + p̂ gᵢ, and P_bb grows by var(p̂) gᵢgᵢᵀ (the fit's error, independent of the filter's: vW = 0).
+        w = gyro_window[:min(gyro_n, len(gyro_window))]
+        p_hat, p_var, n_fit = self._parity_at(w, t0, change_us)
+        gi = self._g[gyro]
+        f.b[0] += p_hat * gi
+        f.P[0, 3:, 3:] += p_var * np.outer(gi, gi)
+        held = w[w[:, 0] <= t0]
+        counters0 = self.unobservable_samples
+        if len(held):
+            last = held[np.argmax(held[:, 0])]
+            self._hold(last[1:5], int(last[5]) & SATURATED)
+        else:
+            self._u = np.array(start["u"], dtype=float) + p_hat * gi
+            self._noise_out = gyro
+            f.set_process_noise(self._gqg3[gyro])
+        self.unobservable_samples = counters0
         self.time_us = t0
         # replay in payload-time order; at equal times a gyro sample before the ACS update (the station's rank)
         events = [(int(r[0]), 0, r) for r in g] + [(int(c["t_us"]), 1, c) for c in acs]
@@ -237,15 +311,71 @@ class ReferenceFilter:
         for t, kind, x in events:
             self.propagate_to(t)
             if kind == 0:
-                self._u = self.body_rate(x[1:5], int(x[5]) & SATURATED)
+                self._hold(x[1:5], int(x[5]) & SATURATED)
             else:
                 f.update(np.array(x["qm"]), np.array(x["R"]))
         self.propagate_to(now)
         (f.updates[:], f.rejected[:], f.nis[:]), self.unobservable_samples = counters[:3], counters[3]  # counted once
+        r2d = 180.0 / np.pi
         done = {"gyro": gyro, "change_s": change_us * 1e-6, "from_s": t0 * 1e-6, "to_s": now * 1e-6,
-                "gyro_samples": len(g), "acs_updates": len(acs)}
+                "gyro_samples": len(g), "acs_updates": len(acs), "parity_at_start_dps": p_hat * r2d,
+                "parity_sigma_dps": float(np.sqrt(p_var)) * r2d, "parity_fit_samples": n_fit,
+                "bias_correction_dps": [float(x) * r2d for x in p_hat * gi]}
         self.rewinds.append(done)
         return done
+
+    def _parity_at(self, w: np.ndarray, t0_us: int, change_us: int) -> tuple[float, float, int]:
+        """The raw parity ``v·s`` (rad/s) at ``t0_us`` and its variance: a straight line fitted by least squares to
+        the unsaturated readings of ``w`` (window rows) from ``REWIND_FIT_S`` before ``change_us`` up to it (so a
+        step at the change is left out and a slow drift is followed), evaluated at ``t0_us``; variance
+        ``σ_e² [(XᵀX)⁻¹]₀₀`` with σ_e² the per-sample parity variance of the noise model. (0, 0, 0) with no
+        samples."""
+        t = w[:, 0]
+        sel = (t < change_us) & (t >= change_us - REWIND_FIT_S * 1e6) & ((w[:, 5].astype(np.int64) & SATURATED) == 0)
+        n = int(sel.sum())
+        if n == 0:
+            return 0.0, 0.0, 0
+        e = w[sel, 1:5] @ self.geometry.parity
+        var_e = self._sample_var
+        if n < 3:
+            return float(e.mean()), var_e / n, n
+        tau = (t[sel] - t0_us) * 1e-6
+        X = np.stack((np.ones(n), tau), axis=1)
+        xtx_inv = np.linalg.inv(X.T @ X)
+        a = xtx_inv @ (X.T @ e)
+        return float(a[0]), var_e * float(xtx_inv[0, 0]), n
+
+    def bias_change(self) -> dict | None:
+        """How the (4-gyro) bias estimate moved since a checkpoint of the ring: ``db = b̂(now) − b̂(then)`` (rad/s,
+        body) and its covariance with no fault, ``C = P_bb(then) − P_bb(now) + Q_b Δt`` (the estimate of a random
+        walk is a martingale: its increments are orthogonal, so Var(b̂₂ − b̂₁) = Var(b̂₂) − Var(b̂₁)
+        = Q_bΔt − P₂ + P₁). The checkpoint is the one with the largest Δt²/tr C (where a drift stands out most),
+        chosen from the covariances alone, so the choice does not depend on ``db``. None before two checkpoints or
+        while a gyro is excluded; checkpoints from before a rewind are not used (3- and 4-gyro bias estimates)."""
+        f = self.filter
+        if f is None or self.excluded_gyro is not None or self.time_us is None:
+            return None
+        cp = self.checkpoints
+        n = min(self.acs_used, CHECKPOINT_ROWS)
+        rows = [cp[i] for i in range(n) if cp[i]["t_us"] > 0]
+        if len(rows) < 2:
+            return None
+        t_last = max((r["to_s"] * 1e6 for r in self.rewinds), default=-1.0)
+        rows = [c for c in rows if int(c["t_us"]) > t_last and int(c["t_us"]) < self.time_us]
+        qb = np.asarray(f._qdiag[3:], dtype=float)  # the 4-gyro bias walk (rad²/s³, body)
+        Pn = f.P[0, 3:, 3:]
+        best = None
+        for c in rows:  # the checkpoint a drift shows best against: max Δt²/tr C, from the covariances alone
+            dt = (self.time_us - int(c["t_us"])) * 1e-6
+            C = c["P"][3:, 3:] - Pn + np.diag(qb) * dt
+            tr = float(np.trace(C))
+            if tr > 0.0 and (best is None or dt * dt / tr > best[0]):
+                best = (dt * dt / tr, c, C)
+        if best is None:
+            return None
+        _, old, C = best
+        return {"db": f.b[0] - old["b"], "cov": 0.5 * (C + C.T), "from_us": int(old["t_us"]),
+                "to_us": int(self.time_us)}
 
     def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Current (q (4,), b (3,) rad/s, P (6, 6)); only valid once initialised."""
