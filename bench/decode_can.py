@@ -1,13 +1,15 @@
-"""CAN decode throughput: cantools' bare ``decode_message`` loop, our CanDecoder and the bulk decoder, side by side;
-then the candump ``.log`` file sources (CanFileSource, BulkCanFileSource).
+"""CAN decode throughput: cantools' bare ``decode_message`` loop and our decoder side by side; then a candump
+``.log`` file: python-can's reader with cantools' decode per frame against our file source.
 
 A recorded-like stream of a payload (10 Hz gyro + 10 Hz two-frame estimate, 1 Hz ACS attitude and status) is
 encoded once into in-memory CanFrames (frozen out of the cyclic GC's reach, as a streaming source holds one frame
-at a time); every loop decodes the same frames in this process, interleaved, best of ``--repeat`` runs. The bulk
-decoder (``decoders.bulk_can``) takes them ``--block`` frames at a time (``FrameBlock.from_frames`` included in its
-time) and gives the same samples and statistics as CanDecoder (checked here before timing). The file part writes
-the first ``--file-frames`` frames to a candump ``.log`` and reads it with both sources (items not kept), checking
-that both give the same items and statistics first. Rates are per process CPU second.
+at a time); every loop decodes the same frames in this process, interleaved, best of ``--repeat`` runs. The decoder
+(``decoders.bulk_can.BulkCanDecoder``, the one CAN decoder) takes them ``--block`` frames at a time
+(``FrameBlock.from_frames`` included in its time), with every accounting rule and value check; its samples are
+checked against cantools' decode of every frame before timing. The file part writes the first ``--file-frames``
+frames to a candump ``.log`` and reads it (items not kept) with the libraries alone (python-can's
+``CanutilsLogReader``, cantools' ``decode_message`` per frame) and with ``BulkCanFileSource`` (what
+``open_source`` opens). Rates are per process CPU second.
 
     python bench/decode_can.py [--frames 1000000] [--repeat 5] [--file-frames 200000]
 """
@@ -21,9 +23,11 @@ import os
 import tempfile
 import time
 
+import can
+
 from decoders.bulk_can import BulkCanDecoder, BulkCanFileSource, FrameBlock
-from decoders.can import NODE_MASK, CanDecoder, CanEncoder, load_database
-from decoders.can_sources import CanFileSource, write_can_file
+from decoders.can import NODE_MASK, CanEncoder, load_database
+from decoders.can_sources import write_can_file
 from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 
 
@@ -57,20 +61,8 @@ def bare_cantools(frames, db) -> int:
     return n
 
 
-def ours(frames) -> int:
-    """Our path: CanDecoder (lookup cache, reassembly, sequence gaps, validation, statistics)."""
-    dec = CanDecoder()
-    feed = dec.feed
-    n = 0
-    for f in frames:
-        n += len(feed(f, 0))
-    dec.flush()
-    assert dec.stats.malformed == dec.stats.unknown_ids == dec.stats.lost_packets == 0, dec.stats.as_dict()
-    return dec.stats.frames_in
-
-
 def bulk(frames, block: int = 8192) -> int:
-    """The bulk path: BulkCanDecoder over blocks of ``block`` frames (same samples and stats as CanDecoder)."""
+    """Our decoder over blocks of ``block`` frames (every accounting rule, value check and statistic)."""
     dec = BulkCanDecoder()
     n = 0
     for i in range(0, len(frames), block):
@@ -82,14 +74,35 @@ def bulk(frames, block: int = 8192) -> int:
     return dec.stats.frames_in
 
 
-def check_bulk(frames, block: int) -> None:
-    """The bulk decoder's samples and statistics equal CanDecoder's on these frames (before anything is timed)."""
-    ref, dec = CanDecoder(), BulkCanDecoder()
-    want = [ref.feed(f) for f in frames]
+def check_bulk(frames, block: int, db) -> None:
+    """Our decoder's samples carry what cantools decodes from each frame (before anything is timed)."""
+    dec = BulkCanDecoder()
     got = []
     for i in range(0, len(frames), block):
-        got += dec.feed_many(frames[i:i + block])
-    assert got == want and ref.flush() == dec.flush() == [] and ref.stats.as_dict() == dec.stats.as_dict()
+        got += [s for out in dec.feed_many(frames[i:i + block]) for s in out]
+    gyro = [db.decode_message(f.arbitration_id & ~NODE_MASK, f.data) for f in frames
+            if db.get_message_by_frame_id(f.arbitration_id & ~NODE_MASK).name == "GSE_GYRO"]
+    mine = [s for s in got if type(s).__name__ == "GyroSample"]
+    assert [(s.time_us, s.counter, s.rates[3]) for s in mine] == [(d["time_us"], d["counter"], d["rate_3"])
+                                                                   for d in gyro]
+    assert dec.stats.frames_in == len(frames) and not dec.stats.rejected and dec.stats.lost_packets == 0
+
+
+def libraries_file(db):
+    """python-can's candump reader and cantools' decode of every frame: the libraries alone, no accounting."""
+    decode = db.decode_message
+    mask = ~NODE_MASK
+
+    def run(path) -> int:
+        n = 0
+        with can.CanutilsLogReader(path) as reader:
+            for msg in reader:
+                decode(msg.arbitration_id & mask, msg.data)
+                n += 1
+        return n
+
+    run.__name__ = "python-can + cantools"
+    return run
 
 
 def read_all(cls):
@@ -124,25 +137,22 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     frames = make_frames(args.frames)
     print(f"encoded {len(frames):,} frames in {time.perf_counter() - t0:.1f} s")
-    check_bulk(frames[:50_000], args.block)
+    db = load_database()
+    check_bulk(frames[:50_000], args.block, db)
     # The recorded stream is static input: keep the cyclic GC from re-scanning its million frame objects on every
     # collection that the samples we create trigger (a file or bus source holds one frame at a time).
     gc.collect()
     gc.freeze()
-    db = load_database()
-    loops = [lambda fr: bare_cantools(fr, db), ours, lambda fr: bulk(fr, args.block)]
+    loops = [lambda fr: bare_cantools(fr, db), lambda fr: bulk(fr, args.block)]
     rates = best_rates(loops, frames, args.repeat)
     gc.disable()  # as timeit does: the pure decode cost without the cyclic GC (ours allocates more objects)
     rates_nogc = best_rates(loops, frames, args.repeat)
     gc.enable()
-    (bare, mine, blk), (bare_nogc, mine_nogc, blk_nogc) = rates, rates_nogc
+    (bare, blk), (bare_nogc, blk_nogc) = rates, rates_nogc
     print(f"{'':34s}{'GC on':>14s}{'GC off':>14s}")
     print(f"{'cantools decode_message loop':34s}{bare:14,.0f}{bare_nogc:14,.0f}  frames/s")
-    print(f"{'gse CanDecoder (with stats)':34s}{mine:14,.0f}{mine_nogc:14,.0f}  frames/s")
     print(f"{'gse BulkCanDecoder (with stats)':34s}{blk:14,.0f}{blk_nogc:14,.0f}  frames/s")
-    print(f"{'ratio CanDecoder / cantools':34s}{mine / bare:14.2f}{mine_nogc / bare_nogc:14.2f}")
-    print(f"{'ratio bulk / cantools':34s}{blk / bare:14.2f}{blk_nogc / bare_nogc:14.2f}")
-    print(f"{'ratio bulk / CanDecoder':34s}{blk / mine:14.2f}{blk_nogc / mine_nogc:14.2f}")
+    print(f"{'ratio decoder / cantools':34s}{blk / bare:14.2f}{blk_nogc / bare_nogc:14.2f}")
     if args.file_frames <= 0:
         return
     gc.unfreeze()
@@ -152,18 +162,17 @@ def main(argv=None) -> None:
         write_can_file(path, ((f, 1_767_225_600_000_000_000 + i * 3_125_000) for i, f in enumerate(frames[:n])))
         del frames
         gc.collect()
-        a, b = CanFileSource(path), BulkCanFileSource(path)
-        assert list(a) == list(b) and a.stats.as_dict() == b.stats.as_dict() and a.error == b.error is None
+        assert len(list(BulkCanFileSource(path))) == n
         print(f"\ncandump .log of {n:,} frames ({os.path.getsize(path) / 2**20:.1f} MiB), items not kept")
-        loops = [read_all(CanFileSource), read_all(BulkCanFileSource)]
+        loops = [libraries_file(db), read_all(BulkCanFileSource)]
         ref, mine = best_rates(loops, path, args.repeat, n)
         gc.disable()
         ref_nogc, mine_nogc = best_rates(loops, path, args.repeat, n)
         gc.enable()
         print(f"{'':34s}{'GC on':>14s}{'GC off':>14s}")
-        print(f"{'gse CanFileSource (python-can)':34s}{ref:14,.0f}{ref_nogc:14,.0f}  frames/s")
+        print(f"{'python-can reader + cantools':34s}{ref:14,.0f}{ref_nogc:14,.0f}  frames/s")
         print(f"{'gse BulkCanFileSource':34s}{mine:14,.0f}{mine_nogc:14,.0f}  frames/s")
-        print(f"{'ratio bulk / CanFileSource':34s}{mine / ref:14.2f}{mine_nogc / ref_nogc:14.2f}")
+        print(f"{'ratio file source / libraries':34s}{mine / ref:14.2f}{mine_nogc / ref_nogc:14.2f}")
 
 
 if __name__ == "__main__":

@@ -11,15 +11,21 @@ The raw units come from ``gse.raw_reader.iter_raw_bulk`` (chunks scanned in bulk
 from __future__ import annotations
 
 import os
+from collections import deque
+from itertools import islice
 
+from decoders.bulk_can import CanDecoder, FrameBlock
 from decoders.bulk_mavlink import BulkMavlinkDecoder
 from decoders.bulk_sources import DEFAULT_BLOCK, StreamBatched
-from decoders.can import CanDecoder
 from decoders.mavlink import MavlinkDecoder
 from decoders.source import Received, Source, SourceError
 
 from .logread import iter_raw
 from .raw_reader import iter_raw_bulk
+
+
+#: CAN raw units decoded per block
+CAN_BLOCK = 4096
 
 
 class McapRawSource(Source):
@@ -37,6 +43,7 @@ class McapRawSource(Source):
         self._limits = limits
         self._signing_key = signing_key
         self._decoder = None
+        self._can_queue: deque = deque()
         try:
             self._it = iter_raw_bulk(self.path) if bulk else iter_raw(self.path)
         except Exception as e:  # an unreadable header: one line, exit 2 at the command
@@ -66,6 +73,8 @@ class McapRawSource(Source):
     def read(self, timeout: float | None = None) -> Received | None:
         if self._stopped:
             return None
+        if self._can_queue:
+            return self._can_next()
         try:
             r, self._peek = (self._peek, None) if self._peek is not None else (next(self._it), None)
         except StopIteration:
@@ -77,8 +86,26 @@ class McapRawSource(Source):
             self._stopped = True
             return None
         dec = self._decoder_for(r.transport)
+        if self.transport == "can":  # the CAN decoder takes the raw units a block at a time
+            return self._can_item(r)
         r.samples = dec.feed(r.raw, r.rx_time_ns)
         return r
+
+    def _can_item(self, r: Received) -> Received:
+        """``r`` and up to ``CAN_BLOCK - 1`` raw units after it decoded as one block; the items are handed out one
+        per ``read``, each with the statistics of its moment (``BlockResult.apply``)."""
+        batch = [r, *islice(self._it, CAN_BLOCK - 1)]
+        res = self._decoder.decode(FrameBlock.from_frames([x.raw for x in batch], self._decoder.width))
+        self._can_queue = deque(zip(batch, res.samples))
+        self._can_result, self._can_j = res, 0
+        return self._can_next()
+
+    def _can_next(self) -> Received:
+        item, smp = self._can_queue.popleft()
+        self._can_result.apply(self.stats, self._can_j)
+        self._can_j += 1
+        item.samples = [] if smp is None else [smp]
+        return item
 
 
 class McapStreamSource(StreamBatched, McapRawSource):
@@ -143,7 +170,7 @@ class McapStreamSource(StreamBatched, McapRawSource):
 
 def open_mcap(path, *, limits=None, signing_key=None) -> McapRawSource:
     """A gse MCAP log as a source: a MAVLink log in batches (``McapStreamSource``, which the block station takes),
-    a CAN log unit by unit (``McapRawSource``)."""
+    a CAN log through ``McapRawSource`` (its raw units decoded a block at a time)."""
     try:
         return McapStreamSource(path, limits=limits, signing_key=signing_key)
     except SourceError:
