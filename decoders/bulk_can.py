@@ -1,7 +1,8 @@
-"""Bulk CAN decode: whole blocks of frames at once, with exactly the values, samples and statistics of the
-per-frame path (``decoders.can``, the readable reference).
+"""The CAN decoder and the CAN file source: blocks of frames at once — a file's block, the frames a bus had
+queued, or one frame — with every accounting rule of docs/protocol-can.md written once.
 
-Three layers, each checked against the one it replaces (``tests/test_bulk_can.py``):
+Three layers, each checked against an independent oracle (``tests/test_bulk_can.py``: cantools per frame,
+python-can's readers):
 
 - ``MessageLayout``: one DBC message's signals as numpy columns. The layout (start bit, length, byte order,
   signedness, ``is_float``, scale, offset, multiplexing) comes from the cantools database; an ``(N, L)`` uint8
@@ -9,18 +10,19 @@ Three layers, each checked against the one it replaces (``tests/test_bulk_can.py
   scaling=True)`` does: Intel and Motorola bit numbering, two's complement, IEEE float16/32/64, up to 64 bits,
   cantools' conversion rules (identity: the raw value itself, int or float; integer scale and offset: exact
   integers; otherwise float arithmetic in cantools' order).
-- ``BulkCanDecoder``: ``CanDecoder`` for a ``FrameBlock`` of frames. Signals are decoded per message type in
-  numpy, value checks (``decoders.validate``) are vectorised, and the sequential parts — ``seq`` gaps, the
-  two-frame estimate, the validator's time line per stream — are one compiled pass (numba) over the block. Samples
-  are the same objects with the same Python ints and floats; ``BlockResult.apply`` adds one frame's counts to a
-  ``LinkStats`` exactly as ``CanDecoder.feed`` would have (same counters, same keys in the same order, same
-  ``rejected_log`` entries), so a source can hand out items one at a time with the statistics of that moment.
-- ``BulkCanFileSource``: ``CanFileSource`` for ``.log`` / ``.asc`` / ``.blf``. candump ``.log`` text is parsed a
-  block at a time by a compiled parser for the canonical line form (``(secs.frac) channel id#data [R|T]``, ``##F``
-  for FD); any other line goes through python-can's own ``CanutilsLogReader`` one line at a time, and a file with
-  bytes outside printable-ASCII lines (non-ASCII, ``\\r``) is read by python-can throughout, so every input gives
-  the reference's items, errors and counts. ``.asc`` / ``.blf`` are parsed by python-can (the bulk part is the
-  decode).
+- ``BulkCanDecoder`` (also named ``CanDecoder``): frames -> validated samples and ``LinkStats``. Signals are
+  decoded per message type in numpy; the ``seq`` gaps and the two-frame estimate are one compiled pass
+  (``_pair_pass``), the value checks ``decoders.validate.value_reasons`` (``value_reason``, the one rule) on the
+  samples' rows, the validator's time line per stream a second compiled pass (``_time_pass``). Samples are
+  the same objects with the same Python ints and floats; ``BlockResult.apply`` adds one frame's counts to a
+  ``LinkStats`` (same counters, same keys in the same order, same ``rejected_log`` entries as frame by frame), so
+  a source can hand out items one at a time with the statistics of that moment.
+- ``BulkCanFileSource`` (also named ``can_sources.CanFileSource``) for ``.log`` / ``.asc`` / ``.blf``. candump
+  ``.log`` text is parsed a block at a time by a compiled parser for the canonical line form (``(secs.frac)
+  channel id#data [R|T]``, ``##F`` for FD); any other line goes through python-can's own ``CanutilsLogReader`` one
+  line at a time, and a file with bytes outside printable-ASCII lines (non-ASCII, ``\\r``) is read by python-can
+  throughout, so every input gives python-can's items and errors. ``.asc`` / ``.blf`` are parsed by python-can (the
+  bulk part is the decode).
 
 Memory is bounded by the block size (``BLOCK_BYTES`` of text, ``BLOCK_FRAMES`` messages).
 """
@@ -1052,15 +1054,19 @@ def _plain_ascii(path: Path) -> bool:
 
 
 def _rx_ns(ts: float) -> int | None:
-    """CanFileSource's receive time for a message time stamp, or None if the stamp is not a time."""
+    """The receive time for a message time stamp, or None if the stamp is not a time."""
     if not (isinstance(ts, (int, float)) and math.isfinite(ts) and abs(ts) < 1e11):
         return None
     return int(round(ts * 1e9))
 
 
 class BulkCanFileSource(Source):
-    """``CanFileSource`` with the bulk decoder: the same ``Received`` items, the same ``error``, ``truncated`` and the
-    same ``stats`` after every ``read()``, a block of the file at a time.
+    """A recorded CAN file (``.log``, ``.asc``, ``.blf``) as a source, a block of the file at a time; iteration ends
+    at the end of the file. Items are python-can's messages as ``Received`` (receive time: the file's time stamp);
+    a time stamp that is not a time and a remote frame count as ``malformed``, error frames are items (the decoder
+    counts them as CRC failures). A file that stops parsing part way ends there: ``error`` holds the reason and
+    ``stats.malformed`` counts it once. At the end ``truncated`` says whether the file was not read whole (it
+    stopped at an ``error``, or it ends in the middle of a record: ``ends_cut``).
 
     ``.log`` files of printable-ASCII lines are parsed by ``parse_log_block`` (lines it does not recognise by
     python-can's reader, one line each); other ``.log`` files and ``.asc`` / ``.blf`` by python-can's readers.
@@ -1110,7 +1116,7 @@ class BulkCanFileSource(Source):
 
     # ------------------------------------------------------------------ blocks
     def _message_event(self, msg, rx: list, frames: list, events: list) -> None:
-        """One python-can message as CanFileSource.read takes it."""
+        """One python-can message as an event of the block."""
         t = _rx_ns(msg.timestamp)
         if t is None:
             events.append(_EV_MALFORMED)

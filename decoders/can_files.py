@@ -1,10 +1,9 @@
 """CAN log files by suffix: python-can's readers and writers for candump ``.log``, Vector ``.asc`` and ``.blf``
 (the BLF reader guarded against a corrupt object), and whether a file ends in the middle of a record.
 
-The one place both CAN file sources read files through: ``decoders.can_sources.CanFileSource`` (the readable
-reference, a python-can message at a time) and ``decoders.bulk_can.BulkCanFileSource`` (a block at a time; lines
-its own parser does not recognise go through the same ``.log`` reader). ``can_sources`` chooses between them, so
-the imports go one way: ``can_sources`` → ``bulk_can`` → ``can_files``.
+What the CAN file source (``decoders.bulk_can.BulkCanFileSource``) reads files through: ``.asc`` and ``.blf``
+(and a ``.log`` with non-ASCII bytes, or a line its compiled parser does not take) by python-can's readers. The
+imports go one way: ``can_sources`` and ``can`` → ``bulk_can`` → ``can_files``.
 """
 
 from __future__ import annotations
