@@ -1,44 +1,48 @@
-"""Bulk MAVLink decode path: whole buffers of a recorded file framed by a compiled scanner, payloads decoded per
-message type with numpy, the same samples and the same ``LinkStats`` as ``decoders.mavlink.MavlinkDecoder``.
+"""The MAVLink decoder: buffers framed by one compiled scanner, payloads decoded per message type with numpy (or, for
+a few frames, ``struct``), samples and ``LinkStats`` by the accounting rules of ``decoders.mavlink``.
 
 Layouts come from the dialect XML (``gse_payload.xml`` and its includes) through pymavlink's own parser
 (``mavparse.MAVXML``): per message id a little-endian numpy structured dtype of the wire payload (fields in wire
 order, arrays as sub-arrays) and crc_extra; ``tests/test_bulk_mavlink.py`` checks both against the mavgen-generated
 ``decoders.mavlink_dialect``.
 
-The bulk path is the fast twin of ``MavlinkDecoder`` (the readable reference) and follows its accounting rules 1-5
-exactly (see ``decoders.mavlink``):
+This module holds the one implementation of ``decoders.mavlink``'s accounting rules 1-5 and ``MavlinkDecoder``
+itself, a thin face over it (a ``feed`` is a stream of one piece: one compiled call, ``_decode_chunk``, into frame
+arrays kept from call to call):
 
-- ``_scan_segments`` (numba, compiled once and cached) walks a uint8 buffer: marker search, candidate checks in the
-  reference's order (incompat flags, completeness, known id, X.25 CRC with crc_extra), MAVLink 1 frames too, a
-  failed candidate gives up its marker byte only. It returns per CRC-valid frame offset, length, msgid, sysid,
-  compid, seq, flags, and per segment the cumulative frame, CRC-failure and unknown-id counts.
-- With a signing key each CRC-valid frame is verified in Python by ``MavlinkDecoder.check_signature`` itself
-  (same reasons, same replay rules); without one every CRC-valid frame is accepted.
-- ``_seq_gaps`` (numba) counts the sequence gaps per (sysid, compid) over the accepted frames.
-- Per message id the accepted frames' payloads are gathered into one zero-extended / cut ``(N, size)`` uint8 block
-  (one compiled copy), viewed as the structured dtype, and turned into samples column by column (``tolist`` for a
-  scalar field, one ``struct.iter_unpack`` of the contiguous column for an array field: the same Python ints and
-  floats the reference's ``struct`` unpack gives), with the field mapping of ``decoders.mavlink._converters``;
-  every sample then goes through the same ``Validator`` in frame order.
+- ``_candidate`` (numba, compiled once and cached) decides one candidate frame: incompat flags, completeness,
+  known id, X.25 CRC with crc_extra, MAVLink 1 frames too; ``_scan_range`` is the scan: marker search, a failed
+  candidate gives up its marker byte only, a candidate decided in the piece of a stream that completes the bytes
+  its decision reads, an incomplete one held (or failed at a flush). ``_scan_segments`` (a ``.tlog`` block: each
+  record its own stream), ``_scan_stream`` (a live batch: one stream in pieces) and ``_decode_chunk`` (one
+  ``feed``) are its three callers. Per CRC-valid frame: offset, length, msgid, sysid, compid, seq, flags.
+- With a signing key each CRC-valid frame is verified in Python by ``MavlinkDecoder.check_signature`` (replay
+  rules with it); without one every CRC-valid frame is accepted.
+- ``_gap_of`` (numba) is rule 4, the sequence gap of an accepted frame against its (sysid, compid)'s last.
+- Rule 5: per message id the accepted frames' payloads are gathered into one zero-extended / cut ``(N, size)``
+  uint8 block, viewed as the structured dtype, and turned into samples column by column (``tolist`` for a scalar
+  field, one ``struct.iter_unpack`` of the contiguous column for an array field), or for a few frames one
+  ``struct`` unpack each (``ROW_MAKERS``): the same Python ints and floats either way, with the field mapping
+  ``SAMPLE_FIELDS``; every sample then goes through the ``Validator`` in frame order (``validate_frames``).
 
 Positions and lengths are in bytes; tlog time stamps are µs since the Unix epoch (uint64).
 
-``BulkMavlinkDecoder`` is a drop-in for ``MavlinkDecoder.feed``/``flush`` (same samples, same stats for any split
-of a stream); ``decoders.bulk_sources.BulkTlogSource`` reads ``.tlog`` files with it, item for item like
-``TlogSource``.
+``BulkMavlinkDecoder`` is ``MavlinkDecoder`` (the name the bulk sources used); ``decoders.bulk_sources`` reads
+``.tlog`` files and live links with these parts, item for item like the per-item sources.
 """
 
 from __future__ import annotations
 
 import gc
+import hashlib
+import operator
+import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .mavlink import SIGNATURE_LEN, MavlinkDecoder
 from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus,
                       fast_constructor)
 from .stats import LinkStats
@@ -51,6 +55,11 @@ _JIT = dict(cache=True, nogil=True)
 XML = Path(__file__).with_name("gse_payload.xml")
 STX_V2 = 0xFD
 STX_V1 = 0xFE
+IFLAG_SIGNED = 0x01
+SIGNATURE_LEN = 13
+#: Signing time stamps count 10 µs units since 2015-01-01T00:00:00Z.
+SIGNING_EPOCH_S = 1420070400
+REPLAY_WINDOW = 6_000_000  # 60 s in 10 µs units: a new signing stream may lag the newest by this much
 #: tlog look-ahead (bytes): a record (8 + at most 280) and the next record's header, what a record decision reads;
 #: the same as ``decoders.mavlink_sources._LOOKAHEAD``.
 TLOG_LOOKAHEAD = 8 + 280 + 8 + 10 + 14
@@ -191,64 +200,22 @@ def _put_frame(buf, i, flen, nf, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_
 
 
 @njit(**_JIT)
-def _scan_segments(buf, seg_start, seg_end, final, ids, extras, table,
-                   f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags, seg_frames, seg_crc, seg_unknown):
-    """Frame every segment ``buf[seg_start[k]:seg_end[k]]`` as one ``MavlinkDecoder`` scan of those bytes (rules 1-2
-    of decoders.mavlink; ``final``: an incomplete candidate fails instead of being held). CRC-valid frames go to the
-    ``f_*`` arrays (offsets into ``buf``); ``seg_frames``/``seg_crc``/``seg_unknown`` get the running totals at each
-    segment's end. Returns ``(frames, held)``: ``held`` is where an incomplete frame starts in the last segment
-    (not final), else -1."""
-    nf = 0
-    crc_fail = 0
-    unknown = 0
-    held = -1
-    for k in range(seg_start.shape[0]):
-        pos = seg_start[k]
-        e = seg_end[k]
-        while pos < e:
-            b = buf[pos]
-            if b != STX_V2 and b != STX_V1:
-                pos += 1
-                continue
-            out, need, flen = _candidate(buf, pos, e, ids, extras, table)
-            if out == FRAME:
-                _put_frame(buf, pos, flen, nf, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags)
-                nf += 1
-                pos += flen
-                continue
-            if out == HELD and not final:
-                held = pos
-                break
-            if out == UNKNOWN:
-                unknown += 1
-            elif out == BAD_CRC:
-                crc_fail += 1
-            pos += 1
-        seg_frames[k] = nf
-        seg_crc[k] = crc_fail
-        seg_unknown[k] = unknown
-    return nf, held
-
-
-@njit(**_JIT)
-def _scan_stream(buf, item_end, ids, extras, table, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags,
-                 it_frames, it_crc, it_unknown, it_pos):
-    """``buf`` as one stream fed to ``MavlinkDecoder.feed`` in pieces that end at ``item_end`` (increasing; the
-    first piece may start after bytes held from before): the same frames as one scan, and per piece the running
-    totals after its ``feed`` — frames, CRC failures, unknown ids, and ``it_pos``, where the scan then stands (the
-    start of the held candidate, else the piece's end). A candidate is decided in the first piece that holds the
-    bytes its decision needs, and never before the candidates ahead of it. Returns ``(frames, held)``: where an
-    incomplete candidate starts at the end of ``buf``, else -1."""
-    n = buf.shape[0]
-    ni = item_end.shape[0]
-    nf = 0
-    crc_fail = 0
-    unknown = 0
-    cur = 0
-    pos = 0
+def _scan_range(buf, pos, n, final, item_end, i0, i1, ids, extras, table, f_off, f_len, f_msgid, f_sys, f_comp, f_seq,
+                f_flags, it_frames, it_crc, it_unknown, it_pos, nf, crc_fail, unknown):
+    """The one MAVLink scan (rules 1-2 of decoders.mavlink): ``buf[pos:n]`` as one stream fed to the decoder in
+    pieces that end at ``item_end[i0:i1]`` (increasing, the last one ``n``; the first piece may start after bytes
+    held from before), then flushed if ``final``. CRC-valid frames go to the ``f_*`` arrays from row ``nf`` on
+    (offsets into ``buf``); per piece the running totals after its ``feed`` — frames, CRC failures, unknown ids
+    (counting on from ``nf``, ``crc_fail``, ``unknown``), and ``it_pos``, where the scan then stands (the start of
+    the held candidate, else the piece's end). A candidate is decided in the first piece that holds the bytes its
+    decision needs, never before the candidates ahead of it; with ``final`` one still incomplete at ``n`` fails in
+    the last piece (gives up its marker byte, no counter). Returns ``(frames, crc_fail, unknown, held)``: ``held``
+    is where an incomplete candidate starts at ``n`` (not final), else -1."""
+    cur = i0
+    last = i1 - 1
     held = -1
     while pos < n:
-        while cur < ni and item_end[cur] <= pos:
+        while cur < i1 and item_end[cur] <= pos:
             it_frames[cur], it_crc[cur], it_unknown[cur], it_pos[cur] = nf, crc_fail, unknown, item_end[cur]
             cur += 1
         b = buf[pos]
@@ -256,10 +223,10 @@ def _scan_stream(buf, item_end, ids, extras, table, f_off, f_len, f_msgid, f_sys
             pos += 1
             continue
         out, need, flen = _candidate(buf, pos, n, ids, extras, table)
-        if out == HELD:
+        if out == HELD and not final:
             held = pos
             break
-        while item_end[cur] < pos + need:  # decided in a later piece: the pieces before end holding it
+        while cur < last and item_end[cur] < pos + need:  # decided in a later piece: those before end holding it
             it_frames[cur], it_crc[cur], it_unknown[cur], it_pos[cur] = nf, crc_fail, unknown, pos
             cur += 1
         if out == FRAME:
@@ -272,29 +239,92 @@ def _scan_stream(buf, item_end, ids, extras, table, f_off, f_len, f_msgid, f_sys
         elif out == BAD_CRC:
             crc_fail += 1
         pos += 1
-    for j in range(cur, ni):
+    for j in range(cur, i1):
         it_frames[j], it_crc[j], it_unknown[j] = nf, crc_fail, unknown
         it_pos[j] = held if held >= 0 else item_end[j]
+    return nf, crc_fail, unknown, held
+
+
+@njit(**_JIT)
+def _scan_segments(buf, seg_start, seg_end, final, ids, extras, table,
+                   f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags, seg_frames, seg_crc, seg_unknown, seg_pos):
+    """Every segment ``buf[seg_start[k]:seg_end[k]]`` scanned as a stream of its own in one piece (``_scan_range``:
+    one ``feed``, and ``flush`` if ``final``); ``seg_*`` get the running totals at each segment's end. Returns
+    ``(frames, held)``: ``held`` is where an incomplete frame starts in the last segment (not final), else -1."""
+    nf = crc_fail = unknown = 0
+    held = -1
+    for k in range(seg_start.shape[0]):
+        nf, crc_fail, unknown, held = _scan_range(buf, seg_start[k], seg_end[k], final, seg_end, k, k + 1, ids, extras,
+                                                  table, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags,
+                                                  seg_frames, seg_crc, seg_unknown, seg_pos, nf, crc_fail, unknown)
     return nf, held
 
 
 @njit(**_JIT)
+def _scan_stream(buf, item_end, final, ids, extras, table, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags,
+                 it_frames, it_crc, it_unknown, it_pos):
+    """``buf`` as one stream fed in pieces ending at ``item_end`` (``_scan_range``). Returns ``(frames, held)``."""
+    nf, crc_fail, unknown, held = _scan_range(buf, 0, buf.shape[0], final, item_end, 0, item_end.shape[0], ids,
+                                              extras, table, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags,
+                                              it_frames, it_crc, it_unknown, it_pos, 0, 0, 0)
+    return nf, held
+
+
+@njit(**_JIT)
+def _frame_crcs(buf, f_off, f_len, f_flags, nf, f_crc):
+    """The CRC field of each of the first ``nf`` frames (before a signature)."""
+    for f in range(nf):
+        at = f_off[f] + f_len[f] - 2 - (SIGNATURE_LEN if f_flags[f] & 1 else 0)
+        f_crc[f] = np.int64(buf[at]) | (np.int64(buf[at + 1]) << 8)
+
+
+@njit(**_JIT)
+def _gap_of(key, s, c, last_seq, last_crc):
+    """Rule 4 for one accepted frame of stream ``key`` (sysid << 8 | compid), seq ``s``, CRC ``c``: the packets lost
+    before it (0 for the first of its stream and for a repeat: the same seq and CRC again); the stream's last
+    (seq, CRC) becomes its own."""
+    last = np.int64(last_seq[key])
+    g = 0
+    if last >= 0 and not (s == last and c == last_crc[key]):
+        g = (s - last - 1) & 0xFF
+    last_seq[key] = s
+    last_crc[key] = c
+    return g
+
+
+@njit(**_JIT)
 def _seq_gaps(f_sys, f_comp, f_seq, f_crc, accepted, last_seq, last_crc, gaps):
-    """Rule 4: ``gaps[f] = (seq - last - 1) mod 256`` per accepted frame against the last accepted seq of its
-    (sysid, compid) (``last_seq[sysid << 8 | compid]``, -1 for none, and its CRC ``last_crc``, updated); 0 for a
-    repeat (the same seq and CRC again) and for frames not accepted."""
+    """Rule 4 per frame: ``gaps[f]`` for each accepted frame (``_gap_of``), 0 for frames not accepted."""
     for f in range(f_sys.shape[0]):
-        if not accepted[f]:
-            gaps[f] = 0
-            continue
-        key = (np.int64(f_sys[f]) << 8) | np.int64(f_comp[f])
-        s = np.int64(f_seq[f])
-        c = np.int64(f_crc[f])
-        last = last_seq[key]
-        repeat = s == last and c == last_crc[key]
-        gaps[f] = ((s - last - 1) & 0xFF) if last >= 0 and not repeat else 0
-        last_seq[key] = s
-        last_crc[key] = c
+        gaps[f] = 0
+        if accepted[f]:
+            gaps[f] = _gap_of((np.int64(f_sys[f]) << 8) | np.int64(f_comp[f]), np.int64(f_seq[f]), f_crc[f],
+                              last_seq, last_crc)
+
+
+@njit(**_JIT)
+def _decode_chunk(buf, final, ids, extras, table, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags, f_crc,
+                  gaps, it, item_end, last_seq, last_crc, accept_all):
+    """What one ``feed`` (or ``flush``: ``final``) of a decoder does to the framing: one ``_scan_range`` of ``buf``
+    in one piece into the preallocated frame arrays, the frames' CRCs, and — ``accept_all``: no signing key, every
+    CRC-valid frame is accepted — their sequence gaps (rule 4). Returns ``(frames, held, crc failures, unknown
+    ids, bytes of the frames, packets lost)``; ``held``: where an incomplete frame starts, else -1."""
+    n = buf.shape[0]
+    item_end[0] = n
+    nf, crc_fail, unknown, held = _scan_range(buf, 0, n, final, item_end, 0, 1, ids, extras, table, f_off, f_len,
+                                              f_msgid, f_sys, f_comp, f_seq, f_flags, it[0:1], it[1:2], it[2:3],
+                                              it[3:4], 0, 0, 0)
+    _frame_crcs(buf, f_off, f_len, f_flags, nf, f_crc)
+    flen = 0
+    lost = 0
+    if accept_all:
+        for f in range(nf):
+            g = _gap_of((np.int64(f_sys[f]) << 8) | np.int64(f_comp[f]), np.int64(f_seq[f]), f_crc[f], last_seq,
+                        last_crc)
+            gaps[f] = g
+            lost += g
+            flen += f_len[f]
+    return nf, held, crc_fail, unknown, flen, lost
 
 
 @njit(**_JIT)
@@ -448,22 +478,22 @@ def scan_segments(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, final: 
     total = int((ends - starts).sum()) if k else 0
     cap = total // 8 + 2  # accepted frames are disjoint and at least 8 bytes long
     fa = _frame_arrays(cap)
-    sf, sc, su = np.empty(k, np.int64), np.empty(k, np.int64), np.empty(k, np.int64)
-    nf, held = _scan_segments(arr, starts, ends, final, _IDS, _EXTRAS, _CRC_TABLE, *fa, sf, sc, su)
+    sf, sc, su, sp = (np.empty(k, np.int64) for _ in range(4))
+    nf, held = _scan_segments(arr, starts, ends, final, _IDS, _EXTRAS, _CRC_TABLE, *fa, sf, sc, su, sp)
     tab = FrameTable(*(a[:nf] for a in fa), crc_failures=int(sc[-1]) if k else 0,
                      unknown_ids=int(su[-1]) if k else 0, held=int(held))
     return tab, sf, sc, su
 
 
-def scan_stream(arr: np.ndarray, item_end: np.ndarray):
-    """Frame ``arr`` as a stream fed in pieces ending at ``item_end`` (``_scan_stream``); returns the ``FrameTable``
-    (``held``: where the incomplete candidate at the end starts, else -1) and per piece the running frames, CRC
-    failures, unknown ids and scan position after it."""
+def scan_stream(arr: np.ndarray, item_end: np.ndarray, final: bool = False):
+    """Frame ``arr`` as a stream fed in pieces ending at ``item_end`` (``_scan_range``; ``final``: then flushed);
+    returns the ``FrameTable`` (``held``: where the incomplete candidate at the end starts, else -1) and per piece
+    the running frames, CRC failures, unknown ids and scan position after it."""
     k = len(item_end)
     cap = len(arr) // 8 + 2
     fa = _frame_arrays(cap)
     it = [np.empty(k, np.int64) for _ in range(4)]
-    nf, held = _scan_stream(arr, item_end, _IDS, _EXTRAS, _CRC_TABLE, *fa, *it)
+    nf, held = _scan_stream(arr, item_end, final, _IDS, _EXTRAS, _CRC_TABLE, *fa, *it)
     tab = FrameTable(*(a[:nf] for a in fa), crc_failures=int(it[1][-1]) if k else 0,
                      unknown_ids=int(it[2][-1]) if k else 0, held=int(held))
     return (tab, *it)
@@ -539,10 +569,54 @@ def _sample_makers() -> dict:
 SAMPLE_MAKERS = _sample_makers()
 
 
+def _row_makers() -> dict:
+    """Message id -> (struct unpacking the wire payload, wire size, function (sysid, unpacked tuple) -> sample): the
+    mapping of ``SAMPLE_FIELDS`` for a few frames at a time (the values ``_column_reader`` gives for many)."""
+    id_of = {lay.name: mid for mid, lay in LAYOUTS.items()}
+    out = {}
+    for cls, (name, cols) in SAMPLE_FIELDS.items():
+        lay = LAYOUTS[id_of[name]]
+        where, pos, codes = {}, 0, []
+        for fname, n in zip(lay.fieldnames, lay.lengths):
+            sub = lay.dtype.fields[fname][0]
+            codes.append("%d%s" % (n, _STRUCT_CODE[sub.base.str.replace("|", "")]))
+            where[fname] = pos if not sub.shape else slice(pos, pos + n)
+            pos += n
+        make = fast_constructor(cls)
+        if cols[0] == "@sysid":  # downlink: the frame's system id, then message fields
+            get = operator.itemgetter(*(where[c] for c in cols[1:]))
+            convert = (lambda make, get: lambda sid, v: make(sid, *get(v)))(make, get)
+        else:  # uplink: message fields only (at least two)
+            get = operator.itemgetter(*(where[c] for c in cols))
+            convert = (lambda make, get: lambda sid, v: make(*get(v)))(make, get)
+        out[lay.msgid] = (struct.Struct("<" + "".join(codes)).unpack, lay.dtype.itemsize, convert)
+    return out
+
+
+ROW_MAKERS = _row_makers()
+#: Up to this many frames ``samples_of`` converts frame by frame (``ROW_MAKERS``), more by columns.
+FEW_FRAMES = 24
+
+
 def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
-    """One entry per frame of ``tab``: its sample (accepted frames of the payload messages), else None. One gather
-    and one structured view per message type; values are the Python ints/floats ``struct`` would give."""
-    out = [None] * len(tab)
+    """One entry per frame of ``tab``: its sample (accepted frames of the payload messages), else None. For a few
+    frames one ``struct`` unpack each, else one gather and one structured view per message type; the values are
+    the Python ints/floats ``struct`` gives either way."""
+    n = len(tab)
+    out = [None] * n
+    if n <= FEW_FRAMES:
+        makers = ROW_MAKERS
+        for f, (mid, o, sid, ok) in enumerate(zip(tab.msgid.tolist(), tab.offset.tolist(), tab.sysid.tolist(),
+                                                   accepted.tolist())):
+            m = makers.get(mid)
+            if m is None or not ok:
+                continue
+            unpack, size, convert = m
+            plen = int(arr[o + 1])
+            h = o + (10 if arr[o] == STX_V2 else 6)
+            payload = arr[h:h + size].tobytes() if plen >= size else arr[h:h + plen].tobytes() + bytes(size - plen)
+            out[f] = convert(sid, unpack(payload))
+        return out
     paused = gc.isenabled()
     if paused:  # no cycles are made here; a collection every 700 new tuples would cost ~40 % of the conversion
         gc.disable()
@@ -564,37 +638,84 @@ def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
 
 class FrameState:
     """What carries from one buffer to the next: signing state (a ``MavlinkDecoder``, whose ``check_signature``
-    decides), the last sequence number per (sysid, compid), the validator."""
+    decides), the last sequence number and CRC per (sysid, compid); and the decoder's own ``decode``, one compiled
+    call per buffer into frame arrays kept from call to call."""
 
-    def __init__(self, decoder: MavlinkDecoder) -> None:
+    def __init__(self, decoder) -> None:
         self.decoder = decoder
-        self.last_seq = np.full(1 << 16, -1, np.int64)
-        self.last_crc = np.zeros(1 << 16, np.int64)
+        self.last_seq = np.full(1 << 16, -1, np.int16)
+        self.last_crc = np.zeros(1 << 16, np.int32)
+        self._cap = 0
+        self._it = np.zeros(4, np.int64)
+        self._end = np.zeros(1, np.int64)
 
     def accept(self, data: bytes, tab: FrameTable):
         """Rules 3-4 for the frames of ``tab`` (offsets into ``data``): (accepted mask, signing reason per frame or
         None without a key, sequence gap per frame)."""
         n = len(tab)
-        dec = self.decoder
-        if not dec.signs:
-            accepted = np.ones(n, np.bool_)
-            reasons = None
-        else:
-            check = dec.check_signature
-            reasons = [check(data, i, i + ln, fl, s, c) for i, ln, fl, s, c in
-                       zip(tab.offset.tolist(), tab.length.tolist(), tab.flags.tolist(), tab.sysid.tolist(),
-                           tab.compid.tolist())]
-            accepted = np.fromiter((r == "accepted" for r in reasons), np.bool_, n)
+        accepted, reasons = self._signing(data, tab.offset, tab.length, tab.flags, tab.sysid, tab.compid, n)
         gaps = np.empty(n, np.int64)
-        arr = np.frombuffer(data, np.uint8)
-        at = tab.offset + tab.length - 2 - SIGNATURE_LEN * (tab.flags & 1)  # the frame's CRC (before a signature)
-        crc = arr[at].astype(np.int64) | arr[at + 1].astype(np.int64) << 8
+        crc = np.empty(n, np.int64)
+        _frame_crcs(np.frombuffer(data, np.uint8), tab.offset, tab.length, tab.flags, n, crc)
         _seq_gaps(tab.sysid, tab.compid, tab.seq, crc, accepted, self.last_seq, self.last_crc, gaps)
         return accepted, reasons, gaps
 
+    def _signing(self, data, off, length, flags, sysid, compid, n):
+        if not self.decoder.signs:
+            return np.ones(n, np.bool_), None
+        check = self.decoder.check_signature
+        reasons = [check(data, i, i + ln, fl, s, c) for i, ln, fl, s, c in
+                   zip(off[:n].tolist(), length[:n].tolist(), flags[:n].tolist(), sysid[:n].tolist(),
+                       compid[:n].tolist())]
+        return np.fromiter((r == "accepted" for r in reasons), np.bool_, n), reasons
+
+    def decode(self, buf: bytes, final: bool) -> list:
+        """One ``feed`` (``final``: ``flush``) of the decoder: ``buf`` is the held bytes and the new ones. Counts
+        every rule into the decoder's stats, keeps the bytes of an incomplete frame in ``decoder.held``; returns
+        the accepted samples."""
+        dec = self.decoder
+        st = dec.stats
+        n = len(buf)
+        arr = np.frombuffer(buf, np.uint8)
+        if n // 8 + 2 > self._cap:
+            self._cap = max(n // 8 + 2, 2 * self._cap, 64)
+            self._fa = _frame_arrays(self._cap)
+            self._crc, self._gaps = np.empty(self._cap, np.int64), np.empty(self._cap, np.int64)
+        fa = self._fa
+        signs = dec.signs
+        nf, held, crc_fail, unknown, decoded, lost = _decode_chunk(
+            arr, final, _IDS, _EXTRAS, _CRC_TABLE, *fa, self._crc, self._gaps, self._it, self._end, self.last_seq,
+            self.last_crc, not signs)
+        pos = n if held < 0 else held
+        st.crc_failures += crc_fail
+        st.unknown_ids += unknown
+        st.frames_in += nf
+        out: list = []
+        if nf:
+            tab = FrameTable(*(a[:nf] for a in fa))
+            gaps = self._gaps[:nf]
+            if signs:
+                accepted, reasons = self._signing(buf, *fa[:2], fa[6], fa[3], fa[4], nf)
+                st.signing.update(reasons)
+                _seq_gaps(tab.sysid, tab.compid, tab.seq, self._crc[:nf], accepted, self.last_seq, self.last_crc,
+                          gaps)
+                decoded = int(tab.length[accepted].sum())
+                lost = int(gaps.sum())
+            else:
+                accepted = np.ones(nf, np.bool_)
+            if lost:
+                _count_gaps(st, tab, gaps)
+            validate_frames(st, dec.validator.check, samples_of(arr, tab, accepted), tab.sysid.tolist(), 0, nf, out)
+        st.bytes_decoded += decoded
+        st.bytes_skipped += pos - decoded
+        dec.held = buf[pos:]
+        st.bytes_pending = n - pos
+        return out
+
 
 def validate_frames(st: LinkStats, check, fs: list, sysids: list, lo: int, hi: int, out: list) -> None:
-    """Rule 5's validation for frames ``lo..hi-1`` in order, exactly as ``MavlinkDecoder._scan`` counts it."""
+    """Rule 5's validation for frames ``lo..hi-1`` in order: an accepted sample counts ``counts[type name]`` and
+    goes to ``out``, a rejected one counts as ``count_rejected`` says."""
     counts = st.counts
     for f in range(lo, hi):
         s = fs[f]
@@ -610,64 +731,111 @@ def validate_frames(st: LinkStats, check, fs: list, sysids: list, lo: int, hi: i
 
 
 def count_rejected(st: LinkStats, name: str, sysid: int, s, reason: str) -> None:
-    """Count a sample the validator rejected, as ``MavlinkDecoder._scan`` does (``sysid``: the frame's)."""
+    """Count a sample the validator rejected (``sysid``: its frame's): ``rejected[reason]``, per source, and the
+    log entry."""
     st.rejected[reason] += 1
     st.rejected_by_source["%s/%d" % (name, sysid)] += 1
     st.rejected_log.append((name, sysid, getattr(s, "time_us", None), reason))
 
 
-class BulkMavlinkDecoder:
-    """``MavlinkDecoder`` with the bulk path: ``feed``/``flush`` give the same samples and the same ``stats`` for
-    any split of a stream; each call frames and decodes its whole buffer at once."""
+# ------------------------------------------------------------------------------------------------ the decoder
+def load_signing_key(path_or_hex) -> bytes:
+    """A 32-byte MAVLink 2 signing key from ``bytes`` (32), a file (32 raw bytes or 64 hex digits), or a hex string.
+
+    Raises ValueError with a message that never contains key material.
+    """
+    if isinstance(path_or_hex, (bytes, bytearray)):
+        key = bytes(path_or_hex)
+        if len(key) != 32:
+            raise ValueError("signing key must be 32 bytes, got %d" % len(key))
+        return key
+    text = os.fspath(path_or_hex)
+    if os.path.isfile(text):
+        with open(text, "rb") as f:
+            raw = f.read()
+        if len(raw) == 32:
+            return raw
+        try:
+            return _hex_key(raw.decode("ascii").strip())
+        except (UnicodeDecodeError, ValueError):
+            raise ValueError("signing key file %s: expected 32 raw bytes or 64 hex digits" % text) from None
+    try:
+        return _hex_key(text.strip())
+    except ValueError:
+        raise ValueError("signing key: not a file and not 64 hex digits") from None
+
+
+def _hex_key(text: str) -> bytes:
+    if len(text) != 64:
+        raise ValueError("bad length")
+    return bytes.fromhex(text)
+
+
+class MavlinkDecoder:
+    """Bytes -> samples for the payload dialect, with exact byte accounting (rules 1-5 in ``decoders.mavlink``'s docstring).
+
+    ``limits``: value limits for the ``Validator``; ``signing_key``: 32 bytes, or a file/hex string for
+    ``load_signing_key``; with a key only correctly signed, fresh frames are accepted.
+    """
 
     def __init__(self, limits: Limits | None = None, signing_key=None, *, validator: Validator | None = None):
-        self._ref = MavlinkDecoder(limits, signing_key, validator=validator)  # signing state and the validator
-        self.stats = self._ref.stats
-        self.validator = self._ref.validator
-        #: what carries from one buffer to the next (signing, sequence numbers), and the bytes held for an
-        #: incomplete frame: a stream scanned elsewhere (``bulk_sources.StreamBatched``) keeps both up to date
-        self.frame_state = FrameState(self._ref)
+        self.stats = LinkStats()
+        self.validator = validator or Validator(limits or Limits())
+        self._key = None if signing_key is None else load_signing_key(signing_key)
+        self._sign_ts: dict[tuple, int] = {}  # (sysid, compid, link_id) -> last accepted signing time stamp
+        self._sign_newest = 0
+        #: the stream's state from one buffer to the next (sequence numbers, the scan's arrays), and the bytes held
+        #: for an incomplete frame; a stream scanned elsewhere (``bulk_sources.StreamBatched``) keeps both up to date
+        self.frame_state = FrameState(self)
         self.held = b""
 
     def __repr__(self) -> str:  # never show the key
-        return "BulkMavlinkDecoder(signing=%s)" % ("on" if self._ref.signs else "off")
+        return "MavlinkDecoder(signing=%s)" % ("on" if self._key else "off")
+
+    def feed(self, data: bytes, rx_time_ns: int = 0) -> list:
+        """Decode ``data`` (any bytes, any split); returns the accepted samples. Never raises on bad bytes."""
+        self.stats.bytes_in += len(data)
+        if type(data) is not bytes:
+            data = bytes(data)
+        return self.frame_state.decode(self.held + data if self.held else data, False)
+
+    def flush(self) -> list:
+        """End of stream: decode what can be decoded from held bytes, count the rest as skipped."""
+        return self.frame_state.decode(self.held, True)
 
     @property
     def pending(self) -> int:
         """Bytes held for an incomplete frame."""
         return len(self.held)
 
-    def feed(self, data: bytes, rx_time_ns: int = 0) -> list:
-        """Decode ``data``; returns the accepted samples. An incomplete frame at the end is held."""
-        self.stats.bytes_in += len(data)
-        if type(data) is not bytes:
-            data = bytes(data)
-        return self._decode(self.held + data if self.held else data, False)
+    @property
+    def signs(self) -> bool:
+        """True if the decoder holds a signing key (and so checks every frame's signature)."""
+        return self._key is not None
 
-    def flush(self) -> list:
-        """End of stream: decode what can be decoded from held bytes, count the rest as skipped."""
-        return self._decode(self.held, True)
+    def check_signature(self, buf: bytes, i: int, end: int, flags: int, sysid: int, compid: int) -> str:
+        """Rule 3 for the CRC-valid frame ``buf[i:end]`` of ``sysid``/``compid`` (``flags``: its incompat flags),
+        with a key: ``"accepted"`` (its time stamp then becomes the stream's last), ``"unsigned"``,
+        ``"bad_signature"`` or ``"replayed"``."""
+        if not flags:
+            return "unsigned"
+        sig = buf[end - 6:end]
+        if hashlib.sha256(self._key + buf[i:end - 6]).digest()[:6] != sig:
+            return "bad_signature"
+        link_id = buf[end - 13]
+        ts = int.from_bytes(buf[end - 12:end - 6], "little")
+        stream = (sysid, compid, link_id)
+        last = self._sign_ts.get(stream)
+        if (ts <= last) if last is not None else (ts + REPLAY_WINDOW < self._sign_newest):
+            return "replayed"
+        self._sign_ts[stream] = ts
+        if ts > self._sign_newest:
+            self._sign_newest = ts
+        return "accepted"
 
-    def _decode(self, buf: bytes, final: bool) -> list:
-        st = self.stats
-        arr = np.frombuffer(buf, np.uint8)
-        tab, _, _, _ = scan_segments(arr, np.zeros(1, np.int64), np.full(1, len(arr), np.int64), final)
-        pos = len(buf) if tab.held < 0 else tab.held
-        accepted, reasons, gaps = self.frame_state.accept(buf, tab)
-        decoded = int(tab.length[accepted].sum())
-        st.crc_failures += tab.crc_failures
-        st.unknown_ids += tab.unknown_ids
-        st.frames_in += len(tab)
-        st.bytes_decoded += decoded
-        st.bytes_skipped += pos - decoded
-        if reasons is not None:
-            st.signing.update(reasons)
-        _count_gaps(st, tab, gaps)
-        out: list = []
-        validate_frames(st, self.validator.check, samples_of(arr, tab, accepted), tab.sysid.tolist(), 0, len(tab), out)
-        self.held = buf[pos:]
-        st.bytes_pending = len(self.held)
-        return out
+
+#: The bulk sources' decoder of old: ``MavlinkDecoder`` itself now (every buffer goes through the compiled scan).
+BulkMavlinkDecoder = MavlinkDecoder
 
 
 def _count_gaps(st: LinkStats, tab: FrameTable, gaps: np.ndarray, lo: int = 0, hi: int | None = None) -> None:
@@ -679,12 +847,16 @@ def _count_gaps(st: LinkStats, tab: FrameTable, gaps: np.ndarray, lo: int = 0, h
 
 def warm_up() -> None:
     """Compile (or load from the cache) the scanner, the tlog segmenter and the gather now, on a tiny buffer."""
-    from .mavlink import MavlinkEncoder
+    from . import mavlink_dialect as dialect
 
-    pkt = MavlinkEncoder(1, 1).heartbeat()
-    dec = BulkMavlinkDecoder()
-    dec.feed(pkt + pkt[:5])
-    dec.flush()
+    mav = dialect.MAVLink(None, 1, 1)
+    pkt = mav.heartbeat_encode(dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav)
+    for key in (None, bytes(32)):
+        dec = MavlinkDecoder(signing_key=key)
+        dec.feed(pkt + pkt[:5])
+        dec.flush()
+    big = MavlinkDecoder()
+    big.feed(pkt * (FEW_FRAMES + 1))
     rec = np.frombuffer(b"\0" * 7 + b"\1" + pkt, np.uint8)
     one = np.zeros(4, np.int64)
     segment_tlog(rec, True, 0, -1, False, np.uint64(0), np.uint64(1), False, one, one.copy(),

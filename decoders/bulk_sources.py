@@ -20,15 +20,16 @@ to their running totals at that item and validating its samples.
 
 from __future__ import annotations
 
+import socket
 import time
 
 import numpy as np
 
-from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, SAMPLE_MAKERS, TLOG_LOOKAHEAD, BulkMavlinkDecoder, FrameState,
+from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, SAMPLE_MAKERS, TLOG_LOOKAHEAD,
                            count_rejected, payload_records, samples_of, scan_segments, scan_stream, segment_tlog,
                            validate_frames)
-from .mavlink_sources import (READ_SIZE, RXQ_OVFL_SPACE, TlogSource, UdpSource, kernel_drops, tlog_cut_record,
-                              wait_readable)
+from .mavlink_sources import (READ_SIZE, RXQ_OVFL_SPACE, SerialSource, TcpSource, TlogSource, UdpSource,
+                              kernel_drops, tlog_cut_record, wait_readable)
 from .samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 from .source import Received
 
@@ -226,7 +227,7 @@ class BulkTlogSource(Batched, TlogSource):
                  block_size: int = DEFAULT_BLOCK) -> None:
         super().__init__(path, limits=limits, signing_key=signing_key, max_step_s=max_step_s)
         self._block = max(int(block_size), TLOG_LOOKAHEAD)
-        self._state = FrameState(self.decoder)
+        self._state = self.decoder.frame_state
         self._check = self.decoder.validator.check
         self._data = b""
         self._arr = np.frombuffer(self._data, np.uint8)
@@ -315,12 +316,12 @@ class BulkTlogSource(Batched, TlogSource):
 
 
 class StreamBatched(Batched):
-    """Raw units decoded as one MAVLink stream, a batch at a time: ``decoder`` (a ``BulkMavlinkDecoder``) holds the
+    """Raw units decoded as one MAVLink stream, a batch at a time: ``decoder`` (a ``MavlinkDecoder``) holds the
     bytes of an incomplete frame from one batch to the next."""
 
-    def _stream_batch(self, rx: list, datas: list) -> None:
+    def _stream_batch(self, rx: list, datas: list, final: bool = False) -> None:
         """Decode the raw units ``datas`` (received at ``rx``, ns) as the continuation of the stream: the bytes held
-        for an incomplete frame first."""
+        for an incomplete frame first; ``final``: then flushed (``MavlinkDecoder.flush`` after the last unit)."""
         try:
             rx_arr = np.array(rx, np.int64)
         except OverflowError:  # a recorded time that is no time: the block station hands it to Python
@@ -332,10 +333,133 @@ class StreamBatched(Batched):
         lens = np.fromiter(map(len, datas), np.int64, len(datas))
         ends = len(held) + np.cumsum(lens)
         starts = ends - lens
-        tab, sf, sc, su, consumed = scan_stream(arr, ends)
+        tab, sf, sc, su, consumed = scan_stream(arr, ends, final)
         accepted, reasons, gaps = dec.frame_state.accept(data, tab)
         self._take(data, arr, tab, sf, sc, su, accepted, reasons, gaps, rx_arr, starts, ends, consumed, rx)
         dec.held = data[int(consumed[-1]):]
+
+    def read(self, timeout: float | None = None) -> Received | None:
+        if self._k >= self._ni and (self._stopped or not self._next_batch(timeout)):
+            return None
+        return self._item()
+
+    def drain(self) -> Received | None:
+        """End of a live run: the held bytes flushed (``Source.drain``), once every received item was read."""
+        if self._k < self._ni:
+            raise RuntimeError("drain with received items unread")
+        return super().drain()
+
+
+class _ChunkBatched(StreamBatched):
+    """A byte stream (TCP, serial) read a batch at a time: every chunk already readable, one item per chunk read
+    (``_read_chunks``), as the per-item source reads one chunk per ``read``. After a disconnect, once its items
+    are read, the decoder's flush is one more item (no raw bytes), handed out by ``read`` only if it gives
+    samples, as the per-item source's ``read`` does."""
+
+    _flush_due = False  # the link closed: the flush is the next batch
+    _flush_item = False  # the current batch is that flush
+
+    def _next_batch(self, timeout: float | None = None) -> bool:
+        self._fs = self._fsys = self._sig = None
+        self._flush_item = False
+        if self._flush_due:
+            self._flush_due = False
+            self._flush_item = True
+            self._closed()
+            self._stream_batch([time.time_ns()], [b""], final=True)
+            return True
+        times, datas = self._read_chunks(timeout)
+        if not datas:
+            return self._next_batch() if self._flush_due else False
+        self._stream_batch(times, datas)
+        return True
+
+    def _closed(self) -> None:
+        """The link closed and its flush is made."""
+
+    def read(self, timeout: float | None = None) -> Received | None:
+        item = super().read(timeout)
+        if item is not None and self._flush_item and not item.samples:
+            return None
+        return item
+
+
+class BulkTcpSource(_ChunkBatched, TcpSource):
+    """``tcp:`` / ``tcpin:`` like ``TcpSource`` (same arguments, same items and stats: one item per chunk
+    ``recv`` returns, ``rx_time_ns`` the host clock when it was read; a disconnect flushes the decoder, then a
+    client source is exhausted and a server waits for the next client), read and decoded a batch at a time:
+    every chunk already readable, up to ``block_size`` bytes."""
+
+    def __init__(self, host: str, port: int, *, server: bool, limits=None, signing_key=None,
+                 connect_timeout: float = 5.0, block_size: int = DEFAULT_BLOCK) -> None:
+        super().__init__(host, port, server=server, limits=limits, signing_key=signing_key,
+                         connect_timeout=connect_timeout)
+        self._check = self.decoder.validator.check
+        self._block = max(int(block_size), READ_SIZE)
+
+    def _read_chunks(self, timeout):
+        times, datas, total = [], [], 0
+        if self.conn is None:
+            if self.listener is None or not wait_readable(self.listener, timeout):
+                return times, datas
+            self.conn, _ = self.listener.accept()
+            self.conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            timeout = 0
+        conn, now = self.conn, time.time_ns
+        while total < self._block and wait_readable(conn, timeout):
+            timeout = 0
+            try:
+                data = conn.recv(READ_SIZE)
+            except OSError:
+                data = b""
+            if not data:  # peer closed: the flush follows the items read so far
+                conn.close()
+                self.conn = None
+                self._flush_due = True
+                break
+            times.append(now())
+            datas.append(data)
+            total += len(data)
+        return times, datas
+
+    def _closed(self) -> None:
+        if not self.server:
+            self._stopped = True
+
+
+class BulkSerialSource(_ChunkBatched, SerialSource):
+    """A serial port like ``SerialSource`` (same arguments, same items and stats: one item per chunk read,
+    ``rx_time_ns`` the host clock when it was read), read and decoded a batch at a time: every chunk already
+    waiting, up to ``block_size`` bytes."""
+
+    def __init__(self, device: str, baud: int = 115200, *, limits=None, signing_key=None,
+                 block_size: int = DEFAULT_BLOCK) -> None:
+        super().__init__(device, baud, limits=limits, signing_key=signing_key)
+        self._check = self.decoder.validator.check
+        self._block = max(int(block_size), READ_SIZE)
+
+    def _read_chunks(self, timeout):
+        import serial
+
+        times, datas, total = [], [], 0
+        port, now = self.port, time.time_ns
+        try:
+            waiting = port.in_waiting
+            if not waiting and not wait_readable(port.fileno(), timeout):
+                return times, datas
+            while total < self._block:
+                data = port.read(max(1, min(waiting, self._block - total)))
+                if not data:
+                    break
+                times.append(now())
+                datas.append(data)
+                total += len(data)
+                waiting = port.in_waiting
+                if not waiting:
+                    break
+        except (serial.SerialException, OSError, TypeError, ValueError):
+            pass
+        return times, datas
 
 
 class BulkUdpSource(StreamBatched, UdpSource):
@@ -346,8 +470,6 @@ class BulkUdpSource(StreamBatched, UdpSource):
     def __init__(self, host: str, port: int, *, listen: bool, limits=None, signing_key=None,
                  block_size: int = DEFAULT_BLOCK, max_datagrams: int = MAX_DATAGRAMS) -> None:
         super().__init__(host, port, listen=listen, limits=limits, signing_key=signing_key)
-        self.decoder = BulkMavlinkDecoder(limits, signing_key)  # the stream state between batches: held bytes
-        self.stats = self.decoder.stats
         self._check = self.decoder.validator.check
         self._block = max(int(block_size), READ_SIZE)
         self._max_units = max(1, int(max_datagrams))
@@ -383,18 +505,6 @@ class BulkUdpSource(StreamBatched, UdpSource):
         self._drop = drops
         self._stream_batch(times, datas)
         return True
-
-    def read(self, timeout: float | None = None) -> Received | None:
-        if self._k >= self._ni and (self._stopped or not self._next_batch(timeout)):
-            return None
-        return self._item()
-
-    def drain(self) -> Received | None:
-        """End of a live run: the held bytes flushed (``Source.drain``), once every received item was read."""
-        if self._k < self._ni:
-            raise RuntimeError("drain with received items unread")
-        return super().drain()
-
 
 #: Item kinds of a ``SampleBlock``: the sample type codes of ``gse.block_station`` (its payload-time rank).
 KIND_OF_MSG = {}

@@ -61,8 +61,6 @@ def open_source(spec: str, *, limits=None, signing_key=None, **kw) -> Source:
     ``limits`` (decoders.validate.Limits) and, for MAVLink, ``signing_key`` (32 bytes, key file or hex) go to the
     decoder; other keywords go to the source class.
     """
-    from . import mavlink_sources as ms
-
     spec = spec.strip()
     scheme, _, rest = spec.partition(":")
     scheme = scheme.lower()
@@ -72,27 +70,36 @@ def open_source(spec: str, *, limits=None, signing_key=None, **kw) -> Source:
         except ImportError as e:
             raise SourceError("CAN support is not available: %s" % e) from None
         return open_can_source(spec, limits=limits, **kw)
-    if scheme in ("udpin", "udp", "udpout"):  # received in batches; item for item what ms.UdpSource yields
+    if scheme in ("udpin", "udp", "udpout"):  # in batches: item for item UdpSource's
         from .bulk_sources import BulkUdpSource
 
         host, port = host_port(rest, spec)
         return BulkUdpSource(host, port, listen=scheme != "udpout", limits=limits, signing_key=signing_key, **kw)
-    if scheme in ("tcp", "tcpin"):
+    if scheme in ("tcp", "tcpin"):  # in batches: item for item TcpSource's
+        from .bulk_sources import BulkTcpSource
+
         host, port = host_port(rest, spec)
-        return ms.TcpSource(host, port, server=scheme == "tcpin", limits=limits, signing_key=signing_key, **kw)
+        return BulkTcpSource(host, port, server=scheme == "tcpin", limits=limits, signing_key=signing_key, **kw)
     if scheme == "serial":
         device, baud = _serial(rest, spec)
-        return ms.SerialSource(device, baud, limits=limits, signing_key=signing_key, **kw)
-    if spec.lower().endswith(".tlog"):  # read in blocks; item for item what ms.TlogSource (the reference) yields
+        return _serial_source(device, baud, limits, signing_key, kw)
+    if spec.lower().endswith(".tlog"):  # in blocks: item for item TlogSource's
         from .bulk_sources import BulkTlogSource
 
         return BulkTlogSource(spec, limits=limits, signing_key=signing_key, **kw)
     if spec.startswith("/dev/") or spec.upper().startswith("COM"):
         device, baud = _serial(spec, spec)
-        return ms.SerialSource(device, baud, limits=limits, signing_key=signing_key, **kw)
+        return _serial_source(device, baud, limits, signing_key, kw)
     if os.path.exists(spec):
         raise SourceError("unknown file type %r (expected .tlog, .log, .asc or .blf)" % spec)
     raise SourceError("unrecognised link %r; see the list of link forms in --help" % spec)
+
+
+def _serial_source(device: str, baud: int, limits, signing_key, kw: dict) -> Source:
+    """A serial port read in batches; item for item what ``mavlink_sources.SerialSource`` yields."""
+    from .bulk_sources import BulkSerialSource
+
+    return BulkSerialSource(device, baud, limits=limits, signing_key=signing_key, **kw)
 
 
 # ---------------------------------------------------------------------------------------------- the uplink

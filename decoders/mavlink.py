@@ -1,7 +1,13 @@
 """MAVLink 2 decoder and encoder for the payload dialect (``gse_payload.xml``).
 
-Layouts come from the mavgen-generated ``decoders.mavlink_dialect`` (struct formats, field order, crc_extra); this
-module only does the framing, so that every byte is accounted for.
+The encoder packs with the mavgen-generated ``decoders.mavlink_dialect``. The decoder, ``MavlinkDecoder`` (defined in
+``decoders.bulk_mavlink`` beside the compiled scan it is a thin face over, and exported here), frames bytes so that
+every byte is accounted for; each rule below is written once, in ``bulk_mavlink``: rules 1-2 in ``_candidate`` and
+``_scan_range`` (the one scan every path uses: a ``feed`` is a stream of one piece, a ``.tlog`` block many segments,
+a live batch many pieces), rule 3 in ``MavlinkDecoder.check_signature``, rule 4 in ``_gap_of``, rule 5 in
+``samples_of`` (the field mapping ``SAMPLE_FIELDS``) and ``validate_frames``. The tests hold the oracles:
+pymavlink, the official C library, and the readable Python scan this module had until issue 14
+(``tests/mavlink_oracle.py``).
 
 Accounting rules of ``MavlinkDecoder`` (``stats`` is a ``LinkStats``):
 
@@ -37,25 +43,17 @@ Invariant at every return: ``bytes_in == bytes_decoded + bytes_skipped + bytes_p
 from __future__ import annotations
 
 import binascii
-import hashlib
-import os
-import re
 import time
 
 from . import mavlink_dialect as dialect
+# The decoder and what its rules need live beside the compiled scan that implements them (one implementation).
+from .bulk_mavlink import (IFLAG_SIGNED, REPLAY_WINDOW, SIGNATURE_LEN, SIGNING_EPOCH_S, STX_V1, STX_V2,  # noqa: F401
+                           MavlinkDecoder, load_signing_key)
 from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus)
-from .stats import LinkStats
-from .validate import Limits, Validator
 
-STX_V2 = 0xFD
-STX_V1 = 0xFE
-IFLAG_SIGNED = 0x01
-SIGNATURE_LEN = 13
-#: Signing time stamps count 10 µs units since 2015-01-01T00:00:00Z.
-SIGNING_EPOCH_S = 1420070400
-REPLAY_WINDOW = 6_000_000  # 60 s in 10 µs units: a new signing stream may lag the newest by this much
+__all__ = ["IFLAG_SIGNED", "MESSAGE_OF", "REPLAY_WINDOW", "SIGNATURE_LEN", "SIGNING_EPOCH_S", "STX_V1", "STX_V2",
+           "MavlinkDecoder", "MavlinkEncoder", "load_signing_key", "signing_timestamp", "x25crc"]
 
-_MARKER = re.compile(b"[\xfd\xfe]")
 _REV8 = bytes(int("{:08b}".format(i)[::-1], 2) for i in range(256))
 
 
@@ -77,284 +75,9 @@ def signing_timestamp(now_s: float | None = None) -> int:
     return int((t - SIGNING_EPOCH_S) * 100_000) & 0xFFFFFFFFFFFF
 
 
-def load_signing_key(path_or_hex) -> bytes:
-    """A 32-byte MAVLink 2 signing key from ``bytes`` (32), a file (32 raw bytes or 64 hex digits), or a hex string.
-
-    Raises ValueError with a message that never contains key material.
-    """
-    if isinstance(path_or_hex, (bytes, bytearray)):
-        key = bytes(path_or_hex)
-        if len(key) != 32:
-            raise ValueError("signing key must be 32 bytes, got %d" % len(key))
-        return key
-    text = os.fspath(path_or_hex)
-    if os.path.isfile(text):
-        with open(text, "rb") as f:
-            raw = f.read()
-        if len(raw) == 32:
-            return raw
-        try:
-            return _hex_key(raw.decode("ascii").strip())
-        except (UnicodeDecodeError, ValueError):
-            raise ValueError("signing key file %s: expected 32 raw bytes or 64 hex digits" % text) from None
-    try:
-        return _hex_key(text.strip())
-    except ValueError:
-        raise ValueError("signing key: not a file and not 64 hex digits") from None
-
-
-def _hex_key(text: str) -> bytes:
-    if len(text) != 64:
-        raise ValueError("bad length")
-    return bytes.fromhex(text)
-
-
-def _layout(cls) -> dict:
-    """Field name -> index (scalar) or slice (array) into the tuple ``cls.unpacker`` returns (wire order)."""
-    out, pos = {}, 0
-    for name, n in zip(cls.ordered_fieldnames, cls.lengths):
-        out[name] = pos if n == 1 else slice(pos, pos + n)
-        pos += n
-    return out
-
-
-def _converters() -> dict:
-    """Message id -> function (sysid, unpacked tuple) -> sample, built from the generated field layouts."""
-    def gyro(L):
-        t, c, r, s, k = L["time_usec"], L["counter"], L["rates"], L["status"], L["temperature"]
-        return lambda sid, v: GyroSample(sid, v[t], v[c], v[r], v[s], v[k])
-
-    def acs(L):
-        t, a, q, p, c = L["time_usec"], L["acs_time_usec"], L["q"], L["cov"], L["counter"]
-        return lambda sid, v: AcsAttitude(sid, v[t], v[a], v[q], v[p], v[c])
-
-    def est(L):
-        t, q, b, p, g, s = L["time_usec"], L["q"], L["bias"], L["cov"], L["gyros_in_use"], L["status"]
-        return lambda sid, v: OnboardEstimate(sid, v[t], v[q], v[b], v[p], v[g], v[s])
-
-    def status(L):
-        t, m, g, a, r, n, u = (L[k] for k in ("time_usec", "mode", "gyro_count", "acs_accepted", "acs_rejected",
-                                              "resets", "cpu_load"))
-        return lambda sid, v: PayloadStatus(sid, v[t], v[m], v[g], v[a], v[r], v[n], v[u])
-
-    def stim(L):
-        ts, a, q, p, c = L["target_system"], L["acs_time_usec"], L["q"], L["cov"], L["counter"]
-        return lambda sid, v: AcsStimulus(v[ts], v[a], v[q], v[p], v[c])
-
-    def reset(L):
-        ts, w = L["target_system"], L["what"]
-        return lambda sid, v: FilterReset(v[ts], v[w])
-
-    makers = {
-        dialect.MAVLINK_MSG_ID_GSE_GYRO_RAW: gyro,
-        dialect.MAVLINK_MSG_ID_GSE_ACS_ATTITUDE: acs,
-        dialect.MAVLINK_MSG_ID_GSE_ONBOARD_ESTIMATE: est,
-        dialect.MAVLINK_MSG_ID_GSE_PAYLOAD_STATUS: status,
-        dialect.MAVLINK_MSG_ID_GSE_ACS_STIMULUS: stim,
-        dialect.MAVLINK_MSG_ID_GSE_FILTER_RESET: reset,
-    }
-    return {mid: make(_layout(dialect.mavlink_map[mid])) for mid, make in makers.items()}
-
-
-_CONVERT = _converters()
 #: Sample type -> MAVLink message name.
 MESSAGE_OF = {GyroSample: "GSE_GYRO_RAW", AcsAttitude: "GSE_ACS_ATTITUDE", OnboardEstimate: "GSE_ONBOARD_ESTIMATE",
               PayloadStatus: "GSE_PAYLOAD_STATUS", AcsStimulus: "GSE_ACS_STIMULUS", FilterReset: "GSE_FILTER_RESET"}
-_SAMPLE_OF = {getattr(dialect, "MAVLINK_MSG_ID_" + name): t.__name__ for t, name in MESSAGE_OF.items()}
-#: Message id -> (bit-reversed crc_extra byte, struct unpacker, wire size, converter or None, sample type name),
-#: all from the generated dialect.
-MESSAGES = {mid: (bytes([_REV8[cls.crc_extra]]), cls.unpacker, cls.unpacker.size, _CONVERT.get(mid),
-                  _SAMPLE_OF.get(mid)) for mid, cls in dialect.mavlink_map.items()}
-
-
-class MavlinkDecoder:
-    """Bytes -> samples for the payload dialect, with exact byte accounting (rules in the module docstring).
-
-    ``limits``: value limits for the ``Validator``; ``signing_key``: 32 bytes, or a file/hex string for
-    ``load_signing_key``; with a key only correctly signed, fresh frames are accepted.
-    """
-
-    def __init__(self, limits: Limits | None = None, signing_key=None, *, validator: Validator | None = None):
-        self.stats = LinkStats()
-        self.validator = validator or Validator(limits or Limits())
-        self._key = None if signing_key is None else load_signing_key(signing_key)
-        self._buf = b""
-        self._seq: dict[int, tuple] = {}  # sysid << 8 | compid -> (seq, CRC) of the last accepted frame
-        self._sign_ts: dict[tuple, int] = {}  # (sysid, compid, link_id) -> last accepted signing time stamp
-        self._sign_newest = 0
-
-    def __repr__(self) -> str:  # never show the key
-        return "MavlinkDecoder(signing=%s)" % ("on" if self._key else "off")
-
-    def feed(self, data: bytes, rx_time_ns: int = 0) -> list:
-        """Decode ``data`` (any bytes, any split); returns the accepted samples. Never raises on bad bytes."""
-        st = self.stats
-        st.bytes_in += len(data)
-        if type(data) is not bytes:
-            data = bytes(data)
-        buf = self._buf + data if self._buf else data
-        out: list = []
-        pos = self._scan(buf, out, False)
-        self._buf = buf[pos:]
-        st.bytes_pending = len(self._buf)
-        return out
-
-    def flush(self) -> list:
-        """End of stream: decode what can be decoded from held bytes, count the rest as skipped."""
-        buf, self._buf = self._buf, b""
-        out: list = []
-        self._scan(buf, out, True)
-        self.stats.bytes_pending = 0
-        return out
-
-    @property
-    def pending(self) -> int:
-        """Bytes held for an incomplete frame."""
-        return len(self._buf)
-
-    def _scan(self, buf: bytes, out: list, final: bool) -> int:
-        """Consume ``buf`` from 0; returns the position where an incomplete frame starts (``len(buf)`` if none)."""
-        st = self.stats
-        n = len(buf)
-        pos = 0
-        skipped = decoded = 0
-        search = _MARKER.search
-        messages = MESSAGES
-        crc_hqx = binascii.crc_hqx
-        rbuf = None  # buf with every byte bit-reversed, made on the first CRC check
-        check = self.validator.check
-        counts, rejected = st.counts, st.rejected
-        try:
-            while pos < n:
-                if buf[pos] == STX_V2 or buf[pos] == STX_V1:
-                    i = pos
-                else:
-                    m = search(buf, pos)
-                    if m is None:
-                        skipped += n - pos
-                        pos = n
-                        break
-                    i = m.start()
-                    skipped += i - pos
-                    pos = i
-                if buf[i] == STX_V2:
-                    if n - i < 10:
-                        if final:
-                            skipped += 1
-                            pos += 1
-                            continue
-                        break
-                    plen = buf[i + 1]
-                    flags = buf[i + 2]
-                    if flags & ~IFLAG_SIGNED:
-                        skipped += 1
-                        pos += 1
-                        continue
-                    hlen = 10
-                    flen = 12 + plen + (SIGNATURE_LEN if flags else 0)
-                    msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
-                    sysid = buf[i + 5]
-                    compid = buf[i + 6]
-                else:
-                    if n - i < 6:
-                        if final:
-                            skipped += 1
-                            pos += 1
-                            continue
-                        break
-                    plen = buf[i + 1]
-                    flags = 0
-                    hlen = 6
-                    flen = 8 + plen
-                    msgid = buf[i + 5]
-                    sysid = buf[i + 3]
-                    compid = buf[i + 4]
-                if n - i < flen:
-                    if final:
-                        skipped += 1
-                        pos += 1
-                        continue
-                    break
-                info = messages.get(msgid)
-                if info is None:
-                    st.unknown_ids += 1
-                    skipped += 1
-                    pos += 1
-                    continue
-                rextra, unpacker, size, convert, name = info
-                end = i + hlen + plen
-                if rbuf is None:
-                    rbuf = buf.translate(_REV8)
-                # x25crc in the bit-reversed domain (see x25crc): compare with the stored CRC, reversed
-                if crc_hqx(rbuf[i + 1:end] + rextra, 0xFFFF) != (rbuf[end] << 8 | rbuf[end + 1]):
-                    st.crc_failures += 1
-                    skipped += 1
-                    pos += 1
-                    continue
-                st.frames_in += 1
-                frame_end = i + flen
-                if self._key is not None:
-                    reason = self.check_signature(buf, i, frame_end, flags, sysid, compid)
-                    st.signing[reason] += 1
-                    if reason != "accepted":
-                        skipped += flen
-                        pos = frame_end
-                        continue
-                seq = buf[i + 4] if hlen == 10 else buf[i + 2]
-                crc = buf[end] | buf[end + 1] << 8
-                key = sysid << 8 | compid
-                last = self._seq.get(key)
-                if last is not None and last != (seq, crc):  # the same seq and CRC again: a repeat, no gap
-                    gap = (seq - last[0] - 1) & 0xFF
-                    if gap:
-                        st.lost_packets += gap
-                        st.lost_by_stream["%d/%d" % (sysid, compid)] += gap
-                self._seq[key] = (seq, crc)
-                decoded += flen
-                pos = frame_end
-                if convert is None:
-                    continue
-                payload = buf[i + hlen:end]
-                if plen != size:
-                    payload = payload[:size] if plen > size else payload + bytes(size - plen)
-                sample = convert(sysid, unpacker.unpack(payload))
-                reason = check(sample)
-                if reason is None:
-                    counts[name] += 1
-                    out.append(sample)
-                else:
-                    rejected[reason] += 1
-                    st.rejected_by_source["%s/%d" % (name, sysid)] += 1
-                    st.rejected_log.append((name, sysid, getattr(sample, "time_us", None), reason))
-        finally:
-            st.bytes_skipped += skipped
-            st.bytes_decoded += decoded
-        return pos
-
-    @property
-    def signs(self) -> bool:
-        """True if the decoder holds a signing key (and so checks every frame's signature)."""
-        return self._key is not None
-
-    def check_signature(self, buf: bytes, i: int, end: int, flags: int, sysid: int, compid: int) -> str:
-        """Rule 3 for the CRC-valid frame ``buf[i:end]`` of ``sysid``/``compid`` (``flags``: its incompat flags),
-        with a key: ``"accepted"`` (its time stamp then becomes the stream's last), ``"unsigned"``,
-        ``"bad_signature"`` or ``"replayed"``."""
-        if not flags:
-            return "unsigned"
-        sig = buf[end - 6:end]
-        if hashlib.sha256(self._key + buf[i:end - 6]).digest()[:6] != sig:
-            return "bad_signature"
-        link_id = buf[end - 13]
-        ts = int.from_bytes(buf[end - 12:end - 6], "little")
-        stream = (sysid, compid, link_id)
-        last = self._sign_ts.get(stream)
-        if (ts <= last) if last is not None else (ts + REPLAY_WINDOW < self._sign_newest):
-            return "replayed"
-        self._sign_ts[stream] = ts
-        if ts > self._sign_newest:
-            self._sign_newest = ts
-        return "accepted"
 
 
 class MavlinkEncoder:

@@ -33,9 +33,9 @@ import numpy as np
 from decoders.can import CanEncoder
 from decoders.can_sources import CanBusSource, open_can_bus
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
-from decoders.bulk_sources import BulkUdpSource
+from decoders.bulk_sources import BulkSerialSource, BulkTcpSource, BulkUdpSource
 from decoders.links import STATION_COMPONENT, STATION_SYSTEM_ID, encoder_for
-from decoders.mavlink_sources import SerialSource, TcpSource, UdpSource
+from decoders.mavlink_sources import TcpSource, UdpSource
 from decoders.samples import AcsStimulus, FilterReset
 from decoders.source import Source, SourceError
 
@@ -161,7 +161,7 @@ def open_link_pair(kind: str, *, limits=None, signing_key=None) -> LinkPair:
         pl = UdpSource(host, port, listen=False, signing_key=signing_key)
         return LinkPair(kind, st, SourceEndpoint(pl), f"udpin:{host}:{port}")
     if kind == "tcp":
-        st = TcpSource("127.0.0.1", 0, server=True, limits=limits, signing_key=signing_key)
+        st = BulkTcpSource("127.0.0.1", 0, server=True, limits=limits, signing_key=signing_key)
         host, port = st.address
         pl = TcpSource(host, port, server=False, signing_key=signing_key)
         return LinkPair(kind, st, SourceEndpoint(pl), f"tcpin:{host}:{port}")
@@ -169,7 +169,7 @@ def open_link_pair(kind: str, *, limits=None, signing_key=None) -> LinkPair:
         master, slave = os.openpty()
         os.set_blocking(master, False)
         name = os.ttyname(slave)
-        st = SerialSource(name, 115200, limits=limits, signing_key=signing_key)
+        st = BulkSerialSource(name, 115200, limits=limits, signing_key=signing_key)
         return LinkPair(kind, st, PtyEndpoint(master, signing_key), f"serial:{name}:115200", [slave])
     if kind == "can":
         channel = f"gse-replay-{uuid.uuid4().hex[:8]}"

@@ -1,6 +1,7 @@
 """The bulk MAVLink path (decoders.bulk_mavlink, decoders.bulk_sources) checked frame for frame against pymavlink's
-parser, sample for sample and counter for counter against MavlinkDecoder, and item for item against TlogSource, on
-streams and tlogs made with the project's own encoder, tlog writer and simulated payload."""
+parser, sample for sample and counter for counter against the readable oracle decoder (tests/mavlink_oracle.py, the
+Python scan the package had before the compiled scan became ``MavlinkDecoder`` itself), and item for item against
+TlogSource, on streams and tlogs made with the project's own encoder, tlog writer and simulated payload."""
 
 from __future__ import annotations
 
@@ -21,13 +22,14 @@ from decoders import bulk_sources, mavlink_dialect as dialect
 from decoders.bulk_mavlink import BulkMavlinkDecoder, payload_records, scan_frames
 from decoders.bulk_sources import BulkTlogSource
 from decoders.links import open_source
-from decoders.mavlink import MESSAGES, MavlinkDecoder, MavlinkEncoder
+from decoders.mavlink import MavlinkEncoder
 from decoders.mavlink_sources import TlogSource, TlogWriter
 from decoders.samples import DOWNLINK_TYPES, GyroSample, OnboardEstimate
 from replay.recordings import EPOCH_US, write_tlog
 
 sys.path.insert(0, str(Path(__file__).parent))
 from mavlink_helpers import every_sample  # noqa: E402
+from mavlink_oracle import MESSAGES, OracleDecoder  # noqa: E402
 from reliability_helpers import samples  # noqa: E402
 
 KEY = bytes(range(1, 33))
@@ -160,7 +162,7 @@ def test_frames_and_fields_match_pymavlink_parse_buffer(sim):
     assert any(k[2] == 1 for k in kinds) and any(k[3] for k in kinds)
 
 
-# ------------------------------------------------------------------------------------------------ vs MavlinkDecoder
+# ------------------------------------------------------------------------------------------------ vs the oracle
 def _state(dec) -> dict:
     d = dec.stats.as_dict()
     d["rejected_log"] = list(dec.stats.rejected_log)
@@ -174,9 +176,9 @@ def _same(a: list, b: list) -> None:
 
 
 def assert_like_reference(parts, key=None, decoder_key=None) -> dict:
-    """Feed ``parts`` to a MavlinkDecoder and a BulkMavlinkDecoder; samples and every counter agree after each
-    feed and after the flush. Returns the final stats."""
-    ref, bulk = MavlinkDecoder(signing_key=key), BulkMavlinkDecoder(signing_key=key)
+    """Feed ``parts`` to the oracle decoder and to MavlinkDecoder (= BulkMavlinkDecoder, the compiled scan); samples
+    and every counter agree after each feed and after the flush. Returns the final stats."""
+    ref, bulk = OracleDecoder(signing_key=key), BulkMavlinkDecoder(signing_key=key)
     for p in parts:
         _same(bulk.feed(p), ref.feed(p))
         assert _state(bulk) == _state(ref)

@@ -1,5 +1,6 @@
 """The live UDP bulk path (``decoders.bulk_sources.BulkUdpSource``, ``bulk_mavlink.scan_stream``) against the
-readable per-item reference: ``MavlinkDecoder.feed`` one datagram at a time, and the per-item ``Station``.
+readable per-item reference: the oracle decoder (tests/mavlink_oracle.py) fed one datagram at a time, and the
+per-item ``Station``.
 
 Real datagrams on 127.0.0.1: a stream with CRC failures, garbage, heartbeats, frames split across datagrams, empty
 datagrams and a frame left incomplete at the end is sent, and every item the bulk source hands out (its raw bytes,
@@ -13,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 import random
 import socket
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +29,9 @@ from gse.run import run_station
 from replay.payload import simulate
 from replay.scenario import load_scenario
 from replay.session import replay_scenario, station_config_for
+
+sys.path.insert(0, str(Path(__file__).parent))
+from mavlink_oracle import OracleDecoder  # noqa: E402
 
 
 def _packets(seconds: float = 20.0, seed: int = 3, heartbeats: bool = True) -> list[bytes]:
@@ -65,8 +71,8 @@ def _damaged_pieces(packets: list[bytes], seed: int) -> list[bytes]:
 
 
 def _reference(pieces: list[bytes]):
-    """Per datagram: the samples and ``stats.as_dict()`` of ``MavlinkDecoder.feed`` one datagram at a time."""
-    dec = MavlinkDecoder()
+    """Per datagram: the samples and ``stats.as_dict()`` of the oracle's ``feed`` one datagram at a time."""
+    dec = OracleDecoder()
     out = []
     for p in pieces:
         samples = dec.feed(p)
@@ -75,12 +81,12 @@ def _reference(pieces: list[bytes]):
 
 
 def test_scan_stream_decides_each_candidate_where_feed_does():
-    """The compiled stream scan's running totals per piece against ``MavlinkDecoder.feed`` piece by piece."""
+    """The compiled stream scan's running totals per piece against the oracle's ``feed`` piece by piece."""
     pieces = _damaged_pieces(_packets(40.0), seed=11)
     data = b"".join(pieces)
     ends = np.cumsum([len(p) for p in pieces]).astype(np.int64)
     tab, frames, crc, unknown, pos = scan_stream(np.frombuffer(data, np.uint8), ends)
-    dec = MavlinkDecoder()
+    dec = OracleDecoder()
     for k, p in enumerate(pieces):
         dec.feed(p)
         st = dec.stats
