@@ -28,7 +28,8 @@ from gse.pipeline import Station
 from replay.payload import simulate
 from replay.recordings import PAYLOAD_COMPONENT
 from replay.scenario import bundled_scenarios, load_scenario
-from replay.scenario_sections import Expectation, expectation, first_fault_s, link_settings, onboard_settings
+from replay.scenario_sections import (Expectation, expectation, first_fault_s, link_settings, monitor_config,
+                                      onboard_settings)
 from replay.session import check_expectation, replay_scenario, station_config_for
 
 LINKS = ("udp", "serial", "can")
@@ -100,7 +101,8 @@ def test_bundled_set_and_expect_sections():
         assert scn.sections["expect"], f"{name}: no [expect] section"
         assert exp.absent is not None, f"{name}: [expect] must state the absent flags explicitly"
         assert not set(exp.flags) & set(exp.absent), name
-        assert exp.verdict == ("fail" if set(exp.flags) & set(DEFAULT_FAIL_ON) else "pass"), name
+        # a listed flag fails the run when the scenario's own [monitor] fail_on has it (not the default's)
+        assert exp.verdict == ("fail" if set(exp.flags) & set(monitor_config(scn).fail_on) else "pass"), name
         if name in FAULTS:
             assert exp.latency_s is not None, f"{name}: a fault scenario states its latency"
         assert 60.0 <= scn.duration_s <= 150.0 or name in NOMINAL, f"{name}: keep it short"
