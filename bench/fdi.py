@@ -43,7 +43,9 @@ Per run: GYRO_FAULT raised at or after the fault start, its latency, the gyro it
 ``gse.monitor_config.FLAG_NAMES`` and the summary's flags) says SATUR, or a GYRO_FAULT whose evidence says it, with
 its latency, and any count in the summary under a key that says saturat (outside the configuration) — read
 generically so the bench runs on the station before and after the FDI rewrite; flags raised before the fault;
-the verdict; the onboard and reference errors against the truth from 20 s on (``replay.truth_errors``).
+the verdict; the onboard and reference errors against the truth from 20 s on (``replay.truth_errors``), and the
+reference's from the first GYRO_FAULT raise on (the rewound 3-gyro reference, when a gyro was named); a gyro
+named wrong is counted apart from an unnamed ("ambiguous") one.
 
 Theory beside the sweep (docs/monitor.md): the parity residual ``e = v·s`` with ``|v| = 1`` (tetrahedron) has
 ``σ_e = σ`` and a step f on one gyro moves it by f/2, so ``z = e/σ`` shifts by μ = k/2 for a kσ step:
@@ -61,7 +63,7 @@ Theory beside the sweep (docs/monitor.md): the parity residual ``e = v·s`` with
 Usage::
 
     python bench/fdi.py [--quick] [--seeds 40] [--nominal-seeds 30] [--sweep-seeds 20] [--jobs 2]
-                        [--path file|udp] [--no-udp-check] [--label before] [--commit TEXT]
+                        [--path file|udp] [--no-udp-check] [--label before] [--commit TEXT] [--cases ramp,step3]
                         [--json bench/fdi_result.json] [--md bench/fdi_result.md] [--keep DIR]
 
 The default is 430 runs (and 7 over UDP), 49,200 s of payload time: about 12 minutes with 2 jobs on the 2-core development machine
@@ -275,11 +277,26 @@ def run_one(case: str, seed: int, path: str, keep: str | None) -> dict:
         out = Path(keep) / f"{case}-{seed}" if keep else Path(tmp) / "run"
         try:
             summary, truth = _station(scn, seed, out, Path(tmp), path)
+            after = _after_raise(summary, scn, seed, out, fault_s)
         except Exception as e:  # noqa: BLE001 - a failed run is reported, not a lost bench
             return {"case": case, "seed": seed, "error": f"{type(e).__name__}: {e}"}
     m = measure(summary, truth, fault_s, gyro)
+    m["reference_after_raise_max_deg"] = after
     m.update(case=case, seed=seed, duration_s=scn.duration_s, fault_s=fault_s, wall_s=time.perf_counter() - t)
     return m
+
+
+def _after_raise(summary: dict, scn, seed: int, out: Path, fault_s: float | None) -> float | None:
+    """The reference's largest attitude error against the truth (deg) from the first GYRO_FAULT raise at or after
+    the fault on (what the rewound reference gives), or None without such a raise."""
+    from replay.truth_errors import truth_errors
+
+    gf = [f for f in summary.get("flags") or () if f["name"] == "GYRO_FAULT" and fault_s is not None
+          and f["raised_s"] >= fault_s - 1e-9]
+    if not gf or not (out / "run.mcap").exists():
+        return None
+    t = truth_errors(out / "run.mcap", scn, seed, after_s=gf[0]["raised_s"])
+    return ((t.get("reference") or {}).get("attitude_error_deg") or {}).get("max")
 
 
 def _station(scn, seed: int, out: Path, tmp: Path, path: str) -> tuple[dict, dict]:
@@ -464,6 +481,10 @@ def aggregate(runs: list[dict]) -> dict:
         "median_latency_s": _median(lat),
         "correct_gyro": (sum(1 for r in raised if r["correct_gyro"]) / len(raised)) if raised else None,
         "named_none": sum(1 for r in raised if r["gyro_named"] is None),
+        "named_wrong": sum(1 for r in raised if r["gyro_named"] is not None and not r["correct_gyro"]),
+        "reference_after_raise_deg_median": _median([r.get("reference_after_raise_max_deg") for r in raised]),
+        "reference_after_raise_deg_max": max((r.get("reference_after_raise_max_deg") or 0 for r in raised),
+                                             default=None),
         "saturation_1s": sum(1 for r in sat if r["saturation_latency_s"] <= 1.0) / n if n else None,
         "saturation_counted": sum(1 for r in ok if r["saturation_counts"]) / n if n else None,
         "raised_before_fault": sum(1 for r in ok if r["before_fault"]),
@@ -511,17 +532,19 @@ def markdown(res: dict) -> str:
                 f"{m['udp_check']['identical']} of {m['udp_check']['runs']} identical."), "",
              "| case | runs | GYRO_FAULT ≤ 1 s | ≤ 10 s | ever | median latency | gyro named right | saturation "
              "flag ≤ 1 s | verdicts | pass with an estimate > 10° off | pass, onboard overconfident > 5 s | "
-             "onboard / reference max error (median; worst) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "onboard / reference max error (median; worst) | reference max error from the raise (median; worst) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for case in CASES:
         a = res["cases"][case]["aggregate"]
-        right = "–" if a["correct_gyro"] is None else f"{_pct(a['correct_gyro'])} ({a['named_none']} unnamed)"
+        right = "–" if a["correct_gyro"] is None else (f"{_pct(a['correct_gyro'])} ({a['named_none']} unnamed, "
+                                                        f"{a.get('named_wrong', 0)} wrong)")
         lines.append(
             f"| {LABELS[case]} | {a['runs']} | {_pct(a['pd_1s'])} | {_pct(a['pd_10s'])} | {_pct(a['pd_ever'])} | "
             f"{_sec(a['median_latency_s'])} | {right} | {_pct(a['saturation_1s'])} | {_verdicts(a['verdicts'])} | "
             f"{a['pass_off_truth']} | {a['pass_overconfident']} | {_num(a['onboard_max_deg_median'], '.0f')}° / "
             f"{_num(a['reference_max_deg_median'], '.0f')}° ; {_num(a['onboard_max_deg_max'], '.0f')}° / "
-            f"{_num(a['reference_max_deg_max'], '.0f')}° |")
+            f"{_num(a['reference_max_deg_max'], '.0f')}° | {_num(a.get('reference_after_raise_deg_median'), '.1f')}° ; "
+            f"{_num(a.get('reference_after_raise_deg_max'), '.1f')}° |")
     counted = [c for c in CASES if res["cases"][c]["aggregate"]["saturation_counted"]]
     lines += ["", "Saturation counted in the summary (any count under a key that says saturat): "
               + (", ".join(f"{c} {_pct(res['cases'][c]['aggregate']['saturation_counted'])}" for c in counted)
@@ -615,20 +638,25 @@ def main() -> None:
     ap.add_argument("--json", default=str(HERE / "fdi_result.json"))
     ap.add_argument("--md", default=str(HERE / "fdi_result.md"))
     ap.add_argument("--keep", default=None, help="keep every run's outputs under DIR")
+    ap.add_argument("--cases", default=",".join(CASES),
+                    help="comma-separated fault cases to run (default all; the others' rows stay empty)")
     args = ap.parse_args()
     if args.quick:
         args.seeds, args.nominal_seeds, args.sweep_seeds = 10, 4, 10
+    run_cases = [c for c in args.cases.split(",") if c]
+    if set(run_cases) - set(CASES):
+        ap.error(f"--cases: unknown {sorted(set(run_cases) - set(CASES))}; known {', '.join(CASES)}")
     sweep_seeds = args.sweep_seeds
     seeds = range(1, args.seeds + 1)
     jobs: list[tuple[str, int, str]] = []
     for i in range(args.nominal_seeds):  # the long ones first
         jobs.append(("nominal_static" if i % 2 == 0 else "nominal_spin", 1 + i // 2, args.path))
-    jobs += [("ramp", s, args.path) for s in seeds]
-    jobs += [(c, s, args.path) for c in CASES if c != "ramp" for s in seeds]
+    jobs += [("ramp", s, args.path) for s in seeds if "ramp" in run_cases]
+    jobs += [(c, s, args.path) for c in CASES if c != "ramp" and c in run_cases for s in seeds]
     jobs += [(f"sweep{k}", s, args.path) for k in SWEEP_SIGMAS if k not in (3, 10) for s in range(1, sweep_seeds + 1)]
     check = args.path == "file" and not args.no_udp_check
     if check:
-        jobs += [(c, 1, "udp") for c in CASES]
+        jobs += [(c, 1, "udp") for c in CASES if c in run_cases]
     started = time.time()
     t0 = time.perf_counter()
     results: list[dict] = []
