@@ -386,7 +386,8 @@ _frame = st.builds(
     arbitration_id=st.one_of(_known, st.integers(0, 0x1FFFFFFF)),
     data=st.one_of(st.binary(max_size=72), st.sampled_from([8, 32, 48, 64]).flatmap(
         lambda n: st.binary(min_size=n, max_size=n))),
-    is_extended_id=st.booleans(), is_fd=st.booleans())
+    is_extended_id=st.booleans(), is_fd=st.booleans(), bitrate_switch=st.just(False),
+    is_error_frame=st.sampled_from([False] * 9 + [True]))
 
 
 @settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])

@@ -8,7 +8,7 @@ import uuid
 
 import can
 import pytest
-from can_helpers import as_wire, downlink, encode_all, one_of_each
+from can_helpers import ReferenceDecoder, as_wire, downlink, encode_all, one_of_each
 
 from decoders.can import CanEncoder
 from decoders.can_sources import CanFileWriter, open_can_source, parse_bus_spec, write_can_file
@@ -34,7 +34,7 @@ def test_virtual_bus_downlink_and_uplink_between_threads():
             for f in frames:
                 payload.send(f)
             while len(got_uplink) < len(stimulus):
-                item = payload.read(timeout=2.0)
+                item = payload.read(timeout=10.0)  # the station decodes first (a cold start loads its compiled code)
                 if item is None:
                     break
                 got_uplink.extend(item.samples)
@@ -78,6 +78,38 @@ def test_error_and_remote_frames_are_counted_not_decoded():
     assert error.raw.is_error_frame and error.samples == []
     assert item.raw == CanFrame(0x123, b"\1\2", False, False, False)
     assert (src.stats.crc_failures, src.stats.malformed, src.stats.unknown_ids) == (1, 1, 1)
+
+
+def test_frames_queued_on_a_bus_are_decoded_as_one_block_with_the_stats_of_each_item():
+    """Everything the bus had queued when ``read`` woke is one block of the decoder; the items come out one per
+    read, each with the statistics the per-frame oracle has after that frame (a lost frame and an estimate among
+    them, an error frame and a remote frame too)."""
+    chan = _chan()
+    frames = encode_all(downlink(12, system_id=4))
+    del frames[7]  # a lost frame: a gap (and an incomplete estimate if it was a part)
+    with open_can_source(f"can:virtual:{chan}") as src, open_can_source(f"can:virtual:{chan}") as payload, \
+            can.Bus(interface="virtual", channel=chan) as raw:
+        blocks = []
+        decode = src.decoder.decode
+        src.decoder.decode = lambda block: blocks.append(len(block)) or decode(block)
+        for f in frames[:20]:
+            payload.send(f)
+        raw.send(can.Message(is_error_frame=True))
+        raw.send(can.Message(arbitration_id=0x123, is_remote_frame=True, is_extended_id=False, dlc=2))
+        for f in frames[20:]:
+            payload.send(f)
+        time.sleep(0.2)
+        ref = ReferenceDecoder()
+        want = frames[:20] + [CanFrame(0, b"", True, False, False, True)] + frames[20:]
+        for k, f in enumerate(want):
+            item = src.read(timeout=2.0)
+            assert item is not None and item.raw == f
+            if k == 21:  # the remote frame before this one: counted (malformed) by the read that passed it
+                ref.stats.malformed += 1
+            assert item.samples == ref.feed(f)
+            assert src.stats.as_dict() == ref.stats.as_dict()
+    assert blocks == [len(want)]
+    assert src.stats.lost_packets > 0 and src.stats.crc_failures == 1 and src.stats.malformed == 1
 
 
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
