@@ -489,14 +489,6 @@ def _time_limit(limits: Limits) -> int:
     return int(math.floor(j))
 
 
-def count_error_frame(st: LinkStats, frame: CanFrame) -> None:
-    """An error frame fed to the decoder: one CRC failure (the bus's own frame check failed), its bytes skipped."""
-    n = len(frame.data)
-    st.bytes_in += n
-    st.bytes_skipped += n
-    st.crc_failures += 1
-
-
 class BlockResult:
     """What ``CanDecoder.decode`` found in one block, per frame (lists of Python values).
 
@@ -1027,7 +1019,7 @@ def parse_log_block(buf: bytes, width: int = 64 + _PAD):
 
 BLOCK_BYTES = 1 << 20  #: candump text read per block
 BLOCK_FRAMES = 8192  #: python-can messages read ahead per block (.asc, .blf, unusual .log)
-_EV_CRC, _EV_MALFORMED, _EV_FAIL = -1, -2, -3
+_EV_MALFORMED, _EV_FAIL = -2, -3  # events of a block: frame index (>= 0, error frames too), or these
 #: The frame python-can's candump reader gives for an error-frame line (``Message(is_error_frame=True)``: no id, no
 #: data, its default extended id).
 ERROR_FRAME = CanFrame(0, b"", True, False, False, True)
@@ -1105,8 +1097,6 @@ class BulkCanFileSource(Source):
         self._tail = b""
         self._eof = False
         self._events: list = []
-        self._errors: list = []  # (rx, frame) of the block's error frames, in order (_EV_CRC events)
-        self._epos = 0
         self._pos = 0
         self._rx: list = []
         self._frames: list | None = []
@@ -1120,17 +1110,13 @@ class BulkCanFileSource(Source):
         t = _rx_ns(msg.timestamp)
         if t is None:
             events.append(_EV_MALFORMED)
-        elif msg.is_error_frame:
-            events.append(_EV_CRC)
-            self._errors.append((t, CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_fd,
-                                             msg.bitrate_switch, True)))
-        elif msg.is_remote_frame:
+        elif msg.is_remote_frame and not msg.is_error_frame:
             events.append(_EV_MALFORMED)
         else:
             events.append(len(frames))
             rx.append(t)
             frames.append(CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_fd,
-                                   msg.bitrate_switch))
+                                   msg.bitrate_switch, msg.is_error_frame))
 
     def _load_messages(self, rx, frames, events) -> None:
         for _ in range(self.block_frames):
@@ -1168,43 +1154,40 @@ class BulkCanFileSource(Source):
             self._eof = False
         width = self.decoder.width
         status, ts, can_id, ext, fd, brs, dlen, data, starts, ends = parse_log_block(buf, width)
-        framed = status == _LINE_FRAME
+        err = status == _LINE_ERROR  # an error frame: python-can's Message(is_error_frame=True), ERROR_FRAME
+        framed = (status == _LINE_FRAME) | err
         ok_ts = np.abs(ts) < 1e11
         x = ts * 1e9
         big = framed & ok_ts & (x >= 9.2e18)  # beyond int64: Python's int(round())
         rx_a = np.where(framed & ok_ts & ~big, np.rint(x), 0.0).astype(np.int64)
-        ids_a = can_id & 0x1FFFFFFF
+        ids_a = np.where(err, 0, can_id & 0x1FFFFFFF)
+        ext, fd, brs, dlen = ext | err, fd & ~err, brs & ~err, np.where(err, 0, dlen)
         blob = data.tobytes()
         if not (status == _LINE_OTHER).any():  # every line parsed: the events at once
             fl = np.flatnonzero(framed & ok_ts)
-            code = np.where(status == _LINE_ERROR, np.where(ok_ts, _EV_CRC, _EV_MALFORMED), _EV_MALFORMED)
+            code = np.full(len(status), _EV_MALFORMED)
             code[fl] = np.arange(len(fl))
             events += code[status != _LINE_SKIP].tolist()
-            for j in np.flatnonzero((status == _LINE_ERROR) & ok_ts).tolist():
-                self._errors.append((int(round(float(ts[j]) * 1e9)), ERROR_FRAME))
             rx += rx_a[fl].tolist()
             for j in np.flatnonzero(big[fl]).tolist():
                 rx[j] = int(round(ts[fl[j]] * 1e9))
             n_l = dlen[fl].tolist()
             frames.append((ids_a[fl].tolist(), [blob[o:o + n] for o, n in zip((fl * width).tolist(), n_l)],
-                           ext[fl].tolist(), fd[fl].tolist(), brs[fl].tolist()))  # CanFrame fields, per frame
-            return FrameBlock(ids_a[fl], ext[fl], dlen[fl], data[fl])
+                           ext[fl].tolist(), fd[fl].tolist(), brs[fl].tolist(), err[fl].tolist()))  # CanFrame fields
+            return FrameBlock(ids_a[fl], ext[fl], dlen[fl], data[fl], err[fl])
         # lines python-can reads itself, one by one, in order
         st_l, ok_l, big_l, rx_l = status.tolist(), ok_ts.tolist(), big.tolist(), rx_a.tolist()
         ids_l, ext_l, fd_l, brs_l, dlen_l = ids_a.tolist(), ext.tolist(), fd.tolist(), brs.tolist(), dlen.tolist()
         for li, code in enumerate(st_l):
-            if code == _LINE_FRAME:
+            if code == _LINE_FRAME or code == _LINE_ERROR:
                 if not ok_l[li]:
                     events.append(_EV_MALFORMED)
                     continue
                 events.append(len(frames))
                 rx.append(int(round(float(ts[li]) * 1e9)) if big_l[li] else rx_l[li])
                 o = li * width
-                frames.append(_Frame(ids_l[li], blob[o:o + dlen_l[li]], ext_l[li], fd_l[li], brs_l[li], False))
-            elif code == _LINE_ERROR:
-                events.append(_EV_CRC if ok_l[li] else _EV_MALFORMED)
-                if ok_l[li]:
-                    self._errors.append((int(round(float(ts[li]) * 1e9)), ERROR_FRAME))
+                frames.append(ERROR_FRAME if code == _LINE_ERROR else
+                              _Frame(ids_l[li], blob[o:o + dlen_l[li]], ext_l[li], fd_l[li], brs_l[li], False))
             elif code == _LINE_OTHER:
                 try:
                     msgs = list(READERS[".log"](io.StringIO(buf[starts[li]:ends[li] + 1].decode("ascii"))))
@@ -1225,7 +1208,6 @@ class BulkCanFileSource(Source):
             rx: list = []
             frames: list = []
             events: list = []
-            self._errors, self._epos = [], 0
             block = parsed = None
             if self._file is not None:
                 parsed = self._load_text(rx, frames, events)
@@ -1263,14 +1245,9 @@ class BulkCanFileSource(Source):
                 if self._fields is None:
                     frame = self._frames[e]
                 else:
-                    ids, datas, ext, fd, brs = self._fields
-                    frame = _Frame(ids[e], datas[e], ext[e], fd[e], brs[e], False)
+                    ids, datas, ext, fd, brs, err = self._fields
+                    frame = _Frame(ids[e], datas[e], ext[e], fd[e], brs[e], err[e])
                 return Received(self._rx[e], "can", frame, [] if smp is None else [smp])
-            if e == _EV_CRC:  # an error frame: an item, counted by the decoder's rule
-                rx, frame = self._errors[self._epos]
-                self._epos += 1
-                count_error_frame(st, frame)
-                return Received(rx, "can", frame, [])
             if e == _EV_MALFORMED:
                 st.malformed += 1
             else:
