@@ -1025,6 +1025,12 @@ _EV_MALFORMED, _EV_FAIL = -2, -3  # events of a block: frame index (>= 0, error 
 ERROR_FRAME = CanFrame(0, b"", True, False, False, True)
 
 
+def from_message(msg) -> CanFrame:
+    """Our CanFrame for a python-can Message."""
+    return CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+                    msg.is_error_frame)
+
+
 def _ascii_locale() -> bool:
     """True if python-can's text encoding (the locale's) reads ASCII bytes as ASCII."""
     try:
@@ -1115,8 +1121,7 @@ class BulkCanFileSource(Source):
         else:
             events.append(len(frames))
             rx.append(t)
-            frames.append(CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_fd,
-                                   msg.bitrate_switch, msg.is_error_frame))
+            frames.append(from_message(msg))
 
     def _load_messages(self, rx, frames, events) -> None:
         for _ in range(self.block_frames):

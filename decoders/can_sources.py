@@ -23,7 +23,7 @@ from pathlib import Path
 
 import can
 
-from .bulk_can import BLOCK_FRAMES, BulkCanDecoder, BulkCanFileSource, FrameBlock
+from .bulk_can import BLOCK_FRAMES, BulkCanDecoder, BulkCanFileSource, FrameBlock, from_message
 from .can_files import FILE_SUFFIXES, WRITERS
 from .source import CanFrame, Received, Source, SourceError
 
@@ -39,12 +39,6 @@ def to_message(frame: CanFrame, rx_time_ns: int | None = None) -> can.Message:
                        arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id,
                        is_fd=frame.is_fd, bitrate_switch=frame.bitrate_switch, data=frame.data,
                        is_error_frame=frame.is_error_frame)
-
-
-def from_message(msg: can.Message) -> CanFrame:
-    """Our CanFrame for a python-can Message."""
-    return CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
-                    msg.is_error_frame)
 
 
 class CanBusSource(Source):
