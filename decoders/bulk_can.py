@@ -755,7 +755,7 @@ class BulkCanDecoder:
             tname = t.type_name
             ok = live[(r == 0) | (r == _IN_PYTHON)]
             if ok.size:
-                sub = np.searchsorted(live, ok)
+                sub = None if ok.size == live.size else np.searchsorted(live, ok)
                 built = _build(t.name, lambda name: get(name, sub).tolist(), (ids[ok] & NODE_MASK).tolist())
                 if t.fast:
                     for j, smp in zip(ok.tolist(), built):
@@ -794,19 +794,20 @@ class BulkCanDecoder:
 
     @staticmethod
     def _getter(t, rows, cols, present, subset, pair_f):
-        """``get(signal, sub=None)``: that signal's values (numpy) for the frames ``subset`` of type ``t`` (or for
-        the positions ``sub`` of it); an estimate takes each signal from its part 0 where part 0 has it, else
-        from its part 1 (the two parts' signals merged)."""
+        """``get(signal, sub=None)``: that signal's values (numpy, computed once) for the frames ``subset`` of type
+        ``t`` (or for the positions ``sub`` of it); an estimate takes each signal from its part 0 where part 0 has
+        it, else from its part 1 (the two parts' signals merged)."""
         where = np.searchsorted(rows, subset)  # position of each frame in the type's columns
         where0 = np.searchsorted(rows, pair_f[subset]) if t.is_est else None
+        memo: dict = {}
 
         def get(name, sub=None):
-            w = where if sub is None else where[sub]
-            col = cols[name]
-            if where0 is None:
-                return col[w]
-            w0 = where0 if sub is None else where0[sub]
-            return np.where(present[name][w0], col[w0], col[w])
+            v = memo.get(name)
+            if v is None:
+                col = cols[name]
+                v = memo[name] = col[where] if where0 is None else np.where(present[name][where0], col[where0],
+                                                                            col[where])
+            return v if sub is None else v[sub]
 
         return get
 
