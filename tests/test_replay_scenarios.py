@@ -2,8 +2,10 @@
 
 Every scenario is run through ``replay.session.replay_scenario``: the simulated payload in its own thread on one
 end of a real link (UDP on 127.0.0.1, a pty pair for serial, python-can's virtual bus for CAN), the station on the
-other, at ``--speed max`` with fixed seeds. Each (scenario, link, seed) run is done once per module and shared by
-the tests below (outcome, latency, determinism, re-analysis of the recorded file).
+other, at ``--speed max`` with fixed seeds. Each (scenario, link, seed) run is done once per pytest run and shared by
+the tests below (outcome, latency, determinism, re-analysis of the recorded file), whichever xdist worker needs it
+first (tests/shared_runs.py). The outcome tests are split into work units by link and seed (``xdist_group``,
+tests/conftest.py), so that the workers share the replays; the tests that compare runs of several units come after.
 
 The 20-seed false-alarm check of the nominal scenarios runs in-process: ``replay.payload.simulate`` through the
 MAVLink encoder and decoder (the wire format, float32 fields included) into ``gse.pipeline.Station``, with no socket
@@ -25,6 +27,7 @@ from gse.cli import main as gse_main
 from gse.logread import read_messages
 from gse.monitor_config import DEFAULT_FAIL_ON, FLAG_NAMES
 from gse.pipeline import Station
+from shared_runs import shared
 from replay.payload import simulate
 from replay.recordings import PAYLOAD_COMPONENT
 from replay.scenario import bundled_scenarios, load_scenario
@@ -52,21 +55,23 @@ CLEAN_LINK = tuple(n for n in SCENARIOS if n not in GYRO_FDI
                    and link_settings(load_scenario(n)) == link_settings(load_scenario("static")))
 #: (scenario, link) pairs replayed for the expectation, each with every seed
 RUNS = tuple((n, link) for n in SCENARIOS for link in (("udp",) if n in GYRO_FDI else LINKS))
+#: this file's work units (tests/conftest.py): the runs of one link and seed; then the tests comparing them
+_FILE = "test_replay_scenarios.py"
+CHECKS = pytest.mark.xdist_group(f"{_FILE}::checks")
 
-_RUNS: dict = {}
+
+def unit(link: str, seed: int):
+    return pytest.mark.xdist_group(f"{_FILE}::{link}-{seed}")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def replay(tmp_path_factory):
-    """``replay(name, link, seed)`` → RunResult, run once per module (the runs are shared by several tests)."""
-    root = tmp_path_factory.mktemp("replays")
+    """``replay(name, link, seed)`` → RunResult, run once per pytest run (the runs are shared by several tests)."""
 
     def get(name: str, link: str, seed: int):
-        key = (name, link, seed)
-        if key not in _RUNS:
-            _RUNS[key] = replay_scenario(load_scenario(name), root / f"{name}-{link}-{seed}", link=link, seed=seed,
-                                         write_report=False, timeout_s=120.0)
-        return _RUNS[key]
+        return shared(tmp_path_factory, f"replay-{name}-{link}-{seed}",
+                      lambda out: replay_scenario(load_scenario(name), out, link=link, seed=seed,
+                                                  write_report=False, timeout_s=120.0))
 
     return get
 
@@ -146,8 +151,8 @@ def test_bundled_by_name_from_another_directory(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------- outcome per link
-@pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("name,link", RUNS)
+@pytest.mark.parametrize("name,link,seed", [pytest.param(n, link, seed, marks=unit(link, seed), id=f"{n}-{link}-{seed}")
+                                             for seed in SEEDS for n, link in RUNS])
 def test_expected_verdict_and_flags(replay, name, link, seed):
     res = replay(name, link, seed)
     s = res.summary
@@ -162,8 +167,8 @@ def test_expected_verdict_and_flags(replay, name, link, seed):
     assert s["verdict"] == expectation(load_scenario(name)).verdict
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("name,seed", [pytest.param(n, seed, marks=unit("udp", seed), id=f"{n}-{seed}")
+                                       for seed in SEEDS for n in SCENARIOS])
 def test_far_off_and_overconfident_never_passes_on_the_tested_seeds(replay, name, seed):
     """Issue 15's property (tests/test_truth_property.py) on this file's own UDP runs of seeds 1 and 2."""
     from test_truth_property import assert_never_passes_far_off, onboard_truth
@@ -172,6 +177,7 @@ def test_far_off_and_overconfident_never_passes_on_the_tested_seeds(replay, name
     assert_never_passes_far_off(name, seed, s, onb)
 
 
+@CHECKS
 def test_link_conditions_are_seen_by_the_station(replay):
     """The link scenarios really degrade the link the station reads, and the station counts it."""
     for link in LINKS:
@@ -192,6 +198,7 @@ def test_link_conditions_are_seen_by_the_station(replay):
 
 
 # ---------------------------------------------------------------------------------------------- latency
+@CHECKS
 @pytest.mark.parametrize("name", FAULTS)
 def test_fault_flags_raise_within_stated_latency(replay, name):
     scn = load_scenario(name)
@@ -211,6 +218,7 @@ def test_fault_flags_raise_within_stated_latency(replay, name):
             assert not early, (link, seed, early)
 
 
+@CHECKS
 def test_expectation_check_catches_wrong_outcomes(replay):
     s = replay("gyro_stuck", "udp", 1).summary
     fault = first_fault_s(load_scenario("gyro_stuck"))
@@ -225,18 +233,17 @@ def test_expectation_check_catches_wrong_outcomes(replay):
 
 
 # ---------------------------------------------------------------------------------------------- nominal, 20 seeds
-def test_nominal_no_divergence_for_20_seeds():
-    """No divergence (or any failing) flag on the seed's two nominal cases for seeds 1..20 (in-process twin)."""
-    bad = []
-    for name in NOMINAL:
-        for seed in range(1, 21):
-            s = _inprocess(name, seed)
-            names = {f["name"] for f in s["flags"]}
-            if s["verdict"] != "pass" or names & (set(DIVERGENCE) | set(DEFAULT_FAIL_ON)):
-                bad.append((name, seed, sorted(names)))
-    assert not bad
+@pytest.mark.parametrize("name,seed", [pytest.param(n, seed, marks=pytest.mark.xdist_group(f"{_FILE}::nominal-{n}"),
+                                                    id=f"{n}-{seed}") for n in NOMINAL for seed in range(1, 21)])
+def test_nominal_no_divergence_for_20_seeds(name, seed):
+    """No divergence (or any failing) flag on the seed's two nominal cases for seeds 1..20 (in-process twin): one
+    test per case and seed."""
+    s = _inprocess(name, seed)
+    names = {f["name"] for f in s["flags"]}
+    assert s["verdict"] == "pass" and not names & (set(DIVERGENCE) | set(DEFAULT_FAIL_ON)), (name, seed, sorted(names))
 
 
+@CHECKS
 def test_inprocess_twin_matches_link_replay(replay):
     """The in-process twin used for the 20 seeds gives exactly what the UDP replay gives."""
     for name in ("static", "onboard_wrong_dt"):
@@ -248,6 +255,7 @@ def test_inprocess_twin_matches_link_replay(replay):
 
 
 # ---------------------------------------------------------------------------------------------- determinism
+@CHECKS
 @pytest.mark.parametrize("name", CLEAN_LINK)
 def test_same_seed_same_metrics_on_every_link(replay, name):
     """Without link conditions the link changes nothing: same verdict, flags and metrics on UDP, serial and CAN."""
@@ -261,6 +269,7 @@ def test_same_seed_same_metrics_on_every_link(replay, name):
             assert s["counts"] == ref["counts"], (link, seed)
 
 
+@CHECKS
 def test_same_seed_same_run_twice(replay, tmp_path):
     """A replay is deterministic for its seed: a second run of a lossy scenario gives identical samples, metrics and
     loss totals. Over serial (a pty has back-pressure): over UDP at --speed max the kernel occasionally drops a few
@@ -283,6 +292,7 @@ def _flag_times(summary) -> list:
     return [(f["name"], f["raised_s"], f["cleared_s"]) for f in summary["flags"]]
 
 
+@CHECKS
 @pytest.mark.parametrize("name,link", [("gyro_stuck", "serial"), ("link_corruption", "udp"), ("link_loss", "serial"),
                                        ("onboard_bias_sign", "can"), ("acs_outage", "udp")])
 def test_link_replay_equals_analysis_of_its_recording(replay, tmp_path, name, link):
@@ -305,6 +315,7 @@ def test_link_replay_equals_analysis_of_its_recording(replay, tmp_path, name, li
         assert again["link"] == live["link"]
 
 
+@CHECKS
 def test_reanalysis_counts_the_same_link_errors(replay, tmp_path):
     res = replay("link_corruption", "udp", 1)
     out = tmp_path / "analyze"
@@ -320,6 +331,7 @@ def _sigma_att_deg(cov) -> float:
     return math.degrees(math.sqrt(max(cov[0], cov[6], cov[11])))
 
 
+@CHECKS
 def test_acs_outage_covariance_grows_without_false_alarm(replay):
     scn = load_scenario("acs_outage")
     (a, b), = scn.acs.outages
