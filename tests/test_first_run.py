@@ -1,7 +1,8 @@
 """The first run is what a user sees: the README's main job on a fresh install with an empty compile cache, and
 the README's two install commands in that order (non-editable, then editable) into one virtualenv.
 
-These run real ``pip install`` and ``gse replay`` subprocesses (about two minutes together on a 2-core machine).
+These run real ``pip install`` and ``gse replay`` subprocesses (about two minutes together on a 2-core machine; the
+eight runs of the warm install three at a time).
 """
 
 from __future__ import annotations
@@ -88,13 +89,28 @@ def test_readme_main_job_on_a_fresh_install_then_editable(install_venv, tmp_path
             "can": ["replay", "gyro_stuck", "--link", "can"], "serial": ["replay", "static", "--link", "serial"],
             "an_tlog": ["analyze", "a.tlog"], "an_log": ["analyze", "a.log"],
             "an_mcap": ["analyze", "out/demo/run.mcap"], "an_can_mcap": ["analyze", "out/can/run.mcap"]}
-    for name, cmd in runs.items():
-        r = _run([gse, *cmd, "--out", f"out/{name}", "--quiet"], env, work)
+    # three at a time (they are independent, and mostly wait on their links); an_can_mcap reads the can run's log
+    def check(name, p):
+        out, err = p.communicate(timeout=900)
         want = 1 if name == "an_can_mcap" else 0  # the gyro_stuck run fails, as its scenario expects
-        assert r.returncode == want, (name, r.stdout[-2000:], r.stderr[-2000:])
-        assert "compiling" not in r.stderr, name
+        assert p.returncode == want, (name, out[-2000:], err[-2000:])
+        assert "compiling" not in err, name
         assert json.loads((work / f"out/{name}/summary.json").read_text())["startup"]["compiled_during_run"] == 0, \
             name
+
+    todo, running = list(runs), {}
+    try:
+        while todo or running:
+            while todo and len(running) < 3 and (todo[0] != "an_can_mcap" or "can" not in running):
+                name = todo.pop(0)
+                running[name] = subprocess.Popen([gse, *runs[name], "--out", f"out/{name}", "--quiet"], env=env,
+                                                 cwd=work, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            name = next(iter(running))
+            check(name, running.pop(name))
+    finally:
+        for p in running.values():
+            p.kill()
+            p.communicate()
 
     # README command 2 over command 1: pip install -e . into the same venv; gse must still work (the package
     # directories left behind by the first install must not shadow the editable one)
