@@ -134,6 +134,11 @@ class ReferenceFilter:
         self.excluded_gyro: int | None = None
         self.checkpoints = np.zeros(CHECKPOINT_ROWS, CHECKPOINT)  # row acs_used % rows: before each ACS update
         self.rewinds: list[dict] = []  # each rewind_without: when, from where, what it replayed
+        self.rejoins: list[dict] = []  # each excluded gyro taken back (exclude_gyro(None)): when, the parity used
+        self._switched_us = -1  # the last time the bias estimate changed between its 3- and 4-gyro meanings
+        #: the raw readings while a gyro is excluded (rows t_us, r0..r3, status), for taking it back
+        self._recent = np.zeros((int(round(REWIND_FIT_S * settings.gyro_rate_hz)), 6))
+        self._recent_n = 0
         self.saturated_samples = 0  # gyro samples with a saturation bit: that gyro left out for the sample
         self.unobservable_samples = 0  # samples with two or more gyros unusable: the previous rate held
         self.gyro_used = 0
@@ -153,8 +158,28 @@ class ReferenceFilter:
         return self.filter is not None
 
     def exclude_gyro(self, i: int | None) -> None:
-        """Use only the other three gyros from now on (``None``: all four again)."""
+        """Use only the other three gyros from now on (``None``: all four again).
+
+        Taking an excluded gyro back is the rewind's bias carry-over in reverse: the 4-gyro body bias is the 3-gyro
+        one minus ``p̂ gᵢ`` (p̂ the raw parity now, a line fitted to the last ``REWIND_FIT_S`` of readings), and
+        P_bb grows by ``var(p̂) gᵢgᵢᵀ``; so a fault that is still there (a ramp whose GYRO_FAULT cleared while its
+        parity shift was below the CUSUM's k) becomes a learned bias instead of a rate error."""
+        j = self.excluded_gyro
         self.excluded_gyro = i
+        if i is not None or j is None or self.filter is None or self.time_us is None:
+            if i is not None and j is None:
+                self._recent_n = 0
+            return
+        w = self._recent[:min(self._recent_n, len(self._recent))]
+        p_hat, p_var, n = self._parity_at(w, self.time_us, self.time_us + 1)
+        g = self._g[j]
+        f = self.filter
+        f.b[0] -= p_hat * g
+        f.P[0, 3:, 3:] += p_var * np.outer(g, g)
+        self._switched_us = self.time_us
+        r2d = 180.0 / np.pi
+        self.rejoins.append({"gyro": j, "at_s": self.time_us * 1e-6, "parity_dps": p_hat * r2d,
+                             "parity_sigma_dps": float(np.sqrt(p_var)) * r2d, "parity_fit_samples": n})
 
     @property
     def three_gyro_noise(self) -> bool:
@@ -217,6 +242,12 @@ class ReferenceFilter:
         if self.filter is None:
             self.time_us = s.time_us
         self._hold(s.rates, sat)
+        if self.excluded_gyro is not None:
+            r = self._recent[self._recent_n % len(self._recent)]
+            r[0] = s.time_us
+            r[1:5] = s.rates
+            r[5] = s.status
+            self._recent_n += 1
         self.gyro_used += 1
         return gap
 
@@ -328,8 +359,8 @@ class ReferenceFilter:
         """The raw parity ``v·s`` (rad/s) at ``t0_us`` and its variance: a straight line fitted by least squares to
         the unsaturated readings of ``w`` (window rows) from ``REWIND_FIT_S`` before ``change_us`` up to it (so a
         step at the change is left out and a slow drift is followed), evaluated at ``t0_us``; variance
-        ``σ_e² [(XᵀX)⁻¹]₀₀`` with σ_e² the per-sample parity variance of the noise model. (0, 0, 0) with no
-        samples."""
+        ``σ_e² [(XᵀX)⁻¹]₀₀`` with σ_e² the per-sample parity variance of the noise model, or the fit's residual
+        variance when larger (spikes, a noisier gyro). (0, 0, 0) with no samples."""
         t = w[:, 0]
         sel = (t < change_us) & (t >= change_us - REWIND_FIT_S * 1e6) & ((w[:, 5].astype(np.int64) & SATURATED) == 0)
         n = int(sel.sum())
@@ -343,6 +374,8 @@ class ReferenceFilter:
         X = np.stack((np.ones(n), tau), axis=1)
         xtx_inv = np.linalg.inv(X.T @ X)
         a = xtx_inv @ (X.T @ e)
+        res = e - X @ a
+        var_e = max(var_e, float(res @ res) / (n - 2)) if n > 3 else var_e  # spikes, more noise: the larger
         return float(a[0]), var_e * float(xtx_inv[0, 0]), n
 
     def bias_change(self) -> dict | None:
@@ -360,7 +393,7 @@ class ReferenceFilter:
         rows = [cp[i] for i in range(n) if cp[i]["t_us"] > 0]
         if len(rows) < 2:
             return None
-        t_last = max((r["to_s"] * 1e6 for r in self.rewinds), default=-1.0)
+        t_last = max(max((r["to_s"] * 1e6 for r in self.rewinds), default=-1.0), self._switched_us)
         rows = [c for c in rows if int(c["t_us"]) > t_last and int(c["t_us"]) < self.time_us]
         qb = np.asarray(f._qdiag[3:], dtype=float)  # the 4-gyro bias walk (rad²/s³, body)
         Pn = f.P[0, 3:, 3:]

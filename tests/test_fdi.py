@@ -224,7 +224,7 @@ def _static_run(ref, n, seed, b_s, fault=None, sigma=3.0 * DEG, monitor=None, wa
 def test_rewind_carries_the_bias_estimate_to_the_three_gyro_one():
     """Sensor biases with a large parity (v·b_s = 3 °/s): after 120 s on four gyros b̂ ≈ W⁺b_s; rewound without
     gyro 1 (3 s back), b̂ must be the 3-gyro body bias W₋₁⁻¹b_s,₋₁ = W⁺b_s − 1.5 (v·b_s) h₁ within 4σ of its P_bb
-    along h₁, not 1.5 × 3 °/s off (over 8σ) as before the correction."""
+    along h₁, not 1.5 × 3 °/s off (over 8σ) as before the correction; taken back 30 s later, W⁺b_s again."""
     ref = _reference()
     m = Monitor(MonitorConfig(), reference=ref)
     W, v = ref.geometry.W, ref.geometry.parity
@@ -240,6 +240,12 @@ def test_rewind_carries_the_bias_estimate_to_the_three_gyro_one():
     sig = math.sqrt(float(h @ P[3:, 3:] @ h))
     assert abs(float(h @ (b - b3))) < 4 * sig
     assert abs(1.5 * float(v @ b_s)) > 8 * sig  # without the correction it would be far outside
+    # taken back (the flag cleared): the bias carried back to the 4-gyro one W⁺b_s from the last 20 s of readings
+    _static_run(ref, 300, 42, b_s, monitor=m)
+    ref.exclude_gyro(None)
+    assert ref.rejoins and ref.rejoins[-1]["parity_fit_samples"] == 200
+    _, b, P = ref.state()
+    assert abs(float(h @ (b - ref.geometry.pinv @ b_s))) < 4 * math.sqrt(float(h @ P[3:, 3:] @ h))
 
 
 @pytest.mark.parametrize("gyro", range(4))
