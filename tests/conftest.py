@@ -99,7 +99,9 @@ def _lock_dir() -> Path | None:
 
 def _serial_first(config) -> bool:
     """The serial group is handed out first only with loadgroup scheduling in collection order."""
-    return config.getoption("dist", None) == "loadgroup" and not config.getoption("loadscopereorder", True)
+    # a worker's own ``dist`` is "no"; xdist tells it ``loadgroup`` apart
+    loadgroup = getattr(config.option, "loadgroup", False) or config.getoption("dist", None) == "loadgroup"
+    return loadgroup and not config.getoption("loadscopereorder", True)
 
 
 def pytest_collection_finish(session):
