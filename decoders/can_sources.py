@@ -44,14 +44,18 @@ def to_message(frame: CanFrame, rx_time_ns: int | None = None) -> can.Message:
 class CanBusSource(Source):
     """A live python-can bus. ``read`` blocks up to ``timeout`` s; ``send`` puts a frame on the same bus.
 
-    When a frame arrives, every frame already queued behind it is taken too (``recv(timeout=0)``, up to
-    ``max_block``) and decoded as one block; ``read`` then hands the items out one at a time, each with the
-    statistics of its moment."""
+    When a frame arrives, every frame queued behind it (and, with ``coalesce_s``, those arriving within that time
+    of it) is taken too, up to ``max_block``, and decoded as one block; ``read`` then hands the items out one at a
+    time, each with the statistics of its moment. (A block costs about as much as a few hundred frames in it: on a
+    busy bus a few milliseconds of ``coalesce_s`` keep the cost per frame low, at the price of that latency; the
+    default 0 adds none, so an uplink frame is acted on as soon as it is read.)"""
 
     transport = "can"
 
-    def __init__(self, bus: can.BusABC, limits=None, name: str = "", *, max_block: int = BLOCK_FRAMES) -> None:
+    def __init__(self, bus: can.BusABC, limits=None, name: str = "", *, max_block: int = BLOCK_FRAMES,
+                 coalesce_s: float = 0.0) -> None:
         super().__init__()
+        self.coalesce_s = max(0.0, float(coalesce_s))
         self.decoder = BulkCanDecoder(limits)
         self.stats = self.decoder.stats
         self.bus = bus
@@ -88,7 +92,7 @@ class CanBusSource(Source):
             raise SourceError(f"CAN bus {self.name}: read failed: {e}") from None
 
     def _receive(self, timeout: float | None) -> bool:
-        """Wait up to ``timeout`` for a frame, take every frame queued behind it, decode them as one block."""
+        """Wait up to ``timeout`` for a frame, take the frames behind it, decode them as one block."""
         deadline = None if timeout is None else time.monotonic() + timeout
         first = True
         msg = None
@@ -103,6 +107,7 @@ class CanBusSource(Source):
             first = False
             msg = self._recv(wait)
         queue = []
+        until = time.monotonic() + self.coalesce_s
         while msg is not None:
             now = time.time_ns()
             rx = int(msg.timestamp * 1e9) if msg.timestamp else now
@@ -110,7 +115,11 @@ class CanBusSource(Source):
                 rx = now
             remote = msg.is_remote_frame and not msg.is_error_frame
             queue.append((rx, None if remote else from_message(msg)))
-            msg = self._recv(0.0) if len(queue) < self.max_block and not self._stopped else None
+            msg = None
+            if len(queue) < self.max_block and not self._stopped:
+                msg = self._recv(0.0)
+                if msg is None and (wait := until - time.monotonic()) > 0:
+                    msg = self._recv(wait)
         frames = [f for _, f in queue if f is not None]
         self._result = self.decoder.decode(FrameBlock.from_frames(frames, self.decoder.width))
         self._queue, self._pos, self._j = queue, 0, 0

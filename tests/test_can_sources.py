@@ -112,6 +112,30 @@ def test_frames_queued_on_a_bus_are_decoded_as_one_block_with_the_stats_of_each_
     assert src.stats.lost_packets > 0 and src.stats.crc_failures == 1 and src.stats.malformed == 1
 
 
+def test_coalesce_takes_frames_arriving_shortly_after_into_the_same_block():
+    from decoders.can_sources import CanBusSource, open_can_bus
+
+    chan = _chan()
+    frames = encode_all(downlink(3, system_id=6))
+    with CanBusSource(open_can_bus(f"can:virtual:{chan}"), coalesce_s=1.0) as src, \
+            open_can_source(f"can:virtual:{chan}") as payload:
+        blocks = []
+        decode = src.decoder.decode
+        src.decoder.decode = lambda block: blocks.append(len(block)) or decode(block)
+
+        def send():
+            for f in frames:
+                payload.send(f)
+                time.sleep(0.02)
+
+        th = threading.Thread(target=send)
+        th.start()
+        got = [src.read(timeout=5.0) for _ in frames]
+        th.join(5.0)
+    assert [i.raw for i in got] == frames and blocks == [len(frames)]
+    assert src.stats.frames_in == len(frames) and src.stats.bad_frames == 0
+
+
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
 def test_file_round_trip(tmp_path, suffix):
     samples = one_of_each() + downlink(30, system_id=2)
