@@ -203,6 +203,52 @@ class SignalLayout:
         return out.view(dtype)
 
 
+@njit(**_JIT)
+def _extract(P, little, bit, length, kind, raw, flt):
+    """``SignalLayout.raw`` of every signal ``k`` for every row of ``P`` (``_padded``): ``kind`` 0 unsigned and 1
+    signed (two's complement) into ``raw[k]`` (uint64 bits), 2 IEEE float32 and 3 float64 into ``flt[k]``."""
+    u32 = np.empty(1, dtype=np.uint32)
+    f32 = u32.view(np.float32)
+    u64 = np.empty(1, dtype=np.uint64)
+    f64 = u64.view(np.float64)
+    one = np.uint64(1)
+    for k in range(little.shape[0]):
+        n = length[k]
+        o = bit[k] // 8
+        r = np.uint64(bit[k] % 8)
+        for i in range(P.shape[0]):
+            v = np.uint64(0)
+            if little[k]:
+                for j in range(8):
+                    v |= np.uint64(P[i, o + j]) << np.uint64(8 * j)
+                if r:
+                    v >>= r
+                    if r + n > 64:
+                        v |= np.uint64(P[i, o + 8]) << (np.uint64(64) - r)
+                if n < 64:
+                    v &= (one << np.uint64(n)) - one
+            else:
+                for j in range(8):
+                    v = (v << np.uint64(8)) | np.uint64(P[i, o + j])
+                if r:
+                    v <<= r
+                    if r + n > 64:
+                        v |= np.uint64(P[i, o + 8]) >> (np.uint64(8) - r)
+                if n < 64:
+                    v >>= np.uint64(64 - n)
+            c = kind[k]
+            if c == 1 and n < 64 and (v >> np.uint64(n - 1)) & one:
+                v |= ~((one << np.uint64(n)) - one)
+            if c == 2:
+                u32[0] = np.uint32(v)
+                flt[k, i] = np.float64(f32[0])
+            elif c == 3:
+                u64[0] = v
+                flt[k, i] = f64[0]
+            else:
+                raw[k, i] = v
+
+
 class MessageLayout:
     """A DBC message as columns: ``decode(P)`` for an ``(N, L)`` uint8 array of payloads (zero-padded to ``L``).
 
@@ -221,6 +267,31 @@ class MessageLayout:
         except (AttributeError, KeyError, TypeError) as e:
             raise NotImplementedError(f"{message.name}: unexpected cantools codec ({e})") from None
         self.signals = [s.name for s in message.signals]
+        self._fields = self._compiled_fields()
+
+    def _compiled_fields(self):
+        """The signals as arrays for ``_extract`` (names, little-endian, bit, length, kind code), when every signal
+        of the tree is its raw value (identity conversion) of a kind it reads: else None (numpy, per signal)."""
+        first: dict = {}
+
+        def walk(node):
+            sigs, muxes = node
+            for sl in sigs:
+                first.setdefault(sl.name, sl)
+            for _, children in muxes:
+                for child in children.values():
+                    walk(child)
+
+        walk(self._node)
+        code = {"u": 0, "s": 1}
+        kinds = []
+        for sl in first.values():
+            if type(sl.conv) is not IdentityConversion or (sl.kind == "f" and sl.length == 16):
+                return None
+            kinds.append(code.get(sl.kind, 2 if sl.length == 32 else 3))
+        sls = list(first.values())
+        return ([sl.name for sl in sls], np.array([sl.little for sl in sls]), np.array([sl.bit for sl in sls]),
+                np.array([sl.length for sl in sls]), np.array(kinds))
 
     @classmethod
     def _build(cls, node):
@@ -235,6 +306,13 @@ class MessageLayout:
         columns: dict = {}
         present: dict = {}
         ok = np.ones(n, dtype=bool)
+        if self._fields is not None:  # every signal's raw value in one compiled pass
+            names, little, bit, length, kind = self._fields
+            raw = np.empty((len(names), n), dtype=np.uint64)
+            flt = np.empty((len(names), n), dtype=np.float64)
+            _extract(P, little, bit, length, kind, raw, flt)
+            for k, (name, c) in enumerate(zip(names, kind.tolist())):
+                columns[name] = raw[k] if c == 0 else raw[k].view(np.int64) if c == 1 else flt[k]
         self._decode_node(self._node, P, np.ones(n, dtype=bool), columns, present, ok)
         return columns, present, ok
 
