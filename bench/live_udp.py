@@ -1,4 +1,13 @@
-"""Live UDP loopback (issue 7): messages sent vs recorded by ``gse live udpin:…`` at increasing rates.
+"""Live links (issues 7 and 14): messages sent vs taken by ``gse live`` on UDP, TCP or a serial pty at increasing rates.
+
+``--link udp`` (the default): ``gse live udpin:…``, one packet per datagram, as below. ``--link tcp``: ``gse live
+tcpin:127.0.0.1:PORT``, this process the client, one ``sendall`` per packet (TCP_NODELAY). ``--link serial``: a pty
+pair made here (raw mode), ``gse live serial:/dev/pts/N:115200``, the packets written to the master end. A byte
+stream has no loss (the kernel holds what the station has not read, and the sender blocks when it is full), so on
+every link received is what the station had taken when it was stopped: ``frames_in`` of its summary on TCP and
+serial (the raw units there are read chunks), ``/raw/mavlink`` on UDP; with a short ``--drain`` a station that is
+behind the rate shows it as loss. ``--station-root DIR``: run the station from another checkout (the code before
+a change), the sender and the peer from this one.
 
 For each rate, a fresh ``gse live udpin:127.0.0.1:PORT --no-report --quiet`` subprocess (the whole station:
 decoder, reference, monitor, MCAP) is started; once its socket is bound, this process sends the payload's telemetry
@@ -27,7 +36,9 @@ import socket
 import subprocess
 import sys
 import tempfile
+import termios
 import time
+import tty
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
@@ -49,7 +60,7 @@ def free_port() -> int:
     return p
 
 
-def wait_bound(port: int, proc, timeout: float = 60.0) -> bool:
+def wait_bound(port: int, proc, timeout: float = 300.0) -> bool:
     """True once someone (the station) has bound ``port``: our own bind then fails."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -66,11 +77,74 @@ def wait_bound(port: int, proc, timeout: float = 60.0) -> bool:
     return False
 
 
+def wait_listening(port: int, proc, timeout: float = 300.0) -> socket.socket | None:
+    """A TCP connection to the station once it listens on ``port`` (None if it died or timed out)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            return None
+        try:
+            s = socket.create_connection(("127.0.0.1", port), timeout=1.0)
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            s.settimeout(None)
+            return s
+        except OSError:
+            time.sleep(0.05)
+    return None
+
+
+def wait_opened(path: str, proc, timeout: float = 300.0) -> bool:
+    """True once the station process has ``path`` (the pty's slave) open."""
+    end = time.monotonic() + timeout
+    real = os.path.realpath(path)
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            return False
+        try:
+            for fd in os.listdir(f"/proc/{proc.pid}/fd"):
+                try:
+                    if os.readlink(f"/proc/{proc.pid}/fd/{fd}") == real:
+                        return True
+                except OSError:
+                    pass
+        except OSError:
+            pass
+        time.sleep(0.05)
+    return False
+
+
+class _Pty:
+    """A pty pair in raw mode: the station opens the slave by name, the bench writes to the master."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave, termios.TCSANOW)
+        self.name = os.ttyname(self.slave)
+
+    def sendall(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self.master, view):]
+
+    def close(self) -> None:
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
 def one_rate(rate: float, packets: list[bytes], seconds: float, drain: float, foxglove: str = "off",
-             client_dir: str | None = None) -> dict:
+             client_dir: str | None = None, link: str = "udp", station_root: str | None = None) -> dict:
     port = free_port()
     n = min(len(packets), int(rate * seconds))
     client = None
+    pty = _Pty() if link == "serial" else None
+    spec = {"udp": f"udpin:127.0.0.1:{port}", "tcp": f"tcpin:127.0.0.1:{port}",
+            "serial": f"serial:{pty.name}:115200" if pty else ""}[link]
+    env = dict(os.environ)
+    if station_root:
+        env["PYTHONPATH"] = os.path.abspath(station_root) + os.pathsep + env.get("PYTHONPATH", "")
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "run")
         extra = []
@@ -80,26 +154,39 @@ def one_rate(rate: float, packets: list[bytes], seconds: float, drain: float, fo
             ws_port = s.getsockname()[1]
             s.close()
             extra = ["--foxglove", f"127.0.0.1:{ws_port}"]
-        proc = subprocess.Popen([sys.executable, "-m", "gse.cli", "live", f"udpin:127.0.0.1:{port}", "--out", out,
-                                 "--no-report", "--quiet", *extra], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        proc = subprocess.Popen([sys.executable, "-m", "gse.cli", "live", spec, "--out", out,
+                                 "--no-report", "--quiet", *extra], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                env=env, cwd=station_root or None)
+        tx = None
         try:
-            if not wait_bound(port, proc):
+            if link == "udp":
+                ready = wait_bound(port, proc)
+            elif link == "tcp":
+                tx = wait_listening(port, proc)
+                ready = tx is not None
+            else:
+                ready = wait_opened(pty.name, proc)
+                tx = pty
+            if not ready:
                 raise RuntimeError("station did not start: " + (proc.stderr.read().decode() if proc.poll() else ""))
             if foxglove == "client":
                 client = subprocess.Popen(["node", os.path.join(client_dir, "client.js"), f"ws://127.0.0.1:{ws_port}",
                                            "30", "600"], cwd=client_dir, stdout=subprocess.PIPE, text=True)
             time.sleep(0.3 if client is None else 1.0)  # past the bind: the receive loop (and the client) running
-            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            dest = ("127.0.0.1", port)
+            if link == "udp":
+                tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                dest = ("127.0.0.1", port)
+                send = lambda p: tx.sendto(p, dest)  # noqa: E731
+            else:
+                send = tx.sendall
             t0 = time.perf_counter()
             period = 1.0 / rate
             for i in range(n):  # paced without spinning: bursts of at most a millisecond's packets
                 ahead = t0 + i * period - time.perf_counter()
                 if ahead > 0.001:
                     time.sleep(ahead)
-                tx.sendto(packets[i], dest)
+                send(packets[i])
             send_s = time.perf_counter() - t0
-            tx.close()
             time.sleep(drain)
             proc.send_signal(signal.SIGINT)
             proc.wait(timeout=120)
@@ -107,15 +194,21 @@ def one_rate(rate: float, packets: list[bytes], seconds: float, drain: float, fo
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+            if tx is not None:
+                tx.close()
         with open(os.path.join(out, "summary.json")) as f:
             summary = json.load(f)
     streamed = None
     if client is not None:
         seen = json.loads(client.communicate(timeout=120)[0])
         streamed = seen["topics"].get("/raw/mavlink", {}).get("count", 0)
-    received = int(summary.get("recorded", {}).get("/raw/mavlink", 0))
+    if link == "udp":
+        received = int(summary.get("recorded", {}).get("/raw/mavlink", 0))
+    else:
+        received = int(summary.get("link", {}).get("frames_in", 0))
     return {"rate": rate, "sent": n, "send_s": send_s, "received": received, "lost": n - received,
-            "lost_packets_seen": summary.get("link", {}).get("lost_packets"), "client_raw": streamed}
+            "lost_packets_seen": summary.get("link", {}).get("lost_packets"), "client_raw": streamed,
+            "block_path": summary.get("block_path")}
 
 
 def main() -> None:
@@ -127,6 +220,10 @@ def main() -> None:
     ap.add_argument("--foxglove", choices=("off", "on", "client"), default="off",
                     help="run the station with --foxglove (on), and with tests/foxglove_client/client.js subscribed to "
                          "every channel (client; its dependencies npm ci'd into a temporary directory)")
+    ap.add_argument("--link", choices=("udp", "tcp", "serial"), default="udp")
+    ap.add_argument("--station-root", default=None, help="run the station from this checkout (e.g. a git worktree of "
+                                                         "the commit before a change)")
+    ap.add_argument("--pymavlink-rounds", type=int, default=2)
     args = ap.parse_args()
     client_dir = None
     if args.foxglove == "client":
@@ -139,21 +236,24 @@ def main() -> None:
     n = min(args.max_messages, int(max(args.rates) * args.seconds))
     enc = MavlinkEncoder(1, 191)
     packets = [enc.encode(s) for s in payload_stream(n)]
-    print(f"gse live on UDP loopback; {args.seconds:g} s of sending per rate (≤ {args.max_messages:,} messages), "
-          f"{args.drain:g} s drain")
+    where = {"udp": "UDP loopback", "tcp": "TCP loopback", "serial": "a serial pty pair"}[args.link]
+    print(f"gse live on {where}{' (station from ' + args.station_root + ')' if args.station_root else ''}; "
+          f"{args.seconds:g} s of sending per rate (≤ {args.max_messages:,} messages), {args.drain:g} s drain")
     print(f"{'rate msg/s':>11} {'sent':>8} {'achieved':>9} {'received':>9} {'lost':>7} {'seq gaps':>9}")
     best = 0.0
     for rate in args.rates:
-        r = one_rate(rate, packets, args.seconds, args.drain, args.foxglove, client_dir)
+        r = one_rate(rate, packets, args.seconds, args.drain, args.foxglove, client_dir, args.link, args.station_root)
         print(f"{rate:>11,.0f} {r['sent']:>8,} {r['sent'] / r['send_s']:>9,.0f} {r['received']:>9,} {r['lost']:>7,} "
               f"{r['lost_packets_seen']!s:>9}" + ("" if r["client_raw"] is None else
-                                                 f"  client got {r['client_raw']:,} /raw/mavlink"), flush=True)
+                                                 f"  client got {r['client_raw']:,} /raw/mavlink")
+              + (f"  block_path {r['block_path']}" if r.get("block_path") else ""), flush=True)
         if r["lost"] == 0:
             best = max(best, rate)
     data = b"".join(packets)
-    peer = max(n / max(dt, 1e-9) for dt, n in (bench_pymavlink(data) for _ in range(2)))  # msg/s, CPU, best of 2
+    peer = max(n / max(dt, 1e-9) for dt, n in (bench_pymavlink(data) for _ in range(args.pymavlink_rounds)))  # CPU
     ratio = best / peer
-    print(f"peer: pymavlink parse_buffer of the same packets {peer:,.0f} msg/s (CPU, best of 2)")
+    print(f"peer: pymavlink parse_buffer of the same packets {peer:,.0f} msg/s (CPU, best of "
+          f"{args.pymavlink_rounds})")
     print(f"ours: highest rate without loss {best:,.0f} msg/s; ratio {ratio:.2f} "
           f"(target ≥ {TARGET:,} msg/s → {'met' if best >= TARGET else 'NOT met'}; as a ratio ≥ {TARGET_RATIO:.2f} "
           f"→ {'met' if ratio >= TARGET_RATIO else 'NOT met'})")

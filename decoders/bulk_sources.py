@@ -351,11 +351,16 @@ class StreamBatched(Batched):
 
 
 class _ChunkBatched(StreamBatched):
-    """A byte stream (TCP, serial) read a batch at a time: every chunk already readable, one item per chunk read
-    (``_read_chunks``), as the per-item source reads one chunk per ``read``. After a disconnect, once its items
-    are read, the decoder's flush is one more item (no raw bytes), handed out by ``read`` only if it gives
-    samples, as the per-item source's ``read`` does."""
+    """A byte stream (TCP, serial) read a batch at a time: every chunk already readable (``_read_chunks``). Items:
+    with ``frame_items`` (the default) one per frame a chunk completes (a chunk cut after each frame that ends
+    inside it, the rest of the chunk its last item), so that the block station takes them as it takes datagrams;
+    without, one per chunk read, as the per-item source's ``read`` returns them. Either way the items are pieces of
+    the stream as the kernel delivered it, received when their chunk was read, and their samples and counters are
+    what ``MavlinkDecoder.feed`` of each piece gives. After a disconnect, once its items are read, the decoder's
+    flush is one more item (no raw bytes), handed out by ``read`` only if it gives samples, as the per-item
+    source's ``read`` does."""
 
+    frame_items = True
     _flush_due = False  # the link closed: the flush is the next batch
     _flush_item = False  # the current batch is that flush
 
@@ -371,8 +376,27 @@ class _ChunkBatched(StreamBatched):
         times, datas = self._read_chunks(timeout)
         if not datas:
             return self._next_batch() if self._flush_due else False
+        if self.frame_items:
+            times, datas = self._frame_pieces(times, datas)
         self._stream_batch(times, datas)
         return True
+
+    def _frame_pieces(self, times: list, datas: list) -> tuple[list, list]:
+        """The chunks cut after every frame that ends inside one (the stream's frames do not depend on where it is
+        cut: one scan finds them), each piece with its chunk's receive time."""
+        held = self.decoder.held
+        data = held + b"".join(datas)
+        lens = np.fromiter(map(len, datas), np.int64, len(datas))
+        ends = len(held) + np.cumsum(lens)
+        tab = scan_stream(np.frombuffer(data, np.uint8), ends)[0]
+        cuts = np.union1d(tab.offset + tab.length, ends)
+        cuts = cuts[cuts > len(held)]
+        if len(cuts) == len(ends):
+            return times, datas
+        chunk = np.searchsorted(ends, cuts).tolist()
+        cl = cuts.tolist()
+        starts = [len(held)] + cl[:-1]
+        return [times[c] for c in chunk], [data[a:b] for a, b in zip(starts, cl)]
 
     def _closed(self) -> None:
         """The link closed and its flush is made."""
@@ -385,17 +409,18 @@ class _ChunkBatched(StreamBatched):
 
 
 class BulkTcpSource(_ChunkBatched, TcpSource):
-    """``tcp:`` / ``tcpin:`` like ``TcpSource`` (same arguments, same items and stats: one item per chunk
-    ``recv`` returns, ``rx_time_ns`` the host clock when it was read; a disconnect flushes the decoder, then a
-    client source is exhausted and a server waits for the next client), read and decoded a batch at a time:
-    every chunk already readable, up to ``block_size`` bytes."""
+    """``tcp:`` / ``tcpin:`` like ``TcpSource`` (same arguments and connection handling: a disconnect flushes the
+    decoder, then a client source is exhausted and a server waits for the next client; ``rx_time_ns`` the host clock
+    when a chunk was read), read and decoded a batch at a time: every chunk already readable, up to ``block_size``
+    bytes; items as ``_ChunkBatched`` says (``frame_items=False``: one per chunk ``recv`` returns, TcpSource's)."""
 
     def __init__(self, host: str, port: int, *, server: bool, limits=None, signing_key=None,
-                 connect_timeout: float = 5.0, block_size: int = DEFAULT_BLOCK) -> None:
+                 connect_timeout: float = 5.0, block_size: int = DEFAULT_BLOCK, frame_items: bool = True) -> None:
         super().__init__(host, port, server=server, limits=limits, signing_key=signing_key,
                          connect_timeout=connect_timeout)
         self._check = self.decoder.validator.check
         self._block = max(int(block_size), READ_SIZE)
+        self.frame_items = frame_items
 
     def _read_chunks(self, timeout):
         times, datas, total = [], [], 0
@@ -428,15 +453,16 @@ class BulkTcpSource(_ChunkBatched, TcpSource):
 
 
 class BulkSerialSource(_ChunkBatched, SerialSource):
-    """A serial port like ``SerialSource`` (same arguments, same items and stats: one item per chunk read,
-    ``rx_time_ns`` the host clock when it was read), read and decoded a batch at a time: every chunk already
-    waiting, up to ``block_size`` bytes."""
+    """A serial port like ``SerialSource`` (same arguments; ``rx_time_ns`` the host clock when a chunk was read),
+    read and decoded a batch at a time: every chunk already waiting, up to ``block_size`` bytes; items as
+    ``_ChunkBatched`` says (``frame_items=False``: one per chunk read, SerialSource's)."""
 
     def __init__(self, device: str, baud: int = 115200, *, limits=None, signing_key=None,
-                 block_size: int = DEFAULT_BLOCK) -> None:
+                 block_size: int = DEFAULT_BLOCK, frame_items: bool = True) -> None:
         super().__init__(device, baud, limits=limits, signing_key=signing_key)
         self._check = self.decoder.validator.check
         self._block = max(int(block_size), READ_SIZE)
+        self.frame_items = frame_items
 
     def _read_chunks(self, timeout):
         import serial

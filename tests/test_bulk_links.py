@@ -24,7 +24,6 @@ import pytest
 from decoders import mavlink_dialect as dialect
 from decoders.bulk_sources import BulkSerialSource, BulkTcpSource
 from decoders.links import open_source
-from decoders.mavlink import MavlinkEncoder
 from decoders.mavlink_sources import SerialSource, TcpSource
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -63,14 +62,14 @@ def _pymavlink_count(data: bytes) -> int:
     return sum(1 for m in mav.parse_buffer(data) or () if m.get_type() != "HEARTBEAT")
 
 
-@pytest.mark.parametrize("block_size", [256 << 10, 1])
-def test_tcp_items_and_stats_are_the_per_item_sources(block_size):
+@pytest.mark.parametrize("block_size, frame_items", [(256 << 10, True), (256 << 10, False), (1, True)])
+def test_tcp_items_and_stats_are_the_per_item_sources(block_size, frame_items):
     """A damaged stream sent in pieces over TCP (some pauses, so the reads return several chunks), ended by a false
     start and a frame: every chunk an item with the reference's samples and stats, then the flush at the close as
     one item without raw bytes (it decodes the last frame); the server then waits for the next client."""
     pieces = _damaged_pieces(_packets(10.0), seed=7)[:-1]  # without the incomplete end: the false start is the end
     tail = FALSE_START + _packets(11.0, heartbeats=False)[-1]  # a frame after the stream's last (valid, not late)
-    with BulkTcpSource("127.0.0.1", 0, server=True, block_size=block_size) as src:
+    with BulkTcpSource("127.0.0.1", 0, server=True, block_size=block_size, frame_items=frame_items) as src:
         assert isinstance(src, TcpSource)
         tx = socket.create_connection(src.address)
         tx.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -85,6 +84,9 @@ def test_tcp_items_and_stats_are_the_per_item_sources(block_size):
         assert got[-1][0] == b"" and got[-1][1] != "[]"  # the flush: the frame behind the false start
         assert b"".join(raw for raw, _, _ in got) == sent
         assert got == _reference(got, flushed=True)
+        if frame_items:  # a frame ends an item: one frame per item, but where a false start held several back
+            frames = [0] + [d["frames_in"] for _, _, d in got]
+            assert sum(1 for a, b in zip(frames, frames[1:]) if b - a > 1) < len(got) // 20
         st = src.stats
         assert st.crc_failures > 3 and st.bytes_skipped > 100 and st.bytes_pending == 0
         assert st.bytes_in == len(sent) == st.bytes_decoded + st.bytes_skipped
@@ -127,7 +129,8 @@ def eval_count(samples_repr: str) -> list:
 
 
 def test_tcp_block_path_takes_the_chunks_as_a_block():
-    """``next_block`` on TCP: one batch of every readable chunk; its stats after the last item are the reference's."""
+    """``next_block`` on TCP: one batch of every readable chunk, one item per frame (kinds the block station takes);
+    its stats after the last item are the reference's."""
     clean = _packets(3.0, heartbeats=False)
     with BulkTcpSource("127.0.0.1", 0, server=True) as src:
         tx = socket.create_connection(src.address)
@@ -135,7 +138,7 @@ def test_tcp_block_path_takes_the_chunks_as_a_block():
         tx.sendall(b"".join(clean))
         time.sleep(0.2)
         blk = src.next_block(timeout=1.0)
-        assert blk is not None and blk.n >= 1
+        assert blk is not None and blk.n >= 1 and (blk.kind >= 0).all()
         chunks = [src.read() for _ in range(blk.n)]
         ref = _reference([(c.raw, "", {}) for c in chunks], flushed=False)
         assert src.stats.as_dict() == ref[-1][2]
@@ -173,7 +176,7 @@ def test_serial_clean_stream_matches_pymavlink(pty_pair):
     master, name = pty_pair
     clean = _packets(5.0)
     data = b"".join(clean)
-    with BulkSerialSource(name, 115200) as src:
+    with BulkSerialSource(name, 115200, frame_items=False) as src:
         got = _write_and_read(master, src, clean)
         n = sum(len(eval_count(r)) for _, r, _ in got)
         assert n == _pymavlink_count(data) and src.stats.bytes_skipped == 0 and src.stats.lost_packets == 0
