@@ -75,7 +75,7 @@ def open_source(spec: str, *, limits=None, signing_key=None, **kw) -> Source:
 
         host, port = host_port(rest, spec)
         return BulkUdpSource(host, port, listen=scheme != "udpout", limits=limits, signing_key=signing_key, **kw)
-    if scheme in ("tcp", "tcpin"):  # in batches: item for item TcpSource's
+    if scheme in ("tcp", "tcpin"):  # in batches: TcpSource's stream, an item per frame
         from .bulk_sources import BulkTcpSource
 
         host, port = host_port(rest, spec)
@@ -96,7 +96,7 @@ def open_source(spec: str, *, limits=None, signing_key=None, **kw) -> Source:
 
 
 def _serial_source(device: str, baud: int, limits, signing_key, kw: dict) -> Source:
-    """A serial port read in batches; item for item what ``mavlink_sources.SerialSource`` yields."""
+    """A serial port read in batches: ``mavlink_sources.SerialSource``'s stream, an item per frame it completes."""
     from .bulk_sources import BulkSerialSource
 
     return BulkSerialSource(device, baud, limits=limits, signing_key=signing_key, **kw)
