@@ -75,9 +75,7 @@ _PAD = 8
 # Signal layouts
 # ================================================================================================================
 
-_UINT = {8: "u1", 16: "u2", 32: "u4", 64: "u8"}
 _FLOAT = {16: np.float16, 32: np.float32, 64: np.float64}
-_UVIEW = {16: np.uint16, 32: np.uint32, 64: np.uint64}
 _I64 = 1 << 63
 _U64 = 1 << 64
 
@@ -95,9 +93,10 @@ def _padded(P: np.ndarray, length: int) -> np.ndarray:
 
 
 class SignalLayout:
-    """One signal's bit field and conversion; ``values(P)`` is its column (uint64, int64, float64 or object)."""
+    """One signal's bit field (for ``_extract``) and conversion: ``values(raw(bits, flt))`` is its column (uint64,
+    int64, float64 or object)."""
 
-    __slots__ = ("name", "kind", "length", "little", "bit", "conv")
+    __slots__ = ("name", "kind", "length", "little", "bit", "conv", "code")
 
     def __init__(self, signal) -> None:
         self.name = signal.name
@@ -112,59 +111,30 @@ class SignalLayout:
             raise NotImplementedError(f"signal {signal.name}: {n}-bit {'float' if conv.is_float else 'int'}")
         # decode_choices=False: a signal with choices scales like its plain conversion
         self.conv = getattr(conv, "_conversion", conv) if conv.choices else conv
+        #: ``_extract``'s kind: 0 unsigned bits (float16 too), 1 signed, 2 float32, 3 float64
+        self.code = 1 if self.kind == "s" else 2 if self.kind == "f" and n == 32 else 3 if self.kind == "f" \
+            and n == 64 else 0
 
-    def bits(self, P: np.ndarray) -> np.ndarray:
-        """The raw bit field of every row of ``P`` (uint64, right-aligned). ``P`` from ``_padded``."""
-        n, b = self.length, self.bit
-        o, r = divmod(b, 8)
-        if r == 0 and n in _UINT:
-            return P[:, o:o + n // 8].view(("<" if self.little else ">") + _UINT[n])[:, 0].astype(np.uint64)
-        if self.little:
-            v = P[:, o:o + 8].view("<u8")[:, 0].astype(np.uint64)
-            if r:
-                v >>= np.uint64(r)
-                if r + n > 64:
-                    v |= P[:, o + 8].astype(np.uint64) << np.uint64(64 - r)
-            if n < 64:
-                v &= np.uint64((1 << n) - 1)
-            return v
-        v = P[:, o:o + 8].view(">u8")[:, 0].astype(np.uint64)
-        if r:
-            v <<= np.uint64(r)
-            if r + n > 64:
-                v |= P[:, o + 8].astype(np.uint64) >> np.uint64(8 - r)
-        if n < 64:
-            v >>= np.uint64(64 - n)
-        return v
-
-    def raw(self, P: np.ndarray) -> np.ndarray:
-        """Raw values as bitstruct unpacks them: uint64 (unsigned), int64 (two's complement), float64 (IEEE)."""
-        n, kind = self.length, self.kind
-        o, r = divmod(self.bit, 8)
-        if r == 0 and n in _UINT and kind != "u":  # aligned: read the typed field directly
-            code = {"s": "i", "f": "f"}[kind] + str(n // 8)
-            with np.errstate(invalid="ignore"):  # NaN payloads convert as the C cast does, quietly
-                return P[:, o:o + n // 8].view(("<" if self.little else ">") + code)[:, 0].astype(
-                    np.int64 if kind == "s" else np.float64)
-        v = self.bits(P)
-        if kind == "u":
-            return v
-        if kind == "s":
-            if n == 64:
-                return v.view(np.int64)
-            sign = np.uint64(1 << (n - 1))
-            return (v ^ sign).view(np.int64) - np.int64(1 << (n - 1))
-        with np.errstate(invalid="ignore"):
-            return v.astype(_UVIEW[n]).view(_FLOAT[n]).astype(np.float64)
+    def raw(self, bits: np.ndarray, flt: np.ndarray) -> np.ndarray:
+        """Raw values as bitstruct unpacks them — uint64 (unsigned), int64 (two's complement), float64 (IEEE) —
+        from this signal's row of ``_extract``'s outputs."""
+        if self.kind == "u":
+            return bits
+        if self.kind == "s":
+            return bits.view(np.int64)
+        if self.length == 16:  # float16: its bits (extracted as unsigned), converted here
+            with np.errstate(invalid="ignore"):
+                return bits.astype(np.uint16).view(np.float16).astype(np.float64)
+        return flt
 
     def range(self) -> tuple[int, int]:
         """Smallest and largest raw integer."""
         n = self.length
         return (-(1 << (n - 1)), (1 << (n - 1)) - 1) if self.kind == "s" else (0, (1 << n) - 1)
 
-    def values(self, P: np.ndarray) -> np.ndarray:
-        """Physical values: cantools' ``raw * scale + offset`` with its types (``conversion.raw_to_scaled``)."""
-        raw = self.raw(P)
+    def values(self, raw: np.ndarray) -> np.ndarray:
+        """Physical values of the raw values ``raw``: cantools' ``raw * scale + offset`` with its types
+        (``conversion.raw_to_scaled``)."""
         conv = self.conv
         if type(conv) is IdentityConversion:
             return raw
@@ -205,8 +175,10 @@ class SignalLayout:
 
 @njit(**_JIT)
 def _extract(P, little, bit, length, kind, raw, flt):
-    """``SignalLayout.raw`` of every signal ``k`` for every row of ``P`` (``_padded``): ``kind`` 0 unsigned and 1
-    signed (two's complement) into ``raw[k]`` (uint64 bits), 2 IEEE float32 and 3 float64 into ``flt[k]``."""
+    """The bit field of every signal ``k`` in every row of ``P`` (``_padded``): ``bit[k]`` is its bit index in the
+    payload read as one little-endian integer (LSB first) if ``little[k]``, else its MSB's position counting from
+    the first byte's MSB, ``length[k]`` bits; ``kind[k]`` 0 unsigned and 1 signed (two's complement) into
+    ``raw[k]`` (uint64 bits), 2 IEEE float32 and 3 float64 into ``flt[k]`` (float64 values)."""
     u32 = np.empty(1, dtype=np.uint32)
     f32 = u32.view(np.float32)
     u64 = np.empty(1, dtype=np.uint64)
@@ -267,12 +239,7 @@ class MessageLayout:
         except (AttributeError, KeyError, TypeError) as e:
             raise NotImplementedError(f"{message.name}: unexpected cantools codec ({e})") from None
         self.signals = [s.name for s in message.signals]
-        self._fields = self._compiled_fields()
-
-    def _compiled_fields(self):
-        """The signals as arrays for ``_extract`` (names, little-endian, bit, length, kind code), when every signal
-        of the tree is its raw value (identity conversion) of a kind it reads: else None (numpy, per signal)."""
-        first: dict = {}
+        first: dict = {}  # every signal of the tree once (its first occurrence), for _extract
 
         def walk(node):
             sigs, muxes = node
@@ -283,15 +250,9 @@ class MessageLayout:
                     walk(child)
 
         walk(self._node)
-        code = {"u": 0, "s": 1}
-        kinds = []
-        for sl in first.values():
-            if type(sl.conv) is not IdentityConversion or (sl.kind == "f" and sl.length == 16):
-                return None
-            kinds.append(code.get(sl.kind, 2 if sl.length == 32 else 3))
-        sls = list(first.values())
-        return ([sl.name for sl in sls], np.array([sl.little for sl in sls]), np.array([sl.bit for sl in sls]),
-                np.array([sl.length for sl in sls]), np.array(kinds))
+        self._sigs = list(first.values())
+        self._spec = tuple(np.array([getattr(sl, a) for sl in self._sigs], dtype=np.int64)
+                           for a in ("little", "bit", "length", "code"))
 
     @classmethod
     def _build(cls, node):
@@ -306,21 +267,17 @@ class MessageLayout:
         columns: dict = {}
         present: dict = {}
         ok = np.ones(n, dtype=bool)
-        if self._fields is not None:  # every signal's raw value in one compiled pass
-            names, little, bit, length, kind = self._fields
-            raw = np.empty((len(names), n), dtype=np.uint64)
-            flt = np.empty((len(names), n), dtype=np.float64)
-            _extract(P, little, bit, length, kind, raw, flt)
-            for k, (name, c) in enumerate(zip(names, kind.tolist())):
-                columns[name] = raw[k] if c == 0 else raw[k].view(np.int64) if c == 1 else flt[k]
+        bits = np.empty((len(self._sigs), n), dtype=np.uint64)
+        flt = np.empty((len(self._sigs), n), dtype=np.float64)
+        _extract(P, *self._spec, bits, flt)  # every signal's bit field in one compiled pass
+        for k, sl in enumerate(self._sigs):
+            columns[sl.name] = sl.values(sl.raw(bits[k], flt[k]))
         self._decode_node(self._node, P, np.ones(n, dtype=bool), columns, present, ok)
         return columns, present, ok
 
     def _decode_node(self, node, P, rows, columns, present, ok) -> None:
         sigs, muxes = node
         for s in sigs:
-            if s.name not in columns:
-                columns[s.name] = s.values(P)
             present[s.name] = present[s.name] | rows if s.name in present else rows
         for name, children in muxes:
             mux = _mux_numbers(columns[name])
