@@ -6,7 +6,8 @@ pair made here (raw mode), ``gse live serial:/dev/pts/N:115200``, the packets wr
 stream has no loss (the kernel holds what the station has not read, and the sender blocks when it is full), so on
 every link received is what the station had taken when it was stopped: ``frames_in`` of its summary on TCP and
 serial (the raw units there are read chunks), ``/raw/mavlink`` on UDP; with a short ``--drain`` a station that is
-behind the rate shows it as loss. ``--station-root DIR``: run the station from another checkout (the code before
+behind the rate shows it as loss, and a sender held back below 98 % of the rate (the link's flow control: the
+station did not keep up) does not count as kept up. ``--station-root DIR``: run the station from another checkout (the code before
 a change), the sender and the peer from this one.
 
 For each rate, a fresh ``gse live udpin:127.0.0.1:PORT --no-report --quiet`` subprocess (the whole station:
@@ -247,7 +248,8 @@ def main() -> None:
               f"{r['lost_packets_seen']!s:>9}" + ("" if r["client_raw"] is None else
                                                  f"  client got {r['client_raw']:,} /raw/mavlink")
               + (f"  block_path {r['block_path']}" if r.get("block_path") else ""), flush=True)
-        if r["lost"] == 0:
+        # a byte stream never loses: a station behind the rate blocks the sender, so it must also have sent at the rate
+        if r["lost"] == 0 and (args.link == "udp" or r["sent"] / r["send_s"] >= 0.98 * rate):
             best = max(best, rate)
     data = b"".join(packets)
     peer = max(n / max(dt, 1e-9) for dt, n in (bench_pymavlink(data) for _ in range(args.pymavlink_rounds)))  # CPU

@@ -598,6 +598,23 @@ ROW_MAKERS = _row_makers()
 FEW_FRAMES = 24
 
 
+def _row_samples(arr: np.ndarray, msgids: list, offsets: list, sysids: list, accepted: list | None) -> list:
+    """``samples_of`` for a few frames (lists of their msgid, offset, sysid; ``accepted``: None = all), one
+    ``struct`` unpack each."""
+    out = [None] * len(msgids)
+    makers = ROW_MAKERS
+    for f, (mid, o, sid) in enumerate(zip(msgids, offsets, sysids)):
+        m = makers.get(mid)
+        if m is None or (accepted is not None and not accepted[f]):
+            continue
+        unpack, size, convert = m
+        plen = int(arr[o + 1])
+        h = o + (10 if arr[o] == STX_V2 else 6)
+        payload = arr[h:h + size].tobytes() if plen >= size else arr[h:h + plen].tobytes() + bytes(size - plen)
+        out[f] = convert(sid, unpack(payload))
+    return out
+
+
 def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
     """One entry per frame of ``tab``: its sample (accepted frames of the payload messages), else None. For a few
     frames one ``struct`` unpack each, else one gather and one structured view per message type; the values are
@@ -605,18 +622,7 @@ def samples_of(arr: np.ndarray, tab: FrameTable, accepted: np.ndarray) -> list:
     n = len(tab)
     out = [None] * n
     if n <= FEW_FRAMES:
-        makers = ROW_MAKERS
-        for f, (mid, o, sid, ok) in enumerate(zip(tab.msgid.tolist(), tab.offset.tolist(), tab.sysid.tolist(),
-                                                   accepted.tolist())):
-            m = makers.get(mid)
-            if m is None or not ok:
-                continue
-            unpack, size, convert = m
-            plen = int(arr[o + 1])
-            h = o + (10 if arr[o] == STX_V2 else 6)
-            payload = arr[h:h + size].tobytes() if plen >= size else arr[h:h + plen].tobytes() + bytes(size - plen)
-            out[f] = convert(sid, unpack(payload))
-        return out
+        return _row_samples(arr, tab.msgid.tolist(), tab.offset.tolist(), tab.sysid.tolist(), accepted.tolist())
     paused = gc.isenabled()
     if paused:  # no cycles are made here; a collection every 700 new tuples would cost ~40 % of the conversion
         gc.disable()
@@ -691,7 +697,11 @@ class FrameState:
         st.unknown_ids += unknown
         st.frames_in += nf
         out: list = []
-        if nf:
+        if nf and not signs and not lost and nf <= FEW_FRAMES:  # the common case, a datagram: no arrays made
+            sysids = fa[3][:nf].tolist()
+            fs = _row_samples(arr, fa[2][:nf].tolist(), fa[0][:nf].tolist(), sysids, None)
+            validate_frames(st, dec.validator.check, fs, sysids, 0, nf, out)
+        elif nf:
             tab = FrameTable(*(a[:nf] for a in fa))
             gaps = self._gaps[:nf]
             if signs:

@@ -454,15 +454,17 @@ class BulkTcpSource(_ChunkBatched, TcpSource):
 
 class BulkSerialSource(_ChunkBatched, SerialSource):
     """A serial port like ``SerialSource`` (same arguments; ``rx_time_ns`` the host clock when a chunk was read),
-    read and decoded a batch at a time: every chunk already waiting, up to ``block_size`` bytes; items as
+    read and decoded a batch at a time: every chunk already waiting, and those that follow within ``coalesce_s``
+    seconds of the last (a tty hands over a few KiB at a time), up to ``block_size`` bytes; items as
     ``_ChunkBatched`` says (``frame_items=False``: one per chunk read, SerialSource's)."""
 
     def __init__(self, device: str, baud: int = 115200, *, limits=None, signing_key=None,
-                 block_size: int = DEFAULT_BLOCK, frame_items: bool = True) -> None:
+                 block_size: int = DEFAULT_BLOCK, frame_items: bool = True, coalesce_s: float = 0.001) -> None:
         super().__init__(device, baud, limits=limits, signing_key=signing_key)
         self._check = self.decoder.validator.check
         self._block = max(int(block_size), READ_SIZE)
         self.frame_items = frame_items
+        self.coalesce_s = max(0.0, float(coalesce_s))
 
     def _read_chunks(self, timeout):
         import serial
@@ -481,7 +483,7 @@ class BulkSerialSource(_ChunkBatched, SerialSource):
                 datas.append(data)
                 total += len(data)
                 waiting = port.in_waiting
-                if not waiting:
+                if not waiting and not (self.coalesce_s and wait_readable(port.fileno(), self.coalesce_s)):
                     break
         except (serial.SerialException, OSError, TypeError, ValueError):
             pass
