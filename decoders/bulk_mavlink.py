@@ -303,24 +303,26 @@ def _seq_gaps(f_sys, f_comp, f_seq, f_crc, accepted, last_seq, last_crc, gaps):
 
 
 @njit(**_JIT)
-def _decode_chunk(buf, final, ids, extras, table, f_off, f_len, f_msgid, f_sys, f_comp, f_seq, f_flags, f_crc,
-                  gaps, it, item_end, last_seq, last_crc, accept_all):
+def _decode_chunk(buf, final, ids, extras, table, frames, it, last_seq, last_crc, accept_all):
     """What one ``feed`` (or ``flush``: ``final``) of a decoder does to the framing: one ``_scan_range`` of ``buf``
-    in one piece into the preallocated frame arrays, the frames' CRCs, and — ``accept_all``: no signing key, every
-    CRC-valid frame is accepted — their sequence gaps (rule 4). Returns ``(frames, held, crc failures, unknown
-    ids, bytes of the frames, packets lost)``; ``held``: where an incomplete frame starts, else -1."""
+    in one piece into the preallocated ``frames`` (int64 rows: offset, length, msgid, sysid, compid, seq, flags,
+    CRC, gap), and — ``accept_all``: no signing key, every CRC-valid frame is accepted — their sequence gaps (rule
+    4). ``it``: scratch (4 running totals, the piece's end). Few arguments: a call costs ~0.2 µs per argument.
+    Returns ``(frames, held, crc failures, unknown ids, bytes of the frames, packets lost)``; ``held``: where an
+    incomplete frame starts, else -1."""
     n = buf.shape[0]
-    item_end[0] = n
-    nf, crc_fail, unknown, held = _scan_range(buf, 0, n, final, item_end, 0, 1, ids, extras, table, f_off, f_len,
-                                              f_msgid, f_sys, f_comp, f_seq, f_flags, it[0:1], it[1:2], it[2:3],
+    it[4] = n
+    f_off, f_len, f_sys, f_comp, f_seq, f_flags, f_crc, gaps = (frames[0], frames[1], frames[3], frames[4],
+                                                               frames[5], frames[6], frames[7], frames[8])
+    nf, crc_fail, unknown, held = _scan_range(buf, 0, n, final, it[4:5], 0, 1, ids, extras, table, f_off, f_len,
+                                              frames[2], f_sys, f_comp, f_seq, f_flags, it[0:1], it[1:2], it[2:3],
                                               it[3:4], 0, 0, 0)
     _frame_crcs(buf, f_off, f_len, f_flags, nf, f_crc)
     flen = 0
     lost = 0
     if accept_all:
         for f in range(nf):
-            g = _gap_of((np.int64(f_sys[f]) << 8) | np.int64(f_comp[f]), np.int64(f_seq[f]), f_crc[f], last_seq,
-                        last_crc)
+            g = _gap_of((f_sys[f] << 8) | f_comp[f], f_seq[f], f_crc[f], last_seq, last_crc)
             gaps[f] = g
             lost += g
             flen += f_len[f]
@@ -652,8 +654,7 @@ class FrameState:
         self.last_seq = np.full(1 << 16, -1, np.int16)
         self.last_crc = np.zeros(1 << 16, np.int32)
         self._cap = 0
-        self._it = np.zeros(4, np.int64)
-        self._end = np.zeros(1, np.int64)
+        self._it = np.zeros(5, np.int64)
 
     def accept(self, data: bytes, tab: FrameTable):
         """Rules 3-4 for the frames of ``tab`` (offsets into ``data``): (accepted mask, signing reason per frame or
@@ -685,13 +686,12 @@ class FrameState:
         arr = np.frombuffer(buf, np.uint8)
         if n // 8 + 2 > self._cap:
             self._cap = max(n // 8 + 2, 2 * self._cap, 64)
-            self._fa = _frame_arrays(self._cap)
-            self._crc, self._gaps = np.empty(self._cap, np.int64), np.empty(self._cap, np.int64)
+            self._frames = np.empty((9, self._cap), np.int64)
+            self._fa, self._crc, self._gaps = tuple(self._frames[:7]), self._frames[7], self._frames[8]
         fa = self._fa
         signs = dec.signs
         nf, held, crc_fail, unknown, decoded, lost = _decode_chunk(
-            arr, final, _IDS, _EXTRAS, _CRC_TABLE, *fa, self._crc, self._gaps, self._it, self._end, self.last_seq,
-            self.last_crc, not signs)
+            arr, final, _IDS, _EXTRAS, _CRC_TABLE, self._frames, self._it, self.last_seq, self.last_crc, not signs)
         pos = n if held < 0 else held
         st.crc_failures += crc_fail
         st.unknown_ids += unknown
@@ -867,6 +867,7 @@ def warm_up() -> None:
         dec.flush()
     big = MavlinkDecoder()
     big.feed(pkt * (FEW_FRAMES + 1))
+    big.frame_state.accept(pkt, scan_frames(pkt))  # what the batch sources call (the scan's uint8 rows)
     rec = np.frombuffer(b"\0" * 7 + b"\1" + pkt, np.uint8)
     one = np.zeros(4, np.int64)
     segment_tlog(rec, True, 0, -1, False, np.uint64(0), np.uint64(1), False, one, one.copy(),

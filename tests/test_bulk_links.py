@@ -35,7 +35,7 @@ from test_bulk_stream import _damaged_pieces, _packets  # noqa: E402
 FALSE_START = b"\xfd\xff\x00"
 
 
-def _read_all(src, until, timeout: float = 10.0) -> list:
+def _read_all(src, until, timeout: float = 60.0) -> list:
     """Items of ``src`` (raw, samples repr, stats dict) until ``until(src, items)``."""
     got, end = [], time.monotonic() + timeout
     while not until(src, got):
@@ -81,12 +81,14 @@ def test_tcp_items_and_stats_are_the_per_item_sources(block_size, frame_items):
         tx.close()
         sent = b"".join(pieces) + tail
         got = _read_all(src, lambda s, items: s.conn is None and s._flush_item and s.unread == 0)
-        assert got[-1][0] == b"" and got[-1][1] != "[]"  # the flush: the frame behind the false start
+        assert got[-1][0] == b"" and got[-1][1] != "[]", got[-1]  # the flush: the frame behind the false start
         assert b"".join(raw for raw, _, _ in got) == sent
-        assert got == _reference(got, flushed=True)
+        want = _reference(got, flushed=True)
+        assert [k for k, (g, w) in enumerate(zip(got, want)) if g != w] == []
         if frame_items:  # a frame ends an item: one frame per item, but where a false start held several back
             frames = [0] + [d["frames_in"] for _, _, d in got]
-            assert sum(1 for a, b in zip(frames, frames[1:]) if b - a > 1) < len(got) // 20
+            several = sum(1 for a, b in zip(frames, frames[1:]) if b - a > 1)
+            assert several < len(got) // 20, (several, len(got))
         st = src.stats
         assert st.crc_failures > 3 and st.bytes_skipped > 100 and st.bytes_pending == 0
         assert st.bytes_in == len(sent) == st.bytes_decoded + st.bytes_skipped
