@@ -47,7 +47,8 @@ from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, Onboard
                       fast_constructor)
 from .source import CanFrame, Received, Source, SourceError
 from .stats import LinkStats
-from .validate import ATTITUDE, ESTIMATE, GYRO, STATUS, VALUE_REASONS, Limits, Validator, value_reasons, window_us
+from .validate import (ATTITUDE, ESTIMATE, GYRO, STATUS, TIME_REASONS, VALUE_REASONS, Limits, Validator, jump_us,
+                       time_step, value_reasons, window_us)
 
 from numba import njit
 
@@ -350,7 +351,7 @@ class FrameBlock:
 
 
 #: reason codes of a frame's sample: ``validate.VALUE_REASONS`` (0 accepted, 1..4), then the time checks
-_REASONS = VALUE_REASONS + ("time_backwards", "time_jump")
+_REASONS = VALUE_REASONS + TIME_REASONS
 _BACKWARDS, _JUMP = 5, 6
 _NO_SAMPLE, _IN_PYTHON = -1, -2  # no sample completed; a sample the Validator itself checks
 _KIND_DECODED, _KIND_UNKNOWN, _KIND_MALFORMED, _KIND_ERROR = 0, 1, 2, 3
@@ -397,45 +398,21 @@ def _pair_pass(stream, seq, is_est, part0, carry, has_last_seq, last_seq, pend_r
 
 
 @njit(**_JIT)
-def _time_pass(stream, res, timed, times, has_last_t, last_t, pcount, has_pprev, pprev, jmax, has_win, win,
-               reset_after):
-    """``Validator.check``'s time line over the samples of a block that passed the value checks (``res == 0`` and
-    ``timed``), in order, per stream: ``res`` becomes a time reason where the time is refused. ``win``: the reorder
-    window in µs a time may lie behind the newest, if ``has_win``. Returns the clock resets."""
+def _time_pass(stream, res, timed, times, has_last_t, last_t, pcount, pprev, jmax, has_win, win, reset_after):
+    """The validator's time line (``decoders.validate.time_step``, the one rule) over the samples of a block that
+    passed the value checks (``res == 0`` and ``timed``), in order, per stream: ``res`` becomes the time reason
+    where the time is refused. ``win``: the reorder window in µs a time may lie behind the newest, if ``has_win``.
+    Returns the clock resets."""
     resets = 0
     for i in range(stream.shape[0]):
         if res[i] != 0 or not timed[i]:
             continue
         s = stream[i]
-        t = times[i]
-        if not has_last_t[s]:
-            has_last_t[s] = True
-            last_t[s] = t
-            continue
-        lt = last_t[s]
-        if t > lt and t - lt <= jmax:
-            last_t[s] = t
-            has_pprev[s] = False
-            pcount[s] = 0
-            continue
-        if t <= lt and has_win and lt - t <= win:  # behind the newest, within the reorder window: passed on
-            has_pprev[s] = False
-            pcount[s] = 0
-            continue
-        res[i] = 5 if t <= lt else 6
-        if has_pprev[s] and t > pprev[s] and t - pprev[s] <= jmax:
-            cnt = pcount[s] + 1
-        else:
-            cnt = 1
-        if cnt >= reset_after:
-            last_t[s] = t
-            has_pprev[s] = False
-            pcount[s] = 0
-            resets += 1
-        else:
-            pcount[s] = cnt
-            pprev[s] = t
-            has_pprev[s] = True
+        reason, _, last_t[s], pcount[s], pprev[s], reset = time_step(times[i], has_last_t[s], last_t[s], pcount[s],
+                                                                      pprev[s], jmax, has_win, win, reset_after)
+        has_last_t[s] = True
+        res[i] = reason
+        resets += reset
     return resets
 
 
@@ -512,16 +489,6 @@ class _MsgType:
         # the Validator itself, sample by sample (the same rules)
         self.fast = all(cols[f].dtype == np.float64 for f in self.fields) and (
             not self.has_time or cols["time_us"].dtype == np.uint64)
-
-
-def _time_limit(limits: Limits) -> int:
-    """The largest integer ``dt`` (µs) with ``dt <= max_time_jump_s * 1e6``, for an exact integer comparison."""
-    j = limits.max_time_jump_s * 1e6
-    if j != j or j < 0:
-        return 0
-    if j >= _U64 - 1:
-        return _U64 - 1
-    return int(math.floor(j))
 
 
 class BlockResult:
@@ -634,7 +601,7 @@ class BulkCanDecoder:
         self._tnames = np.array([t.type_name for t in self._types] + [None], dtype=object)
         self._is_est_t = np.array([t.is_est for t in self._types], dtype=bool)
         self.width = max([t.length for t in self._types], default=0) + _PAD
-        self._jmax = np.uint64(_time_limit(self.validator.limits))
+        self._jmax = np.uint64(jump_us(self.validator.limits))
         w = window_us(self.validator.limits)
         self._has_win, self._win = w >= 0, np.uint64(min(max(w, 0), _U64 - 1))
         self._reset_after = float(self.validator.limits.clock_reset_after)
@@ -770,13 +737,13 @@ class BulkCanDecoder:
                 times[live] = get("time_us")
                 timed[live] = True
         if m:
-            has_last_t, last_t, pcount, has_pprev, pprev = self._load_validator(S)
+            has_last_t, last_t, pcount, pprev = self._load_validator(S)
             res = res_f[dec]
-            resets = _time_pass(stream, res, timed[dec], times[dec], has_last_t, last_t, pcount, has_pprev, pprev,
+            resets = _time_pass(stream, res, timed[dec], times[dec], has_last_t, last_t, pcount, pprev,
                                 self._jmax, self._has_win, self._win, self._reset_after)
             res_f[dec] = res
             self.validator.clock_resets += int(resets)
-            self._store_validator(has_last_t, last_t, pcount, has_pprev, pprev)
+            self._store_validator(has_last_t, last_t, pcount, pprev)
 
         # sample objects of the accepted frames (and of those the Validator checks); rejection records
         samples: list = [None] * n
@@ -851,7 +818,6 @@ class BulkCanDecoder:
         has_last = np.zeros(S, dtype=bool)
         last = np.zeros(S, dtype=np.uint64)
         pcount = np.zeros(S, dtype=np.int64)
-        has_prev = np.zeros(S, dtype=bool)
         prev = np.zeros(S, dtype=np.uint64)
         v = self.validator
         for arb, s in self._stream.items():
@@ -864,12 +830,12 @@ class BulkCanDecoder:
                 has_last[s], last[s] = True, lt
             pend = v._pending.get(key)  # noqa: SLF001
             if pend is not None:
-                pcount[s], has_prev[s], prev[s] = pend[0], True, pend[1]
-        return has_last, last, pcount, has_prev, prev
+                pcount[s], prev[s] = pend
+        return has_last, last, pcount, prev
 
-    def _store_validator(self, has_last, last, pcount, has_prev, prev) -> None:
+    def _store_validator(self, has_last, last, pcount, prev) -> None:
         v = self.validator
-        hl, lt, pc, hp, pv = has_last.tolist(), last.tolist(), pcount.tolist(), has_prev.tolist(), prev.tolist()
+        hl, lt, pc, pv = has_last.tolist(), last.tolist(), pcount.tolist(), prev.tolist()
         for arb, s in self._stream.items():
             t = self._types[self._stype[s]]
             if not (t.fast and t.has_time):
@@ -877,7 +843,7 @@ class BulkCanDecoder:
             key = (arb & NODE_MASK, t.type_name)
             if hl[s]:
                 v._last[key] = lt[s]  # noqa: SLF001
-            if hp[s]:
+            if pc[s]:
                 v._pending[key] = (pc[s], pv[s])  # noqa: SLF001
             else:
                 v._pending.pop(key, None)  # noqa: SLF001

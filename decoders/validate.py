@@ -18,6 +18,11 @@ passes its ``reorder_window_s`` (``StationConfig.limits()``); a decoder used alo
 newest time passes. After ``clock_reset_after`` consecutive samples that agree with each other but not with the
 old time line (a payload reboot), the new time line is accepted and the counter ``clock_resets`` goes up: a reboot
 must not blind the station for the rest of the pass.
+
+The time line is one function, ``time_step`` (scalars in, scalars out, compiled): ``Validator.check`` calls its
+Python form per sample, the CAN decoder's compiled pass per row of a block (``bulk_can``), and the block station's
+kernel per row (``gse.block_station.run_kernel``, which takes only the outcome "accepted as the newest" and hands
+every other one to the station's per-item path).
 """
 
 from __future__ import annotations
@@ -48,6 +53,17 @@ class Limits:
     clock_reset_after: int = 5
     #: payload time a sample may lie behind the newest of its stream and still pass (the station's reorder window)
     reorder_window_s: float = 0.0
+
+
+def jump_us(limits: Limits) -> int:
+    """The largest integer ``dt`` (µs) with ``dt <= max_time_jump_s * 1e6`` (0 for NaN or a negative limit, at most
+    2**64 - 1): ``time_step``'s ``jmax``, so the comparison is exact on integer times."""
+    j = limits.max_time_jump_s * 1e6
+    if j != j or j < 0:
+        return 0
+    if j >= 2**64 - 1:
+        return 2**64 - 1
+    return int(math.floor(j))
 
 
 def window_us(limits: Limits) -> int:
@@ -87,6 +103,45 @@ def value_reason(kind, row, full_scale_rad_s, quaternion_norm_tol):
     return 0
 
 
+#: ``time_step`` reason codes, numbered after ``VALUE_REASONS`` (index into ``VALUE_REASONS + TIME_REASONS``).
+TIME_BACKWARDS, TIME_JUMP = 5, 6
+TIME_REASONS = ("time_backwards", "time_jump")
+
+
+@njit(cache=True, nogil=True)
+def time_step(t, has_last, last, count, prev, jmax, has_win, win, reset_after):
+    """The time rule (the module docstring) for one sample at payload time ``t`` on its stream's time line.
+
+    The stream's state: ``has_last``/``last``, the newest accepted time; ``count``/``prev``, how many consecutive
+    refused samples agree with each other as a new time line (0: none) and the newest of them. ``jmax``: the
+    largest forward step accepted (``jump_us``); ``win``: how far behind the newest a time passes, if ``has_win``
+    (``window_us``); ``reset_after``: ``clock_reset_after``. Every time argument has one type per caller (Python
+    ints, uint64 or int64), so no difference can wrap or round.
+
+    Returns ``(reason, newest, last, count, prev, reset)``: ``reason`` 0 (accepted), ``TIME_BACKWARDS`` or
+    ``TIME_JUMP``; ``newest``: ``t`` is now the stream's newest time (its first sample, a step ahead, or a clock
+    reset); the stream's new state; ``reset``: this sample completed a clock reset (it is still refused)."""
+    if not has_last:  # the stream's first sample
+        return 0, True, t, count, prev, False
+    if t > last and t - last <= jmax:  # ahead, within the jump limit
+        return 0, True, t, 0, prev, False
+    if t <= last and has_win and last - t <= win:  # at or behind the newest, within the reorder window: passed on
+        return 0, False, last, 0, prev, False
+    reason = TIME_BACKWARDS if t <= last else TIME_JUMP
+    if count > 0 and t > prev and t - prev <= jmax:  # agrees with the refused ones before it: a new time line?
+        count += 1
+    else:
+        count = 1
+    if count >= reset_after:  # the new time line holds: it becomes the stream's
+        return reason, True, t, 0, prev, True
+    return reason, False, last, count, t, False
+
+
+#: ``time_step`` as plain Python: what ``Validator.check`` calls per sample (cheaper than a compiled call from
+#: Python; the same source text).
+time_step_py = time_step.py_func
+
+
 @njit(cache=True)
 def value_reasons(kind, rows, full_scale_rad_s, quaternion_norm_tol):
     """``value_reason`` of every row of ``rows`` (an ``(N, fields)`` float64 array of samples of one ``kind``), as
@@ -118,6 +173,12 @@ class Validator:
     clock_resets: int = 0
     _last: dict = field(default_factory=dict)  # (system_id, type) -> newest accepted time_us
     _pending: dict = field(default_factory=dict)  # (system_id, type) -> (count, last_time_us) on a new time line
+    #: ``time_step``'s limits (``jump_us``, the window, ``clock_reset_after``): read once, as the CAN decoder does
+    _time_limits: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        w = window_us(self.limits)
+        self._time_limits = (jump_us(self.limits), w >= 0, w, self.limits.clock_reset_after)
 
     def check(self, sample) -> str | None:
         """Return ``None`` if ``sample`` is acceptable, else the rejection reason. Updates the stream's time."""
@@ -129,30 +190,16 @@ class Validator:
             return None
         key = (sample.system_id, type(sample).__name__)
         last = self._last.get(key)
-        if last is None:
-            self._last[key] = t
-            return None
-        dt = t - last
-        if 0 < dt <= self.limits.max_time_jump_s * 1e6:
-            self._last[key] = t
-            self._pending.pop(key, None)
-            return None
-        if dt <= 0 and -dt <= window_us(self.limits):  # jitter or a repeat: for the reorder window to order
-            self._pending.pop(key, None)
-            return None
-        reason = "time_backwards" if dt <= 0 else "time_jump"
-        count, prev = self._pending.get(key, (0, None))
-        if prev is not None and 0 < t - prev <= self.limits.max_time_jump_s * 1e6:
-            count += 1
+        count, prev = self._pending.get(key, (0, 0))
+        reason, _, last, count, prev, reset = time_step_py(t, last is not None, last, count, prev, *self._time_limits)
+        self._last[key] = last
+        if count:
+            self._pending[key] = (count, prev)
         else:
-            count = 1
-        if count >= self.limits.clock_reset_after:
-            self._last[key] = t
             self._pending.pop(key, None)
+        if reset:
             self.clock_resets += 1
-        else:
-            self._pending[key] = (count, t)
-        return reason
+        return None if reason == 0 else TIME_REASONS[reason - TIME_BACKWARDS]
 
     def _check_values(self, s) -> str | None:
         kr = value_row(s)

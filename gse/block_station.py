@@ -27,7 +27,7 @@ from numba import njit
 
 from decoders.bulk_sources import NO_SAMPLE
 from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
-from decoders.validate import value_reason
+from decoders.validate import time_step, value_reason
 
 from . import block_record as BR
 from . import kernel as K
@@ -168,11 +168,13 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
         # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check
         if value_reason(kd, rf[r], cf[D_FS], cf[D_QTOL]) != 0:
             return 4, k, m, ncmp, nlk, nheap
+        # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a time
+        # refused, or at or behind the newest (the reorder window's case), is Station.process's with the
+        # validator's whole state, clock-reset count included)
         hv = I_HAS_V0 + 2 * kd
-        if si[hv]:
-            dt = t - si[hv + 1]
-            if not (0 < dt and dt <= cf[D_JUMP]):
-                return 5, k, m, ncmp, nlk, nheap
+        tr, newest, _, _, _, _ = time_step(t, si[hv] != 0, si[hv + 1], 0, 0, cf[D_JUMP], False, 0, 1)
+        if tr != 0 or not newest:
+            return 5, k, m, ncmp, nlk, nheap
         si[hv] = 1
         si[hv + 1] = t
         # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
