@@ -13,8 +13,13 @@ item like their readable per-item twins, or whole as ``SampleBlock`` columns for
   again). Each batch is every datagram already queued (at most ``block_size`` bytes): one compiled stream scan
   (``bulk_mavlink.scan_stream``) decides each candidate frame in the datagram whose bytes complete its decision,
   as ``MavlinkDecoder.feed`` one datagram at a time would.
+- ``BulkTcpSource``, ``BulkSerialSource``: a TCP or serial byte stream, ``TcpSource``'s and ``SerialSource``'s
+  connection handling; each batch every chunk already readable (serial: and those within ``coalesce_s``), cut
+  after every frame that ends inside a chunk (one item per frame, received when its chunk was read; ``frame_items
+  =False``: one item per chunk, as the per-item ``read`` returns them), decoded by the same stream scan; a
+  disconnect's flush is one more item.
 
-In both the payloads become samples per message type, and ``read()`` hands out one item at a time, moving the stats
+In all the payloads become samples per message type, and ``read()`` hands out one item at a time, moving the stats
 to their running totals at that item and validating its samples.
 """
 
