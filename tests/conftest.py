@@ -29,10 +29,10 @@ from pathlib import Path
 
 import pytest
 
-#: the long work units in the order they are handed out, with their seconds on the quiet 2-core machine (``pytest
-#: --durations``, 2026-12-17, one worker each): all ``slow``. The two longest first (each is one test); then the
-#: replays, which mostly wait on their links, before the clusters, which load both cores. A unit is a file's name or
-#: an ``xdist_group`` a file sets (``file::unit``).
+#: the long work units in the order they are handed out, with their seconds on the quiet 2-core machine (the
+#: first ones from ``pytest --durations``; the others their CPU seconds, 2026-12-17): all ``slow``. The two longest
+#: first (each is one test), then the replays, which partly wait on their links, before the clusters. A unit is a
+#: file's name or an ``xdist_group`` a file sets (``file::unit``).
 LONG = {
     "test_docs_examples.py": 161,
     "test_first_run.py": 148,
@@ -42,13 +42,26 @@ LONG = {
     "test_replay_scenarios.py::serial-1": 50,
     "test_replay_scenarios.py::serial-2": 50,
     "test_montecarlo_dask.py": 60,
-    "test_truth_property.py": 60,
+    "test_report.py": 50,
+    "test_block_station.py": 37,
+    "test_truth_property.py": 40,
     "test_trust.py": 45,
+    "test_station.py": 26,
+    "test_report_pictures.py": 24,
     "test_replay_scenarios.py::can-1": 35,
     "test_replay_scenarios.py::can-2": 35,
     "test_replay_scenarios.py::nominal-static": 30,
     "test_replay_scenarios.py::nominal-spin_40rpm": 30,
+    "test_block_record.py": 18,
     "test_cli_replay.py": 30,
+    "test_simulate.py": 25,
+    "test_montecarlo.py": 15,
+    "test_raw_reader.py": 15,
+    "test_bulk_mavlink.py": 12,
+    "test_foxglove_live.py": 20,
+    "test_recovery.py": 15,
+    "test_examples.py": 10,
+    "test_fuzz.py": 10,
 }
 #: long units handed out after every other one: they compare the runs of several units above
 LAST = {"test_replay_scenarios.py::checks": 30}
