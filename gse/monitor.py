@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import numpy as np
 
@@ -27,7 +28,7 @@ from decoders.stats import LinkStats
 
 from . import rules
 from .geometry import Geometry
-from .monitor_config import FLAG_NAMES, MonitorConfig, cusum_threshold
+from .monitor_config import FLAG_NAMES, MonitorConfig, burst_count, cusum_threshold, exceedance_probability
 from .reference import sym_from_upper
 from .rules import comparison_numbers
 
@@ -145,11 +146,22 @@ class Monitor:
         self._sigma_e = config.gyro_noise * float(np.linalg.norm(v))  # rad/s, σ of the parity residual
         stale = [int(round(max(sc.threshold / r, sc.min_s) * 1e6))
                  for r in (config.gyro_rate_hz, config.acs_rate_hz, config.estimate_rate_hz)]
+        # k of n (docs/monitor.md): n samples of the window; k the smallest whose binomial tail at the test's
+        # per-sample false-alarm probability is within burst_false_alarm per sample
+        self._burst_n = max(2, int(round(g.burst_window_s * config.gyro_rate_hz)))
+        self._burst_k = int(g.burst_k) or burst_count(self._burst_n, exceedance_probability(g.threshold),
+                                                      g.burst_false_alarm)
+        # the clear's mean test runs over the good run the clear needs: clear_s of samples (at most the ring)
+        self._clear_window = min(rules.CLEAR_WINDOW_MAX, max(1, int(round(g.clear_s * config.gyro_rate_hz))))
+        if self._burst_k > rules.BURST_K_MAX:
+            raise ValueError(f"monitor.gyro_fault: k of n needs k <= {rules.BURST_K_MAX}, got {self._burst_k}")
         self.constants = rules.monitor_constants(
             gyro_enabled=g.enabled, skip_saturated=g.skip_saturated, parity_vector=v,
             parity_inv_var=1.0 / (self._sigma_e * self._sigma_e), gyro_threshold=g.threshold,
             offset_n_max=max(1, int(round(g.offset_tau_s * config.gyro_rate_hz))), stuck_samples=g.stuck_samples or 0,
             cusum_k=g.cusum_k, cusum_h=cusum_threshold(g.cusum_k, g.cusum_arl0),
+            burst_k=self._burst_k, burst_n=self._burst_n, clear_window=self._clear_window,
+            clear_mean_chi2=NormalDist().inv_cdf(0.5 + 0.5 * g.clear_confidence) ** 2,  # χ²(1) quantile
             saturation_enabled=config.gyro_saturated.enabled,
             saturation_min_gyros=max(1, int(math.ceil(config.gyro_saturated.threshold))),
             ref_enabled=rc.enabled, ref_window=rc.window, ref_threshold=rc.threshold,
@@ -259,6 +271,9 @@ class Monitor:
             "cusum_threshold": float(c["cusum_h"]),
             "cusum_k": float(c["cusum_k"]),
             "peak_parity_chi2": float(self.flag_state[rules.F_GYRO]["peak"]),
+            "exceedances_in_window": self._recent_exceedances(int(c["burst_n"])),
+            "burst_k": int(c["burst_k"]),
+            "burst_window_samples": int(c["burst_n"]),
             "sigma_dps": self._sigma_e * _R2D,
             "offset_dps": float(m["offset"]) * _R2D,
             "rates_dps": [float(x) * _R2D for x in s.rates],
@@ -276,6 +291,13 @@ class Monitor:
         elif raised:
             ev.update(self.isolate())
         return ev
+
+    def _recent_exceedances(self, n: int) -> int:
+        """Single-sample exceedances among the last ``n`` tested samples (those the ring still holds)."""
+        m = self.state[0]
+        j, ne = int(m["tested_n"]) - 1, int(m["exceed_n"])
+        return sum(1 for q in range(1, min(ne, rules.BURST_K_MAX) + 1)
+                   if j - int(m["exceed_at"][(ne - q) % rules.BURST_K_MAX]) < n)
 
     def isolate(self) -> dict:
         """Which gyro is faulty: the raw-window test (``isolate_raw``) and, with a reference attached, the bias test

@@ -134,7 +134,12 @@ class GyroFaultConfig(FlagConfig):
     value ``cusum_k``, in σ; threshold from the in-control average run length ``cusum_arl0`` samples, Siegmund's
     approximation: ``cusum_threshold``), or a gyro's raw reading repeats exactly for ``stuck_samples`` consecutive
     samples (0 = off). ``offset_tau_s``: time constant of the tracked parity offset ``v·b_s``; ``offset`` (rad/s) its
-    initial value (a calibration); samples with a saturation bit set are not tested when ``skip_saturated``."""
+    initial value (a calibration); samples with a saturation bit set are not tested when ``skip_saturated``.
+    k of n: ``burst_k`` exceedances of the single-sample test among the last ``burst_window_s`` of samples (the
+    earliest at least ``persistence_s`` old) raise too; k derived by ``burst_count`` from the test's
+    per-sample false-alarm probability and ``burst_false_alarm``. While raised, the clear needs both CUSUMs
+    below h/2 and the mean z of the ``clear_s`` good run within χ²(1) at ``clear_confidence``
+    (docs/monitor.md, "Clearing on the evidence")."""
 
     threshold: float = 15.14
     persistence_s: float = 0.5
@@ -145,6 +150,37 @@ class GyroFaultConfig(FlagConfig):
     skip_saturated: bool = True
     cusum_k: float = 0.75
     cusum_arl0: float = 1e5
+    #: k of n: GYRO_FAULT raises at once when ``burst_k`` single-sample exceedances fall within the last
+    #: ``burst_window_s`` of tested samples; ``burst_k`` 0 derives it from ``burst_false_alarm`` (``burst_count``)
+    burst_window_s: float = 3.0
+    burst_false_alarm: float = 1e-8
+    burst_k: int = 0
+    #: the clear (hysteresis on the evidence): while raised a sample is good only when it passes the tests and both
+    #: CUSUMs are below h/2, and the flag clears after a good run of ``clear_s`` only when the mean z of its
+    #: samples passes ``n·mean² ≤ χ²(1).ppf(clear_confidence)``
+    clear_confidence: float = 0.99
+
+
+def exceedance_probability(threshold: float) -> float:
+    """P(χ²(1) > threshold): the single-sample test's false-alarm probability per sample (1e-4 at 15.14)."""
+    return math.erfc(math.sqrt(threshold / 2.0))
+
+
+def burst_rate(k: int, n: int, p0: float) -> float:
+    """Per-sample rate at which a sliding "k exceedances among the last n samples" count becomes true on white
+    samples that exceed with probability ``p0`` each: the sample exceeds and at least k − 1 of the n − 1 before
+    it did, ``p0 · P(Bin(n − 1, p0) ≥ k − 1)`` (an upper bound on the rate of new alarms)."""
+    if k <= 1:
+        return p0
+    return p0 * sum(math.comb(n - 1, j) * p0 ** j * (1.0 - p0) ** (n - 1 - j) for j in range(k - 1, n))
+
+
+def burst_count(n: int, p0: float, alpha: float) -> int:
+    """The smallest k ≥ 2 whose ``burst_rate(k, n, p0)`` is at most ``alpha`` per sample (n if none is)."""
+    for k in range(2, n + 1):
+        if burst_rate(k, n, p0) <= alpha:
+            return k
+    return n
 
 
 @dataclass(frozen=True)
@@ -297,7 +333,8 @@ _FLAG_CLASSES = {
 
 # Fields that must be > 0 (others that are numbers must be ≥ 0).
 _POSITIVE = {"gyro_rate_hz", "acs_rate_hz", "estimate_rate_hz", "offset_tau_s", "window", "window_s",
-             "gyro_noise", "min_gap_gyro", "min_gap_acs", "cusum_k", "cusum_arl0"}
+             "gyro_noise", "min_gap_gyro", "min_gap_acs", "cusum_k", "cusum_arl0", "burst_window_s",
+             "burst_false_alarm"}
 
 
 def _parse(spec: dict, d: dict, where: str) -> dict:
@@ -339,7 +376,7 @@ def _check(f, name: str, value: Any, factor: float, path: str) -> Any:
         value = float(value) * factor
     if not math.isfinite(value) or value < 0 or (name in _POSITIVE and value <= 0):
         raise ValueError(f"{path}: must be {'> 0' if name in _POSITIVE else '>= 0'} and finite, got {value!r}")
-    if name == "quantile" and not 0.0 < value < 1.0:
+    if name in ("quantile", "clear_confidence") and not 0.0 < value < 1.0:
         raise ValueError(f"{path}: must be in (0, 1), got {value!r}")
     return value
 

@@ -53,6 +53,10 @@ MONITOR_STATE = np.dtype([
     ("cusum_pos_start_us", _i8), ("cusum_neg_start_us", _i8),  # first sample since each last sat at 0: the change
     ("gyro_n", _i8),  # raw gyro samples written to the gyro window (its row: gyro_n mod its length)
     ("saturated", _i8, 4),  # samples with each gyro's saturation bit
+    ("tested_n", _i8),  # samples parity-tested (not saturated): the k-of-n and clear windows count these
+    ("exceed_n", _i8), ("exceed_at", _i8, 8), ("exceed_us", _i8, 8),  # single-sample exceedances so far; the
+    # tested_n and payload time of the last 8 (ring, row exceed_n mod 8)
+    ("zwin", _f8, 256),  # z of the last tested samples (ring, row tested_n mod clear_window): the clear's mean test
     ("nis_n", _i8), ("last_nis", _f8), ("has_last_nis", _i8),  # the NIS window's fill and the last finite NIS
     ("link_n", _i8),  # the link window's fill
 ])
@@ -61,6 +65,7 @@ MONITOR_STATE = np.dtype([
 MONITOR_CONSTANTS = np.dtype([
     ("gyro_enabled", _i8), ("skip_saturated", _i8), ("parity_vector", _f8, 4), ("parity_inv_var", _f8),
     ("gyro_threshold", _f8), ("offset_n_max", _i8), ("stuck_samples", _i8), ("cusum_k", _f8), ("cusum_h", _f8),
+    ("burst_k", _i8), ("burst_n", _i8), ("clear_window", _i8), ("clear_mean_chi2", _f8),
     ("saturation_enabled", _i8), ("saturation_min_gyros", _i8),
     ("ref_enabled", _i8), ("ref_window", _i8), ("ref_threshold", _f8), ("ref_max_rejections", _i8),
     ("link_enabled", _i8), ("link_window_us", _i8), ("link_min_packets", _i8), ("link_threshold", _f8),
@@ -81,6 +86,10 @@ GYRO_WINDOW_COLUMNS = 6
 CUSUM_START_SAMPLES = 100
 #: Saturation bits of a gyro sample's status (bit i: gyro i at full scale).
 SATURATED = 0x0F
+#: The k-of-n count keeps the last ``BURST_K_MAX`` exceedances (k ≤ this); the clear window at most
+#: ``CLEAR_WINDOW_MAX`` samples (the ``zwin`` ring).
+BURST_K_MAX = 8
+CLEAR_WINDOW_MAX = 256
 
 
 def monitor_constants(**values) -> np.ndarray:
@@ -141,6 +150,23 @@ def persist(fl, i, t_us, bad, value):
 
 
 @njit(cache=True)
+def raise_now(fl, i, t_us, since_us, value):
+    """Raise flag ``i`` at ``t_us`` on evidence that has held since ``since_us`` though no run of bad evaluations
+    has (GYRO_FAULT's k of n: exceedances separated by passing samples): the current bad run is credited from
+    ``since_us``. Returns +1, or 0 if it was raised already."""
+    p = fl[i]
+    if p.raised != 0:
+        return 0
+    if p.run_bad == BAD and since_us < p.run_start_us:
+        p.run_start_us = since_us
+        p.held_us = t_us - since_us
+    if value > p.peak:
+        p.peak = value
+    p.raised = 1
+    return 1
+
+
+@njit(cache=True)
 def _saw(m, t_us):
     if not m.has_t0:
         m.t0_us = t_us
@@ -157,7 +183,15 @@ def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
     step, at once) or the two-sided CUSUM ``g± = max(0, g± ± z − k)`` exceeds ``cusum_h`` (evidence accumulated:
     small steps and ramps; it starts once the offset's running mean holds ``CUSUM_START_SAMPLES``), or a gyro is
     stuck (its reading repeats exactly ``stuck_samples`` times; a saturated
-    gyro's repeats do not count). Each CUSUM is capped at 2h so it falls below h within about h/k samples once a
+    gyro's repeats do not count). Bad evaluations raise the flag once a run of them has held its persistence, or
+    when at least ``burst_k`` single-sample exceedances lie within the last ``burst_n`` tested samples and the
+    earliest of them is at least the persistence old (k of n: the count an intermittent fault, spikes, builds
+    while it breaks every run; k from the binomial tail of the test's 1e-4, ``monitor_config.burst_count``).
+    While raised, a sample is bad also while either CUSUM is at or above h/2, and the clear (a good run of
+    ``clear_s``) needs the mean z of the last ``clear_window`` tested samples (the run's) to pass
+    ``n·mean² ≤ clear_mean_chi2`` (χ²(1)); a failing one is a bad evaluation, so the next try is a fresh run:
+    the flag does not clear while a fault is still there, e.g. a ramp whose shift has not yet passed k
+    (docs/monitor.md). Each CUSUM is capped at 2h so it falls below h within about h/k samples once a
     fault is gone, and remembers where it last left 0 (the change time). A saturated sample is not
     parity-tested (``skip_saturated``). The offset tracks ``v·b_s`` (a running mean over the first
     ``offset_n_max`` samples, then an exponential average with that length), learned only from samples that pass,
@@ -227,7 +261,47 @@ def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
             m.cusum_pos = min(2.0 * h, max(0.0, m.cusum_pos + z - c.cusum_k))
             m.cusum_neg = min(2.0 * h, max(0.0, m.cusum_neg - z - c.cusum_k))
         alarm = m.cusum_pos > h or m.cusum_neg > h
-        bad = BAD if (stuck or alarm or chi2 > c.gyro_threshold) else GOOD
+        exceed = chi2 > c.gyro_threshold
+        j = m.tested_n
+        m.tested_n = j + 1
+        w = c.clear_window
+        m.zwin[j % w] = z
+        if exceed:
+            m.exceed_at[m.exceed_n % BURST_K_MAX] = j
+            m.exceed_us[m.exceed_n % BURST_K_MAX] = t_us
+            m.exceed_n += 1
+        # k of n: at least burst_k exceedances among the last burst_n tested samples, held (as every flag's
+        # condition) for the persistence from the earliest of them the ring holds: a step raises as before, 0.5 s
+        # after it; spikes, whose exceedances never form a run, raise once k of them fall within the window
+        burst = False
+        kk = c.burst_k
+        if kk > 0 and m.exceed_n >= kk and p.raised == 0:
+            cnt = 0
+            first = t_us
+            for q in range(1, min(m.exceed_n, BURST_K_MAX) + 1):
+                row = (m.exceed_n - q) % BURST_K_MAX
+                if j - m.exceed_at[row] < c.burst_n:
+                    cnt += 1
+                    first = m.exceed_us[row]
+            burst = cnt >= kk and t_us - first >= p.persist_us
+        bad = BAD if (stuck or alarm or exceed) else GOOD
+        if p.raised != 0:
+            # hysteresis on the evidence: raised, a sample is good only with both CUSUMs below h/2 (where the
+            # offset learning resumes), and the clear also needs the mean z of the last clear_window tested
+            # samples (the good run's: clear_s) consistent with 0, n·mean² ≤ χ²(1) at clear_confidence; a
+            # failing mean is a bad evaluation: the next try is a fresh good run (independent samples)
+            if m.cusum_pos >= 0.5 * h or m.cusum_neg >= 0.5 * h:
+                bad = BAD
+            elif (bad == GOOD and p.run_bad == GOOD and p.has_last and t_us > p.last_us
+                    and p.held_us + (t_us - p.last_us) >= p.clear_us):
+                tot = 0.0
+                for q in range(w):
+                    tot += m.zwin[q]
+                if j + 1 < w or tot * tot / w > c.clear_mean_chi2:
+                    bad = BAD
+        if burst:
+            r = persist(fl, F_GYRO, t_us, BAD, chi2)
+            return (r if r != 0 else raise_now(fl, F_GYRO, t_us, first, chi2)), r_sat
         if (bad == GOOD and p.raised == 0 and p.run_bad != BAD and m.cusum_pos < 0.5 * h
                 and m.cusum_neg < 0.5 * h):
             k = m.offset_n + 1

@@ -8,15 +8,16 @@ import math
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from decoders.samples import AcsAttitude, GyroSample
 from gse import rules
 from gse.config import StationConfig
 from gse.monitor import Monitor
-from gse.monitor_config import MonitorConfig, cusum_threshold
+from gse.monitor_config import MonitorConfig, burst_count, burst_rate, cusum_threshold, exceedance_probability
 from gse.reference import ReferenceFilter
 
-from test_monitor import DT_US, gyro_stream, started
+from test_monitor import DT_US, US, gyro_stream, started
 
 DEG = math.pi / 180.0
 
@@ -327,3 +328,131 @@ def test_the_three_gyro_reference_is_consistent_along_the_left_out_axis():
         ref.on_acs = on_acs
         _static_run(ref, 2000, 80 + seed, b_s)
     assert 0.7 < float(np.mean(r)) < 1.4, np.mean(r)
+
+
+# ---------------------------------------------------------------------------------------------------- k of n, clear
+def _white(n, seed, sigma=3.0 * DEG, spikes=None, ramp=None):
+    """Readings of a static body: turn-on biases, white noise σ per sample. ``spikes = (k0, gyro, size, p)``: from
+    sample k0 each sample of that gyro gets ``size`` with probability p; ``ramp = (k0, gyro, rate per sample)``."""
+    rng = np.random.default_rng(seed)
+    b_s = rng.normal(0.0, 0.5 * DEG, 4)
+    s = b_s + rng.normal(0.0, sigma, (n, 4))
+    if spikes:
+        k0, g, size, p = spikes
+        s[k0:, g] += size * (rng.random(n - k0) < p)
+    if ramp:
+        k0, g, rate = ramp
+        s[k0:, g] += rate * np.arange(n - k0)
+    return [GyroSample(1, k * DT_US, k, tuple(float(x) for x in row), 0, 20.0) for k, row in enumerate(s)]
+
+
+def test_k_of_n_is_the_smallest_count_within_the_flags_false_alarm_budget():
+    """The defaults: a 3 s window (30 samples at 10 Hz), the single-sample test's p₀ = P(χ²(1) > 15.14) = 1e-4 and
+    a budget of 1e-8 per sample for the flag: 2 of 30 would alarm at p₀·P(Bin(29, p₀) ≥ 1) = 2.9e-7 per sample,
+    3 of 30 at 4.0e-10 (one per 80 years at 10 Hz): k = 3, and the monitor's constants say so."""
+    p0 = exceedance_probability(15.14)
+    assert p0 == pytest.approx(1e-4, rel=0.01)
+    assert burst_rate(2, 30, p0) == pytest.approx(29 * p0 * p0, rel=0.01) and burst_rate(2, 30, p0) > 1e-8
+    assert burst_rate(3, 30, p0) == pytest.approx(p0 * math.comb(29, 2) * p0 * p0, rel=0.01)
+    assert burst_rate(3, 30, p0) < 1e-8
+    assert burst_count(30, p0, 1e-8) == 3
+    assert burst_count(10, p0, 1e-8) == 3 and burst_count(142, p0, 1e-8) == 3  # the same k for 1 s … 14 s
+    c = Monitor(MonitorConfig()).constants[0]
+    assert (int(c["burst_k"]), int(c["burst_n"]), int(c["clear_window"])) == (3, 30, 50)
+    assert float(c["clear_mean_chi2"]) == pytest.approx(6.635, abs=1e-3)  # χ²(1) at 99 %
+
+
+def test_k_of_n_false_alarm_rate_on_white_parity_noise_is_within_the_binomial_bound():
+    """White parity noise with the single-sample test loosened to p₀ = 0.01 (threshold 6.635) so that the k-of-n
+    rate can be measured: a budget of 1e-3 gives k = 3 of 30 (2 of 30: 2.5e-3; 3 of 30: p₀·P(Bin(29, p₀) ≥ 2) =
+    3.5e-4 per sample). The CUSUM is set out of reach (ARL₀ 1e12) and six exceedances in a row (0.5 s
+    persistence) have p₀⁶ = 1e-12: every raise is the k-of-n's. Over 200,000 samples (fixed seed) the raises lie
+    within the binomial bound (a Poisson 3σ above it) and not far below it (the time spent raised, about 8 s a
+    raise, is not at risk)."""
+    cfg = MonitorConfig.from_dict({"gyro_fault": {"threshold": 6.635, "burst_false_alarm": 1e-3,
+                                                  "cusum_arl0": 1e12, "stuck_samples": 0}})
+    m = started(cfg)
+    c = m.constants[0]
+    p0 = exceedance_probability(6.635)
+    assert int(c["burst_k"]) == 3 and int(c["burst_n"]) == 30
+    n = 200_000
+    samples = _white(n, seed=21)
+    events = [e for s in samples for e in m.on_gyro(s)]
+    raises = [e for e in events if e.kind == "raise"]
+    assert all(e.flag == "GYRO_FAULT" for e in events)
+    exceed = int(m.state[0]["exceed_n"])
+    assert exceed == pytest.approx(p0 * n, rel=0.05)  # the test's own rate: 2,000 ± 45
+    bound = burst_rate(3, 30, p0) * n  # 70
+    assert 0.6 * bound < len(raises) <= bound + 3.0 * math.sqrt(bound), (len(raises), bound)
+    for e in raises:  # each raise shows its k of n
+        assert e.evidence["exceedances_in_window"] >= 3 and e.evidence["held_s"] >= 0.5 - 1e-9
+
+
+def _kofn_latency(q, k=3, n=30, persist=5, runs=4000, length=600, seed=0):
+    """The documented k-of-n alone on Bernoulli(q) exceedances: the first sample j with at least k exceedances
+    among the last n whose earliest is ≥ ``persist`` samples old (in samples; None if none within ``length``)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for x in rng.random((runs, length)) < q:
+        idx = np.flatnonzero(x)
+        lat = None
+        for j in range(length):
+            w = idx[(idx <= j) & (idx > j - n)]
+            if len(w) >= k and j - w[0] >= persist:
+                lat = j
+                break
+        out.append(lat)
+    return out
+
+
+def test_spikes_raise_within_the_k_of_n_latency():
+    """+30 °/s (10σ) spikes on gyro 1: each moves z by 5σ and fails the single-sample test with P_d =
+    Φ(5 − 3.891) = 0.866. At 3 per second (p = 0.3 a sample, gyro_spikes.toml) the exceedances come at q = 0.26 a
+    sample: 3 within the 30-sample window by 3 s with probability 1 − P(Bin(30, q) ≤ 2) = 0.992; at 1 per
+    second (bench/fdi.py, q = 0.087) the k-of-n alone (a Monte Carlo of the rule, 4,000 runs: median 3.0 s,
+    90 % 7.9 s, 99.9 % 25.5 s) gives the latency distribution the monitor must meet (its CUSUM runs too; 40
+    seeds of this stream measured: median 3.25 s, worst 12.3 s). 20 seeds each."""
+    pd = stats.norm.cdf(5.0 - math.sqrt(15.14)) + stats.norm.cdf(-5.0 - math.sqrt(15.14))
+    assert pd == pytest.approx(0.866, abs=1e-3)
+    k0 = 1000
+    for p, within_s, share in ((0.3, 3.0, 18), (0.1, None, None)):
+        q = p * pd
+        lat = []
+        for seed in range(20):
+            m = started()
+            samples = _white(k0 + 300, seed=100 + seed, spikes=(k0, 1, 30.0 * DEG, p))
+            ev = [e for s in samples for e in m.on_gyro(s)]
+            r = [e for e in ev if e.kind == "raise"]
+            assert r and r[0].flag == "GYRO_FAULT" and r[0].time_us >= samples[k0].time_us
+            lat.append((r[0].time_us - samples[k0].time_us) / US)
+        if within_s is not None:
+            p3 = 1.0 - stats.binom.cdf(2, 30, q)
+            assert p3 > 0.99
+            assert sum(x <= within_s for x in lat) >= share, lat  # P(≤ 17 of 20 | 0.992) < 1e-3
+        else:
+            theory = [x for x in _kofn_latency(q) if x is not None]  # median 3.0 s, 99.9 % 25.5 s
+            med, p999 = float(np.median(theory)) / 10.0, float(np.quantile(theory, 0.999)) / 10.0
+            # at least half of the runs by the rule's median, up to the binomial spread of 20 (P(≤ 5) = 2 %)
+            assert sum(x <= med for x in lat) >= 6, (lat, med)
+            assert max(lat) <= p999, (lat, p999)
+
+
+def test_the_flag_does_not_clear_while_a_slow_ramp_is_still_there():
+    """A ramp of 0.1 °/s per s on gyro 1 (bench/fdi.py's ramp): raised by the CUSUM once the parity's shift nears
+    k = 0.75σ, GYRO_FAULT must stay raised. Without the clear's mean test (its confidence set to 1 − 1e-12: the
+    clear needs only the CUSUMs below h/2 for 5 s) some seeds clear while the shift is still about k (the CUSUM's
+    drift μ − k ≤ 0 lets it fall); with it (99 %) the mean z of the 50 samples of the good run, √50·μ ≈ 5 for
+    μ ≈ 0.7, fails n·mean² ≤ 6.63 with probability ≥ 0.99 at each try, and no seed clears. A fault that ends
+    still clears within clear_s of the CUSUMs' return (tests/test_monitor.py)."""
+    k0, n = 600, 600 + 1500
+    loose = MonitorConfig.from_dict({"gyro_fault": {"clear_confidence": 1.0 - 1e-12}})
+    cleared_loose = 0
+    for seed in range(12):
+        samples = _white(n, seed=300 + seed, ramp=(k0, 1, 0.01 * DEG))
+        m = started()
+        ev = [e for s in samples for e in m.on_gyro(s)]
+        assert [e.kind for e in ev] == ["raise"], (seed, [(e.kind, e.time_us / US) for e in ev])
+        m2 = started(loose)
+        ev2 = [e for s in samples for e in m2.on_gyro(s)]
+        cleared_loose += any(e.kind == "clear" for e in ev2)
+    assert cleared_loose >= 1
