@@ -13,8 +13,9 @@ python-can's readers):
 - ``BulkCanDecoder`` (also named ``CanDecoder``): frames -> validated samples and ``LinkStats``. Signals are
   decoded per message type in numpy; the ``seq`` gaps and the two-frame estimate are one compiled pass
   (``_pair_pass``), the value checks ``decoders.validate.value_reasons`` (``value_reason``, the one rule) on the
-  samples' rows, the validator's time line per stream a second compiled pass (``_time_pass``). Samples are
-  the same objects with the same Python ints and floats; ``BlockResult.apply`` adds one frame's counts to a
+  samples' rows, the validator's time line per stream a second compiled pass (``_time_pass``, calling
+  ``decoders.validate.time_step``, the one rule). Samples are the same objects with the same Python ints and
+  floats; ``BlockResult.apply`` adds one frame's counts to a
   ``LinkStats`` (same counters, same keys in the same order, same ``rejected_log`` entries as frame by frame), so
   a source can hand out items one at a time with the statistics of that moment.
 - ``BulkCanFileSource`` (also named ``can_sources.CanFileSource``) for ``.log`` / ``.asc`` / ``.blf``. candump
