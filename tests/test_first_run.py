@@ -135,8 +135,10 @@ def test_cache_directory_is_the_users(tmp_path):
     r = _run([sys.executable, "-c", "import gse, numba.core.config as c, os; print(c.CACHE_DIR); "
               "print(os.environ['NUMBA_CACHE_DIR'])"], env, ROOT)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == [str(tmp_path / "xdg" / "gse" / "numba")] * 2
+    from decoders.compile_cache import source_key
+
+    assert r.stdout.split() == [str(tmp_path / "xdg" / "gse" / "numba" / source_key())] * 2
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "mine")
     r = _run([sys.executable, "-c", "import numba, gse, numba.core.config as c; print(c.CACHE_DIR)"], env, ROOT)
-    assert r.stdout.split() == [str(tmp_path / "mine")]
+    assert r.stdout.split() == [str(tmp_path / "mine" / source_key())]
     assert sysconfig.get_paths()["purelib"] not in r.stdout
