@@ -205,19 +205,20 @@ def test_mavlink_repeated_packet_is_no_sequence_gap():
 
 
 def test_mavlink_255_lost_packets_are_no_repeat():
-    """The same seq 256 frames later, but another packet: 255 packets were lost (not a repeat), in both the
-    per-item and the bulk decoder; an exact repeat of the bytes stays no gap."""
-    from decoders.bulk_mavlink import BulkMavlinkDecoder
+    """The same seq 256 frames later, but another packet: 255 packets were lost (not a repeat), fed packet by
+    packet and in one piece, and in the readable oracle; an exact repeat of the bytes stays no gap."""
+    from mavlink_oracle import OracleDecoder
 
     enc = MavlinkEncoder(42, 1)
     pkts = [enc.encode(s) for s in (every_sample(0) * 60)[:258]]
     for stream, lost in (([pkts[0], pkts[256], pkts[257]], 255), ([pkts[0], pkts[0], pkts[1]], 0)):
-        dec, bulk = MavlinkDecoder(), BulkMavlinkDecoder()
+        dec, whole, oracle = MavlinkDecoder(), MavlinkDecoder(), OracleDecoder()
         for p in stream:
             dec.feed(p)
-        bulk.feed(b"".join(stream))
-        bulk.flush()
-        assert dec.stats.lost_packets == bulk.stats.lost_packets == lost
+            oracle.feed(p)
+        whole.feed(b"".join(stream))
+        whole.flush()
+        assert dec.stats.lost_packets == whole.stats.lost_packets == oracle.stats.lost_packets == lost
 
 
 def _summary_counts(s: dict) -> dict:
