@@ -70,9 +70,12 @@ def test_evidence_prints_without_float_noise(analyzed):
     assert any("GYRO_FAULT" in line for line in flags)
     for line, f in zip(flags, s["flags"]):
         assert "evidence " in line
-        for k, v in f["evidence"].items():
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                assert f"{k}={terminal.number(v)}" in line
+        numbers = [(k, v) for k, v in f["evidence"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        shown = [(k, v) for k, v in numbers if f" {k}=" in line]
+        # a long evidence is cut at the end of the line ("…"): a number left out means a cut line
+        assert (shown == numbers or line.endswith("…")) and (shown or not numbers), (line, numbers)
+        for k, v in shown:
+            assert f"{k}={terminal.number(v)}" in line
     # the raw floats of the summary are not what is printed
     raw = [repr(v) for f in s["flags"] for v in f["evidence"].values() if isinstance(v, float)]
     assert any(len(x) > 10 for x in raw), raw  # the run has long float text to shorten (else the test proves nothing)
