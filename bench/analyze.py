@@ -6,10 +6,10 @@ simulated payload (``replay.payload.simulate`` with the duration replaced; ~1.9 
 
 - ``pymavlink``: ``MAVLink.parse_buffer`` of the generated dialect over the log's packet bytes (the tlog time
   stamps stripped beforehand, untimed), 4 KiB at a time — decoding only, no statistics, no station;
-- ``gse analyze``: ``gse.run.run_station`` on the source ``gse analyze`` opens (``decoders.links.open_source``:
+- ``gse analyze``: ``gse.cli.run.run_station`` on the source ``gse analyze`` opens (``decoders.links.open_source``:
   the bulk tlog source) — the full pipeline (decoder with link statistics,
   reorder window, reference MEKF, monitor, zstd-chunked MCAP recorder), report off: the block station
-  (``gse.block_station``) with the chunk writer thread, as ``gse analyze`` runs;
+  (``gse.station.block_station``) with the chunk writer thread, as ``gse analyze`` runs;
 - ``per-item``: the same with ``block=False`` and no writer thread — one ``Station.process`` per raw unit, the
   reference the block path is checked against (``--per-item``), on one core.
 
@@ -81,11 +81,11 @@ def child_pymavlink(path: str) -> dict:
 
 def child_station(path: str, per_item: bool = False) -> dict:
     from decoders.links import open_source
-    from gse.config import StationConfig
-    from gse.run import run_station
+    from gse.station.config import StationConfig
+    from gse.cli.run import run_station
 
     if per_item:  # the reference path on one thread: no writer thread either
-        import gse.recorder as R
+        import gse.recording.recorder as R
 
         init = R.Recorder.__init__
         R.Recorder.__init__ = lambda self, *a, **k: init(self, *a, **dict(k, threaded=False))

@@ -4,9 +4,9 @@ Makes (once, in ``--data-dir``) ``--logs`` distinct ``.tlog`` passes of the ``sp
 long each, seeds 1…N (``replay.payload.simulate`` through ``replay.recordings.write_tlog``). Then, interleaved for
 ``--rounds`` rounds, best wall time of each:
 
-- **one process**: ``gse.cli.analyze_file`` of every log one after the other in this process (what ``gse analyze``
+- **one process**: ``gse.cli.commands.analyze_file`` of every log one after the other in this process (what ``gse analyze``
   does per log), the compiled code already loaded;
-- **campaign**: ``gse.campaign.run_campaign`` of the same logs on a fresh ``LocalCluster`` of ``--workers`` worker
+- **campaign**: ``gse.cli.campaign.run_campaign`` of the same logs on a fresh ``LocalCluster`` of ``--workers`` worker
   processes into an empty directory (nothing reused), cluster start-up and each worker's compiled-code load
   included.
 
@@ -51,7 +51,7 @@ def make_logs(data_dir: str, n: int, minutes: float) -> list[str]:
 
 
 def one_process(paths: list[str], write_report: bool) -> tuple[float, dict]:
-    from gse.cli import analysis_config, analyze_file
+    from gse.cli.commands import analysis_config, analyze_file
 
     verdicts = {}
     with tempfile.TemporaryDirectory() as d:
@@ -63,7 +63,7 @@ def one_process(paths: list[str], write_report: bool) -> tuple[float, dict]:
 
 
 def campaign(paths: list[str], workers: int, write_report: bool) -> tuple[float, dict]:
-    from gse.campaign import run_campaign
+    from gse.cli.campaign import run_campaign
 
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
@@ -83,7 +83,7 @@ def main() -> None:
     ap.add_argument("--no-report", action="store_true")
     ap.add_argument("--data-dir", default=os.path.join(tempfile.gettempdir(), "gse-bench-campaign"))
     a = ap.parse_args()
-    from gse.startup import prepare
+    from gse.cli.startup import prepare
 
     prepare()
     paths = make_logs(a.data_dir, a.logs, a.minutes)

@@ -1,5 +1,5 @@
 """Reading an MCAP log's raw channel back: mcap's bare reader, the reference ``iter_raw`` and the bulk reader
-(``gse.raw_reader``), side by side; then ``McapRawSource`` (raw units re-decoded, with LinkStats) on either.
+(``gse.recording.raw_reader``), side by side; then ``McapRawSource`` (raw units re-decoded, with LinkStats) on either.
 
 Makes once, in ``--data-dir``, the MCAP of a long ``static`` run: ``gse analyze`` (``run_station``, report off) of
 the ``static_<h>h.tlog`` that bench/analyze.py makes (reused if present, e.g. ``--data-dir /tmp/gsebench``). Every
@@ -8,8 +8,8 @@ not kept):
 
 - ``peer``: ``mcap.reader.make_reader(f).iter_messages(topics=["/raw/mavlink"])`` + ``json.loads`` of each
   message (the bare library, no conversion to ``Received``);
-- ``iter_raw``: ``gse.logread.iter_raw`` (``Received`` items: StreamReader, a ``Message`` per record, json.loads);
-- ``bulk``: ``gse.raw_reader.iter_raw_bulk`` (the same items, checked equal here before timing);
+- ``iter_raw``: ``gse.recording.logread.iter_raw`` (``Received`` items: StreamReader, a ``Message`` per record, json.loads);
+- ``bulk``: ``gse.recording.raw_reader.iter_raw_bulk`` (the same items, checked equal here before timing);
 - ``McapRawSource`` with ``bulk=False`` and ``bulk=True`` (the decoder's samples and statistics included).
 
 Rates are raw units per CPU second. Usage: ``python bench/decode_mcap.py [--data-dir DIR] [--hours 1]
@@ -39,8 +39,8 @@ def make_mcap(data_dir: str, hours: float) -> str:
     from analyze import make_log
 
     from decoders.links import open_source
-    from gse.config import StationConfig
-    from gse.run import run_station
+    from gse.station.config import StationConfig
+    from gse.cli.run import run_station
 
     path = os.path.join(data_dir, f"static_{hours:g}h.mcap")
     if os.path.exists(path):
@@ -75,7 +75,7 @@ def peer(path: str) -> int:
 
 
 def reference(path: str) -> int:
-    from gse.logread import iter_raw
+    from gse.recording.logread import iter_raw
 
     n = 0
     for _ in iter_raw(path):
@@ -84,7 +84,7 @@ def reference(path: str) -> int:
 
 
 def bulk(path: str) -> int:
-    from gse.raw_reader import iter_raw_bulk
+    from gse.recording.raw_reader import iter_raw_bulk
 
     n = 0
     for _ in iter_raw_bulk(path):
@@ -94,7 +94,7 @@ def bulk(path: str) -> int:
 
 def source(is_bulk: bool):
     def run(path: str) -> int:
-        from gse.mcap_source import McapRawSource
+        from gse.recording.mcap_source import McapRawSource
 
         src = McapRawSource(path, bulk=is_bulk)
         n = 0
@@ -122,9 +122,9 @@ def best(loops: dict, path: str, rounds: int) -> dict:
 
 def check(path: str) -> int:
     """The bulk reader's items and attributes equal the reference's (and the sources' stats); raw units."""
-    from gse.logread import iter_raw
-    from gse.mcap_source import McapRawSource
-    from gse.raw_reader import iter_raw_bulk
+    from gse.recording.logread import iter_raw
+    from gse.recording.mcap_source import McapRawSource
+    from gse.recording.raw_reader import iter_raw_bulk
 
     a, b = iter_raw(path), iter_raw_bulk(path)
     n = 0
@@ -147,7 +147,7 @@ def main() -> None:
     os.makedirs(args.data_dir, exist_ok=True)
     path = make_mcap(args.data_dir, args.hours)
 
-    from gse.raw_reader import warm_up
+    from gse.recording.raw_reader import warm_up
 
     warm_up()
     n = check(path)
@@ -160,8 +160,8 @@ def main() -> None:
     rate = {k: n / dt for k, (dt, _) in res.items()}
     print(f"CPU time, best of {args.rounds} rounds, GC on, items not kept")
     print(f"{'':40s}{'units/s':>12s}{'µs/unit':>10s}")
-    labels = {"peer": "peer: mcap iter_messages + json.loads", "iter_raw": "gse.logread.iter_raw (reference)",
-              "bulk": "gse.raw_reader.iter_raw_bulk (ours)",
+    labels = {"peer": "peer: mcap iter_messages + json.loads", "iter_raw": "gse.recording.logread.iter_raw (reference)",
+              "bulk": "gse.recording.raw_reader.iter_raw_bulk (ours)",
               "McapRawSource(bulk=False)": "McapRawSource, reference reader",
               "McapRawSource": "McapRawSource, bulk reader"}
     for k, label in labels.items():

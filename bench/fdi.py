@@ -29,8 +29,8 @@ Each case runs for seeds 1..N (``--seeds``, default 40; ``--sweep-seeds`` for th
 20, and its 3σ and 10σ rows are the step3 and step10 runs). A run goes through the station as a recorded file, by default (``--path file``): the simulated
 payload's telemetry (``replay.payload.simulate``, the stimuli applied at their tags, as a replay at
 ``--speed max`` applies them) encoded as MAVLink 2 into a ``.tlog`` (``replay.recordings.write_tlog``, receive
-times = payload time), then ``gse.run.run_station`` on it — the ``BulkTlogSource`` and the block station
-(``gse.block_station.BlockRunner``), the same station code a UDP replay runs, on the same packets (the bundled
+times = payload time), then ``gse.cli.run.run_station`` on it — the ``BulkTlogSource`` and the block station
+(``gse.station.block_station.BlockRunner``), the same station code a UDP replay runs, on the same packets (the bundled
 scenarios' in-process twin test shows the summaries are identical), into ``run.mcap`` and the summary; then
 ``replay.truth_errors.truth_errors`` on that ``run.mcap``. ``--path udp`` runs each one as ``gse replay`` does
 (``replay.session.replay_scenario`` over UDP at ``--speed max``): the same station, about 2.5× slower here
@@ -40,7 +40,7 @@ runs over UDP and the two are compared (verdict, every flag and its times, the t
 
 Per run: GYRO_FAULT raised at or after the fault start, its latency, the gyro its raise evidence names
 (``evidence["gyro"]``) against the injected one; saturation reported — any flag whose name (from
-``gse.monitor_config.FLAG_NAMES`` and the summary's flags) says SATUR, or a GYRO_FAULT whose evidence says it, with
+``gse.station.monitor_config.FLAG_NAMES`` and the summary's flags) says SATUR, or a GYRO_FAULT whose evidence says it, with
 its latency, and any count in the summary under a key that says saturat (outside the configuration) — read
 generically so the bench runs on the station before and after the FDI rewrite; flags raised before the fault;
 the verdict; the onboard and reference errors against the truth from 20 s on (``replay.truth_errors``), and the
@@ -55,8 +55,8 @@ Theory beside the sweep (docs/monitor.md): the parity residual ``e = v·s`` with
 - the rule before the FDI rewrite, 6 consecutive samples above 23.93 (0.5 s persistence at 10 Hz): the same
   per-sample probability, a run of 6 (exact, by a small Markov chain);
 - a two-sided CUSUM on z with reference value k and threshold h read from
-  ``gse.monitor_config.GyroFaultConfig`` (``cusum_k``; ``cusum_h``, or ``cusum_threshold(cusum_k, cusum_arl0)``
-  of ``gse.monitor_config``) when the station has them, else left out: a Monte Carlo of the recursion alone
+  ``gse.station.monitor_config.GyroFaultConfig`` (``cusum_k``; ``cusum_h``, or ``cusum_threshold(cusum_k, cusum_arl0)``
+  of ``gse.station.monitor_config``) when the station has them, else left out: a Monte Carlo of the recursion alone
   (20,000 trials, started from its in-control state after 300 samples without a shift), with Siegmund's
   approximation of the in-control average run length beside it.
 
@@ -181,7 +181,7 @@ _PREPARED = False
 def _init_worker() -> None:
     global _PREPARED
     if not _PREPARED:
-        from gse.startup import prepare
+        from gse.cli.startup import prepare
 
         prepare(quiet=True)
         _PREPARED = True
@@ -220,7 +220,7 @@ def _says_saturation(ev) -> bool:
 
 def measure(summary: dict, truth: dict, fault_s: float | None, gyro: int | None) -> dict:
     """What a run says (module docstring), from its summary and its truth block."""
-    from gse.monitor_config import FLAG_NAMES
+    from gse.station.monitor_config import FLAG_NAMES
 
     flags = summary.get("flags") or []
     sat_names = {n for n in FLAG_NAMES if "SATUR" in n} | {f["name"] for f in flags if "SATUR" in f["name"]}
@@ -308,7 +308,7 @@ def _station(scn, seed: int, out: Path, tmp: Path, path: str) -> tuple[dict, dic
         res = replay_scenario(scn, out, link="udp", seed=seed, force=True, write_report=False)
         return res.summary, res.summary.get("truth") or {}
     from decoders.links import open_source
-    from gse.run import run_station
+    from gse.cli.run import run_station
     from replay.payload import simulate
     from replay.recordings import write_tlog
     from replay.session import station_config_for
@@ -357,7 +357,7 @@ def p_run_within(p: float, run: int, n: int) -> float:
 
 def cusum_params() -> tuple[float, float, str] | None:
     """(k, h, where from) of the station's CUSUM on z, or None when it has none (module docstring)."""
-    from gse import monitor_config as mc
+    from gse.station import monitor_config as mc
 
     cfg = mc.GyroFaultConfig()
     k = next((getattr(cfg, a) for a in ("cusum_k", "cusum_reference") if hasattr(cfg, a)), None)
@@ -699,8 +699,8 @@ def main() -> None:
     ns, nsp = by_case.get("nominal_static", []), by_case.get("nominal_spin", [])
     nominal = {"static": nominal_aggregate(ns), "spin": nominal_aggregate(nsp), "all": nominal_aggregate(ns + nsp),
                "runs": ns + nsp}
-    station_files = ["gse/rules.py", "gse/monitor.py", "gse/monitor_config.py", "gse/reference.py",
-                     "gse/pipeline.py", "gse/block_station.py"]
+    station_files = ["gse/station/rules.py", "gse/station/monitor.py", "gse/station/monitor_config.py", "gse/station/reference.py",
+                     "gse/station/pipeline.py", "gse/station/block_station.py"]
     import gse
 
     dirty = _git("status", "--porcelain", "--", *station_files)

@@ -2,7 +2,7 @@
 
 - ``numpy Mekf (batch 1)``: ``Mekf.propagate(u, 0.1)`` (one sub-step) and ``Mekf.update(q_m, R)`` per Python call —
   the station's reference before the kernel;
-- ``kernel, per call``: ``gse.kernel.KernelMekf.propagate`` / ``.update`` per Python call — what the station pays
+- ``kernel, per call``: ``gse.estimation.kernel.KernelMekf.propagate`` / ``.update`` per Python call — what the station pays
   now (Python method call, argument conversion and numba dispatch included);
 - ``kernel, in loop``: ``kernel.propagate_n`` (n steps in one call) and a compiled loop of ``kernel.update`` — the
   arithmetic alone, comparable with the C loop;
@@ -30,8 +30,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from gse import kernel  # noqa: E402
-from gse.mekf import Mekf  # noqa: E402
+from gse.estimation import kernel  # noqa: E402
+from gse.estimation.mekf import Mekf  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 PEER_ISSUE7 = {"numpy_prop": 19.0, "numpy_upd": 29.0, "c_prop": 0.17, "c_upd": 0.29}  # µs, issue 7's figures

@@ -1,6 +1,6 @@
 /* The reference MEKF step in C (-O2), for bench/filter_step.py only (not part of the package).
  *
- * The same equations as gse/mekf.py and gse/kernel.py: propagation with the held rate (rotation quaternion with the
+ * The same equations as gse/estimation/mekf.py and gse/estimation/kernel.py: propagation with the held rate (rotation quaternion with the
  * small-angle series, Θ = A(δq), Ψ = −Δt/2 (Θ + I), trapezoidal noise, block form), update with the full-angle
  * innovation, 3×3 cofactor inverse, NIS gate, Joseph form and multiplicative reset. Row-major double arrays:
  * q[4], b[3], P[36] (6×6), qdiag[6], qm[4], R[9].

@@ -3,7 +3,7 @@ then again with the cache it filled (the baseline, run side by side).
 
     python3 bench/first_run.py [--runs N] [--gse PATH]
 
-Prints, per run, the wall time, the part `gse.startup.prepare` spent compiling (its "done in N s" line), the
+Prints, per run, the wall time, the part `gse.cli.startup.prepare` spent compiling (its "done in N s" line), the
 station's own elapsed time (summary.json) and the exit code, and the cold/warm ratio. Figures: docs/performance.md.
 """
 

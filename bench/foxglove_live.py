@@ -1,4 +1,4 @@
-"""What the live Foxglove stream (``--foxglove``, ``gse.foxglove_live``) costs a run, and the SDK's MCAP writer
+"""What the live Foxglove stream (``--foxglove``, ``gse.reporting.foxglove_live``) costs a run, and the SDK's MCAP writer
 against ours.
 
 1. **Runs.** Each case is the ``gse`` command line in a subprocess, timed by its ``summary.json``
@@ -11,7 +11,7 @@ against ours.
    path as fast as it goes: the heaviest load a stream can see). Prints the median per mode and the client's
    message count against the recorded one.
 2. **MCAP writers** (``--writers``), side by side in this process: the same messages (the run.mcap of the log,
-   its topics, schemas, log times and JSON bytes) written by ``gse.recorder.Recorder`` (per message, ``_write``:
+   its topics, schemas, log times and JSON bytes) written by ``gse.recording.recorder.Recorder`` (per message, ``_write``:
    the per-item path; and per batch of 4,096, ``write_block``: the block path's entry) and by the SDK's
    ``foxglove.open_mcap`` + ``Channel.log`` (zstd, 1 MiB chunks, its defaults), each to a fresh file, best of
    ``--rounds``, after a warm-up on the first 20,000 (the compiled parts loaded).
@@ -116,7 +116,7 @@ def bench_writers(mcap_path: str, rounds: int, tmp: str) -> dict:
 
     import foxglove
     from foxglove.mcap import MCAPWriteOptions
-    from gse.recorder import Recorder
+    from gse.recording.recorder import Recorder
 
     with open(mcap_path, "rb") as f:
         msgs = [(c.topic, m.log_time, m.publish_time, bytes(m.data)) for _, c, m in make_reader(f).iter_messages()]

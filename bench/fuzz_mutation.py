@@ -9,7 +9,7 @@ Targets (the first byte of an input picks one, the rest is the input):
 2. ``TlogSource`` on the bytes as a ``.tlog`` file;
 3. ``CanDecoder.feed`` on frames cut from the bytes (id, flags, length, data);
 4. / 5. / 6. ``CanFileSource`` on the bytes as a candump ``.log`` / Vector ``.asc`` / ``.blf`` file;
-7. ``gse.logread.read_info`` and ``McapRawSource`` (re-decoding the raw channel) on the bytes as an ``.mcap``;
+7. ``gse.recording.logread.read_info`` and ``McapRawSource`` (re-decoding the raw channel) on the bytes as an ``.mcap``;
 8. ``gse recover`` of the bytes as an ``.mcap`` (the recovered file must then read with mcap's indexed reader).
 
 Allowed outcomes: the documented one-line errors when a file is opened (``SourceError``, ``LogReadError``,
@@ -50,8 +50,8 @@ def build_corpus(d: Path) -> dict[int, list[bytes]]:
     """Real inputs per target: a short simulated run written by the product's own writers."""
     from decoders.can import CanEncoder
     from decoders.mavlink import MavlinkEncoder
-    from gse.recorder import Recorder
-    from gse.run import run_station  # noqa: F401 - makes sure the station imports
+    from gse.recording.recorder import Recorder
+    from gse.cli.run import run_station  # noqa: F401 - makes sure the station imports
     from decoders.mavlink_sources import TlogSource
     from replay.recordings import write_can, write_tlog
 
@@ -219,8 +219,8 @@ class Harness:
 
     def t_mcap_read(self, data: bytes) -> None:
         from decoders.source import SourceError
-        from gse.logread import LogReadError, read_info
-        from gse.mcap_source import McapRawSource
+        from gse.recording.logread import LogReadError, read_info
+        from gse.recording.mcap_source import McapRawSource
 
         path = self._file(data, "mcap")
         try:
@@ -240,7 +240,7 @@ class Harness:
     def t_mcap_recover(self, data: bytes) -> None:
         from mcap.reader import make_reader
 
-        from gse.recover import RecoverError, recover
+        from gse.recording.recover import RecoverError, recover
 
         path = self._file(data, "mcap")
         out = self.work / "fixed.mcap"
@@ -402,7 +402,7 @@ def main() -> int:
 
         with atheris.instrument_imports(include=["decoders", "gse", "mcap"]):
             import decoders.mavlink, decoders.mavlink_sources, decoders.can, decoders.can_sources  # noqa: E401,F401
-            import gse.logread, gse.mcap_source, gse.recover  # noqa: E401,F401
+            import gse.recording.logread, gse.recording.mcap_source, gse.recording.recover  # noqa: E401,F401
     try:
         targets = [TARGETS.index(t.strip()) for t in args.targets.split(",") if t.strip()]
     except ValueError:

@@ -3,8 +3,8 @@
 Side by side in one process, interleaved, best of ``--rounds``:
 
 - ``batched (kernel)``: the study as ``gse montecarlo`` runs it — every run in one batch, the filter on the
-  compiled kernel (``gse.kernel.BatchKernelMekf``), statistics fused (``kernel.study_stats``);
-- ``batched (numpy Mekf)``: the same study with the filter swapped back to the numpy reference ``gse.mekf.Mekf``
+  compiled kernel (``gse.estimation.kernel.BatchKernelMekf``), statistics fused (``kernel.study_stats``);
+- ``batched (numpy Mekf)``: the same study with the filter swapped back to the numpy reference ``gse.estimation.mekf.Mekf``
   (the readable implementation; the statistics stay fused);
 - ``one run at a time``: the same study as a Python loop of ``run_study(scn, runs=1, seed=s)`` over a subset of
   ``--loop-runs`` seeds, scaled to the full number of runs (the peer: what a per-run loop costs).
@@ -29,12 +29,12 @@ import tracemalloc
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 t_import = time.perf_counter()
-from gse import kernel  # noqa: E402
+from gse.estimation import kernel  # noqa: E402
 
 kernel.warm_up()
 t_import = time.perf_counter() - t_import
 
-from gse.mekf import Mekf  # noqa: E402
+from gse.estimation.mekf import Mekf  # noqa: E402
 from replay import montecarlo  # noqa: E402
 from replay.scenario import load_scenario  # noqa: E402
 

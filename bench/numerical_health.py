@@ -2,7 +2,7 @@
 
     python3 bench/numerical_health.py [--runs 100] [--steps 100000] [--seed 7] [--out bench/numerical_health.json]
 
-``runs`` independent filters (the batched ``gse.mekf.Mekf``, vectorised over runs) each take ``steps`` gyro
+``runs`` independent filters (the batched ``gse.estimation.mekf.Mekf``, vectorised over runs) each take ``steps`` gyro
 samples at 10 Hz (100 × 100,000 = 10 million steps ≈ 116 days of filter time in total, 2.8 h per run), against a
 truth that tumbles (rates up to 40 rpm about changing axes) with a random-walk gyro bias. Injected, per run at
 random times:
@@ -33,8 +33,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gse import quaternion as quat  # noqa: E402
-from gse.mekf import Mekf, initial_covariance  # noqa: E402
+from gse.estimation import quaternion as quat  # noqa: E402
+from gse.estimation.mekf import Mekf, initial_covariance  # noqa: E402
 
 DT = 0.1
 FULL_SCALE = math.radians(300.0)

@@ -4,12 +4,12 @@ Runs the station with its recorder on the 1-hour ``static`` tlog of ``bench/anal
 every chunk the recorder closes (its uncompressed records) and every message's data, and then times, side by side
 in this process, the work no faster station could skip while writing the same MCAP content:
 
-- ``zstd``: compressing the chunks again at the recorder's level (``gse.chunk_builder.ZSTD_LEVEL``) and, as the
+- ``zstd``: compressing the chunks again at the recorder's level (``gse.recording.chunk_builder.ZSTD_LEVEL``) and, as the
   peer, at zstd's default level 3 with a new compressor per chunk (what ``mcap.writer.Writer`` does);
 - ``json numbers``: formatting every number of every JSON message in bulk — the messages' numbers parsed out,
   put in one float64 array and written by ``orjson`` in one call, the fastest shortest-round-trip formatter we
   have (~33 ns per number) — a lower bound on any JSON encoder's share;
-- ``chunk packing``: ``gse.chunk_builder.pack_messages`` + ``pack_index`` over the same messages.
+- ``chunk packing``: ``gse.recording.chunk_builder.pack_messages`` + ``pack_index`` over the same messages.
 
 Prints µs per input message for each, the whole station's µs per input message (from the same run), and the
 throughput ceiling the recording floor alone implies. Usage: ``python bench/recorder_floor.py [--data-dir DIR]``.
@@ -45,11 +45,11 @@ def main() -> None:
 
     from analyze import make_log
     from decoders.mavlink_sources import TlogSource
-    from gse import chunk_builder as cb
-    from gse.config import StationConfig
-    from gse.pipeline import Station
-    from gse.recorder import Recorder
-    from gse import kernel
+    from gse.recording import chunk_builder as cb
+    from gse.station.config import StationConfig
+    from gse.station.pipeline import Station
+    from gse.recording.recorder import Recorder
+    from gse.estimation import kernel
 
     os.makedirs(args.data_dir, exist_ok=True)
     path = os.path.join(args.data_dir, "static_1h.tlog")

@@ -3,7 +3,7 @@
 Makes (once, kept in ``--data-dir``) the 1-hour ``static`` ``.tlog`` of ``bench/analyze.py`` and the station's own
 ``run.mcap`` of it, then analyses that MCAP log, each run in a fresh subprocess, interleaved ``--rounds`` times:
 
-- ``block``: what ``gse analyze run.mcap`` opens (``gse.mcap_source.open_mcap``: the raw channel re-decoded a batch
+- ``block``: what ``gse analyze run.mcap`` opens (``gse.recording.mcap_source.open_mcap``: the raw channel re-decoded a batch
   at a time as one stream) through the block station, with the chunk writer thread;
 - ``per-item``: ``McapRawSource`` (one raw unit at a time) and ``block=False``: the reference.
 
@@ -27,9 +27,9 @@ sys.path.insert(0, os.path.join(HERE, ".."))
 
 
 def child(kind: str, path: str) -> None:
-    from gse.config import StationConfig
-    from gse.mcap_source import McapRawSource, open_mcap
-    from gse.run import run_station
+    from gse.station.config import StationConfig
+    from gse.recording.mcap_source import McapRawSource, open_mcap
+    from gse.cli.run import run_station
 
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
@@ -59,8 +59,8 @@ def main() -> None:
     mcap = os.path.join(args.data_dir, "static_1h_run.mcap")
     if not os.path.exists(mcap):
         from decoders.links import open_source
-        from gse.config import StationConfig
-        from gse.run import run_station
+        from gse.station.config import StationConfig
+        from gse.cli.run import run_station
 
         with tempfile.TemporaryDirectory() as tmp:
             run_station(open_source(tlog), os.path.join(tmp, "o"), StationConfig(), write_report=False)

@@ -1,5 +1,5 @@
 """Bulk sources: MAVLink read in batches through the bulk path (``decoders.bulk_mavlink``), handed out item for
-item like their readable per-item twins, or whole as ``SampleBlock`` columns for ``gse.block_station``.
+item like their readable per-item twins, or whole as ``SampleBlock`` columns for ``gse.station.block_station``.
 
 - ``BulkTlogSource``: a ``.tlog`` file, the same ``Received`` items as ``TlogSource`` (the readable per-record
   reference), in the same order, with the same ``rx_time_ns``, raw bytes and samples, and after every ``read()`` the
@@ -162,7 +162,7 @@ class Batched:
 
     # -------------------------------------------------------------------------------------------- blocks
     def next_block(self, timeout: float | None = None) -> "SampleBlock | None":
-        """The next batch as columns, for ``gse.block_station`` (None at the end of a file, or when nothing
+        """The next batch as columns, for ``gse.station.block_station`` (None at the end of a file, or when nothing
         arrived on a live link within ``timeout`` s). The station either takes it whole (``commit_block``) or
         reads its items one by one with ``read()`` — the same items as if ``next_block`` had not been called.
         Only between batches: ``read()`` must have used up the last one."""
@@ -539,7 +539,7 @@ class BulkUdpSource(StreamBatched, UdpSource):
         self._stream_batch(times, datas)
         return True
 
-#: Item kinds of a ``SampleBlock``: the sample type codes of ``gse.block_station`` (its payload-time rank).
+#: Item kinds of a ``SampleBlock``: the sample type codes of ``gse.station.block_station`` (its payload-time rank).
 KIND_OF_MSG = {}
 for _cls, _code in ((GyroSample, 0), (AcsAttitude, 1), (OnboardEstimate, 2), (PayloadStatus, 3)):
     KIND_OF_MSG[next(m for m, lay in LAYOUTS.items() if lay.name == SAMPLE_FIELDS[_cls][0])] = _code

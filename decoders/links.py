@@ -106,7 +106,7 @@ def _serial_source(device: str, baud: int, limits, signing_key, kw: dict) -> Sou
 def encoder_for(transport: str, system_id: int, component: int, signing_key=None):
     """A function sample → list of raw packets (bytes, or CanFrames) for the transport: how the station's uplink
     (``AcsStimulus``, ``FilterReset``) is encoded before ``Source.send`` (``gse live --stimulus``, replay's
-    stimulator, ``gse.procedure``). MAVLink from ``system_id``/``component``; CAN frames carry ``system_id`` as
+    stimulator, ``gse.cli.procedure``). MAVLink from ``system_id``/``component``; CAN frames carry ``system_id`` as
     the target payload."""
     if transport == "can":
         from .can import CanEncoder

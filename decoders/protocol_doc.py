@@ -27,7 +27,7 @@ BULK_PATH = (
     " `decoders.bulk_sources.BulkTlogSource`, what `open_source` opens for `.tlog`, reads the file in blocks and yields"
     " the same items with the same statistics after each one as `TlogSource`; live links (`BulkUdpSource`,"
     " `BulkTcpSource`, `BulkSerialSource`) and the raw channel of a MAVLink MCAP log"
-    " (`gse.mcap_source.McapStreamSource`) are decoded a batch of raw units (datagrams; for a byte stream the pieces"
+    " (`gse.recording.mcap_source.McapStreamSource`) are decoded a batch of raw units (datagrams; for a byte stream the pieces"
     " of each read chunk, one per frame it completes) at a time as one stream, each frame decided in the unit whose"
     " `feed` would decide it (`tests/test_bulk_stream.py`, `tests/test_bulk_links.py`)."
     " `tests/test_bulk_mavlink.py` checks it frame for frame (msgid, sysid, compid, seq, every field) against"

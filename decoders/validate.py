@@ -13,7 +13,7 @@ name, so nothing is dropped silently. Reasons:
 
 A stream is ``(system_id, sample type)``. A time at or up to ``reorder_window_s`` before the stream's newest is
 accepted without moving the newest: it is the link's jitter (or a repeat of a packet), and the station's reorder
-window of the same span puts it in order, or counts it as late or as a duplicate (``gse.pipeline``). The station
+window of the same span puts it in order, or counts it as late or as a duplicate (``gse.station.pipeline``). The station
 passes its ``reorder_window_s`` (``StationConfig.limits()``); a decoder used alone has 0, so only a repeat of the
 newest time passes. After ``clock_reset_after`` consecutive samples that agree with each other but not with the
 old time line (a payload reboot), the new time line is accepted and the counter ``clock_resets`` goes up: a reboot
@@ -21,7 +21,7 @@ must not blind the station for the rest of the pass.
 
 The time line is one function, ``time_step`` (scalars in, scalars out, compiled): ``Validator.check`` calls its
 Python form per sample, the CAN decoder's compiled pass per row of a block (``bulk_can``), and the block station's
-kernel per row (``gse.block_station.run_kernel``, which takes only the outcome "accepted as the newest" and hands
+kernel per row (``gse.station.block_station.run_kernel``, which takes only the outcome "accepted as the newest" and hands
 every other one to the station's per-item path).
 """
 

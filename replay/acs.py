@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gse import quaternion as quat
-from gse.triad import triad, triad_covariance
+from gse.estimation import quaternion as quat
+from gse.estimation.triad import triad, triad_covariance
 
 from .scenario import AcsConfig
 

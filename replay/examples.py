@@ -282,8 +282,8 @@ def _fix_asc_date(path: Path) -> None:
 def _analyse_to_mcap(log: Path, dest: Path) -> None:
     """``dest``: the run.mcap of analysing ``log`` with the default station configuration."""
     from decoders.links import open_source
-    from gse.config import load_config
-    from gse.run import run_station
+    from gse.station.config import load_config
+    from gse.cli.run import run_station
 
     config = load_config(None)
     with tempfile.TemporaryDirectory(prefix="gse-example-") as tmp:
@@ -295,8 +295,8 @@ def _analyse_to_mcap(log: Path, dest: Path) -> None:
 
 def write_examples(out_dir: str | os.PathLike, seed: int = 1, *, force: bool = False) -> ExampleSet:
     """Write the example recordings into ``out_dir`` (refused when it holds files, unless ``force``: then the
-    example files are replaced, nothing else is touched). Raises ``gse.outputs.OutputExistsError``."""
-    from gse.outputs import prepare_out_dir
+    example files are replaced, nothing else is touched). Raises ``gse.cli.outputs.OutputExistsError``."""
+    from gse.cli.outputs import prepare_out_dir
 
     out = prepare_out_dir(out_dir, force)
     res = ExampleSet(out_dir=out, seed=seed)
@@ -360,9 +360,9 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     """``gse example``: 0 when the files are written; bad usage (a non-empty --out) raises the command line's
     UsageError (exit 2)."""
-    from gse.cli import UsageError
-    from gse.outputs import OutputExistsError
-    from gse.startup import prepare
+    from gse.cli.commands import UsageError
+    from gse.cli.outputs import OutputExistsError
+    from gse.cli.startup import prepare
 
     if args.seed < 0:
         raise UsageError("--seed must be ≥ 0")

@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from decoders.source import SourceError
-from gse import quaternion as quat
-from gse.config import StationConfig
-from gse.logread import read_messages, read_metadata
-from gse.mcap_source import open_mcap
-from gse.run import RunResult, run_station
-from gse.terminal import NO_RECORDED_RESULT
-from gse.verdict import EXIT_FAIL, EXIT_INCONCLUSIVE, EXIT_PASS
+from gse.estimation import quaternion as quat
+from gse.station.config import StationConfig
+from gse.recording.logread import read_messages, read_metadata
+from gse.recording.mcap_source import open_mcap
+from gse.cli.run import RunResult, run_station
+from gse.reporting.terminal import NO_RECORDED_RESULT
+from gse.station.verdict import EXIT_FAIL, EXIT_INCONCLUSIVE, EXIT_PASS
 
 DEFAULT_TOLERANCE_RAD = 1e-9
 

@@ -31,11 +31,11 @@ from typing import Any, Callable, Iterable
 import numpy as np
 from scipy import stats as sps
 
-from gse import quaternion as quat
-from gse import kernel
-from gse.kernel import BatchKernelMekf
-from gse.mekf import initial_covariance
-from gse.steady_state import dlqe_steady_state, farrenkopf
+from gse.estimation import quaternion as quat
+from gse.estimation import kernel
+from gse.estimation.kernel import BatchKernelMekf
+from gse.estimation.mekf import initial_covariance
+from gse.estimation.steady_state import dlqe_steady_state, farrenkopf
 
 from .acs import AcsModel
 from .scenario import UNITS, Scenario, ScenarioError, parse_scenario

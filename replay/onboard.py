@@ -1,6 +1,6 @@
 """Emulation of the payload's onboard attitude/bias filter: float32, flight-like, with injectable faults.
 
-This is the *payload's* implementation, written apart from the ground reference (``gse.mekf``) on purpose: the
+This is the *payload's* implementation, written apart from the ground reference (``gse.estimation.mekf``) on purpose: the
 station must be able to catch it disagreeing. Same equations as docs/design.md §4 (seed's reduced-covariance MEKF):
 
 - State ``q̂`` (4, scalar-last, maps inertial → body), ``b̂`` (3, body-frame gyro bias, rad/s), covariance ``P``
@@ -11,7 +11,7 @@ station must be able to catch it disagreeing. Same equations as docs/design.md �
 - Update with ``q_m``, ``R`` (rad², full angle): ``z = 2 s Ξ(q̂)ᵀ q_m``, ``S = P_θθ + R``, ``K = P Hᵀ S⁻¹``,
   Joseph form, NIS gate ``zᵀS⁻¹z ≤ nis_gate`` (χ², 3 dof).
 - Optional constant steady-state gain (``steady_gain=True``): ``K`` per axis from python-control's ``dlqe`` on the
-  static single-axis model over one ACS period (``gse.steady_state.steady_gain_matrix``); once the gain is constant
+  static single-axis model over one ACS period (``gse.estimation.steady_state.steady_gain_matrix``); once the gain is constant
   ``P`` is not propagated and the reported covariance is the constant steady-state post-update covariance of the
   same ``dlqe`` solution (``P⁺ = P⁻ − K H P⁻`` per axis, attitude/bias cross term included), and the gate uses
   ``S = P⁻_θθ + R``. The constant gain cannot acquire a turn-on bias (its bias loop has a time constant of minutes
@@ -171,7 +171,7 @@ def _steady_state(acs_sigma: float, sigma_v: np.ndarray, sigma_u: np.ndarray, T:
     the static single-axis model over the ACS period T (float64 ground-side precomputation, as a flight table)."""
     import control
 
-    from gse.steady_state import discrete_model, steady_gain_matrix
+    from gse.estimation.steady_state import discrete_model, steady_gain_matrix
 
     K = np.zeros((6, 3))
     P = np.zeros((6, 6))

@@ -26,7 +26,7 @@ from decoders.samples import (
     GyroSample,
     PayloadStatus,
 )
-from gse.reference import upper_from_sym
+from gse.station.reference import upper_from_sym
 
 from .acs import AcsModel
 from .onboard import OnboardFilter

@@ -3,7 +3,7 @@
 Three parties, each in its own thread, talking only through the link (UDP or TCP on 127.0.0.1, a pty pair for
 serial, python-can's virtual bus for CAN):
 
-- the **station** (``gse.run.run_station`` on the station's end of the link): decodes, runs the reference and the
+- the **station** (``gse.cli.run.run_station`` on the station's end of the link): decodes, runs the reference and the
   monitor, records MCAP — exactly as for a live link;
 - the **stimulator** (the station's ACS role, also used for HIL by ``gse live --stimulus``): sends each ACS
   attitude as a time-tagged ``AcsStimulus``, ``lead_s`` of payload time before its tag (at ``--speed max``: the

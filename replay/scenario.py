@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from gse.geometry import LAYOUTS, Geometry
+from gse.estimation.geometry import LAYOUTS, Geometry
 
 DEG = math.pi / 180.0
 
@@ -93,7 +93,7 @@ class GyroFault:
 class GyroConfig:
     """The four-gyro unit. All per sensor, rad and s."""
 
-    layout: Any = "tetra_z"  # name in gse.geometry.LAYOUTS or a 4x3 ndarray of sense axes (body frame)
+    layout: Any = "tetra_z"  # name in gse.estimation.geometry.LAYOUTS or a 4x3 ndarray of sense axes (body frame)
     rate_hz: float = 10.0
     full_scale: float = 300.0 * DEG  # rad/s
     noise: float = 3.0 * DEG  # rad/s, 1σ per sample per sensor

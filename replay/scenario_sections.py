@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from gse.keys import unknown_keys
-from gse.monitor_config import FLAG_NAMES, MonitorConfig
+from gse.station.keys import unknown_keys
+from gse.station.monitor_config import FLAG_NAMES, MonitorConfig
 
 from .onboard import FAULT_KINDS as ONBOARD_FAULT_KINDS
 from .onboard import OnboardFault

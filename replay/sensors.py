@@ -29,8 +29,8 @@ from __future__ import annotations
 import numpy as np
 
 from decoders.samples import GYRO_SATURATED
-from gse import quaternion as quat
-from gse.geometry import Geometry
+from gse.estimation import quaternion as quat
+from gse.estimation.geometry import Geometry
 
 from .scenario import GyroConfig
 
@@ -72,7 +72,7 @@ class GyroArray:
         self.scale_factor = cfg.scale_factor_sigma * rng.standard_normal((b, 4))
         mis = cfg.misalignment_sigma * rng.standard_normal((b, 4, 3))
         rot = quat.attitude_matrix(quat.rotation_quaternion(mis))  # (B,4,3,3)
-        # As gse.geometry.misaligned, per run: the axis rotates by Aᵀ.
+        # As gse.estimation.geometry.misaligned, per run: the axis rotates by Aᵀ.
         #: true sense axes (B, 4, 3), body frame
         self.true_axes = np.einsum("bkji,kj->bki", rot, self.nominal.W)
         self._use_true_axes = cfg.misalignment_sigma > 0.0

@@ -14,11 +14,11 @@ import math
 import time
 
 from decoders.links import has_peer
-from gse.config import PayloadModel, StationConfig, StationSettings, load_config
-from gse.outputs import prepare_out_dir
-from gse.run import RunResult, StopFlag, run_station
-from gse.startup import prepare
-from gse.verdict import EXIT_FAIL, EXIT_INCONCLUSIVE, EXIT_PASS, reason
+from gse.station.config import PayloadModel, StationConfig, StationSettings, load_config
+from gse.cli.outputs import prepare_out_dir
+from gse.cli.run import RunResult, StopFlag, run_station
+from gse.cli.startup import prepare
+from gse.station.verdict import EXIT_FAIL, EXIT_INCONCLUSIVE, EXIT_PASS, reason
 
 from .runner import Pacer, PayloadRunner, Stimulator, open_link_pair
 from .scenario import Scenario
@@ -106,7 +106,7 @@ def replay_scenario(
 ) -> RunResult:
     """Run ``scn`` over a real ``link`` (udp, tcp, serial, can) at ``speed`` × real time (``inf`` = max).
     ``config_path``: a ``--config`` TOML applied over the scenario's station configuration, key by key.
-    ``live``: a live Foxglove stream of the run (``gse.run.run_station``'s ``live``).
+    ``live``: a live Foxglove stream of the run (``gse.cli.run.run_station``'s ``live``).
 
     Exit code: 0 when the outcome matched the scenario's expectation, 1 when not, 3 when the run could not test
     what the scenario says (interrupted, stimuli that reached the payload after their tags because the station

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from decoders.links import has_peer
 from decoders.mavlink_sources import UdpSource
 from decoders.source import SourceError
-from gse.verdict import EXIT_FAIL, EXIT_PASS, EXIT_USAGE
+from gse.station.verdict import EXIT_FAIL, EXIT_PASS, EXIT_USAGE
 
 from .runner import Pacer, PayloadRunner, SourceEndpoint
 from .scenario import Scenario
@@ -172,9 +172,9 @@ def simulate_standalone(scn: Scenario, link: str, *, speed: float = 1.0, seed: i
 
 # ---------------------------------------------------------------------------------------------- the command line
 def _cmd_simulate(args) -> int:
-    # Usage errors are printed here (one line, exit 2), not raised to gse.cli.main: run as ``python -m gse.cli``
+    # Usage errors are printed here (one line, exit 2), not raised to gse.cli.commands.main: run as ``python -m gse.cli``
     # that module is __main__, whose UsageError is another class than gse.cli's.
-    from gse.cli import UsageError, signing_key
+    from gse.cli.commands import UsageError, signing_key
 
     from .scenario import ScenarioError, load_scenario
 
@@ -211,10 +211,10 @@ def _cmd_simulate(args) -> int:
 
 
 def add_parser(sub) -> None:
-    """``gse simulate`` on the command line's subparsers (gse/cli.py)."""
+    """``gse simulate`` on the command line's subparsers (gse/cli/commands.py)."""
     import argparse
 
-    from gse.cli import bundled_names, parse_speed
+    from gse.cli.commands import bundled_names, parse_speed
 
     sp = sub.add_parser(
         "simulate",

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gse import quaternion as quat
+from gse.estimation import quaternion as quat
 
 from .scenario import MotionConfig
 

@@ -28,8 +28,8 @@ import os
 
 import numpy as np
 
-from gse import quaternion as quat
-from gse.logread import read_messages
+from gse.estimation import quaternion as quat
+from gse.recording.logread import read_messages
 
 from .scenario import Scenario
 from .sensors import GyroArray

@@ -32,9 +32,9 @@ def make_can(path, duration_s: float = 5.0) -> int:
 def make_mcap(out_dir, duration_s: float = 20.0, chunk_interval_s: float | None = None) -> Path:
     """``gse analyze`` of a simulated tlog (no report): returns the run.mcap. ``chunk_interval_s``: recorder
     chunk interval (default 1 s, a live run's, for many chunks in a short log; a file's own default is 60 s)."""
-    from gse.config import StationConfig
-    from gse.mcap_source import McapRawSource  # noqa: F401 - import check
-    from gse.run import run_station
+    from gse.station.config import StationConfig
+    from gse.recording.mcap_source import McapRawSource  # noqa: F401 - import check
+    from gse.cli.run import run_station
     from decoders.links import open_source
 
     out_dir = Path(out_dir)

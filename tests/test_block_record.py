@@ -1,4 +1,4 @@
-"""The block path of the recorder on real files: message templates rendered in bulk (gse.block_record) give the
+"""The block path of the recorder on real files: message templates rendered in bulk (gse.recording.block_record) give the
 bytes ``Recorder.sample/reference/metrics/raw`` write, and ``Recorder.write_block`` gives the file the per-message
 ``_write`` loop gives, byte for byte (chunk closes by log time and by size, sequence numbers, statistics, indexes).
 """
@@ -14,9 +14,9 @@ import pytest
 from mcap.reader import make_reader
 
 from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
-from gse import block_record as B
-from gse.block_record import assemble, literal_part
-from gse.recorder import Recorder
+from gse.recording import block_record as B
+from gse.recording.block_record import assemble, literal_part
+from gse.recording.recorder import Recorder
 
 T0 = 1_765_000_000_000_000_000  # ns
 I64_MIN, I64_MAX = -(1 << 63), (1 << 63) - 1
@@ -191,10 +191,10 @@ def test_every_template_gives_the_recorders_bytes(tmp_path):
 def test_reference_and_metrics_templates_follow_their_producers(tmp_path):
     """The dicts the real ReferenceFilter.as_dict and Monitor.on_compare return (key order, literals) record to
     the template's bytes."""
-    from gse.config import StationConfig
-    from gse.monitor import Monitor
-    from gse.monitor_config import MonitorConfig
-    from gse.reference import ReferenceFilter
+    from gse.station.config import StationConfig
+    from gse.station.monitor import Monitor
+    from gse.station.monitor_config import MonitorConfig
+    from gse.station.reference import ReferenceFilter
 
     rf = ReferenceFilter(StationConfig().reference_settings())
     cov = (1e-6, 0.0, 0.0, 1e-6, 0.0, 1e-6)
@@ -406,7 +406,7 @@ def test_speed_note(capsys, tmp_path):
     """Not a timed assertion: prints ns per number / per message of ``Template.render`` on 100k messages (in
     blocks of 5000, the station's use, and in one call) against ``orjson.dumps`` per sample (the per-message
     path's encoder call), of ``render_raw``, and end to end ``Recorder.sample`` against render + assemble +
-    write_block (whose files' messages must agree). Figures measured here: gse/block_record.py's docstring."""
+    write_block (whose files' messages must agree). Figures measured here: gse/recording/block_record.py's docstring."""
     rng = np.random.default_rng(0)
     n, block = 100_000, 5000
     lines = []

@@ -1,4 +1,4 @@
-"""The block station (``gse.block_station``) against the per-item station it compiles.
+"""The block station (``gse.station.block_station``) against the per-item station it compiles.
 
 The reference is ``run_station(..., block=False)``: one ``Station.process`` per ``Received`` item. The block path
 must give the same MCAP file byte for byte (wall-clock stamps fixed) and the same summary, whatever the data does:
@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from decoders.bulk_sources import BulkTlogSource
-from gse import block_station as BS
-from gse.config import StationConfig
-from gse.run import run_station
+from gse.station import block_station as BS
+from gse.station.config import StationConfig
+from gse.cli.run import run_station
 from replay.payload import simulate
 from replay.recordings import write_tlog
 from replay.scenario import load_scenario
@@ -146,7 +146,7 @@ def test_config_variants_same_bytes(tmp_path):
 def test_mcap_replay_same_bytes(tmp_path, name):
     """``gse analyze`` of a station's own MCAP log: its raw channel in batches through the kernel
     (``McapStreamSource``) or one unit at a time (``McapRawSource``, the reference) writes the same file."""
-    from gse.mcap_source import McapRawSource, McapStreamSource
+    from gse.recording.mcap_source import McapRawSource, McapStreamSource
 
     path = _tlog(tmp_path / "a.tlog", name, duration_s=200.0)
     run_station(BulkTlogSource(path), tmp_path / "first", StationConfig(), write_report=False)

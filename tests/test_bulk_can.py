@@ -616,8 +616,8 @@ def _summary_without_paths(summary: dict) -> dict:
 
 
 def test_run_station_gives_the_same_summary_with_either_source(tmp_path):
-    from gse.config import StationConfig
-    from gse.run import run_station
+    from gse.station.config import StationConfig
+    from gse.cli.run import run_station
 
     path = _odd_log(tmp_path, recordable=True)
     cfg = StationConfig()

@@ -470,9 +470,9 @@ def test_arbitrary_tlog_files_like_the_reference(tmp_path_factory, data, block):
 
 # ------------------------------------------------------------------------------------------------ the station
 def _run(src, out):
-    from gse.config import StationConfig
-    from gse.logread import read_messages
-    from gse.run import run_station
+    from gse.station.config import StationConfig
+    from gse.recording.logread import read_messages
+    from gse.cli.run import run_station
 
     cfg = StationConfig()
     res = run_station(src, out, cfg, source_desc="in.tlog", write_report=False)
@@ -486,7 +486,7 @@ def _run(src, out):
 
 @pytest.mark.parametrize("damage", [0, 40])
 def test_run_station_same_summary_and_log(tmp_path, sim, damage):
-    from gse.config import StationConfig
+    from gse.station.config import StationConfig
 
     p = _tlog(tmp_path / "in.tlog", sim)
     if damage:

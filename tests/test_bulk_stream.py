@@ -24,8 +24,8 @@ from mcap.reader import make_reader
 from decoders.bulk_mavlink import scan_stream
 from decoders.bulk_sources import NO_SAMPLE, BulkUdpSource
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
-from gse.mcap_source import McapRawSource
-from gse.run import run_station
+from gse.recording.mcap_source import McapRawSource
+from gse.cli.run import run_station
 from replay.payload import simulate
 from replay.scenario import load_scenario
 from replay.session import replay_scenario, station_config_for
@@ -189,7 +189,7 @@ def test_live_block_path_records_what_the_per_item_station_does(tmp_path, name):
 def _raw_log(path, pieces, t0=1_765_000_000_000_000_000):
     """An MCAP log whose raw channel holds ``pieces`` as received raw units, 1 ms apart."""
     from decoders.source import Received
-    from gse.recorder import Recorder
+    from gse.recording.recorder import Recorder
 
     with Recorder(path, transport="mavlink") as rec:
         for k, p in enumerate(pieces):
@@ -210,7 +210,7 @@ def _items(src):
 def test_mcap_stream_source_is_item_for_item_mcap_raw_source(tmp_path, max_units):
     """A log's raw channel re-decoded in batches: the items, samples and stats of the per-unit reference
     (``McapRawSource`` over ``iter_raw``), the incomplete frame at the end flushed as the last item."""
-    from gse.mcap_source import McapStreamSource
+    from gse.recording.mcap_source import McapStreamSource
 
     pieces = _damaged_pieces(_packets(20.0), seed=9)
     pieces[-1] = pieces[-1] + b"\xfd\x09"  # an incomplete frame at the end
@@ -223,7 +223,7 @@ def test_mcap_stream_source_is_item_for_item_mcap_raw_source(tmp_path, max_units
 
 
 def test_mcap_of_can_opens_unit_by_unit(tmp_path):
-    from gse.mcap_source import McapStreamSource, open_mcap
+    from gse.recording.mcap_source import McapStreamSource, open_mcap
     from replay.recordings import write_can
 
     from decoders.can_sources import open_can_source

@@ -21,8 +21,8 @@ import pandas as pd
 import pytest
 
 from dask_cluster import external_cluster
-from gse import campaign as C
-from gse.cli import analyze_file, analysis_config, main as gse_main
+from gse.cli import campaign as C
+from gse.cli.commands import analyze_file, analysis_config, main as gse_main
 from replay.payload import simulate
 from replay.recordings import write_can, write_tlog
 from replay.scenario import load_scenario
@@ -88,7 +88,7 @@ def archive(tmp_path_factory) -> dict:
 @pytest.fixture(scope="module")
 def client():
     """One LocalCluster of 2 single-threaded worker processes for the module: the campaign's own
-    (``gse.campaign.local_cluster``)."""
+    (``gse.cli.campaign.local_cluster``)."""
     from distributed import Client
 
     with C.local_cluster(2) as cluster, Client(cluster) as c:
@@ -272,13 +272,13 @@ def test_workers_share_the_compile_cache_and_prepare_once(client, first):
 
     envs = client.run(lambda: __import__("os").environ.get("NUMBA_CACHE_DIR"))
     assert len(envs) == 2 and set(envs.values()) == {str(cache_dir())}
-    assert set(client.run(lambda: __import__("gse.startup", fromlist=["x"])._done).values()) == {True}
+    assert set(client.run(lambda: __import__("gse.cli.startup", fromlist=["x"])._done).values()) == {True}
     assert first.cluster["worker_processes"] == 2  # both worked, each prepared once (prepare() is idempotent)
 
 
 def test_a_finished_directory_is_kept_and_a_twin_attempt_uses_it(archive, tmp_path):
     """What a task rerun after a worker death finds: the directory its first attempt renamed into place."""
-    from gse.config import StationConfig
+    from gse.station.config import StationConfig
 
     logs = tmp_path / "logs"
     logs.mkdir()

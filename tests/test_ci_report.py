@@ -1,4 +1,4 @@
-"""`--junit FILE` and `--ctrf FILE` (gse/ci_report.py): real runs of `gse replay`, `gse analyze` and `gse live`, their
+"""`--junit FILE` and `--ctrf FILE` (gse/reporting/ci_report.py): real runs of `gse replay`, `gse analyze` and `gse live`, their
 reports parsed back (xml.etree, independent of the junitparser that writes them) and checked against the run's
 summary.json and exit code; the CTRF reports validated against the CTRF JSON schema (tests/ctrf/)."""
 
@@ -13,10 +13,10 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from gse.ci_report import MESSAGE_EVIDENCE_CHARS
-from gse.cli import main as gse_main
-from gse.terminal import evidence_text, number
-from gse.verdict import EXIT_FAIL, EXIT_INCONCLUSIVE, EXIT_PASS, EXIT_USAGE
+from gse.reporting.ci_report import MESSAGE_EVIDENCE_CHARS
+from gse.cli.commands import main as gse_main
+from gse.reporting.terminal import evidence_text, number
+from gse.station.verdict import EXIT_FAIL, EXIT_INCONCLUSIVE, EXIT_PASS, EXIT_USAGE
 from replay.scenario import load_scenario
 
 SCHEMA = json.loads((Path(__file__).parent / "ctrf" / "ctrf-schema-0.0.json").read_text())

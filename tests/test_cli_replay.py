@@ -12,8 +12,8 @@ import time
 import pytest
 
 from decoders.mavlink_sources import UdpSource
-from gse.cli import main as gse_main
-from gse.logread import read_info
+from gse.cli.commands import main as gse_main
+from gse.recording.logread import read_info
 from replay.runner import Pacer, PayloadRunner, SourceEndpoint
 from replay.scenario import load_scenario
 
@@ -66,7 +66,7 @@ def test_log_replay_of_a_recovered_log_says_its_result_was_lost(replayed, tmp_pa
     """A log cut by a crash and rebuilt by gse recover has lost its gse.result record (written when a run ends):
     the replay says there is nothing to reproduce against and exits 3 (inconclusive), not 1 with "NOT
     reproduced: recorded verdict None"."""
-    from gse.recover import recover
+    from gse.recording.recover import recover
     from replay.logreplay import recorded_result
 
     _, out = replayed

@@ -24,11 +24,11 @@ from decoders.mavlink_sources import TlogSource, TlogWriter
 from decoders.samples import GyroSample
 from decoders.source import CanFrame
 from decoders.validate import Limits, Validator
-from gse.cli import main as gse_main
-from gse.config import StationConfig
-from gse.logread import iter_raw
-from gse.raw_reader import iter_raw_bulk
-from gse.run import run_station
+from gse.cli.commands import main as gse_main
+from gse.station.config import StationConfig
+from gse.recording.logread import iter_raw
+from gse.recording.raw_reader import iter_raw_bulk
+from gse.cli.run import run_station
 from replay.payload import simulate
 from replay.recordings import EPOCH_US, PAYLOAD_COMPONENT
 from replay.scenario import load_scenario

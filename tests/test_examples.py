@@ -10,10 +10,10 @@ import pytest
 from mcap.reader import make_reader
 
 from decoders.links import open_source
-from gse.cli import main, open_input
-from gse.config import load_config
-from gse.recover import recover
-from gse.run import run_station
+from gse.cli.commands import main, open_input
+from gse.station.config import load_config
+from gse.recording.recover import recover
+from gse.cli.run import run_station
 from replay.examples import BENCH_EPOCH_US, PASS_EPOCH_US, write_examples
 
 NAMES = {"pass.toml", "bench.toml", "station.toml", "pass.tlog", "bench.log", "bench.asc", "bench.blf",

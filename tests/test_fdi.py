@@ -11,11 +11,11 @@ import pytest
 from scipy import stats
 
 from decoders.samples import AcsAttitude, GyroSample
-from gse import rules
-from gse.config import StationConfig
-from gse.monitor import Monitor
-from gse.monitor_config import MonitorConfig, burst_count, burst_rate, cusum_threshold, exceedance_probability
-from gse.reference import ReferenceFilter
+from gse.station import rules
+from gse.station.config import StationConfig
+from gse.station.monitor import Monitor
+from gse.station.monitor_config import MonitorConfig, burst_count, burst_rate, cusum_threshold, exceedance_probability
+from gse.station.reference import ReferenceFilter
 
 from test_monitor import DT_US, US, gyro_stream, started
 
@@ -140,7 +140,7 @@ def test_the_reference_leaves_a_saturated_gyro_out_and_holds_the_rate_when_two_a
 def test_three_gyro_noise_is_the_sherman_morrison_inverse():
     """Without gyro i the rate noise is σ²(W₋ᵢᵀW₋ᵢ)⁻¹ = σ²(¾I + (9/4) hᵢhᵢᵀ): √3σ along hᵢ, 0.866σ across; the
     reference's Q is that (rate and bias walk), recovered from its 4-gyro body values."""
-    from gse.reference import three_gyro_noise
+    from gse.station.reference import three_gyro_noise
 
     st = StationConfig().reference_settings()
     W = st.geometry.W
@@ -157,9 +157,10 @@ def test_three_gyro_noise_is_the_sherman_morrison_inverse():
 def test_kernel_and_numpy_mekf_agree_with_a_full_process_noise():
     """KernelMekf (step_full: the diagonal step on P + ½h·Q_off) and Mekf (the full trapezoid) with the 3-gyro Q,
     switched on and off mid-run, stay within 1e-12 (as tests/test_performance_paths.py for the diagonal Q)."""
-    from gse import kernel, quaternion as quat
-    from gse.mekf import Mekf
-    from gse.reference import three_gyro_noise
+    from gse.estimation import kernel
+    from gse.estimation import quaternion as quat
+    from gse.estimation.mekf import Mekf
+    from gse.station.reference import three_gyro_noise
 
     rng = np.random.default_rng(5)
     st = StationConfig().reference_settings()

@@ -1,4 +1,4 @@
-"""The live Foxglove stream (``--foxglove [HOST:]PORT``, ``gse.foxglove_live``) against the real client library.
+"""The live Foxglove stream (``--foxglove [HOST:]PORT``, ``gse.reporting.foxglove_live``) against the real client library.
 
 A replay runs with ``--foxglove 127.0.0.1:PORT`` (the foxglove-sdk package's WebSocket server) while
 ``tests/foxglove_client/client.js`` — ``@foxglove/ws-protocol`` from npm, installed with ``npm ci`` from the
@@ -24,8 +24,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from gse.foxglove_live import LiveStreamError, parse_address
-from gse.recorder import Recorder
+from gse.reporting.foxglove_live import LiveStreamError, parse_address
+from gse.recording.recorder import Recorder
 
 HERE = Path(__file__).resolve().parent
 CLIENT_DIR = HERE / "foxglove_client"

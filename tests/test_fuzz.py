@@ -26,9 +26,9 @@ from decoders.can_sources import CanFileSource
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
 from decoders.mavlink_sources import TlogSource
 from decoders.source import CanFrame, SourceError
-from gse.config import ConfigError, load_config
-from gse.logread import LogReadError, iter_raw, read_info
-from gse.mcap_source import McapRawSource
+from gse.station.config import ConfigError, load_config
+from gse.recording.logread import LogReadError, iter_raw, read_info
+from gse.recording.mcap_source import McapRawSource
 from replay.recordings import write_can, write_tlog
 from replay.scenario import ScenarioError, load_scenario
 
@@ -421,7 +421,7 @@ nis_gate = 16.27
 @FILES
 @given(data=st.data(), edits=mutations(4), mode=st.sampled_from(("doc", "text", "raw")))
 def test_config_loader_arbitrary_and_mutated(corpus, data, edits, mode):
-    from gse.config import StationConfig
+    from gse.station.config import StationConfig
 
     p = corpus["dir"] / "fuzz_cfg.toml"
     if mode == "doc":

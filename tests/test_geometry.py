@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gse.geometry import LAYOUTS, Geometry, layout_axes, misaligned
+from gse.estimation.geometry import LAYOUTS, Geometry, layout_axes, misaligned
 
 
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))

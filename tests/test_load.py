@@ -31,8 +31,8 @@ pytestmark = pytest.mark.serial  # measures the station's capacity: alone on the
 from decoders.links import open_source
 from decoders.mavlink import MavlinkEncoder
 from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
-from gse.config import StationConfig
-from gse.run import StopFlag, run_station
+from gse.station.config import StationConfig
+from gse.cli.run import StopFlag, run_station
 from replay.payload import simulate
 from replay.recordings import PAYLOAD_COMPONENT, write_tlog
 

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from gse import quaternion as Q
-from gse.mekf import Mekf, initial_covariance, transition_matrix
-from gse.steady_state import dlqe_steady_state, farrenkopf
+from gse.estimation import quaternion as Q
+from gse.estimation.mekf import Mekf, initial_covariance, transition_matrix
+from gse.estimation.steady_state import dlqe_steady_state, farrenkopf
 
 SPIN = 40 * 2 * math.pi / 60  # rad/s
 
@@ -184,7 +184,7 @@ def test_time_averaged_nis_is_chi2_consistent():
 
 
 def test_quadratic_forms_match_a_direct_solve():
-    from gse.mekf import inv3, quadratic_forms
+    from gse.estimation.mekf import inv3, quadratic_forms
 
     rng = np.random.default_rng(9)
     A = rng.standard_normal((40, 6, 6))

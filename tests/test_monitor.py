@@ -12,11 +12,11 @@ from scipy import stats
 
 from decoders.samples import EST_INITIALISED, GyroSample, OnboardEstimate, AcsAttitude
 from decoders.stats import LinkStats
-from gse import quaternion as Q
-from gse.geometry import Geometry
-from gse import rules
-from gse.monitor import COMPARISON, Event, Monitor
-from gse.monitor_config import (
+from gse.estimation import quaternion as Q
+from gse.estimation.geometry import Geometry
+from gse.station import rules
+from gse.station.monitor import COMPARISON, Event, Monitor
+from gse.station.monitor_config import (
     DEFAULT_FAIL_ON,
     FLAG_NAMES,
     MonitorConfig,

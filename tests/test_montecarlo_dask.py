@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from dask_cluster import external_cluster
-from gse.cli import main
-from gse.steady_state import farrenkopf
+from gse.cli.commands import main
+from gse.estimation.steady_state import farrenkopf
 from replay import montecarlo as mc
 from replay import montecarlo_dask as mcd
 from replay.scenario import ScenarioError, load_scenario

@@ -16,10 +16,10 @@ import pytest
 from decoders.can import CanDecoder, CanEncoder
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
 from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
-from gse.config import StationConfig
-from gse.logread import read_messages
-from gse.mekf import Mekf, initial_covariance
-from gse.run import run_station
+from gse.station.config import StationConfig
+from gse.recording.logread import read_messages
+from gse.estimation.mekf import Mekf, initial_covariance
+from gse.cli.run import run_station
 from decoders.links import open_source
 from replay.recordings import write_tlog
 

@@ -19,10 +19,10 @@ from decoders.samples import (
     RESET_ATTITUDE,
     RESET_BIAS,
 )
-from gse import quaternion as Q
-from gse.geometry import TETRA_Z
-from gse.mekf import Mekf
-from gse.steady_state import dlqe_steady_state, steady_gain_matrix
+from gse.estimation import quaternion as Q
+from gse.estimation.geometry import TETRA_Z
+from gse.estimation.mekf import Mekf
+from gse.estimation.steady_state import dlqe_steady_state, steady_gain_matrix
 from replay import onboard as ob
 from replay.onboard import FAULT_KINDS, OnboardFault, OnboardFilter
 
@@ -104,7 +104,7 @@ def run(f: OnboardFilter, stream: Stream, probe=None):
 
 
 class RefDriver:
-    """The ground rule with the float64 reference (gse.mekf.Mekf, batch 1): propagate to each input time with the
+    """The ground rule with the float64 reference (gse.estimation.mekf.Mekf, batch 1): propagate to each input time with the
     held rate, hold u = W⁺ s, initialise at the first ACS attitude."""
 
     def __init__(self):

@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from gse import kernel
-from gse import quaternion as quat
-from gse.mekf import Mekf, quadratic_forms
+from gse.estimation import kernel
+from gse.estimation import quaternion as quat
+from gse.estimation.mekf import Mekf, quadratic_forms
 
 TOL = 1e-12
 
@@ -156,7 +156,7 @@ def test_study_stats_kernel_matches_numpy():
 
 
 def test_kernel_rotation_quaternion_series_branch():
-    """The small-angle branch (|Δθ| < 1e-6) is taken the same way as gse.quaternion.rotation_quaternion."""
+    """The small-angle branch (|Δθ| < 1e-6) is taken the same way as gse.estimation.quaternion.rotation_quaternion."""
     for d in ([1e-9, -2e-9, 3e-10], [0.0, 0.0, 0.0], [0.3, -0.1, 0.2]):
         r = np.empty(4)
         kernel._rotq(d[0], d[1], d[2], r)
@@ -194,8 +194,8 @@ def test_station_summary_same_with_kernel_and_numpy_reference(tmp_path, monkeypa
     """`gse analyze` of one log: the reference on the kernel gives the summary of the numpy Mekf reference."""
     import json
 
-    from gse import reference
-    from gse.cli import main as gse_main
+    from gse.station import reference
+    from gse.cli.commands import main as gse_main
     from replay.payload import simulate
     from replay.recordings import write_tlog
     from replay.scenario import load_scenario
@@ -220,7 +220,7 @@ def test_recorder_raw_mavlink_fast_format_equals_json(tmp_path):
     from mcap.reader import make_reader
 
     from decoders.source import Received
-    from gse.recorder import Recorder, encode_json
+    from gse.recording.recorder import Recorder, encode_json
 
     rng = np.random.default_rng(1)
     blobs = [bytes(rng.integers(0, 256, size=n, dtype=np.uint8)) for n in (0, 1, 2, 3, 17, 280)]
@@ -245,9 +245,9 @@ def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, 
 
     from mcap.reader import make_reader
 
-    from gse import run as run_mod
-    from gse.cli import main as gse_main
-    from gse.recorder import Recorder
+    from gse.cli import run as run_mod
+    from gse.cli.commands import main as gse_main
+    from gse.recording.recorder import Recorder
     from replay.payload import simulate
     from replay.recordings import write_tlog
     from replay.scenario import load_scenario
@@ -277,10 +277,10 @@ def test_analyze_mcap_messages_identical_with_fast_and_stock_recorder(tmp_path, 
 
 
 def test_compiled_comparison_equals_its_python_code_bit_for_bit():
-    """The monitor's compiled comparison (gse.rules.comparison_numbers) gives exactly the numbers of the same code
+    """The monitor's compiled comparison (gse.station.rules.comparison_numbers) gives exactly the numbers of the same code
     run by Python, on random states and on the edge cases: negative, zero and NaN variances, a covariance that is
     not positive definite, a quaternion with a negative scalar part."""
-    from gse.rules import comparison_numbers as _compare_numbers
+    from gse.station.rules import comparison_numbers as _compare_numbers
 
     rng = np.random.default_rng(7)
     cases = []
@@ -318,9 +318,9 @@ def test_reference_gyro_step_in_one_kernel_call_equals_the_general_path():
     import math
 
     from decoders.samples import AcsAttitude, GyroSample
-    from gse import kernel
-    from gse.config import StationConfig
-    from gse.reference import ReferenceFilter
+    from gse.estimation import kernel
+    from gse.station.config import StationConfig
+    from gse.station.reference import ReferenceFilter
 
     cov = (1e-6, 0.0, 0.0, 1e-6, 0.0, 1e-6)
     refs = [ReferenceFilter(StationConfig().reference_settings()) for _ in range(2)]

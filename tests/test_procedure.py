@@ -1,4 +1,4 @@
-"""The test-procedure API (``gse.procedure``) and its pytest plugin (``gse.pytest_plugin``), on real links.
+"""The test-procedure API (``gse.cli.procedure``) and its pytest plugin (``gse.cli.pytest_plugin``), on real links.
 
 The worked example of docs/testing.md is ``tests/test_procedure_example.py`` (run as it is, and checked here to be
 the docs' text). These tests cover the rest: failed waits and what they say, the uplink's round trip (a filter
@@ -19,20 +19,20 @@ import pytest
 from decoders.bulk_sources import BulkTlogSource
 from decoders.mavlink_sources import TlogSource
 from decoders.samples import RESET_ALL
-from gse.block_station import block_samples
-from gse.config import StationConfig
-from gse.procedure import PayloadProcess, TestStation
-from gse.run import run_station
+from gse.station.block_station import block_samples
+from gse.station.config import StationConfig
+from gse.cli.procedure import PayloadProcess, TestStation
+from gse.cli.run import run_station
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_entry_point_gives_pytest_the_fixtures(request):
     eps = [e for e in md.entry_points(group="pytest11") if e.name == "gse"]
-    assert [e.value for e in eps] == ["gse.pytest_plugin"]
-    import gse.pytest_plugin
+    assert [e.value for e in eps] == ["gse.cli.pytest_plugin"]
+    import gse.cli.pytest_plugin
 
-    assert request.config.pluginmanager.get_plugin("gse") is gse.pytest_plugin  # loaded through it in this run
+    assert request.config.pluginmanager.get_plugin("gse") is gse.cli.pytest_plugin  # loaded through it in this run
     assert request.config.getoption("--gse-link") is None
 
 

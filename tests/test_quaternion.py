@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from gse import quaternion as Q
+from gse.estimation import quaternion as Q
 
 
 @pytest.fixture

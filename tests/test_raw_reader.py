@@ -1,4 +1,4 @@
-"""The bulk raw-channel reader (gse.raw_reader) against the reference (gse.logread.iter_raw) on real MCAP files:
+"""The bulk raw-channel reader (gse.recording.raw_reader) against the reference (gse.recording.logread.iter_raw) on real MCAP files:
 station logs (MAVLink and CAN, written by `gse analyze` of simulated logs), hand-made odd raw messages, files cut
 or damaged anywhere, files of mcap's stock writer (zstd, lz4, uncompressed, chunk-less, no CRCs); McapRawSource
 per read (items, samples, LinkStats) and the `gse analyze` summary through both paths."""
@@ -15,14 +15,14 @@ import pytest
 from mcap.writer import CompressionType, Writer
 
 from decoders.source import CanFrame, Received
-from gse.cli import main as gse_main
-from gse.cli import recorded_config
-from gse.config import StationConfig
-from gse.logread import iter_raw
-from gse.mcap_source import McapRawSource
-from gse.raw_reader import iter_raw_bulk
-from gse.recorder import Recorder
-from gse.run import run_station
+from gse.cli.commands import main as gse_main
+from gse.cli.commands import recorded_config
+from gse.station.config import StationConfig
+from gse.recording.logread import iter_raw
+from gse.recording.mcap_source import McapRawSource
+from gse.recording.raw_reader import iter_raw_bulk
+from gse.recording.recorder import Recorder
+from gse.cli.run import run_station
 from replay.payload import simulate
 from replay.recordings import write_can, write_tlog
 from replay.scenario import load_scenario
@@ -412,7 +412,7 @@ def test_not_mcap_and_missing(tmp_path):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"definitely not an mcap file")
     same(bad)
-    from gse.logread import LogReadError
+    from gse.recording.logread import LogReadError
     with pytest.raises(LogReadError):
         iter_raw_bulk(bad)
     with pytest.raises(FileNotFoundError):

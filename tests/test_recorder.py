@@ -15,9 +15,9 @@ from mcap.reader import make_reader
 from decoders.samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus)
 from decoders.source import CanFrame, Received
 from decoders.stats import LinkStats
-from gse import logread
-from gse import mcap_schemas as MS
-from gse.recorder import Recorder
+from gse.recording import logread
+from gse.recording import mcap_schemas as MS
+from gse.recording.recorder import Recorder
 
 T0 = 1_765_000_000_000_000_000  # ns, ground clock
 DIALECT = b'<?xml version="1.0"?><mavlink><messages/></mavlink>'
@@ -348,9 +348,9 @@ def test_schemas_follow_the_dataclasses():
 
 
 def test_fast_record_packing_gives_the_same_bytes(tmp_path, monkeypatch):
-    """The recorder's batch chunk packing (gse.chunk_builder) equals mcap's own record writers byte for byte, at
+    """The recorder's batch chunk packing (gse.recording.chunk_builder) equals mcap's own record writers byte for byte, at
     the same zstd level (mcap's default, 3; the recorder's own level only changes the compressed bytes)."""
-    from gse import chunk_builder
+    from gse.recording import chunk_builder
     monkeypatch.setattr(chunk_builder, "ZSTD_LEVEL", 3)
     files = []
     for fast in (True, False):
@@ -374,7 +374,7 @@ def test_fast_record_packing_gives_the_same_bytes(tmp_path, monkeypatch):
 @pytest.mark.parametrize("kw", [{}, {"chunk_size": 3000, "chunk_interval_s": 0.35},
                                 {"chunk_size": 2000, "threaded": True}])
 def test_recorder_writes_the_file_mcaps_writer_writes(tmp_path, monkeypatch, kw):
-    """The recorder's own MCAP writer (gse.chunk_builder.McapWriter: batch chunk packing, chunk indexes spilled to a
+    """The recorder's own MCAP writer (gse.recording.chunk_builder.McapWriter: batch chunk packing, chunk indexes spilled to a
     temporary file during the run and copied from it, the summary written group by group, the writer thread) gives
     the file mcap's ``Writer`` gives message by message (``fast=False``), byte for byte at the same zstd level:
     header, metadata, attachments, chunks (closed by log time and by size; channels registered mid-run in
@@ -382,7 +382,7 @@ def test_recorder_writes_the_file_mcaps_writer_writes(tmp_path, monkeypatch, kw)
     import time as time_mod
 
     from mcap.reader import make_reader
-    from gse import chunk_builder
+    from gse.recording import chunk_builder
     monkeypatch.setattr(time_mod, "time_ns", lambda: 1_700_000_000_000_000_000)  # the metadata's start time
     monkeypatch.setattr(chunk_builder, "ZSTD_LEVEL", 3)  # mcap's writer: zstd's default level
     monkeypatch.setattr(chunk_builder.PackedChunkIndexes.__init__, "__defaults__", (512,))  # spill early
@@ -412,7 +412,7 @@ def test_recorder_zstd_level_changes_only_the_compression(tmp_path):
     file after them differ."""
     from mcap.stream_reader import StreamReader
     import zstandard
-    from gse import chunk_builder
+    from gse.recording import chunk_builder
     assert chunk_builder.ZSTD_LEVEL != 3
     recs = []
     for fast in (True, False):
@@ -484,7 +484,7 @@ def test_flush_closes_the_open_chunk(tmp_path):
 def test_pose_fast_format_equals_json(tmp_path):
     """Poses are put together from a template and the encoder's numbers: the bytes are those of encode_json of
     the whole message (the encoder of every other message), for arrays and tuples, tiny, negative-zero, NaN."""
-    from gse.recorder import encode_json
+    from gse.recording.recorder import encode_json
     path = tmp_path / "run.mcap"
     qs = [(0.1, -0.2, 0.3, 0.927), (1e-300, -0.0, 5e-324, 1.0), (float("nan"), 0.0, 0.0, 1.0),
           (3.2e-05, 1e16, -1.5e-7, 0.5)]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from gse.recover import recover
+from gse.recording.recover import recover
 
 sys.path.insert(0, str(Path(__file__).parent))
 from reliability_helpers import make_mcap  # noqa: E402

@@ -23,9 +23,9 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.records import Channel, Message
 
-from gse.cli import main as gse_main
-from gse.logread import read_info
-from gse.recover import RecoverError, recover
+from gse.cli.commands import main as gse_main
+from gse.recording.logread import read_info
+from gse.recording.recover import RecoverError, recover
 
 sys.path.insert(0, str(Path(__file__).parent))
 from figures import record  # noqa: E402

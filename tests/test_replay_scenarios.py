@@ -8,7 +8,7 @@ first (tests/shared_runs.py). The outcome tests are split into work units by lin
 tests/conftest.py), so that the workers share the replays; the tests that compare runs of several units come after.
 
 The 20-seed false-alarm check of the nominal scenarios runs in-process: ``replay.payload.simulate`` through the
-MAVLink encoder and decoder (the wire format, float32 fields included) into ``gse.pipeline.Station``, with no socket
+MAVLink encoder and decoder (the wire format, float32 fields included) into ``gse.station.pipeline.Station``, with no socket
 and no MCAP. These are the same packets in the same order as a UDP replay at max speed
 (``test_inprocess_twin_matches_link_replay`` checks that the summaries are identical), about 1.4 s per 100 s run
 instead of about 3 s.
@@ -23,10 +23,10 @@ import pytest
 
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
 from decoders.source import Received
-from gse.cli import main as gse_main
-from gse.logread import read_messages
-from gse.monitor_config import DEFAULT_FAIL_ON, FLAG_NAMES
-from gse.pipeline import Station
+from gse.cli.commands import main as gse_main
+from gse.recording.logread import read_messages
+from gse.station.monitor_config import DEFAULT_FAIL_ON, FLAG_NAMES
+from gse.station.pipeline import Station
 from shared_runs import shared
 from replay.payload import simulate
 from replay.recordings import PAYLOAD_COMPONENT

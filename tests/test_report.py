@@ -1,4 +1,4 @@
-"""The HTML run report (gse/report.py): on a synthetic MCAP written with the real recorder — verdict, flags,
+"""The HTML run report (gse/reporting/report.py): on a synthetic MCAP written with the real recorder — verdict, flags,
 embedded PNGs, min/max decimation keeping spikes with bounded state, escaping of hostile log text, truncated logs,
 several payloads."""
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from decoders.samples import OnboardEstimate
-from gse import report as R
-from gse.recorder import Recorder
+from gse.reporting import report as R
+from gse.recording.recorder import Recorder
 
 T0 = 1_765_000_000_000_000_000  # ns, ground clock
 DEG = math.pi / 180.0

@@ -3,7 +3,7 @@
 legends inside the figure and legends off the data, counters that never moved said as "none" instead of an
 empty plot, evidence as key / value / unit rows.
 
-The figures are inspected as matplotlib objects: ``gse.report.png`` is wrapped so that each figure, laid out
+The figures are inspected as matplotlib objects: ``gse.reporting.report.png`` is wrapped so that each figure, laid out
 and saved by the report, is kept for the test."""
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from decoders.samples import OnboardEstimate
-from gse import report as R
-from gse.recorder import Recorder
-from gse.terminal import interactive
+from gse.reporting import report as R
+from gse.recording.recorder import Recorder
+from gse.reporting.terminal import interactive
 
 sys.path.insert(0, str(Path(__file__).parent))
 from reliability_helpers import make_mcap  # noqa: E402

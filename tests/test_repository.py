@@ -57,17 +57,66 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_one_import_direction():
-    """decoders imports nothing of ours; gse imports decoders, never replay (but the command line, which ties
-    the packages together); replay may import both (docs/architecture.md)."""
+    """decoders imports nothing of ours; gse imports decoders, never replay (but its command line, which ties the
+    packages together); replay may import both (docs/architecture.md)."""
     bad = []
     for pkg, forbidden in (("decoders", {"gse", "replay"}), ("gse", {"replay"})):
-        for p in sorted((ROOT / pkg).glob("*.py")):
-            if pkg == "gse" and p.name == "cli.py":
+        for p in sorted((ROOT / pkg).rglob("*.py")):
+            if p.relative_to(ROOT).parts[:2] == ("gse", "cli"):
                 continue
             hit = _imports(p) & forbidden
             if hit:
                 bad.append(f"{p.relative_to(ROOT)} imports {sorted(hit)}")
     assert not bad, bad
+
+
+#: gse's sub-packages, lowest first: each imports only those before it (docs/architecture.md "Layers").
+GSE_LAYERS = ("estimation", "recording", "station", "reporting", "cli")
+
+
+def _gse_imports(path: Path, text: str | None = None) -> set[str]:
+    """The gse sub-packages the module at ``path`` (its source ``text``, read when None) imports: absolute or
+    relative, at module level or inside functions."""
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text() if text is None else text, str(path))):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            src = _source_of(path, node)
+            names = [src] + [f"{src}.{a.name}" for a in node.names]
+        for n in names:
+            parts = n.split(".")
+            if len(parts) > 1 and parts[0] == "gse" and parts[1] in GSE_LAYERS:
+                out.add(parts[1])
+    return out
+
+
+def test_gse_layers_import_downwards():
+    """estimation → recording → station → reporting → cli: a module imports its own sub-package and those below
+    it, never one above; gse's top-level package holds no module but its ``__init__``."""
+    assert sorted(p.name for p in (ROOT / "gse").glob("*.py")) == ["__init__.py"]
+    assert sorted(d.name for d in (ROOT / "gse").iterdir() if (d / "__init__.py").is_file()) == sorted(GSE_LAYERS)
+    bad = []
+    for layer in GSE_LAYERS:
+        allowed = set(GSE_LAYERS[:GSE_LAYERS.index(layer) + 1])
+        for p in sorted((ROOT / "gse" / layer).rglob("*.py")):
+            above = _gse_imports(p) - allowed
+            if above:
+                bad.append(f"{p.relative_to(ROOT)} ({layer}) imports gse.{', gse.'.join(sorted(above))}")
+    assert not bad, bad
+
+
+def test_the_layer_check_sees_an_upward_import():
+    """The check above finds an upward import written either way (absolute, relative) and inside a function."""
+    kernel = ROOT / "gse" / "estimation" / "kernel.py"
+    for text, above in (("from gse.cli.run import run_station\n", {"cli"}),
+                        ("from ..reporting import report\n", {"reporting"}),
+                        ("def f():\n    import gse.station.monitor\n", {"station"}),
+                        ("from . import quaternion\nfrom gse.estimation.mekf import Mekf\n", set())):
+        assert _gse_imports(kernel, text) - {"estimation"} == above, text
 
 
 # -- what a module may use of another ----------------------------------------------------------------------------
@@ -79,7 +128,7 @@ def _our_modules() -> list[Path]:
 
 
 def _module_name(path: Path) -> str:
-    """``gse/recorder.py`` -> ``gse.recorder``; a package's ``__init__.py`` -> the package."""
+    """``gse/recording/recorder.py`` -> ``gse.recording.recorder``; a package's ``__init__.py`` -> the package."""
     parts = path.relative_to(ROOT).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
@@ -117,7 +166,7 @@ def _private(name: str) -> bool:
 
 def _cross_module_private_uses(path: Path) -> list[str]:
     """Where the module at ``path`` uses a private name (one leading underscore) of another module of ours:
-    ``from <module> import _name``, and ``<module>._name`` on a module it imported (``import gse.kernel``,
+    ``from <module> import _name``, and ``<module>._name`` on a module it imported (``import gse.estimation.kernel``,
     ``from gse import monitor as M``)."""
     import ast
 
@@ -216,7 +265,7 @@ def _library_internals(path: Path) -> list[str]:
 def test_no_reliance_on_a_library_s_private_internals():
     """No module of ours reaches into a third-party class through its name-mangled attributes (the recorder once
     swapped mcap ``Writer``'s ``__chunk_builder``) or imports a library's private module (``mcap._chunk_builder``):
-    the recorder writes the MCAP layout itself with mcap's public record classes (gse/chunk_builder.py)."""
+    the recorder writes the MCAP layout itself with mcap's public record classes (gse/recording/chunk_builder.py)."""
     hits = [h for p in _our_modules() for h in _library_internals(p)]
     assert not hits, "\n".join(hits)
 

@@ -20,10 +20,10 @@ import pytest
 from decoders.links import open_source
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder, load_signing_key
 from decoders.mavlink_sources import TcpSource, UdpSource
-from gse.cli import build_parser, main as gse_main
-from gse.config import StationConfig
-from gse.outputs import inside
-from gse.run import StopFlag, run_station
+from gse.cli.commands import build_parser, main as gse_main
+from gse.station.config import StationConfig
+from gse.cli.outputs import inside
+from gse.cli.run import StopFlag, run_station
 from replay.recordings import PAYLOAD_COMPONENT
 from replay.runner import STATION_COMPONENT, STATION_SYSTEM_ID, encoder_for, open_link_pair
 from replay.session import replay_scenario
@@ -301,8 +301,8 @@ def test_nothing_loads_pickles_or_evaluates_code():
 
 
 def test_code_in_a_log_or_scenario_is_only_data(tmp_path):
-    from gse.logread import read_metadata
-    from gse.recorder import Recorder
+    from gse.recording.logread import read_metadata
+    from gse.recording.recorder import Recorder
 
     marker = tmp_path / "pwned"
     payload = f"__import__('pathlib').Path({str(marker)!r}).write_text('x')"
@@ -329,7 +329,7 @@ def test_code_in_a_log_or_scenario_is_only_data(tmp_path):
 
 
 def test_analyze_log_with_non_json_config_is_a_usage_error(tmp_path, capsys):
-    from gse.recorder import Recorder
+    from gse.recording.recorder import Recorder
 
     log = tmp_path / "bad.mcap"
     with Recorder(log, transport="mavlink", metadata={"gse.config": {"json": "{not json"}}):

@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 
 from decoders.samples import GYRO_SATURATED
-from gse import quaternion as quat
+from gse.estimation import quaternion as quat
 from replay.acs import AcsModel
 from replay.scenario import AcsConfig, GyroConfig, GyroFault
 from replay.sensors import GyroArray

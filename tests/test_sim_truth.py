@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gse import quaternion as quat
+from gse.estimation import quaternion as quat
 from replay.scenario import MotionConfig
 from replay.truth import Motion
 

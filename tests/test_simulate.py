@@ -15,7 +15,7 @@ import time
 from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
 from decoders.samples import (RESET_ALL, AcsAttitude, FilterReset, GyroSample, OnboardEstimate,
                               PayloadStatus)
-from gse.cli import main as gse_main
+from gse.cli.commands import main as gse_main
 from replay.runner import STATION_COMPONENT, STATION_SYSTEM_ID
 
 SUMMARY = re.compile(r"^gse simulate: (?P<name>\w+) (?P<how>ran to its end|stopped by user after):? "

@@ -12,10 +12,10 @@ import random
 
 import pytest
 
-from gse.cli import main as gse_main
-from gse.config import StationConfig
-from gse.logread import read_info
-from gse.mcap_source import McapRawSource
+from gse.cli.commands import main as gse_main
+from gse.station.config import StationConfig
+from gse.recording.logread import read_info
+from gse.recording.mcap_source import McapRawSource
 from decoders.mavlink_sources import TlogSource
 from decoders.samples import EST_DIVERGED, OnboardEstimate
 from replay.payload import simulate

@@ -1,4 +1,4 @@
-"""What the commands print (gse/terminal.py, gse/live_display.py): ``gse analyze`` and ``gse montecarlo`` with stdout
+"""What the commands print (gse/reporting/terminal.py, gse/reporting/live_display.py): ``gse analyze`` and ``gse montecarlo`` with stdout
 piped as in CI (no leading empty line, no record wrapped at 80 columns, units in the tables, evidence numbers
 without float noise), the third verdict and its reasons, "stopped by user", an inconclusive replay's expectation
 line, a log replay with nothing to reproduce against, and the live display's units."""
@@ -15,10 +15,10 @@ import pytest
 from rich.console import Console
 
 from decoders.links import open_source
-from gse import terminal
-from gse.config import StationConfig
-from gse.live_display import LiveDisplay
-from gse.pipeline import Station
+from gse.reporting import terminal
+from gse.station.config import StationConfig
+from gse.reporting.live_display import LiveDisplay
+from gse.station.pipeline import Station
 from replay.recordings import write_tlog
 
 sys.path.insert(0, str(Path(__file__).parent))

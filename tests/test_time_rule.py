@@ -1,6 +1,6 @@
 """The validator's time line, one rule (``decoders.validate.time_step``) with three callers: ``Validator.check`` (per
 sample, the MAVLink path), the CAN decoder's compiled pass (``bulk_can._time_pass``, blocks of frames) and the
-block station's kernel (``gse.block_station.run_kernel``, which takes a sample only when it becomes the newest of
+block station's kernel (``gse.station.block_station.run_kernel``, which takes a sample only when it becomes the newest of
 its stream and hands every other one to ``Station.process``).
 
 Each caller is checked against an oracle written here from the documented rule (``decoders.validate``'s
@@ -25,8 +25,8 @@ from decoders.mavlink import MavlinkEncoder
 from decoders.mavlink_sources import TlogWriter
 from decoders.samples import GyroSample, PayloadStatus
 from decoders.validate import Limits, Validator
-from gse.config import StationConfig, StationSettings
-from gse.run import run_station
+from gse.station.config import StationConfig, StationSettings
+from gse.cli.run import run_station
 from replay.payload import simulate
 from replay.recordings import EPOCH_US, PAYLOAD_COMPONENT
 from replay.scenario import load_scenario

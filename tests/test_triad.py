@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from gse import quaternion as quat
-from gse.triad import triad, triad_covariance
+from gse.estimation import quaternion as quat
+from gse.estimation.triad import triad, triad_covariance
 
 
 def _unit(v):

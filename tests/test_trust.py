@@ -18,9 +18,9 @@ import pytest
 
 from decoders.mavlink import MavlinkEncoder
 from decoders.mavlink_sources import TlogWriter
-from gse.cli import main
-from gse.logread import read_metadata
-from gse.verdict import EXIT_INCONCLUSIVE, EXIT_PASS, EXIT_USAGE
+from gse.cli.commands import main
+from gse.recording.logread import read_metadata
+from gse.station.verdict import EXIT_INCONCLUSIVE, EXIT_PASS, EXIT_USAGE
 from replay.payload import simulate
 from replay.recordings import EPOCH_US, PAYLOAD_COMPONENT, write_can, write_tlog
 from replay.scenario import load_scenario

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from gse.cli import main as gse_main
-from gse.steady_state import farrenkopf
-from gse.terminal import truth_lines
+from gse.cli.commands import main as gse_main
+from gse.estimation.steady_state import farrenkopf
+from gse.reporting.terminal import truth_lines
 from replay.scenario import ScenarioError, load_scenario, parse_scenario
 from replay.scenario_sections import expectation
 from replay.session import replay_scenario

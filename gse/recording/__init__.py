@@ -1,0 +1,2 @@
+"""Recording: MCAP writing and reading, the raw channels as sources, recovery of a damaged log. Imports decoders and
+gse.estimation only."""

@@ -1,0 +1,868 @@
+"""The block station: ``Station.process`` compiled over a whole decoded batch, for the steady state of a file.
+
+``BlockRunner`` takes a ``decoders.bulk_sources.SampleBlock`` (a batch of a ``.tlog`` as columns) and runs its
+items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
+time checks, the reorder window, the reference MEKF (``gse.estimation.kernel``), the monitor's tests and their persistence,
+the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
+Python: an event (any flag raising or clearing, a suspension), an input gap, a rejected or late sample, a second
+payload, signing, an excluded gyro, a stream the kernel does not model. Flags that stay raised are modelled (the
+metrics list them). At the first such item the kernel stops; the items before it
+are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
+batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
+
+The per-item ``Station`` stays the reference: the kernel's state is the Python objects' state copied into arrays
+(``_import``) before each run and copied back (``_export``) after each commit, so the two paths can alternate at
+any item, and ``tests/test_block_station.py`` checks that both write the same MCAP bytes and the same summary.
+
+Records are rendered from the kernel's numbers by ``gse.recording.block_record`` templates (the bytes ``gse.recording.recorder``
+writes) and handed to the recorder in one ``Recorder.write_block`` call per batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from decoders.bulk_sources import NO_SAMPLE
+from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.validate import time_step, value_reason
+
+from gse.recording import block_record as BR
+from gse.estimation import kernel as K
+from gse.station import rules
+from gse.station.monitor_config import FLAG_NAMES
+from gse.station.pipeline import RX_TIME_LIMIT_NS, LinkSnapshot
+
+_R2D = 180.0 / math.pi
+_CLASSES = (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus)
+_KIND = {c: i for i, c in enumerate(_CLASSES)}
+_NAMES = tuple(c.__name__ for c in _CLASSES)
+_COUNT = ("gyro", "acs_attitude", "estimate", "status")
+
+# Output templates (``out_tpl``): what each record is rendered from.
+T_RAW, T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS, T_REF, T_REF_POSE, T_METRICS, T_LINK = range(11)
+TOPICS = ("/raw/mavlink", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_attitude/pose", "/payload/estimate",
+          "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
+          "/monitor/metrics", "/link/stats")
+
+# The station's and the reference's state in the kernel: integers ``si``, floats ``sf`` (indices). The monitor's
+# state is the monitor's own (``gse.station.rules`` records, passed as they are).
+(I_TIME, I_HAS_GC, I_GC, I_HAS_AC, I_AC, I_GUSED, I_AUSED, I_UPD, I_REJ, I_HAS_LNIS_R, I_LACC,
+ I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
+ I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(32)
+NSI = 32
+(S_NISF, S_LNIS_R) = range(2)
+NSF = 2
+# Constants ``ci`` / ``cf`` of the station, the validator and the reference (each set by ``_import``).
+(C_SID, C_LINK_PER, C_WINDOW) = range(3)
+NCI = 3
+(D_GATE, D_MAXSTEP, D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(8)
+NCF = 8
+
+HEAP_CAP = 1 << 14
+#: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again.
+RETRY = 32
+
+# Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
+BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
+        6: "late", 7: "gyro gap", 8: "gyro not ahead", 9: "ACS gap", 10: "flag transition", 11: "link window",
+        12: "reorder heap full", 13: "saturated gyro"}
+
+
+@njit(cache=True)
+def _counter_gap(si, has, cnt, bits):
+    """``reference._gap`` for the counter kept at ``si[has]`` (flag) / ``si[has + 1]`` (value): True when samples
+    are missing between the last value and ``cnt`` (a ``bits``-wide wrapping counter; a step back is no gap).
+    Records ``cnt``."""
+    gap = si[has] != 0 and rules.missing_between(si[has + 1], cnt, bits) > 0
+    si[has] = 1
+    si[has + 1] = cnt
+    return gap
+
+
+@njit(cache=True)
+def _hless(a, b, rt, rr, rs):
+    if rt[a] != rt[b]:
+        return rt[a] < rt[b]
+    if rr[a] != rr[b]:
+        return rr[a] < rr[b]
+    return rs[a] < rs[b]
+
+
+@njit(cache=True)
+def _heap_push(heap, n, r, rt, rr, rs):
+    i = n
+    heap[i] = r
+    while i > 0:
+        p = (i - 1) >> 1
+        if _hless(heap[i], heap[p], rt, rr, rs):
+            heap[i], heap[p] = heap[p], heap[i]
+            i = p
+        else:
+            break
+    return n + 1
+
+
+@njit(cache=True)
+def _heap_pop(heap, n, rt, rr, rs):
+    top = heap[0]
+    n -= 1
+    heap[0] = heap[n]
+    i = 0
+    while True:
+        l = 2 * i + 1
+        if l >= n:
+            break
+        c = l
+        if l + 1 < n and _hless(heap[l + 1], heap[l], rt, rr, rs):
+            c = l + 1
+        if _hless(heap[c], heap[i], rt, rr, rs):
+            heap[i], heap[c] = heap[c], heap[i]
+            i = c
+        else:
+            break
+    return top, n
+
+
+@njit(cache=True)
+def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
+               si, sf, ci, cf, ms, fl, mc, gw, cp, hc, hs, q, b, P, u, qdiag, pinv, nisw, linkq, heap, nheap,
+               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
+    """Items ``k0..k1-1`` of a block (rows ``nc + k`` of the row table; rows ``0..nc-1`` are the carried, not yet
+    released samples, already in ``heap``). Returns ``(code, k, n_out, n_cmp, n_link, nheap)``: code 0 when
+    every item was taken, else the bail-out code and the item it stopped before (state then unusable)."""
+    m = 0
+    ncmp = 0
+    nlk = 0
+    u_next = np.empty(3)
+    qm = np.empty(4)
+    R = np.empty((3, 3))
+    cmp_out = np.empty(25)
+    sid = ci[C_SID]
+    window = ci[C_WINDOW]
+    for k in range(k0, k1):
+        r = nc + k
+        kd = kind[k]
+        if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
+            t_rx = rx[k]
+            if t_rx <= 0:
+                return 3, k, m, ncmp, nlk, nheap
+            si[I_RAW] += 1
+            si[I_LASTRX] = t_rx
+            out_tpl[m] = T_RAW
+            out_row[m] = k
+            out_log[m] = t_rx
+            out_pub[m] = t_rx
+            m += 1
+            continue
+        if kd < 0:
+            return 1, k, m, ncmp, nlk, nheap
+        if sysid[k] != sid:
+            return 2, k, m, ncmp, nlk, nheap
+        t_rx = rx[k]
+        if t_rx <= 0:
+            return 3, k, m, ncmp, nlk, nheap
+        t = rt[r]
+        # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check
+        if value_reason(kd, rf[r], cf[D_FS], cf[D_QTOL]) != 0:
+            return 4, k, m, ncmp, nlk, nheap
+        # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a time
+        # refused, or at or behind the newest (the reorder window's case), is Station.process's with the
+        # validator's whole state, clock-reset count included)
+        hv = I_HAS_V0 + 2 * kd
+        tr, newest, _, _, _, _ = time_step(t, si[hv] != 0, si[hv + 1], 0, 0, cf[D_JUMP], False, 0, 1)
+        if tr != 0 or not newest:
+            return 5, k, m, ncmp, nlk, nheap
+        si[hv] = 1
+        si[hv + 1] = t
+        # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
+        si[I_RAW] += 1
+        si[I_LASTRX] = t_rx
+        pub = t * 1000
+        out_tpl[m] = T_RAW
+        out_row[m] = k
+        out_log[m] = t_rx
+        out_pub[m] = t_rx
+        m += 1
+        tpl = T_GYRO if kd == 0 else T_ACS if kd == 1 else T_EST if kd == 2 else T_STATUS
+        out_tpl[m] = tpl
+        out_row[m] = k
+        out_log[m] = t_rx
+        out_pub[m] = pub
+        m += 1
+        if kd == 1 or kd == 2:
+            out_tpl[m] = tpl + 1
+            out_row[m] = k
+            out_log[m] = t_rx
+            out_pub[m] = pub
+            m += 1
+        si[I_C0 + kd] += 1
+        if t < si[I_RU]:
+            return 6, k, m, ncmp, nlk, nheap
+        if nheap >= heap.shape[0]:
+            return 12, k, m, ncmp, nlk, nheap
+        rs[r] = si[I_SEQ]
+        si[I_SEQ] += 1
+        nheap = _heap_push(heap, nheap, r, rt, rr, rs)
+        if t > si[I_NEWEST]:
+            si[I_NEWEST] = t
+        until = si[I_NEWEST] - window
+        # -- release, and Station._handle of each released sample
+        while nheap > 0 and rt[heap[0]] <= until:
+            h, nheap = _heap_pop(heap, nheap, rt, rr, rs)
+            th = rt[h]
+            si[I_RU] = th
+            hk = rr[h]
+            log_ns = rlink[h, 4]
+            if hk == 0:  # gyro: ReferenceFilter.on_gyro, Monitor.on_gyro
+                if ri[h, 2] & rules.SATURATED:  # the reference leaves a saturated gyro out: ReferenceFilter
+                    return 13, k, m, ncmp, nlk, nheap
+                if _counter_gap(si, I_HAS_GC, ri[h, 1], 32):
+                    return 7, k, m, ncmp, nlk, nheap
+                if not th > si[I_TIME]:
+                    return 8, k, m, ncmp, nlk, nheap
+                K.propagate_hold(q, b, P, u, (th - si[I_TIME]) * 1e-6, qdiag, cf[D_MAXSTEP], pinv,
+                                 rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], u_next)
+                u[0], u[1], u[2] = u_next[0], u_next[1], u_next[2]
+                si[I_TIME] = th
+                si[I_GUSED] += 1
+                rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], ri[h, 2])
+                if rg != 0 or rsat != 0:
+                    return 10, k, m, ncmp, nlk, nheap
+            elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
+                if _counter_gap(si, I_HAS_AC, ri[h, 2], 16):
+                    return 9, k, m, ncmp, nlk, nheap
+                R[0, 0], R[0, 1], R[0, 2] = rf[h, 4], rf[h, 5], rf[h, 6]
+                R[1, 0], R[1, 1], R[1, 2] = rf[h, 5], rf[h, 7], rf[h, 8]
+                R[2, 0], R[2, 1], R[2, 2] = rf[h, 6], rf[h, 8], rf[h, 9]
+                qm[0], qm[1], qm[2], qm[3] = rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3]
+                if th > si[I_TIME]:
+                    dtp = (th - si[I_TIME]) * 1e-6
+                    if dtp > 0.0:
+                        K.propagate(q, b, P, u, dtp, qdiag, cf[D_MAXSTEP])
+                    si[I_TIME] = th
+                rules.checkpoint(cp, si[I_AUSED] % cp.shape[0], th, q, b, P, u, qm, R)
+                nis, code = K.update(q, b, P, qm, R, cf[D_GATE], True)
+                if code == 1:
+                    si[I_UPD] += 1
+                elif code == 2:
+                    si[I_REJ] += 1
+                if code == 0:
+                    nis = np.nan
+                sf[S_NISF] = nis
+                accepted = math.isfinite(nis) and nis <= cf[D_GATE]
+                si[I_AUSED] += 1
+                si[I_HAS_LNIS_R] = 1
+                sf[S_LNIS_R] = nis
+                si[I_LACC] = 1 if accepted else 0
+                if rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted) != 0:
+                    return 10, k, m, ncmp, nlk, nheap
+                rules.acs_rule(ms, th)
+            elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
+                if th > si[I_TIME]:
+                    dtp = (th - si[I_TIME]) * 1e-6
+                    if dtp > 0.0:
+                        K.propagate(q, b, P, u, dtp, qdiag, cf[D_MAXSTEP])
+                    si[I_TIME] = th
+                rules.comparison_numbers(rf[h, 0:4], rf[h, 4:7], rf[h, 7:28], q, b, P, cmp_out)
+                ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (ri[h, 2] & EST_DIVERGED) != 0, False)
+                if ra != 0 or rb != 0 or rc != 0:
+                    return 10, k, m, ncmp, nlk, nheap
+                angle, att_d2, bias_d2, bnorm = cmp_out[0], cmp_out[4], cmp_out[10], cmp_out[9]
+                att_ok, bias_ok = cmp_out[5] != 0.0, cmp_out[11] != 0.0
+                # the records: reference estimate (+ pose) and metrics, at the estimate's receive time
+                ci_ = cmp_i[ncmp]
+                cf_ = cmp_f[ncmp]
+                ci_[0] = sid
+                ci_[1] = si[I_TIME]
+                ci_[2] = si[I_UPD]
+                ci_[3] = si[I_REJ]
+                ci_[4] = log_ns // 1000000000
+                ci_[5] = log_ns % 1000000000
+                ci_[6] = th
+                for j in range(4):
+                    cf_[j] = q[j]
+                for j in range(3):
+                    cf_[4 + j] = b[j]
+                p = 7
+                for a in range(6):
+                    for c in range(a, 6):
+                        cf_[p] = P[a, c]
+                        p += 1
+                cf_[28] = sf[S_LNIS_R] if si[I_HAS_LNIS_R] else np.nan
+                r2d = cf[D_R2D]
+                cf_[29] = angle * r2d
+                cf_[30] = att_d2 if att_ok else np.nan
+                cf_[31] = cmp_out[6] * r2d
+                cf_[32] = cmp_out[7] * r2d
+                cf_[33] = cmp_out[8] * r2d
+                cf_[34] = bnorm * r2d
+                cf_[35] = bias_d2 if bias_ok else np.nan
+                for j in range(6):
+                    cf_[36 + j] = cmp_out[12 + j] if cmp_out[18 + j] != 0.0 else np.nan
+                mon = ms[0]
+                cf_[42] = mon.last_nis if mon.has_last_nis else np.nan
+                cf_[43] = mon.parity * r2d if mon.has_parity else np.nan
+                cf_[44] = mon.parity_chi2 if mon.has_parity else np.nan
+                pub_e = si[I_TIME] * 1000
+                for tp in (T_REF, T_REF_POSE):
+                    out_tpl[m] = tp
+                    out_row[m] = ncmp
+                    out_log[m] = log_ns
+                    out_pub[m] = pub_e
+                    m += 1
+                out_tpl[m] = T_METRICS
+                out_row[m] = ncmp
+                out_log[m] = log_ns
+                out_pub[m] = th * 1000
+                m += 1
+                ncmp += 1
+                rules.histogram_add(hc[0], hs, 0, angle * r2d, cf[D_HLO], cf[D_HPD])
+                rules.histogram_add(hc[1], hs, 1, bnorm * r2d, cf[D_HLO], cf[D_HPD])
+            # every sample: PayloadChannel.last_time_us, Monitor.on_time (STALE_DATA), the link check
+            if si[I_HAS_LT] == 0 or th > si[I_LT]:
+                si[I_HAS_LT] = 1
+                si[I_LT] = th
+            if rules.stale_rule(ms, fl, mc, th) != 0:
+                return 10, k, m, ncmp, nlk, nheap
+            if si[I_HAS_NL] == 0:
+                si[I_HAS_NL] = 1
+                si[I_NL] = th + ci[C_LINK_PER]
+            elif th >= si[I_NL]:
+                si[I_NL] = th + ci[C_LINK_PER]
+                if ms[0].link_n >= linkq.shape[0]:
+                    return 11, k, m, ncmp, nlk, nheap
+                r_link, _ = rules.link_rule(ms, fl, mc, linkq, th, rlink[h, 0], rlink[h, 1], rlink[h, 2] + rlink[h, 3])
+                if r_link != 0:
+                    return 10, k, m, ncmp, nlk, nheap
+                lk[nlk, 0] = k
+                lk[nlk, 1] = th
+                out_tpl[m] = T_LINK
+                out_row[m] = nlk
+                out_log[m] = log_ns
+                out_pub[m] = log_ns
+                m += 1
+                nlk += 1
+    return 0, k1, m, ncmp, nlk, nheap
+
+
+# ------------------------------------------------------------------------------------------------ Python side
+def _rows_of_block(blk):
+    """The row table's part for a block's items: (kind, rx, rt, rr, rlink, ri, rf), one row per item (after the
+    carried rows in the kernel's table)."""
+    n = blk.n
+    rt = np.zeros(n, np.int64)
+    ri = np.zeros((n, 6), np.int64)
+    rf = np.zeros((n, 28), np.float64)
+    kind = blk.kind.copy()
+    for code, rec in blk.records.items():
+        idx = np.flatnonzero(blk.kind == code)
+        if not len(idx):
+            continue
+        tu = rec["time_usec"]
+        big = tu >= np.uint64(1 << 62)
+        if big.any():
+            kind[idx[big]] = -1
+        rt[idx] = tu.astype(np.int64)
+        ri[idx, 0] = blk.sysid[idx]
+        if code == 0:
+            ri[idx, 1] = rec["counter"]
+            ri[idx, 2] = rec["status"]
+            rf[idx, 0:4] = rec["rates"]
+            rf[idx, 4] = rec["temperature"]
+        elif code == 1:
+            ri[idx, 1] = rec["acs_time_usec"].astype(np.int64)
+            ri[idx, 2] = rec["counter"]
+            rf[idx, 0:4] = rec["q"]
+            rf[idx, 4:10] = rec["cov"]
+            if (rec["acs_time_usec"] >= np.uint64(1 << 62)).any():
+                kind[idx[rec["acs_time_usec"] >= np.uint64(1 << 62)]] = -1
+        elif code == 2:
+            ri[idx, 1] = rec["gyros_in_use"]
+            ri[idx, 2] = rec["status"]
+            rf[idx, 0:4] = rec["q"]
+            rf[idx, 4:7] = rec["bias"]
+            rf[idx, 7:28] = rec["cov"]
+        else:
+            for j, name in enumerate(("mode", "gyro_count", "acs_accepted", "acs_rejected", "resets")):
+                ri[idx, 1 + j] = rec[name]
+            rf[idx, 0] = rec["cpu_load"]
+    rx = blk.rx_ns
+    bad_rx = (rx < 0) | (rx >= RX_TIME_LIMIT_NS)
+    if bad_rx.any():
+        kind[bad_rx] = -1
+        rx = np.where(bad_rx, 0, rx)
+    rlink = np.empty((n, 5), np.int64)
+    rlink[:, 0] = blk.frames_in
+    rlink[:, 1] = blk.lost
+    rlink[:, 2] = blk.crc
+    rlink[:, 3] = blk.malformed
+    rlink[:, 4] = rx
+    rr = np.where(kind >= 0, kind, 0).astype(np.int64)
+    return kind, rx, rt, rr, rlink, ri, rf
+
+
+def _row_of_sample(s, tag):
+    """One carried (pending) sample as a row: (t, kind, link(5), ints(6), floats(28)); None if the kernel does
+    not model it (an InvalidEstimate)."""
+    c = _KIND.get(type(s))
+    if c is None:
+        return None
+    rx, snap = tag
+    ints = [0] * 6
+    fl = [0.0] * 28
+    ints[0] = s.system_id
+    if c == 0:
+        ints[1], ints[2] = s.counter, s.status
+        fl[0:4] = s.rates
+        fl[4] = s.temperature_c
+    elif c == 1:
+        ints[1], ints[2] = s.acs_time_us, s.counter
+        fl[0:4] = s.q
+        fl[4:10] = s.cov
+    elif c == 2:
+        ints[1], ints[2] = s.gyros_in_use, s.status
+        fl[0:4] = s.q
+        fl[4:7] = s.bias
+        fl[7:28] = s.cov
+    else:
+        ints[1:6] = (s.mode, s.gyro_count, s.acs_accepted, s.acs_rejected, s.resets)
+        fl[0] = s.cpu_load
+    return (s.time_us, c, (snap.frames_in, snap.lost_packets, snap.crc_failures, snap.malformed, rx), ints, fl)
+
+
+def _sample_of_row(c, t, ints, fl):
+    """The sample object of a row (the values the decoder gives: Python ints and floats)."""
+    sid = ints[0]
+    if c == 0:
+        return GyroSample(sid, t, ints[1], tuple(fl[0:4]), ints[2], fl[4])
+    if c == 1:
+        return AcsAttitude(sid, t, ints[1], tuple(fl[0:4]), tuple(fl[4:10]), ints[2])
+    if c == 2:
+        return OnboardEstimate(sid, t, tuple(fl[0:4]), tuple(fl[4:7]), tuple(fl[7:28]), ints[1], ints[2])
+    return PayloadStatus(sid, t, ints[1], ints[2], ints[3], ints[4], ints[5], fl[0])
+
+
+def block_samples(blk) -> list:
+    """The samples the station accepted from a batch ``BlockRunner.process`` has taken, in item order: what the
+    batch's ``Received`` items would carry read one by one (``summary.json`` ``counts`` counts them). An item the
+    kernel took has one accepted sample (the kernel stops before any other item that has one: several frames, a
+    rejected value, a failed time check), rebuilt from the batch's columns as a carried sample is; an item
+    ``Station.process`` took, the samples of its ``Received``. ``gse.cli.procedure`` (the test-procedure API) reads
+    a live run's telemetry with it."""
+    taken = [(k0, end, None) for k0, end in blk.kernel_ranges] + [(k, k + 1, item) for k, item in blk.read_items]
+    taken.sort(key=lambda x: x[0])
+    out: list = []
+    rows = None
+    for k0, end, item in taken:
+        if item is not None:
+            out += item.samples
+            continue
+        if rows is None:
+            rows = _rows_of_block(blk)
+        kind, _, rt, _, _, ri, rf = rows
+        for k in range(k0, end):
+            c = int(kind[k])
+            if c >= 0:
+                out.append(_sample_of_row(c, int(rt[k]), ri[k].tolist(), rf[k].tolist()))
+    return out
+
+
+def _key(s):
+    return (type(s), s.time_us, getattr(s, "counter", None))
+
+
+class BlockRunner:
+    """Runs ``SampleBlock`` batches through a ``Station``: the compiled kernel where it can, ``Station.process``
+    item by item where it cannot (see the module docstring). ``stats``: items taken by the kernel and by Python,
+    and the bail-out reasons."""
+
+    def __init__(self, station, source) -> None:
+        self.station = station
+        self.source = source
+        self.kernel_items = 0
+        self.python_items = 0
+        self.bails: dict[str, int] = {}
+        self._validator = source.decoder.validator
+        self._tpl_cids = None
+        self._raised: tuple = ()
+
+    def summary(self) -> dict:
+        """summary.json ``block_path``: raw units taken by the kernel and item by item, and why the kernel
+        stopped (bail-outs per reason)."""
+        return {"kernel_items": self.kernel_items, "python_items": self.python_items,
+                "stops": dict(sorted(self.bails.items()))}
+
+    # ---------------------------------------------------------------------------------------------- per block
+    def process(self, blk) -> None:
+        """Take every item of ``blk``: the kernel from the current item as far as it can, then ``Station.process``
+        for a stretch of ``RETRY`` items (or the rest), then the kernel again."""
+        n = blk.n
+        src = self.source
+        rows = None
+        blk.kernel_ranges, blk.read_items = [], []  # what took each item (``block_samples``)
+        self._blk = blk
+        heard = self._silence_ends(blk)
+        while src.block_pos < n:
+            k0 = src.block_pos
+            i = int(np.searchsorted(heard, k0))
+            stop = int(heard[i]) if i < len(heard) else n
+            if stop == k0:  # LINK_SILENT raises or clears at this item: Station.process
+                self._python(1)
+                continue
+            if not blk.signed:
+                if rows is None:
+                    rows = _rows_of_block(blk)
+                st = self._import(blk)
+                if st is not None and self._run(blk, st, rows, k0, stop) == stop:
+                    continue
+            self._python(min(RETRY, stop - src.block_pos))
+
+    def _silence_ends(self, blk) -> np.ndarray:
+        """Items of ``blk`` that end a silence of the ground clock (LINK_SILENT, ``Station._heard``): in a
+        recording, received more than ``Station.silence_ns`` after the last valid receive time before them; the
+        first valid item while the flag is raised. Sorted item indices."""
+        station = self.station
+        rx = blk.rx_ns
+        valid = (rx > 0) & (rx < RX_TIME_LIMIT_NS)
+        before = np.where(valid, rx, 0)
+        at = np.maximum.accumulate(np.where(valid, np.arange(len(rx)), -1))  # last valid item up to k
+        prev = np.empty(len(rx), np.int64)
+        prev[0] = station.last_rx_ns
+        if len(rx) > 1:
+            j = at[:-1]
+            prev[1:] = np.where(j >= 0, before[np.maximum(j, 0)], station.last_rx_ns)
+        ends = valid & (prev > 0) & (rx - prev > station.silence_ns) if station.recorded else np.zeros(len(rx), bool)
+        if station.silent and valid.any():
+            ends[int(np.argmax(valid))] = True  # the first unit heard while LINK_SILENT is raised clears it
+        return np.flatnonzero(ends)
+
+    def _python(self, count: int) -> None:
+        station, src = self.station, self.source
+        read = self._blk.read_items
+        for _ in range(count):
+            k = src.block_pos
+            item = src.read()
+            if item is None:
+                break
+            station.process(item)
+            read.append((k, item))
+            self.python_items += 1
+
+    def _run(self, blk, st, rows, k0: int, stop: int) -> int:
+        """Kernel over items ``k0..stop`` of the block; on a bail-out, again up to the item it stopped before (on
+        the state as imported), committing that part. Returns where the source now is in the block."""
+        kind, rx, rt_new, rr_new, rlink_new, ri_new, rf_new = rows
+        carry = st["carry"]
+        nc = len(carry[0])
+        rt = np.concatenate((carry[0], rt_new))
+        rr = np.concatenate((carry[1], rr_new))
+        rlink = np.concatenate((carry[2], rlink_new))
+        ri = np.concatenate((carry[3], ri_new))
+        rf = np.concatenate((carry[4], rf_new))
+        rs = np.concatenate((carry[5], np.zeros(blk.n, np.int64)))
+        n = blk.n
+        end = stop
+        for attempt in range(2):
+            s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in st.items() if k != "carry"}
+            cap = 3 * n + 4 * (n + nc) + 8
+            out_tpl = np.empty(cap, np.int64)
+            out_row = np.empty(cap, np.int64)
+            out_log = np.empty(cap, np.int64)
+            out_pub = np.empty(cap, np.int64)
+            cmp_i = np.empty((n + nc + 1, 7), np.int64)
+            cmp_f = np.empty((n + nc + 1, 45), np.float64)
+            lk = np.empty((n + nc + 1, 2), np.int64)
+            rs_run = rs.copy()
+            code, k, m, ncmp, nlk, nheap = run_kernel(
+                k0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
+                s["si"], s["sf"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["gw"], s["cp"], s["hc"], s["hs"], s["q"], s["b"], s["P"],
+                s["u"], s["qdiag"], s["pinv"], s["nisw"], s["linkq"], s["heap"], s["nheap"],
+                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
+            if code == 0:
+                break
+            why = BAIL.get(int(code), str(code))
+            self.bails[why] = self.bails.get(why, 0) + 1
+            end = int(k)
+            if end == k0:
+                return k0
+        else:  # pragma: no cover - the second run covers only items the first one took
+            raise AssertionError("block kernel stopped twice")
+        self._record(blk, k0, end, rows, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
+                     cmp_f[:ncmp], lk[:nlk])
+        self._export(blk, k0, end, s, int(nheap), rt, rr, rs_run, rlink, ri, rf, cmp_i[:ncmp], cmp_f[:ncmp], nc)
+        self.kernel_items += end - k0
+        blk.kernel_ranges.append((k0, end))
+        return end
+
+    # ---------------------------------------------------------------------------------------------- state in
+    def _import(self, blk):
+        """The station's state as the kernel's arrays, or None when the kernel cannot take over here (no single
+        initialised payload, a suspended comparison, an excluded gyro or a held 3-gyro rate (its process noise is
+        not the kernel's diagonal one), a carried sample it does not model)."""
+        station = self.station
+        if len(station.channels) != 1:
+            return None
+        (sid, ch), = station.channels.items()
+        self._import_sid = sid
+        ref, mon, ro = ch.reference, ch.monitor, ch.reorder
+        f = ref.filter
+        if (f is None or type(f) is not K.KernelMekf or ref.time_us is None or ref.excluded_gyro is not None
+                or ref.three_gyro_noise or mon.suspended or not mon.state[0]["has_t0"] or ref.last_accepted is None):
+            return None
+        raised = mon.raised
+        self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run
+        h0, h1 = ch.diff_angle, ch.bias_diff
+        if (h0.lo, h0.per_decade, h0.n_bins) != (h1.lo, h1.per_decade, h1.n_bins):
+            return None
+        carried = []
+        for t, rank, seq, smp, tag in ro._heap:
+            row = _row_of_sample(smp, tag)
+            if row is None or smp.system_id != sid:
+                return None
+            carried.append((row, seq))
+        carried.sort(key=lambda x: (x[0][0], x[0][1], x[1]))
+        nc = len(carried)
+        c_t = np.array([r[0] for r, _ in carried], np.int64)
+        c_r = np.array([r[1] for r, _ in carried], np.int64)
+        c_l = np.array([r[2] for r, _ in carried], np.int64).reshape(nc, 5)
+        c_i = np.array([r[3] for r, _ in carried], np.int64).reshape(nc, 6)
+        c_f = np.array([r[4] for r, _ in carried], np.float64).reshape(nc, 28)
+        c_s = np.array([q for _, q in carried], np.int64)
+        lim = self._validator.limits
+        si = np.zeros(NSI, np.int64)
+        sf = np.zeros(NSF, np.float64)
+        si[I_TIME] = ref.time_us
+        if ref._last_gyro_counter is not None:
+            si[I_HAS_GC], si[I_GC] = 1, ref._last_gyro_counter
+        if ref._last_acs_counter is not None:
+            si[I_HAS_AC], si[I_AC] = 1, ref._last_acs_counter
+        si[I_GUSED], si[I_AUSED] = ref.gyro_used, ref.acs_used
+        si[I_UPD], si[I_REJ] = int(f.updates[0]), int(f.rejected[0])
+        sf[S_NISF] = f.nis[0]
+        if ref.last_nis is not None:
+            si[I_HAS_LNIS_R], sf[S_LNIS_R] = 1, ref.last_nis
+        si[I_LACC] = 1 if ref.last_accepted else 0
+        for has, at, v in ((I_HAS_LT, I_LT, ch.last_time_us), (I_HAS_NL, I_NL, ch.next_link_us)):
+            if v is not None:
+                si[has], si[at] = 1, v
+        hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
+        si[I_NEWEST], si[I_RU], si[I_SEQ] = ro._newest, ro.released_until, ro._seq
+        si[I_RAW], si[I_LASTRX] = station.raw_units, station.last_rx_ns
+        for c, name in enumerate(_NAMES):
+            last = self._validator._last.get((sid, name))
+            if last is not None:
+                si[I_HAS_V0 + 2 * c], si[I_V0 + 2 * c] = 1, last
+
+        ci = np.zeros(NCI, np.int64)
+        ci[C_SID], ci[C_LINK_PER], ci[C_WINDOW] = sid, station._link_period_us, station._window_us
+        cf = np.zeros(NCF, np.float64)
+        cf[D_GATE], cf[D_MAXSTEP] = f._gate, f.max_step_s
+        cf[D_FS] = lim.gyro_full_scale_rad_s
+        cf[D_QTOL], cf[D_JUMP] = lim.quaternion_norm_tol, lim.max_time_jump_s * 1e6
+        cf[D_HLO], cf[D_HPD], cf[D_R2D] = h0.lo, h0.per_decade, _R2D
+        heap = np.zeros(HEAP_CAP, np.int64)
+        heap[:nc] = np.arange(nc)  # sorted rows: a valid heap
+        return {"si": si, "sf": sf, "ci": ci, "cf": cf, "ms": mon.state, "fl": mon.flag_state,
+                "mc": mon.constants, "gw": mon.gyro_window, "cp": ref.checkpoints, "hc": hc,
+                "hs": np.concatenate((h0.totals, h1.totals)),
+                "q": f._q0.copy(), "b": f._b0.copy(), "P": f._P0.copy(), "u": np.array(ref._u, np.float64),
+                "qdiag": f._qdiag, "pinv": np.ascontiguousarray(ref._pinv, np.float64),
+                "nisw": mon.nis_window, "linkq": mon.link_window, "heap": heap, "nheap": nc,
+                "carry": (c_t, c_r, c_l, c_i, c_f, c_s), "sid": sid}
+
+    # ---------------------------------------------------------------------------------------------- state out
+    def _export(self, blk, k0, end, s, nheap, rt, rr, rs, rlink, ri, rf, cmp_i, cmp_f, nc) -> None:
+        """Copy the kernel's state after items ``k0..end-1`` back into the station's objects and the source."""
+        station, src = self.station, self.source
+        sid = s["sid"]
+        ch = station.channels[sid]
+        ref, mon, ro = ch.reference, ch.monitor, ch.reorder
+        f = ref.filter
+        si, sf = s["si"].tolist(), s["sf"].tolist()
+        f._q0[:] = s["q"]
+        f._b0[:] = s["b"]
+        f._P0[:] = s["P"]
+        f.updates[0], f.rejected[0], f.nis[0] = si[I_UPD], si[I_REJ], sf[S_NISF]
+        ref.time_us = si[I_TIME]
+        ref._u = s["u"].copy()
+        ref._last_gyro_counter = si[I_GC] if si[I_HAS_GC] else None
+        ref._last_acs_counter = si[I_AC] if si[I_HAS_AC] else None
+        ref.gyro_used, ref.acs_used = si[I_GUSED], si[I_AUSED]
+        ref.last_nis = sf[S_LNIS_R] if si[I_HAS_LNIS_R] else None
+        ref.last_accepted = bool(si[I_LACC])
+
+        mon.state[:] = s["ms"]  # the monitor's rule state, as the kernel left it
+        mon.flag_state[:] = s["fl"]
+        mon.nis_window[:] = s["nisw"]
+        mon.link_window[:] = s["linkq"]
+        mon.gyro_window[:] = s["gw"]
+        ref.checkpoints[:] = s["cp"]
+        ch.last_time_us = si[I_LT] if si[I_HAS_LT] else None
+        ch.next_link_us = si[I_NL] if si[I_HAS_NL] else None
+        for h, hist in enumerate((ch.diff_angle, ch.bias_diff)):
+            hist.counts[:] = s["hc"][h]
+            hist.totals[0] = s["hs"][h]
+        if len(cmp_f):
+            ch.last_metrics = _metrics_dict(cmp_i[-1].tolist(), cmp_f[-1].tolist(), list(self._raised))
+
+        # the reorder window: the samples still pending, and the keys a duplicate could match
+        ru = si[I_RU]
+        heap = sorted(s["heap"][:nheap].tolist(), key=lambda r: (int(rt[r]), int(rr[r]), int(rs[r])))
+        pend = []
+        for r in heap:
+            smp = _sample_of_row(int(rr[r]), int(rt[r]), ri[r].tolist(), rf[r].tolist())
+            lnk = rlink[r].tolist()
+            pend.append((int(rt[r]), int(rr[r]), int(rs[r]), smp,
+                         (lnk[4], LinkSnapshot(lnk[0], lnk[1], lnk[2], lnk[3]))))
+        ro._heap = pend
+        ro._newest, ro.released_until, ro._seq = si[I_NEWEST], ru, si[I_SEQ]
+        seen = {k: v for k, v in ro._seen.items() if v >= ru}
+        rows = np.concatenate((np.arange(nc), np.arange(nc + k0, nc + end)))  # carried and taken, not others
+        for r in rows[rt[rows] >= ru].tolist():
+            c, t = int(rr[r]), int(rt[r])
+            seen[(_CLASSES[c], t, int(ri[r, 2]) if c == 1 else int(ri[r, 1]) if c == 0 else None)] = t
+        ro._seen = seen
+
+        counts = {}
+        for c in range(4):
+            k = si[I_C0 + c]
+            if k:
+                station.counts[_COUNT[c]] += k
+                counts[_NAMES[c]] = k
+                key = (sid, _NAMES[c])
+                self._validator._last[key] = si[I_V0 + 2 * c]
+                self._validator._pending.pop(key, None)
+        station.raw_units, station.last_rx_ns = si[I_RAW], si[I_LASTRX]
+        src.commit_block(k0, end, counts)
+
+    # ---------------------------------------------------------------------------------------------- records
+    def _record(self, blk, k0, end, rows, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk) -> None:
+        """Render the records of items ``k0..end-1`` (``out_*``: template, row, log and publish time of each, in
+        write order) and hand them to the recorder in one ``Recorder.write_parts``."""
+        rec = self.station.recorder
+        if rec is None or not len(out_tpl):
+            return
+        if self._tpl_cids is None:
+            self._tpl_cids = np.array([rec.channel_id(t) for t in TOPICS], np.uint16)
+        kind, rx, rt, _, _, ri, rf = rows  # the row table's columns (one row per item): what the samples' JSON holds
+        parts = [None] * len(TOPICS)
+        first = np.zeros(len(TOPICS), np.int64)  # row of each part's first message
+        parts[T_RAW] = BR.render_raw(rx[k0:end], blk.buf, blk.starts[k0:end], blk.ends[k0:end])
+        first[T_RAW] = k0
+        for code, tpl, n_int, n_float in ((0, T_GYRO, 3, 5), (1, T_ACS, 3, 10), (2, T_EST, 3, 28),
+                                          (3, T_STATUS, 6, 1)):
+            idx = np.flatnonzero(blk.kind == code)  # the items of that kind, in the order of their ``blk.row``
+            lo, hi = np.searchsorted(idx, (k0, end)).tolist()
+            if lo == hi:
+                continue
+            idx = idx[lo:hi]
+            ints = np.empty((hi - lo, n_int + 1), np.int64)  # system_id, time_us, then the kind's other ints
+            ints[:, 0] = ri[idx, 0]
+            ints[:, 1] = rt[idx]
+            ints[:, 2:] = ri[idx, 1:n_int]
+            fl = np.ascontiguousarray(rf[idx, :n_float])
+            parts[tpl], first[tpl] = _SAMPLE_TEMPLATE[code].render(ints, fl), lo
+            if code in (1, 2):  # the attitude's pose at the receive time
+                lg = rx[idx]
+                pose_i = np.empty((hi - lo, 2), np.int64)
+                pose_i[:, 0] = lg // 1_000_000_000
+                pose_i[:, 1] = lg % 1_000_000_000
+                parts[tpl + 1], first[tpl + 1] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4])), lo
+        if len(cmp_i):
+            parts[T_REF] = BR.REFERENCE.render(np.ascontiguousarray(cmp_i[:, 0:4]),
+                                               np.ascontiguousarray(cmp_f[:, 0:29]))
+            parts[T_REF_POSE] = BR.POSE.render(np.ascontiguousarray(cmp_i[:, 4:6]),
+                                               np.ascontiguousarray(cmp_f[:, 0:4]))
+            mi = np.empty((len(cmp_i), 2), np.int64)
+            mi[:, 0] = cmp_i[:, 6]
+            mi[:, 1] = cmp_i[:, 0]
+            # the raised flags cannot change inside a kernel run (a raise or a clear stops it)
+            parts[T_METRICS] = BR.metrics_template(self._raised).render(mi, np.ascontiguousarray(cmp_f[:, 29:45]))
+        if len(lk):
+            from gse.recording.recorder import encode_json
+
+            onehot = np.zeros((blk.n, 4), np.int64)
+            ok = kind >= 0
+            ok[:k0] = False  # items before k0 were read (and counted) by the source already
+            onehot[np.flatnonzero(ok), kind[ok]] = 1
+            cum = np.cumsum(onehot, axis=0)
+            lits = []
+            for k, t in lk.tolist():
+                cnt = {_NAMES[c]: int(cum[k, c]) for c in range(4) if cum[k, c]}
+                d = self.source.stats_at(k, cnt, k0)
+                d["time_us"] = t
+                d["system_id"] = int(self._import_sid)
+                lits.append(encode_json(d))
+            parts[T_LINK] = BR.literal_part(lits)
+        empty = (np.zeros(0, np.uint8), np.zeros(1, np.int64))
+        parts = [p if p is not None else empty for p in parts]
+        row = out_row.copy()
+        of_item = np.isin(out_tpl, (T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS))
+        row[of_item] = blk.row[out_row[of_item]]
+        row -= first[out_tpl]
+        rec.write_parts(self._tpl_cids[out_tpl], out_log, out_pub, parts, out_tpl, row)
+
+
+#: Sample kind -> its record template (ints: system_id, time_us and the row table's ints of the kind; floats: the
+#: row table's floats of the kind — the same order as the sample's fields, ``_rows_of_block``).
+_SAMPLE_TEMPLATE = {0: BR.GYRO, 1: BR.ACS, 2: BR.ESTIMATE, 3: BR.STATUS}
+
+
+def _metrics_dict(ci, cf, flags) -> dict:
+    """The metrics dict ``Monitor.on_compare`` returned for a kernel comparison row (None where NaN)."""
+
+    def v(x):
+        return None if x != x else x
+
+    return {
+        "time_us": ci[6], "system_id": ci[0], "diff_angle_deg": cf[29], "att_d2": v(cf[30]),
+        "bias_diff_dps": cf[31:34], "bias_diff_norm_dps": cf[34], "bias_d2": v(cf[35]),
+        "sigma_ratio": [v(x) for x in cf[36:42]], "ref_nis": v(cf[42]), "parity_dps": v(cf[43]),
+        "parity_chi2": v(cf[44]), "suspended": False, "flags": flags,
+    }
+
+
+
+def warm_up() -> None:
+    """Load (or compile) the compiled parts of the block path now — the stream scan, the kernel (on empty input:
+    no item runs), the record renderers and the recorder's packing (a throw-away file) — so that a live link does
+    not wait for them in the middle of a stream: numba loads a compiled function from its cache at its first call
+    (0.7 s for the kernel on the 2-core machine of docs/performance.md, longer than a UDP receive buffer lasts
+    at 20,000 datagrams/s). ``gse.cli.startup.prepare`` does this (and the rest) before any run."""
+    warm_up_parts()
+    warm_up_kernel()
+
+
+def warm_up_kernel() -> None:
+    """Load (or compile) ``run_kernel``, on empty input (no item runs)."""
+    from gse.station.monitor import Monitor
+    from gse.station.monitor_config import MonitorConfig
+
+    mon = Monitor(MonitorConfig())
+    i1, f1 = np.zeros(1, np.int64), np.zeros(1, np.float64)
+    i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
+    run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, f1, i1, f1, mon.state, mon.flag_state, mon.constants,
+               mon.gyro_window, np.zeros(1, rules.CHECKPOINT), i2, np.zeros(2, rules.HISTOGRAM_STATE), f1, f1, f2, f1, f1, f2, mon.nis_window, mon.link_window, i1, 0,
+               i1, i1, i1, i1, i2, f2, i2)
+
+
+def warm_up_parts() -> None:
+    """``warm_up`` without the kernel: the stream scan, the record renderers and the recorder's packing."""
+    import tempfile
+
+    from decoders import bulk_mavlink
+    from decoders.bulk_mavlink import scan_stream
+
+    from gse.recording.recorder import Recorder
+
+    bulk_mavlink.warm_up()
+    scan_stream(np.frombuffer(bytes(4), np.uint8), np.full(1, 4, np.int64))  # read-only, as received bytes are
+    BR.warm_up()
+    with tempfile.TemporaryDirectory() as d:
+        with Recorder(f"{d}/warm.mcap", transport="mavlink", threaded=False) as rec:
+            rec.write_parts(np.array([rec.channel_id(TOPICS[T_RAW])], np.uint16), np.ones(1, np.int64),
+                            np.ones(1, np.int64), [BR.literal_part([b"{}"])], np.zeros(1, np.int64),
+                            np.zeros(1, np.int64))

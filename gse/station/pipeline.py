@@ -1,0 +1,503 @@
+"""The one pipeline every source goes through: source → decoder → time ordering → reference MEKF → monitor →
+recorder.
+
+Live links, recorded files, MCAP logs and the simulated payload all arrive as ``Received`` items (raw unit +
+decoded samples) and are handled by ``Station.process``; nothing else feeds the reference or the monitor.
+
+- Every raw unit is recorded first (``/raw/*``), then its samples on their ``/payload/*`` topics, so the log keeps
+  what arrived even if the station cannot use it.
+- Samples are put in payload-time order per payload in a bounded reorder window (``reorder_window_s`` of payload
+  time). A sample older than what was already processed is *late*; a second copy of a sample is a *duplicate*;
+  both are counted and not processed (the reference cannot go back in time).
+- Each payload (``system_id``) has its own reference filter and monitor.
+- Memory is bounded: the reorder window, the metric histograms and the flag list, never the log's length.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from decoders.samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.source import Received
+from decoders.stats import LinkStats
+
+from gse.station import rules
+from gse.station.config import StationConfig
+from gse.station.monitor import Event, FlagRecord, Monitor
+from gse.station.reference import ReferenceFilter
+
+@dataclass(frozen=True, slots=True)
+class InvalidEstimate:
+    """An onboard estimate the decoder rejected for its values (NaN/inf, non-unit quaternion, negative variance):
+    put in payload-time order with the samples, so the monitor sees the payload's unusable output exactly when the
+    payload produced it, however the link was read."""
+
+    system_id: int
+    time_us: int
+    reason: str
+
+
+class LinkSnapshot(NamedTuple):
+    """The link counters right after one raw unit was decoded: what the monitor's link check sees for the samples
+    of that unit, so LINK_DEGRADED follows the data in payload-time order rather than how far the decoder has read
+    ahead (exact for datagram and frame links; within one read chunk for byte streams). A named tuple: one is made
+    per raw unit, and a tuple is made in a third of a frozen dataclass's time."""
+
+    frames_in: int
+    lost_packets: int
+    crc_failures: int
+    malformed: int
+
+
+#: Receive times (ns since the Unix epoch) from 2^63 on cannot be MCAP log times (u64, and int64 in numpy): a raw
+#: unit stamped outside [0, 2^63) — a corrupt file time stamp — is counted and recorded at the last good time.
+RX_TIME_LIMIT_NS = 1 << 63
+
+#: Rejection reasons that say the payload's values are bad (its time stamp is then still trusted).
+_VALUE_REASONS = frozenset({"non_finite", "quaternion_norm", "covariance_negative"})
+
+#: Processing order of samples stamped with the same payload time.
+_RANK = {GyroSample: 0, AcsAttitude: 1, OnboardEstimate: 2, InvalidEstimate: 2, PayloadStatus: 3}
+#: summary.json ``counts`` names per sample type.
+COUNT_NAMES = {GyroSample: "gyro", AcsAttitude: "acs_attitude", OnboardEstimate: "estimate",
+               PayloadStatus: "status", AcsStimulus: "stimulus", FilterReset: "reset"}
+
+
+class Histogram:
+    """Streaming max / RMS / percentiles of a non-negative quantity, in constant memory.
+
+    Log-spaced bins from ``lo`` to ``hi`` (200 per decade: percentiles to about 1.2 % relative); values below
+    ``lo`` fall in the first bin, above ``hi`` in the last. Max, mean square and count are exact.
+    """
+
+    def __init__(self, lo: float = 1e-9, hi: float = 1e6, per_decade: int = 200) -> None:
+        self.lo = lo
+        self.per_decade = per_decade
+        self.n_bins = int(math.ceil(math.log10(hi / lo) * per_decade)) + 1
+        self.counts = np.zeros(self.n_bins, dtype=np.int64)
+        self.totals = np.zeros(1, rules.HISTOGRAM_STATE)  # n, sum_sq, max
+
+    n = property(lambda self: int(self.totals[0]["n"]), doc="values added")
+    sum_sq = property(lambda self: float(self.totals[0]["sum_sq"]), doc="their sum of squares")
+    max = property(lambda self: float(self.totals[0]["max"]), doc="their largest magnitude")
+
+    def add(self, x: float) -> None:
+        """Add ``|x|`` (``rules.histogram_add``; a non-finite value is ignored)."""
+        rules.histogram_add(self.counts, self.totals, 0, float(x), self.lo, float(self.per_decade))
+
+    def merge(self, other: "Histogram") -> None:
+        """Add another histogram of the same bins."""
+        self.counts += other.counts
+        t, o = self.totals[0], other.totals[0]
+        t["n"] += o["n"]
+        t["sum_sq"] += o["sum_sq"]
+        t["max"] = max(t["max"], o["max"])
+
+    def percentile(self, p: float) -> float | None:
+        """The upper edge of the bin holding the p-th percentile (never above the exact max)."""
+        if self.n == 0:
+            return None
+        k = int(np.searchsorted(np.cumsum(self.counts), math.ceil(p / 100.0 * self.n)))
+        edge = self.lo * 10 ** (k / self.per_decade)
+        return min(edge, self.max)
+
+    def summary(self) -> dict:
+        if self.n == 0:
+            return {"max": None, "p95": None, "rms": None, "n": 0}
+        return {"max": self.max, "p95": self.percentile(95.0), "rms": math.sqrt(self.sum_sq / self.n), "n": self.n}
+
+
+class ReorderBuffer:
+    """Puts samples of one payload in payload-time order within ``window_us`` of payload time.
+
+    ``push`` returns the ``(sample, tag)`` pairs that can be released (in order); ``flush`` the rest. A sample older than the last
+    released one is ``late``; a repeat of one already seen (same type, time and counter) is a ``duplicate``.
+    """
+
+    def __init__(self, window_us: int) -> None:
+        self.window_us = window_us
+        self._heap: list = []
+        self._seq = 0
+        self._newest = -(1 << 62)
+        self.released_until = -(1 << 62)
+        self._seen: dict = {}  # key -> time_us, for duplicates, pruned behind the window
+        self.late = 0
+        self.duplicate = 0
+
+    @staticmethod
+    def _key(s):
+        return (type(s), s.time_us, getattr(s, "counter", None))
+
+    def push(self, s, tag) -> list:
+        self.add(s, tag)
+        return self.release()
+
+    def add(self, s, tag) -> None:
+        """Take a sample without releasing anything yet (``release`` after a whole raw unit). ``tag`` travels with
+        it (the station's: receive time and link snapshot)."""
+        t = s.time_us
+        if t < self.released_until:
+            self.late += 1
+            return
+        key = self._key(s)
+        if key in self._seen:
+            self.duplicate += 1
+            return
+        self._seen[key] = t
+        heapq.heappush(self._heap, (t, _RANK.get(type(s), 9), self._seq, s, tag))
+        self._seq += 1
+        if t > self._newest:
+            self._newest = t
+
+    def release(self) -> list:
+        """Samples older than the newest by more than the window, in order."""
+        return self._release(self._newest - self.window_us)
+
+    def flush(self) -> list:
+        return self._release(1 << 62)
+
+    def _release(self, until: int) -> list:
+        out = []
+        h = self._heap
+        while h and h[0][0] <= until:
+            t, _r, _q, s, lt = heapq.heappop(h)
+            self.released_until = t
+            out.append((s, lt))
+        if len(self._seen) > 4 * len(h) + 64:
+            floor = self.released_until
+            self._seen = {k: v for k, v in self._seen.items() if v >= floor}
+        return out
+
+
+@dataclass
+class PayloadChannel:
+    """Reference filter, monitor and statistics of one payload."""
+
+    system_id: int
+    reference: ReferenceFilter
+    monitor: Monitor
+    reorder: ReorderBuffer
+    diff_angle: Histogram = field(default_factory=Histogram)
+    bias_diff: Histogram = field(default_factory=Histogram)
+    gaps: Counter = field(default_factory=Counter)
+    first_time_us: int | None = None
+    last_time_us: int | None = None
+    next_link_us: int | None = None
+    last_metrics: dict | None = None
+    invalid_estimates: int = 0  # onboard estimates the decoder rejected for their values
+
+
+class Station:
+    """The station's core loop for one run. ``process`` each ``Received``; ``finish`` for the summary.
+
+    ``recorder`` may be None (no MCAP). ``link_stats`` is the source's LinkStats (read at each link check).
+    ``on_event`` is called with each monitor event (the live display uses it).
+    """
+
+    def __init__(self, config: StationConfig, recorder=None, link_stats: LinkStats | None = None,
+                 on_event=None) -> None:
+        self.config = config
+        self.recorder = recorder
+        self.link_stats = link_stats if link_stats is not None else LinkStats()
+        self.on_event = on_event
+        self.channels: dict[int, PayloadChannel] = {}
+        self.counts: Counter = Counter()
+        self.raw_units = 0
+        self.bad_receive_times = 0  # raw units whose receive time was out of range: the last good one used
+        self.events: list[dict] = []  # bounded by the number of flag changes, not by the log length
+        self._ref_settings = config.reference_settings()
+        self._window_us = int(config.station.reorder_window_s * 1e6)
+        self._link_period_us = int(config.station.link_stats_period_s * 1e6)
+        self.last_rx_ns = 0  # the last valid receive time (ns): the ground clock of the run
+        self.first_rx_ns = 0  # the first valid receive time (ns): with the last, the run's span on the ground clock
+        #: LINK_SILENT (ground clock): ns without a received raw unit that raise it; its raises (with the payload
+        #: last heard); whether it is raised
+        self.silence_ns = int(config.station.link_silence_s * 1e9)
+        self.silences: list[tuple[int, FlagRecord]] = []
+        self.silent = False  # LINK_SILENT is raised
+        self._last_sid: int | None = None
+        #: receive times are a recording's (its gaps are silences) rather than a live link's read times (a gap
+        #: there may be the station busy with units that were queued: only ``quiet`` says the link was silent)
+        self.recorded = True
+
+    # ------------------------------------------------------------------ the ground clock
+    def quiet(self, now_ns: int) -> None:
+        """Nothing arrived on a live link up to ``now_ns`` (host clock): raises LINK_SILENT once the silence
+        has lasted ``link_silence_s``. A recording's silences are found from its receive times (``process``)."""
+        last = self.last_rx_ns
+        if not self.silent and last and now_ns - last > self.silence_ns:
+            self._silence_raise()
+
+    def _heard(self, rx: int) -> None:
+        """A raw unit received at ``rx`` (ns), before ``last_rx_ns`` moves to it: ends a silence, or finds one in
+        a recording's receive times."""
+        last = self.last_rx_ns
+        if not self.silent and self.recorded and last and rx - last > self.silence_ns:
+            self._silence_raise()
+        if self.silent:
+            self.silent = False
+            silent_s = (rx - last) * 1e-9
+            sid, f = self.silences[-1]
+            f.cleared_s = f.raised_s + silent_s  # payload time does not run while nothing is heard: ground time
+            f.clear_evidence = {"silent_s": round(silent_s, 3), "resumed_rx_unix_s": round(rx * 1e-9, 3)}
+            self._emit(None, [Event(self._silence_time_us(), "LINK_SILENT", "clear",
+                                    f"link heard again after {silent_s:.1f} s of silence (ground clock)",
+                                    f.clear_evidence, sid)], rx)
+
+    def _silence_time_us(self) -> int:
+        """Payload time of the last sample processed of the payload last heard (0 before any)."""
+        ch = self.channels.get(self._last_sid)
+        return 0 if ch is None or ch.last_time_us is None else ch.last_time_us
+
+    def _silence_raise(self) -> None:
+        last = self.last_rx_ns
+        thr_s = self.silence_ns * 1e-9
+        t_us = self._silence_time_us()
+        sid = 0 if self._last_sid is None else self._last_sid
+        ev = {"threshold_s": thr_s, "last_rx_unix_s": round(last * 1e-9, 3)}
+        self.silent = True
+        self.silences.append((sid, FlagRecord("LINK_SILENT", t_us * 1e-6, None, ev)))
+        self._emit(None, [Event(t_us, "LINK_SILENT", "raise", f"nothing received for {thr_s:g} s (ground clock)",
+                                ev, sid)], last + self.silence_ns)
+
+    # ------------------------------------------------------------------ input
+    def process(self, item: Received) -> None:
+        """Record one raw unit and its samples, and run what is ready through reference and monitor."""
+        rec = self.recorder
+        self.raw_units += 1
+        rx = item.rx_time_ns
+        log_at = None  # the raw unit's log time if not its own receive time
+        if not 0 <= rx < RX_TIME_LIMIT_NS:  # a file's time stamp that is no time (MCAP times are u64 ns)
+            self.bad_receive_times += 1
+            rx = log_at = self.last_rx_ns
+        elif rx:
+            if self.silent or (self.recorded and self.last_rx_ns and rx - self.last_rx_ns > self.silence_ns):
+                self._heard(rx)
+            if not self.first_rx_ns:
+                self.first_rx_ns = rx
+            self.last_rx_ns = rx
+        else:
+            rx = self.last_rx_ns
+        if rec is not None and item.raw:
+            rec.raw(item, log_at)
+        st = self.link_stats
+        tag = (rx, LinkSnapshot(st.frames_in, st.lost_packets, st.crc_failures, st.malformed))
+        samples = item.samples
+        log = st.rejected_log
+        if len(samples) == 1 and not log:  # the common case: one sample per raw unit, nothing rejected
+            s = samples[0]
+            cls = type(s)
+            self.counts[COUNT_NAMES.get(cls, cls.__name__)] += 1
+            if rec is not None:
+                rec.sample(s, rx)
+            if cls in _RANK:
+                self._last_sid = s.system_id
+                ch = self.channels.get(s.system_id) or self._channel(s.system_id)
+                ch.reorder.add(s, tag)
+                for sample, lt in ch.reorder.release():
+                    self._handle(ch, sample, lt)
+            return
+        touched: dict[int, PayloadChannel] = {}  # insertion-ordered: deterministic across payloads
+        for s in samples:
+            self.counts[COUNT_NAMES.get(type(s), type(s).__name__)] += 1
+            if rec is not None:
+                rec.sample(s, rx)
+            if type(s) in _RANK:
+                self._last_sid = s.system_id
+                ch = self._channel(s.system_id)
+                ch.reorder.add(s, tag)
+                touched[s.system_id] = ch
+        while log:
+            name, sid, t_us, reason = log.popleft()
+            if name == "OnboardEstimate" and reason in _VALUE_REASONS and isinstance(t_us, int):
+                ch = self._channel(sid)
+                ch.reorder.add(InvalidEstimate(sid, t_us, reason), tag)
+                touched[sid] = ch
+        # Release once per raw unit, so everything one unit carried is ordered together however the link was read.
+        for ch in touched.values():
+            for sample, lt in ch.reorder.release():
+                self._handle(ch, sample, lt)
+
+    def _channel(self, system_id: int) -> PayloadChannel:
+        ch = self.channels.get(system_id)
+        if ch is None:
+            ref = ReferenceFilter(self._ref_settings)
+            ch = PayloadChannel(
+                system_id=system_id,
+                reference=ref,
+                monitor=Monitor(self.config.monitor, system_id=system_id, geometry=self._ref_settings.geometry,
+                                reference=ref),  # its bias history is isolation evidence (Monitor.isolate_bias)
+                reorder=ReorderBuffer(self._window_us),
+            )
+            self.channels[system_id] = ch
+        return ch
+
+    # ------------------------------------------------------------------ per sample, in payload-time order
+    def _handle(self, ch: PayloadChannel, s, tag) -> None:
+        log_time_ns, link = tag
+        mon = ch.monitor
+        ref = ch.reference
+        events: list[Event] = []
+        t = s.time_us
+        cls = type(s)
+        if cls is GyroSample:
+            gap = ref.on_gyro(s)
+            if gap is not None:
+                ch.gaps["gyro"] += gap.count
+                events += mon.on_input_gap(gap.time_us, gap.what, gap.count)
+            events += mon.on_gyro(s)
+        elif cls is AcsAttitude:
+            nis, accepted, gap = ref.on_acs(s)
+            if gap is not None:
+                ch.gaps["acs"] += gap.count
+                events += mon.on_input_gap(gap.time_us, gap.what, gap.count)
+            if nis is not None:
+                events += mon.on_reference_update(t, nis, accepted)
+            events += mon.on_acs(s)
+        elif cls is OnboardEstimate:
+            if ref.initialised:
+                ref.propagate_to(t)
+                q, b, P = ref.state_views()  # read at once by on_compare, before the filter moves on
+                metrics, ev = mon.on_compare(s, q, b, P)
+                events += ev
+                ch.last_metrics = metrics
+                if not metrics.get("suspended"):
+                    ch.diff_angle.add(metrics["diff_angle_deg"])
+                    ch.bias_diff.add(metrics["bias_diff_norm_dps"])
+                if self.recorder is not None:
+                    self.recorder.reference(ref.as_dict(ch.system_id), log_time_ns)
+                    self.recorder.metrics(metrics, log_time_ns)
+        elif cls is InvalidEstimate:
+            ch.invalid_estimates += 1
+            events += mon.on_invalid_estimates(t, 1, {s.reason: 1})
+        # PayloadStatus: counted and recorded only.
+        if ch.last_time_us is None or t > ch.last_time_us:
+            if ch.last_time_us is None:
+                ch.first_time_us = t
+            ch.last_time_us = t
+        events += mon.on_time(t)
+        if ch.next_link_us is None:
+            ch.next_link_us = t + self._link_period_us
+        elif t >= ch.next_link_us:
+            ch.next_link_us = t + self._link_period_us
+            events += mon.on_link(t, link)
+            if self.recorder is not None:
+                d = self.link_stats.as_dict()
+                d["time_us"] = t
+                d["system_id"] = ch.system_id
+                self.recorder.link_stats(d, log_time_ns)
+        if events:
+            self._emit(ch, events, log_time_ns)
+
+    def _emit(self, ch: PayloadChannel, events: list[Event], log_time_ns: int) -> None:
+        for e in events:
+            if ch is not None and e.flag == "GYRO_FAULT" and e.kind == "clear":
+                ch.reference.exclude_gyro(None)  # the fault is gone: all four again
+            elif ch is not None and e.flag == "GYRO_FAULT" and e.kind == "raise":
+                g = e.evidence.get("gyro") if isinstance(e.evidence, dict) else None
+                if isinstance(g, int) and 0 <= g < 4:
+                    # from the change time the isolation found, as if it had been excluded then
+                    mon = ch.monitor
+                    change = e.evidence.get("change_s")
+                    done = None if change is None else ch.reference.rewind_without(
+                        g, int(round(change * 1e6)), mon.gyro_window, int(mon.state[0]["gyro_n"]))
+                    if done is None:
+                        ch.reference.exclude_gyro(g)
+                    e.evidence["reference_rewind"] = done
+            d = e.as_dict()
+            self.events.append(d)
+            if self.recorder is not None:
+                self.recorder.event(d, log_time_ns)
+            if self.on_event is not None:
+                self.on_event(d)
+
+    # ------------------------------------------------------------------ end of run
+    def finish(self) -> dict:
+        """Flush the reorder windows, close the monitors, and return the summary (without outputs)."""
+        for ch in self.channels.values():
+            for sample, tag in ch.reorder.flush():
+                self._handle(ch, sample, tag)
+            if ch.last_time_us is not None:
+                events = ch.monitor.on_link(ch.last_time_us, self.link_stats)
+                events += ch.monitor.finish(ch.last_time_us)
+                if events:
+                    self._emit(ch, events, self.last_rx_ns)
+        return self.summary()
+
+    def verdict(self) -> str:
+        return "fail" if any(ch.monitor.verdict() == "fail" for ch in self.channels.values()) else "pass"
+
+    def summary(self) -> dict:
+        st = self.link_stats.as_dict()
+        late = sum(ch.reorder.late for ch in self.channels.values())
+        dup = sum(ch.reorder.duplicate for ch in self.channels.values())
+        da, bd = Histogram(), Histogram()
+        payloads = {}
+        flags = []
+        for sid in sorted(self.channels):
+            ch = self.channels[sid]
+            da.merge(ch.diff_angle)
+            bd.merge(ch.bias_diff)
+            ch_flags = [
+                {"name": f.name, "raised_s": f.raised_s, "cleared_s": f.cleared_s, "evidence": f.evidence,
+                 "system_id": sid}
+                for f in ch.monitor.flags
+            ]
+            flags += ch_flags
+            ref = ch.reference
+            payloads[str(sid)] = {
+                "verdict": ch.monitor.verdict(),
+                "flags": ch_flags,
+                "metrics": {"diff_angle_deg": ch.diff_angle.summary(), "bias_diff_dps": ch.bias_diff.summary()},
+                "reference": {
+                    "initialised": ref.initialised,
+                    "gyro_used": ref.gyro_used,
+                    "acs_used": ref.acs_used,
+                    "acs_rejected": int(ref.filter.rejected[0]) if ref.initialised else 0,
+                    "excluded_gyro": ref.excluded_gyro,
+                    "saturated_samples": ref.saturated_samples,
+                    "rate_unobservable_samples": ref.unobservable_samples,
+                    "gaps": dict(sorted(ch.gaps.items())),
+                },
+                "time_s": None if ch.first_time_us is None else [ch.first_time_us * 1e-6, ch.last_time_us * 1e-6],
+                "late": ch.reorder.late,
+                "duplicate": ch.reorder.duplicate,
+                "invalid_estimates": ch.invalid_estimates,
+                # the parity residual's tracked offset (v·b of the four sensor biases) at the end: gse campaign's trend
+                "parity_offset_dps": ch.monitor.summary()["parity_offset_dps"],
+            }
+        flags += [{"name": f.name, "raised_s": f.raised_s, "cleared_s": f.cleared_s, "evidence": f.evidence,
+                   "system_id": sid} for sid, f in self.silences]
+        flags.sort(key=lambda f: (f["raised_s"], f["name"], f["system_id"]))
+        counts = dict(sorted(self.counts.items()))
+        return {
+            "verdict": self.verdict(),
+            "counts": counts,
+            "raw_units": self.raw_units,
+            "ordering": {"late": late, "duplicate": dup, "bad_receive_times": self.bad_receive_times},
+            "link": {
+                "crc_failures": st["crc_failures"],
+                "bytes_skipped": st["bytes_skipped"],
+                "lost_packets": st["lost_packets"],
+                "rejected": st["rejected"],
+                "unknown_ids": st["unknown_ids"],
+                "malformed": st["malformed"],
+                "signing": st["signing"],
+                "bytes_in": st["bytes_in"],
+                "frames_in": st["frames_in"],
+                "lost_by_stream": st["lost_by_stream"],
+                "dropped": st["dropped"],
+            },
+            "flags": flags,
+            "metrics": {"diff_angle_deg": da.summary(), "bias_diff_dps": bd.summary()},
+            "payloads": payloads,
+            "thresholds": self.config.monitor.as_dict(),
+            "fail_on": list(self.config.monitor.fail_on),
+            "config": self.config.as_dict(),
+        }
