@@ -43,7 +43,7 @@ def base_dir() -> Path:
     given = os.environ.get(ENV)
     if given:
         path = Path(given)
-        return path.parent if path.name == source_key() else path  # inherited from a parent gse process
+        return path.parent if path.name.startswith("src-") else path  # inherited from a parent gse process
     import platformdirs
 
     return Path(platformdirs.user_cache_dir("gse", appauthor=False)) / "numba"

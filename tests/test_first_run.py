@@ -7,6 +7,7 @@ eight runs of the warm install three at a time).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -59,8 +60,15 @@ def test_readme_main_job_on_a_fresh_install_then_editable(install_venv, tmp_path
     assert r.returncode == 0, r.stderr[-3000:]
     site = _site_packages(v)
     assert (site / "gse" / "__init__.py").is_file()  # installed, not the source tree
-    r = _run([str(v / "bin" / "gse"), "replay", "--out", "out/demo", "--force"], env, work)
+    # from the source tree's root, as the README runs it: every process of the cold start (prepare() compiles in
+    # a child too) must use the installed package, not the source tree a ``python -c`` finds in its directory
+    r = _run([str(v / "bin" / "gse"), "replay", "--out", str(work / "out/demo"), "--force"], env, clone)
     assert r.returncode == 0, (r.stdout[-3000:], r.stderr[-3000:])
+    cache = next((tmp_path / "empty-cache").glob("src-*"))
+    assert not list(cache.glob("src-*")), "a process of the cold start computed another source key"
+    tree_dirs = {f"{d.name}_{hashlib.sha1(str(d).encode()).hexdigest()}" for d in clone.rglob("*")
+                 if d.is_dir() and d.name != "__pycache__"}  # numba's name for a source directory's entries
+    assert not tree_dirs & {d.name for d in cache.iterdir()}, "cache entries compiled from the source tree"
     assert "expectation matched" in r.stdout
     summary = json.loads((work / "out/demo/summary.json").read_text())
     assert summary["verdict"] == "pass" and summary["verdict_reasons"] == []

@@ -155,9 +155,15 @@ def _child() -> None:
 
 
 def _compile_in_child() -> subprocess.Popen | None:
-    """Start a child process that compiles the block kernel into the cache (None if it cannot start)."""
+    """Start a child process that compiles the block kernel into the cache (None if it cannot start). The child
+    imports the gse this process runs: from the working directory ``python -c`` would find the source tree of a
+    checkout first, whose files (and so cache entries) are not the installed package's."""
+    import gse
+
+    top = str(Path(gse.__file__).resolve().parents[1])
+    code = f"import sys; sys.path.insert(0, {top!r}); from gse.cli.startup import _child; _child()"
     try:
-        return subprocess.Popen([sys.executable, "-c", "from gse.cli.startup import _child; _child()"],
+        return subprocess.Popen([sys.executable, "-c", code],
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 env=dict(os.environ))
     except OSError:
