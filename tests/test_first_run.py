@@ -69,6 +69,9 @@ def test_readme_main_job_on_a_fresh_install_then_editable(install_venv, tmp_path
     tree_dirs = {f"{d.name}_{hashlib.sha1(str(d).encode()).hexdigest()}" for d in clone.rglob("*")
                  if d.is_dir() and d.name != "__pycache__"}  # numba's name for a source directory's entries
     assert not tree_dirs & {d.name for d in cache.iterdir()}, "cache entries compiled from the source tree"
+    site_dirs = {f"{d.name}_{hashlib.sha1(str(d).encode()).hexdigest()}" for pkg in ("gse", "decoders")
+                 for d in [site / pkg, *(site / pkg).rglob("*")] if d.is_dir() and d.name != "__pycache__"}
+    assert site_dirs & {d.name for d in cache.iterdir()}, "the naming above no longer finds the installed entries"
     assert "expectation matched" in r.stdout
     summary = json.loads((work / "out/demo/summary.json").read_text())
     assert summary["verdict"] == "pass" and summary["verdict_reasons"] == []

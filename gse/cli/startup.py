@@ -161,7 +161,10 @@ def _compile_in_child() -> subprocess.Popen | None:
     import gse
 
     top = str(Path(gse.__file__).resolve().parents[1])
-    code = f"import sys; sys.path.insert(0, {top!r}); from gse.cli.startup import _child; _child()"
+    # where the parent's gse is already on the path (an installed package) drop only the working directory, so
+    # site-packages never moves ahead of the standard library; else (a checkout on no path) put it first
+    code = (f"import sys; t = {top!r}; sys.path[:] = [p for p in sys.path if p != ''] if t in sys.path "
+            "else [t] + sys.path; from gse.cli.startup import _child; _child()")
     try:
         return subprocess.Popen([sys.executable, "-c", code],
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
