@@ -206,7 +206,7 @@ def test_reference_and_metrics_templates_follow_their_producers(tmp_path):
     dicts.append(rf.as_dict(3))
     assert dicts[0]["nis"] is None and isinstance(dicts[1]["nis"], float)
     mon = Monitor(MonitorConfig(settle_at_start=False))
-    q, b, P = rf.state()
+    q, b, P = rf.estimate()
     metrics = []
     for k in range(3):
         est = OnboardEstimate(1, 101_000 + k, (0.0, 0.001, 0.001, 1.0), (1e-5, 0.0, -2e-5),

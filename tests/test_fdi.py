@@ -199,8 +199,8 @@ def _static_run(ref, n, seed, b_s, fault=None, sigma=3.0 * DEG, monitor=None, wa
     R = (0.02 ** 2,)
     cov = (R[0], 0.0, 0.0, R[0], 0.0, R[0])
     t0 = 0 if ref.time_us is None else ref.time_us + DT_US
-    k0 = 0 if ref._last_gyro_counter is None else ref._last_gyro_counter + 1
-    a0 = 0 if ref._last_acs_counter is None else ref._last_acs_counter + 1
+    k0 = 0 if ref.last_gyro_counter is None else ref.last_gyro_counter + 1
+    a0 = 0 if ref.last_acs_counter is None else ref.last_acs_counter + 1
     for k in range(n):
         t = t0 + k * DT_US
         if k % 10 == 0:
@@ -238,7 +238,7 @@ def test_rewind_carries_the_bias_estimate_to_the_three_gyro_one():
     assert done["parity_at_start_dps"] == pytest.approx(float(v @ b_s) / DEG, abs=4 * done["parity_sigma_dps"])
     b3 = np.linalg.solve(W[[0, 2, 3]], b_s[[0, 2, 3]])
     h = W[1]
-    _, b, P = ref.state()
+    _, b, P = ref.estimate()
     sig = math.sqrt(float(h @ P[3:, 3:] @ h))
     assert abs(float(h @ (b - b3))) < 4 * sig
     assert abs(1.5 * float(v @ b_s)) > 8 * sig  # without the correction it would be far outside
@@ -246,7 +246,7 @@ def test_rewind_carries_the_bias_estimate_to_the_three_gyro_one():
     _static_run(ref, 300, 42, b_s, monitor=m)
     ref.exclude_gyro(None)
     assert ref.rejoins and ref.rejoins[-1]["parity_fit_samples"] == 200
-    _, b, P = ref.state()
+    _, b, P = ref.estimate()
     assert abs(float(h @ (b - ref.geometry.pinv @ b_s))) < 4 * math.sqrt(float(h @ P[3:, 3:] @ h))
 
 
@@ -321,7 +321,7 @@ def test_the_three_gyro_reference_is_consistent_along_the_left_out_axis():
         def on_acs(a, ref=ref, orig=orig):
             if ref.time_us is not None and a.time_us > 60_000_000:
                 ref.propagate_to(a.time_us)
-                q, _, P = ref.state()
+                q, _, P = ref.estimate()
                 e = 2.0 * q[:3] * (1.0 if q[3] >= 0 else -1.0)
                 r.append(float(e @ h) ** 2 / float(h @ P[:3, :3] @ h))
             return orig(a)

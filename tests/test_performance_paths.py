@@ -169,7 +169,7 @@ def _strip_volatile(d):
     if isinstance(d, dict):
         return {k: _strip_volatile(v) for k, v in d.items()
                 if k not in ("outputs", "wall_time_s", "started", "finished", "elapsed_s", "wall_clock", "source",
-                             "processing_s", "rate_msgs_s", "block_path")}
+                             "processing_s", "rate_msgs_s", "block_path", "startup")}
     if isinstance(d, list):
         return [_strip_volatile(v) for v in d]
     return d
@@ -190,12 +190,14 @@ def _close(a, b, path=""):
         assert a == b, path
 
 
-def test_station_summary_same_with_kernel_and_numpy_reference(tmp_path, monkeypatch):
-    """`gse analyze` of one log: the reference on the kernel gives the summary of the numpy Mekf reference."""
+def test_station_summary_same_with_compiled_and_numpy_reference(tmp_path, monkeypatch):
+    """`gse analyze` of one log with gaps in both streams: the station on the compiled reference rules (block path)
+    gives the summary of the per-item station on the numpy oracle of those rules (tests/reference_oracle.py)."""
     import json
 
-    from gse.station import reference
     from gse.cli.commands import main as gse_main
+    from gse.station import block_station, pipeline
+    from reference_oracle import NumpyReference
     from replay.payload import simulate
     from replay.recordings import write_tlog
     from replay.scenario import load_scenario
@@ -204,11 +206,16 @@ def test_station_summary_same_with_kernel_and_numpy_reference(tmp_path, monkeypa
     samples = list(simulate(dataclasses.replace(load_scenario("static"), duration_s=40.0)))
     write_tlog(log, [x for i, x in enumerate(samples) if i % 37 != 5])  # with gaps in both streams
     outs = []
-    for name, cls in (("kernel", reference.KernelMekf), ("numpy", Mekf)):
-        monkeypatch.setattr(reference, "KernelMekf", cls)
+    for name in ("compiled", "numpy"):
+        if name == "numpy":
+            monkeypatch.setattr(pipeline, "ReferenceFilter", NumpyReference)
+            monkeypatch.setattr(block_station.BlockRunner, "_import", lambda self, blk: None)
         out = tmp_path / name
         gse_main(["analyze", str(log), "--out", str(out), "--quiet", "--no-report"])
-        outs.append(_strip_volatile(json.loads((out / "summary.json").read_text())))
+        summary = json.loads((out / "summary.json").read_text())
+        outs.append(_strip_volatile(summary))
+        assert (summary["block_path"]["kernel_items"] > 0) == (name == "compiled")
+    assert outs[0]["payloads"]["1"]["reference"]["gaps"]  # the gap rule was exercised
     _close(outs[0], outs[1])
 
 
@@ -312,35 +319,72 @@ def test_compiled_comparison_equals_its_python_code_bit_for_bit():
     assert flags.min() == 0.0 and flags.max() == 1.0  # the edge cases were really exercised
 
 
-def test_reference_gyro_step_in_one_kernel_call_equals_the_general_path():
-    """``ReferenceFilter.on_gyro``'s one-call path (propagate, then the next held rate W⁺ r, in the kernel) gives the
-    state of its general path (propagate_to, then Geometry's W⁺ by numpy) over a long run with turning rates."""
+def test_reference_rules_follow_the_documented_feeding_on_the_numpy_mekf():
+    """``ReferenceFilter``'s compiled rules (``reference.on_gyro`` / ``on_acs``) against an oracle written from the
+    module's documented rules on the readable numpy ``Mekf``: start at the first ACS attitude with
+    ``P = diag(R, σ_b0²)``; each gyro sample propagates with the rate held so far, then holds ``W⁺s`` (``W₋ᵢ⁻¹s₋ᵢ`` and
+    the 3-gyro noise for a saturated gyro i, the previous rate for two); a counter gap of m widens the attitude
+    covariance by ``σ_v²Δt(m+1)m``; ACS updates at their times through the NIS gate. A long run with turning rates,
+    gaps, saturated samples and a rejected ACS attitude."""
     import math
 
     from decoders.samples import AcsAttitude, GyroSample
-    from gse.estimation import kernel
+    from gse.estimation.mekf import Mekf
     from gse.station.config import StationConfig
-    from gse.station.reference import ReferenceFilter
+    from gse.station.reference import ReferenceFilter, three_gyro_noise
 
+    st = StationConfig().reference_settings()
+    geo = st.geometry
     cov = (1e-6, 0.0, 0.0, 1e-6, 0.0, 1e-6)
-    refs = [ReferenceFilter(StationConfig().reference_settings()) for _ in range(2)]
-    for r in refs:
-        r.on_acs(AcsAttitude(1, 0, 0, (0.0, 0.0, 0.0, 1.0), cov, 0))
-
-    class General(kernel.KernelMekf):  # not the class the one-call path is for
-        pass
-
-    refs[1].filter.__class__ = General
+    R = np.eye(3) * 1e-6
+    ref = ReferenceFilter(st)
     rng = np.random.default_rng(3)
+    q0 = (0.0, 0.0, 0.0, 1.0)
+    assert ref.on_acs(AcsAttitude(1, 0, 0, q0, cov, 0)) == (None, True, None)
+    P0 = np.zeros((6, 6))
+    P0[:3, :3] = R
+    P0[3:, 3:] = np.eye(3) * np.asarray(st.initial_bias_sigma) ** 2
+    m = Mekf(np.array(q0), np.zeros(3), P0, st.sigma_v, st.sigma_u, nis_gate=st.nis_gate,
+             max_step_s=1.5 / st.gyro_rate_hz)
+    gq3 = three_gyro_noise(st)
+    u, t, counter, acs_counter, gaps, sat_seen, unobs = np.zeros(3), 0, 0, 0, 0, 0, 0
+    dt = 1.0 / st.gyro_rate_hz
     for k in range(1, 2001):
-        rates = tuple((0.1 * math.sin(k / 50.0) + rng.normal(scale=1e-3, size=4)).tolist())
-        g = GyroSample(1, 100_000 * k, k, rates, 0, 20.0)
-        assert refs[0].on_gyro(g) is None and refs[1].on_gyro(g) is None
-        if k % 10 == 0:  # the ACS at 1 Hz, so P stays at its working size
-            for r in refs:
-                r.on_acs(AcsAttitude(1, 100_000 * k + 50_000, k // 10, tuple(r.filter.q[0].tolist()), cov, 0))
-    a, b = refs[0].filter, refs[1].filter
-    assert refs[0].gyro_used == refs[1].gyro_used == 2000 and refs[0].time_us == refs[1].time_us
-    assert np.abs(a.q - b.q).max() <= 1e-14 and np.abs(a.P - b.P).max() <= 1e-12 * np.abs(b.P).max()
-    assert np.allclose(refs[0].held_rate, refs[1].held_rate, rtol=0, atol=1e-16)
-    assert not np.array_equal(a.q[0], [0.0, 0.0, 0.0, 1.0])  # it really turned
+        step = 4 if k % 397 == 0 else 1  # now and then 3 samples lost
+        counter += step
+        t_new = t + step * 100_000
+        m.propagate(u, (t_new - t) * 1e-6)
+        t = t_new
+        if step > 1:
+            miss = step - 1
+            m.P[0, [0, 1, 2], [0, 1, 2]] += np.asarray(st.sigma_v) ** 2 * dt * (miss + 1) * miss
+            gaps += 1
+        rates = 0.1 * math.sin(k / 50.0) + rng.normal(scale=1e-3, size=4)
+        status = 0x04 if k % 211 == 0 else 0x03 if k % 503 == 0 else 0
+        gap = ref.on_gyro(GyroSample(1, t, counter, tuple(rates.tolist()), status, 20.0))
+        assert (gap is not None) == (step > 1) and (gap is None or gap.count == step - 1)
+        if status == 0:
+            u = geo.pinv @ rates
+            m.set_process_noise(None)
+        elif status == 0x04:
+            u = geo.body_rate(rates, exclude=2)
+            m.set_process_noise(gq3[2])
+            sat_seen += 1
+        else:
+            unobs += 1  # two gyros at full scale: the previous rate (and noise) held
+        if k % 10 == 5:  # the ACS at 1 Hz, mid-way between gyro samples; one far off (rejected by the gate)
+            acs_counter += 1
+            qm = m.q[0].copy() if k != 1005 else np.array([0.0, 0.6, 0.0, 0.8])
+            t_a = t + 50_000
+            m.propagate(u, 0.05)
+            t = t_a
+            nis, acc, g = ref.on_acs(AcsAttitude(1, t_a, acs_counter, tuple(qm.tolist()), cov, 0))
+            nis_o = float(m.update(qm, R)[0])
+            assert g is None and nis == pytest.approx(nis_o, rel=1e-9, abs=1e-12) and acc == (nis_o <= st.nis_gate)
+    assert ref.gyro_used == 2000 and ref.time_us == t and ref.saturated_samples == sat_seen + unobs
+    assert ref.unobservable_samples == unobs and ref.rejected == int(m.rejected[0]) == 1
+    assert ref.updates == int(m.updates[0]) and gaps == 5
+    q, b, P = ref.estimate()
+    assert np.abs(q - m.q[0]).max() <= 1e-12 and np.abs(b - m.b[0]).max() <= 1e-12
+    assert np.abs(P - m.P[0]).max() <= 1e-9 * np.abs(m.P[0]).max()
+    assert not np.allclose(q, q0)  # it really turned

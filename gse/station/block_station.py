@@ -30,7 +30,7 @@ from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstim
 from decoders.validate import time_step, value_reason
 
 from gse.recording import block_record as BR
-from gse.estimation import kernel as K
+from gse.station import reference as REF
 from gse.station import rules
 from gse.station.monitor_config import FLAG_NAMES
 from gse.station.pipeline import RX_TIME_LIMIT_NS, LinkSnapshot
@@ -47,19 +47,16 @@ TOPICS = ("/raw/mavlink", "/payload/gyro", "/payload/acs_attitude", "/payload/ac
           "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
           "/monitor/metrics", "/link/stats")
 
-# The station's and the reference's state in the kernel: integers ``si``, floats ``sf`` (indices). The monitor's
-# state is the monitor's own (``gse.station.rules`` records, passed as they are).
-(I_TIME, I_HAS_GC, I_GC, I_HAS_AC, I_AC, I_GUSED, I_AUSED, I_UPD, I_REJ, I_HAS_LNIS_R, I_LACC,
- I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
- I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(32)
-NSI = 32
-(S_NISF, S_LNIS_R) = range(2)
-NSF = 2
-# Constants ``ci`` / ``cf`` of the station, the validator and the reference (each set by ``_import``).
+# The station's state in the kernel: integers ``si`` (indices). The reference's and the monitor's state are their
+# own (``REFERENCE_STATE`` and the ``gse.station.rules`` records, passed as they are).
+(I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
+ I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(21)
+NSI = 21
+# Constants ``ci`` / ``cf`` of the station and the validator (each set by ``_import``).
 (C_SID, C_LINK_PER, C_WINDOW) = range(3)
 NCI = 3
-(D_GATE, D_MAXSTEP, D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(8)
-NCF = 8
+(D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(6)
+NCF = 6
 
 HEAP_CAP = 1 << 14
 #: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again.
@@ -67,19 +64,7 @@ RETRY = 32
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
-        6: "late", 7: "gyro gap", 8: "gyro not ahead", 9: "ACS gap", 10: "flag transition", 11: "link window",
-        12: "reorder heap full", 13: "saturated gyro"}
-
-
-@njit(cache=True)
-def _counter_gap(si, has, cnt, bits):
-    """``reference._gap`` for the counter kept at ``si[has]`` (flag) / ``si[has + 1]`` (value): True when samples
-    are missing between the last value and ``cnt`` (a ``bits``-wide wrapping counter; a step back is no gap).
-    Records ``cnt``."""
-    gap = si[has] != 0 and rules.missing_between(si[has + 1], cnt, bits) > 0
-    si[has] = 1
-    si[has + 1] = cnt
-    return gap
+        6: "late", 7: "gyro gap", 9: "ACS gap", 10: "flag transition", 11: "link window", 12: "reorder heap full"}
 
 
 @njit(cache=True)
@@ -128,7 +113,7 @@ def _heap_pop(heap, n, rt, rr, rs):
 
 @njit(cache=True)
 def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
-               si, sf, ci, cf, ms, fl, mc, gw, cp, hc, hs, q, b, P, u, qdiag, pinv, nisw, linkq, heap, nheap,
+               si, ci, cf, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq, heap, nheap,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
     """Items ``k0..k1-1`` of a block (rows ``nc + k`` of the row table; rows ``0..nc-1`` are the carried, not yet
     released samples, already in ``heap``). Returns ``(code, k, n_out, n_cmp, n_link, nheap)``: code 0 when
@@ -136,7 +121,7 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
     m = 0
     ncmp = 0
     nlk = 0
-    u_next = np.empty(3)
+    rst = ref[0]
     qm = np.empty(4)
     R = np.empty((3, 3))
     cmp_out = np.empty(25)
@@ -217,55 +202,25 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
             hk = rr[h]
             log_ns = rlink[h, 4]
             if hk == 0:  # gyro: ReferenceFilter.on_gyro, Monitor.on_gyro
-                if ri[h, 2] & rules.SATURATED:  # the reference leaves a saturated gyro out: ReferenceFilter
-                    return 13, k, m, ncmp, nlk, nheap
-                if _counter_gap(si, I_HAS_GC, ri[h, 1], 32):
-                    return 7, k, m, ncmp, nlk, nheap
-                if not th > si[I_TIME]:
-                    return 8, k, m, ncmp, nlk, nheap
-                K.propagate_hold(q, b, P, u, (th - si[I_TIME]) * 1e-6, qdiag, cf[D_MAXSTEP], pinv,
-                                 rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], u_next)
-                u[0], u[1], u[2] = u_next[0], u_next[1], u_next[2]
-                si[I_TIME] = th
-                si[I_GUSED] += 1
+                if REF.on_gyro(ref, rmd, q, b, P, recent, th, ri[h, 1], rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3],
+                               ri[h, 2]) > 0:
+                    return 7, k, m, ncmp, nlk, nheap  # the monitor suspends the comparison: Station._handle
                 rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], ri[h, 2])
                 if rg != 0 or rsat != 0:
                     return 10, k, m, ncmp, nlk, nheap
             elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
-                if _counter_gap(si, I_HAS_AC, ri[h, 2], 16):
-                    return 9, k, m, ncmp, nlk, nheap
                 R[0, 0], R[0, 1], R[0, 2] = rf[h, 4], rf[h, 5], rf[h, 6]
                 R[1, 0], R[1, 1], R[1, 2] = rf[h, 5], rf[h, 7], rf[h, 8]
                 R[2, 0], R[2, 1], R[2, 2] = rf[h, 6], rf[h, 8], rf[h, 9]
                 qm[0], qm[1], qm[2], qm[3] = rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3]
-                if th > si[I_TIME]:
-                    dtp = (th - si[I_TIME]) * 1e-6
-                    if dtp > 0.0:
-                        K.propagate(q, b, P, u, dtp, qdiag, cf[D_MAXSTEP])
-                    si[I_TIME] = th
-                rules.checkpoint(cp, si[I_AUSED] % cp.shape[0], th, q, b, P, u, qm, R)
-                nis, code = K.update(q, b, P, qm, R, cf[D_GATE], True)
-                if code == 1:
-                    si[I_UPD] += 1
-                elif code == 2:
-                    si[I_REJ] += 1
-                if code == 0:
-                    nis = np.nan
-                sf[S_NISF] = nis
-                accepted = math.isfinite(nis) and nis <= cf[D_GATE]
-                si[I_AUSED] += 1
-                si[I_HAS_LNIS_R] = 1
-                sf[S_LNIS_R] = nis
-                si[I_LACC] = 1 if accepted else 0
+                missing, _, nis, accepted = REF.on_acs(ref, rmd, q, b, P, cp, th, ri[h, 2], qm, R)
+                if missing > 0:  # (the filter has started: _import)
+                    return 9, k, m, ncmp, nlk, nheap
                 if rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted) != 0:
                     return 10, k, m, ncmp, nlk, nheap
                 rules.acs_rule(ms, th)
             elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
-                if th > si[I_TIME]:
-                    dtp = (th - si[I_TIME]) * 1e-6
-                    if dtp > 0.0:
-                        K.propagate(q, b, P, u, dtp, qdiag, cf[D_MAXSTEP])
-                    si[I_TIME] = th
+                REF.propagate_to(ref, rmd, q, b, P, th)
                 rules.comparison_numbers(rf[h, 0:4], rf[h, 4:7], rf[h, 7:28], q, b, P, cmp_out)
                 ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (ri[h, 2] & EST_DIVERGED) != 0, False)
                 if ra != 0 or rb != 0 or rc != 0:
@@ -276,9 +231,9 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 ci_ = cmp_i[ncmp]
                 cf_ = cmp_f[ncmp]
                 ci_[0] = sid
-                ci_[1] = si[I_TIME]
-                ci_[2] = si[I_UPD]
-                ci_[3] = si[I_REJ]
+                ci_[1] = rst.time_us
+                ci_[2] = rst.updates
+                ci_[3] = rst.rejected
                 ci_[4] = log_ns // 1000000000
                 ci_[5] = log_ns % 1000000000
                 ci_[6] = th
@@ -291,7 +246,7 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                     for c in range(a, 6):
                         cf_[p] = P[a, c]
                         p += 1
-                cf_[28] = sf[S_LNIS_R] if si[I_HAS_LNIS_R] else np.nan
+                cf_[28] = rst.last_nis if rst.has_last_nis else np.nan
                 r2d = cf[D_R2D]
                 cf_[29] = angle * r2d
                 cf_[30] = att_d2 if att_ok else np.nan
@@ -306,7 +261,7 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 cf_[42] = mon.last_nis if mon.has_last_nis else np.nan
                 cf_[43] = mon.parity * r2d if mon.has_parity else np.nan
                 cf_[44] = mon.parity_chi2 if mon.has_parity else np.nan
-                pub_e = si[I_TIME] * 1000
+                pub_e = rst.time_us * 1000
                 for tp in (T_REF, T_REF_POSE):
                     out_tpl[m] = tp
                     out_row[m] = ncmp
@@ -578,8 +533,8 @@ class BlockRunner:
             rs_run = rs.copy()
             code, k, m, ncmp, nlk, nheap = run_kernel(
                 k0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
-                s["si"], s["sf"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["gw"], s["cp"], s["hc"], s["hs"], s["q"], s["b"], s["P"],
-                s["u"], s["qdiag"], s["pinv"], s["nisw"], s["linkq"], s["heap"], s["nheap"],
+                s["si"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
+                s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"], s["heap"], s["nheap"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
             if code == 0:
                 break
@@ -600,17 +555,15 @@ class BlockRunner:
     # ---------------------------------------------------------------------------------------------- state in
     def _import(self, blk):
         """The station's state as the kernel's arrays, or None when the kernel cannot take over here (no single
-        initialised payload, a suspended comparison, an excluded gyro or a held 3-gyro rate (its process noise is
-        not the kernel's diagonal one), a carried sample it does not model)."""
+        initialised payload, a suspended comparison, an excluded gyro (its reference record is not the template's),
+        a carried sample it does not model)."""
         station = self.station
         if len(station.channels) != 1:
             return None
         (sid, ch), = station.channels.items()
         self._import_sid = sid
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
-        f = ref.filter
-        if (f is None or type(f) is not K.KernelMekf or ref.time_us is None or ref.excluded_gyro is not None
-                or ref.three_gyro_noise or mon.suspended or not mon.state[0]["has_t0"] or ref.last_accepted is None):
+        if not ref.initialised or ref.excluded_gyro is not None or mon.suspended or not mon.state[0]["has_t0"]:
             return None
         raised = mon.raised
         self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run
@@ -633,18 +586,6 @@ class BlockRunner:
         c_s = np.array([q for _, q in carried], np.int64)
         lim = self._validator.limits
         si = np.zeros(NSI, np.int64)
-        sf = np.zeros(NSF, np.float64)
-        si[I_TIME] = ref.time_us
-        if ref._last_gyro_counter is not None:
-            si[I_HAS_GC], si[I_GC] = 1, ref._last_gyro_counter
-        if ref._last_acs_counter is not None:
-            si[I_HAS_AC], si[I_AC] = 1, ref._last_acs_counter
-        si[I_GUSED], si[I_AUSED] = ref.gyro_used, ref.acs_used
-        si[I_UPD], si[I_REJ] = int(f.updates[0]), int(f.rejected[0])
-        sf[S_NISF] = f.nis[0]
-        if ref.last_nis is not None:
-            si[I_HAS_LNIS_R], sf[S_LNIS_R] = 1, ref.last_nis
-        si[I_LACC] = 1 if ref.last_accepted else 0
         for has, at, v in ((I_HAS_LT, I_LT, ch.last_time_us), (I_HAS_NL, I_NL, ch.next_link_us)):
             if v is not None:
                 si[has], si[at] = 1, v
@@ -659,18 +600,15 @@ class BlockRunner:
         ci = np.zeros(NCI, np.int64)
         ci[C_SID], ci[C_LINK_PER], ci[C_WINDOW] = sid, station._link_period_us, station._window_us
         cf = np.zeros(NCF, np.float64)
-        cf[D_GATE], cf[D_MAXSTEP] = f._gate, f.max_step_s
         cf[D_FS] = lim.gyro_full_scale_rad_s
         cf[D_QTOL], cf[D_JUMP] = lim.quaternion_norm_tol, lim.max_time_jump_s * 1e6
         cf[D_HLO], cf[D_HPD], cf[D_R2D] = h0.lo, h0.per_decade, _R2D
         heap = np.zeros(HEAP_CAP, np.int64)
         heap[:nc] = np.arange(nc)  # sorted rows: a valid heap
-        return {"si": si, "sf": sf, "ci": ci, "cf": cf, "ms": mon.state, "fl": mon.flag_state,
-                "mc": mon.constants, "gw": mon.gyro_window, "cp": ref.checkpoints, "hc": hc,
-                "hs": np.concatenate((h0.totals, h1.totals)),
-                "q": f._q0.copy(), "b": f._b0.copy(), "P": f._P0.copy(), "u": np.array(ref._u, np.float64),
-                "qdiag": f._qdiag, "pinv": np.ascontiguousarray(ref._pinv, np.float64),
-                "nisw": mon.nis_window, "linkq": mon.link_window, "heap": heap, "nheap": nc,
+        return {"si": si, "ci": ci, "cf": cf, "ms": mon.state, "fl": mon.flag_state,
+                "mc": mon.constants, "gw": mon.gyro_window, "ref": ref.state, "rmd": ref.model,
+                "q": ref.q, "b": ref.b, "P": ref.P, "cp": ref.checkpoints, "recent": ref.recent, "hc": hc,
+                "hs": np.concatenate((h0.totals, h1.totals)), "nisw": mon.nis_window, "linkq": mon.link_window, "heap": heap, "nheap": nc,
                 "carry": (c_t, c_r, c_l, c_i, c_f, c_s), "sid": sid}
 
     # ---------------------------------------------------------------------------------------------- state out
@@ -680,26 +618,15 @@ class BlockRunner:
         sid = s["sid"]
         ch = station.channels[sid]
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
-        f = ref.filter
-        si, sf = s["si"].tolist(), s["sf"].tolist()
-        f._q0[:] = s["q"]
-        f._b0[:] = s["b"]
-        f._P0[:] = s["P"]
-        f.updates[0], f.rejected[0], f.nis[0] = si[I_UPD], si[I_REJ], sf[S_NISF]
-        ref.time_us = si[I_TIME]
-        ref._u = s["u"].copy()
-        ref._last_gyro_counter = si[I_GC] if si[I_HAS_GC] else None
-        ref._last_acs_counter = si[I_AC] if si[I_HAS_AC] else None
-        ref.gyro_used, ref.acs_used = si[I_GUSED], si[I_AUSED]
-        ref.last_nis = sf[S_LNIS_R] if si[I_HAS_LNIS_R] else None
-        ref.last_accepted = bool(si[I_LACC])
-
+        si = s["si"].tolist()
+        ref.state[:] = s["ref"]  # the reference's rule state and arrays, as the kernel left them
+        ref.q[:], ref.b[:], ref.P[:], ref.recent[:] = s["q"], s["b"], s["P"], s["recent"]
+        ref.checkpoints[:] = s["cp"]
         mon.state[:] = s["ms"]  # the monitor's rule state, as the kernel left it
         mon.flag_state[:] = s["fl"]
         mon.nis_window[:] = s["nisw"]
         mon.link_window[:] = s["linkq"]
         mon.gyro_window[:] = s["gw"]
-        ref.checkpoints[:] = s["cp"]
         ch.last_time_us = si[I_LT] if si[I_HAS_LT] else None
         ch.next_link_us = si[I_NL] if si[I_HAS_NL] else None
         for h, hist in enumerate((ch.diff_angle, ch.bias_diff)):
@@ -838,15 +765,18 @@ def warm_up() -> None:
 
 def warm_up_kernel() -> None:
     """Load (or compile) ``run_kernel``, on empty input (no item runs)."""
+    from gse.station.config import StationConfig
     from gse.station.monitor import Monitor
     from gse.station.monitor_config import MonitorConfig
+    from gse.station.reference import ReferenceFilter
 
     mon = Monitor(MonitorConfig())
+    ref = ReferenceFilter(StationConfig().reference_settings())
     i1, f1 = np.zeros(1, np.int64), np.zeros(1, np.float64)
     i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
-    run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, f1, i1, f1, mon.state, mon.flag_state, mon.constants,
-               mon.gyro_window, np.zeros(1, rules.CHECKPOINT), i2, np.zeros(2, rules.HISTOGRAM_STATE), f1, f1, f2, f1, f1, f2, mon.nis_window, mon.link_window, i1, 0,
-               i1, i1, i1, i1, i2, f2, i2)
+    run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, i1, f1, mon.state, mon.flag_state, mon.constants,
+               mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
+               np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, i1, 0, i1, i1, i1, i1, i2, f2, i2)
 
 
 def warm_up_parts() -> None:

@@ -363,7 +363,7 @@ class Station:
         elif cls is OnboardEstimate:
             if ref.initialised:
                 ref.propagate_to(t)
-                q, b, P = ref.state_views()  # read at once by on_compare, before the filter moves on
+                q, b, P = ref.q, ref.b, ref.P  # read at once by on_compare, before the filter moves on
                 metrics, ev = mon.on_compare(s, q, b, P)
                 events += ev
                 ch.last_metrics = metrics
@@ -459,7 +459,7 @@ class Station:
                     "initialised": ref.initialised,
                     "gyro_used": ref.gyro_used,
                     "acs_used": ref.acs_used,
-                    "acs_rejected": int(ref.filter.rejected[0]) if ref.initialised else 0,
+                    "acs_rejected": ref.rejected,
                     "excluded_gyro": ref.excluded_gyro,
                     "saturated_samples": ref.saturated_samples,
                     "rate_unobservable_samples": ref.unobservable_samples,

@@ -92,17 +92,22 @@ BURST_K_MAX = 8
 CLEAR_WINDOW_MAX = 256
 
 
-def monitor_constants(**values) -> np.ndarray:
-    """A one-element ``MONITOR_CONSTANTS`` array with every field given by name (``ValueError`` for a missing or
-    unknown field)."""
-    names = set(MONITOR_CONSTANTS.names)
+def named_record(dtype: np.dtype, what: str, **values) -> np.ndarray:
+    """A one-element ``dtype`` record array with every field given by name (``ValueError`` for a missing or unknown
+    field), so no field of a rule's constants is ever a silent zero."""
+    names = set(dtype.names)
     missing, unknown = names - set(values), set(values) - names
     if missing or unknown:
-        raise ValueError(f"monitor constants: missing {sorted(missing)}, unknown {sorted(unknown)}")
-    c = np.zeros(1, MONITOR_CONSTANTS)
+        raise ValueError(f"{what}: missing {sorted(missing)}, unknown {sorted(unknown)}")
+    c = np.zeros(1, dtype)
     for k, v in values.items():
         c[0][k] = v
     return c
+
+
+def monitor_constants(**values) -> np.ndarray:
+    """A one-element ``MONITOR_CONSTANTS`` array with every field given by name (``named_record``)."""
+    return named_record(MONITOR_CONSTANTS, "monitor constants", **values)
 
 
 def flag_states(persist_clear_s) -> np.ndarray:
