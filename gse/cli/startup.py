@@ -26,7 +26,7 @@ from decoders.compile_cache import cache_dir
 
 #: Modules that hold numba functions (their sources key the stamp).
 COMPILED_MODULES = ("decoders.validate", "decoders.bulk_mavlink", "decoders.bulk_can", "gse.estimation.kernel", "gse.station.rules",
-                    "gse.station.reference",
+                    "gse.station.reference", "gse.station.reorder",
                     "gse.recording.chunk_builder", "gse.recording.block_record", "gse.recording.raw_reader", "gse.station.block_station")
 
 _done = False
@@ -84,12 +84,13 @@ def _other_parts() -> None:
 
     from gse.estimation import kernel
 
-    from gse.station import monitor, reference
+    from gse.station import monitor, reference, reorder
 
     from gse.recording import raw_reader
 
     kernel.warm_up()
     reference.warm_up()
+    reorder.warm_up()
     monitor.warm_up()
     raw_reader.warm_up()
     block_station.warm_up_parts()

@@ -26,19 +26,18 @@ import numpy as np
 from numba import njit
 
 from decoders.bulk_sources import NO_SAMPLE
-from decoders.samples import EST_DIVERGED, AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.samples import EST_DIVERGED
 from decoders.validate import time_step, value_reason
 
 from gse.recording import block_record as BR
 from gse.station import reference as REF
+from gse.station import reorder as RO
 from gse.station import rules
 from gse.station.monitor_config import FLAG_NAMES
-from gse.station.pipeline import RX_TIME_LIMIT_NS, LinkSnapshot
+from gse.station.pipeline import RX_TIME_LIMIT_NS
 
 _R2D = 180.0 / math.pi
-_CLASSES = (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus)
-_KIND = {c: i for i, c in enumerate(_CLASSES)}
-_NAMES = tuple(c.__name__ for c in _CLASSES)
+_NAMES = tuple(c.__name__ for c in RO.CLASSES)
 _COUNT = ("gyro", "acs_attitude", "estimate", "status")
 
 # Output templates (``out_tpl``): what each record is rendered from.
@@ -49,16 +48,15 @@ TOPICS = ("/raw/mavlink", "/payload/gyro", "/payload/acs_attitude", "/payload/ac
 
 # The station's state in the kernel: integers ``si`` (indices). The reference's and the monitor's state are their
 # own (``REFERENCE_STATE`` and the ``gse.station.rules`` records, passed as they are).
-(I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_NEWEST, I_RU, I_SEQ, I_RAW, I_LASTRX,
- I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(21)
-NSI = 21
+(I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_RAW, I_LASTRX,
+ I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(18)
+NSI = 18
 # Constants ``ci`` / ``cf`` of the station and the validator (each set by ``_import``).
 (C_SID, C_LINK_PER, C_WINDOW) = range(3)
 NCI = 3
 (D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(6)
 NCF = 6
 
-HEAP_CAP = 1 << 14
 #: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again.
 RETRY = 32
 
@@ -68,56 +66,14 @@ BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected
 
 
 @njit(cache=True)
-def _hless(a, b, rt, rr, rs):
-    if rt[a] != rt[b]:
-        return rt[a] < rt[b]
-    if rr[a] != rr[b]:
-        return rr[a] < rr[b]
-    return rs[a] < rs[b]
-
-
-@njit(cache=True)
-def _heap_push(heap, n, r, rt, rr, rs):
-    i = n
-    heap[i] = r
-    while i > 0:
-        p = (i - 1) >> 1
-        if _hless(heap[i], heap[p], rt, rr, rs):
-            heap[i], heap[p] = heap[p], heap[i]
-            i = p
-        else:
-            break
-    return n + 1
-
-
-@njit(cache=True)
-def _heap_pop(heap, n, rt, rr, rs):
-    top = heap[0]
-    n -= 1
-    heap[0] = heap[n]
-    i = 0
-    while True:
-        l = 2 * i + 1
-        if l >= n:
-            break
-        c = l
-        if l + 1 < n and _hless(heap[l + 1], heap[l], rt, rr, rs):
-            c = l + 1
-        if _hless(heap[c], heap[i], rt, rr, rs):
-            heap[i], heap[c] = heap[c], heap[i]
-            i = c
-        else:
-            break
-    return top, n
-
-
-@njit(cache=True)
-def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
-               si, ci, cf, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq, heap, nheap,
+def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
+               si, ci, cf, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
+               ro, heap, keys, free, sl_i, sl_f, sl_l, has_row, has_item,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
-    """Items ``k0..k1-1`` of a block (rows ``nc + k`` of the row table; rows ``0..nc-1`` are the carried, not yet
-    released samples, already in ``heap``). Returns ``(code, k, n_out, n_cmp, n_link, nheap)``: code 0 when
-    every item was taken, else the bail-out code and the item it stopped before (state then unusable)."""
+    """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
+    state, then its heap, keys, free slots, the slots' rows and their flags: ``gse.station.reorder``). Returns
+    ``(code, k, n_out, n_cmp, n_link)``: code 0 when every item was taken, else the bail-out code and the item it
+    stopped before (state then unusable)."""
     m = 0
     ncmp = 0
     nlk = 0
@@ -128,12 +84,11 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
     sid = ci[C_SID]
     window = ci[C_WINDOW]
     for k in range(k0, k1):
-        r = nc + k
         kd = kind[k]
         if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
             t_rx = rx[k]
             if t_rx <= 0:
-                return 3, k, m, ncmp, nlk, nheap
+                return 3, k, m, ncmp, nlk
             si[I_RAW] += 1
             si[I_LASTRX] = t_rx
             out_tpl[m] = T_RAW
@@ -143,23 +98,23 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
             m += 1
             continue
         if kd < 0:
-            return 1, k, m, ncmp, nlk, nheap
+            return 1, k, m, ncmp, nlk
         if sysid[k] != sid:
-            return 2, k, m, ncmp, nlk, nheap
+            return 2, k, m, ncmp, nlk
         t_rx = rx[k]
         if t_rx <= 0:
-            return 3, k, m, ncmp, nlk, nheap
-        t = rt[r]
+            return 3, k, m, ncmp, nlk
+        t = rt[k]
         # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check
-        if value_reason(kd, rf[r], cf[D_FS], cf[D_QTOL]) != 0:
-            return 4, k, m, ncmp, nlk, nheap
+        if value_reason(kd, rf[k], cf[D_FS], cf[D_QTOL]) != 0:
+            return 4, k, m, ncmp, nlk
         # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a time
         # refused, or at or behind the newest (the reorder window's case), is Station.process's with the
         # validator's whole state, clock-reset count included)
         hv = I_HAS_V0 + 2 * kd
         tr, newest, _, _, _, _ = time_step(t, si[hv] != 0, si[hv + 1], 0, 0, cf[D_JUMP], False, 0, 1)
         if tr != 0 or not newest:
-            return 5, k, m, ncmp, nlk, nheap
+            return 5, k, m, ncmp, nlk
         si[hv] = 1
         si[hv + 1] = t
         # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
@@ -184,47 +139,48 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
             out_pub[m] = pub
             m += 1
         si[I_C0 + kd] += 1
-        if t < si[I_RU]:
-            return 6, k, m, ncmp, nlk, nheap
-        if nheap >= heap.shape[0]:
-            return 12, k, m, ncmp, nlk, nheap
-        rs[r] = si[I_SEQ]
-        si[I_SEQ] += 1
-        nheap = _heap_push(heap, nheap, r, rt, rr, rs)
-        if t > si[I_NEWEST]:
-            si[I_NEWEST] = t
-        until = si[I_NEWEST] - window
-        # -- release, and Station._handle of each released sample
-        while nheap > 0 and rt[heap[0]] <= until:
-            h, nheap = _heap_pop(heap, nheap, rt, rr, rs)
-            th = rt[h]
-            si[I_RU] = th
-            hk = rr[h]
-            log_ns = rlink[h, 4]
+        slot = RO.push(ro, heap, keys, free, t, kd)
+        if slot == RO.LATE:
+            return 6, k, m, ncmp, nlk
+        if slot == RO.FULL:
+            return 12, k, m, ncmp, nlk
+        sl_i[slot, :] = ri[k, :]
+        sl_f[slot, :] = rf[k, :]
+        sl_l[slot, :] = rlink[k, :]
+        has_row[slot] = 1
+        has_item[slot] = 0
+        # -- release, and Station._handle of each released sample (row h of the slot table)
+        while True:
+            h = RO.pop_ready(ro, heap, keys, free, window, False)
+            if h < 0:
+                break
+            th = keys[h, 0]
+            hk = keys[h, 1]
+            log_ns = sl_l[h, 4]
             if hk == 0:  # gyro: ReferenceFilter.on_gyro, Monitor.on_gyro
-                if REF.on_gyro(ref, rmd, q, b, P, recent, th, ri[h, 1], rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3],
-                               ri[h, 2]) > 0:
-                    return 7, k, m, ncmp, nlk, nheap  # the monitor suspends the comparison: Station._handle
-                rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3], ri[h, 2])
+                if REF.on_gyro(ref, rmd, q, b, P, recent, th, sl_i[h, 1], sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3],
+                               sl_i[h, 2]) > 0:
+                    return 7, k, m, ncmp, nlk  # the monitor suspends the comparison: Station._handle
+                rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3], sl_i[h, 2])
                 if rg != 0 or rsat != 0:
-                    return 10, k, m, ncmp, nlk, nheap
+                    return 10, k, m, ncmp, nlk
             elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
-                R[0, 0], R[0, 1], R[0, 2] = rf[h, 4], rf[h, 5], rf[h, 6]
-                R[1, 0], R[1, 1], R[1, 2] = rf[h, 5], rf[h, 7], rf[h, 8]
-                R[2, 0], R[2, 1], R[2, 2] = rf[h, 6], rf[h, 8], rf[h, 9]
-                qm[0], qm[1], qm[2], qm[3] = rf[h, 0], rf[h, 1], rf[h, 2], rf[h, 3]
-                missing, _, nis, accepted = REF.on_acs(ref, rmd, q, b, P, cp, th, ri[h, 2], qm, R)
+                R[0, 0], R[0, 1], R[0, 2] = sl_f[h, 4], sl_f[h, 5], sl_f[h, 6]
+                R[1, 0], R[1, 1], R[1, 2] = sl_f[h, 5], sl_f[h, 7], sl_f[h, 8]
+                R[2, 0], R[2, 1], R[2, 2] = sl_f[h, 6], sl_f[h, 8], sl_f[h, 9]
+                qm[0], qm[1], qm[2], qm[3] = sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3]
+                missing, _, nis, accepted = REF.on_acs(ref, rmd, q, b, P, cp, th, sl_i[h, 2], qm, R)
                 if missing > 0:  # (the filter has started: _import)
-                    return 9, k, m, ncmp, nlk, nheap
+                    return 9, k, m, ncmp, nlk
                 if rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted) != 0:
-                    return 10, k, m, ncmp, nlk, nheap
+                    return 10, k, m, ncmp, nlk
                 rules.acs_rule(ms, th)
             elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
                 REF.propagate_to(ref, rmd, q, b, P, th)
-                rules.comparison_numbers(rf[h, 0:4], rf[h, 4:7], rf[h, 7:28], q, b, P, cmp_out)
-                ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (ri[h, 2] & EST_DIVERGED) != 0, False)
+                rules.comparison_numbers(sl_f[h, 0:4], sl_f[h, 4:7], sl_f[h, 7:28], q, b, P, cmp_out)
+                ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (sl_i[h, 2] & EST_DIVERGED) != 0, False)
                 if ra != 0 or rb != 0 or rc != 0:
-                    return 10, k, m, ncmp, nlk, nheap
+                    return 10, k, m, ncmp, nlk
                 angle, att_d2, bias_d2, bnorm = cmp_out[0], cmp_out[4], cmp_out[10], cmp_out[9]
                 att_ok, bias_ok = cmp_out[5] != 0.0, cmp_out[11] != 0.0
                 # the records: reference estimate (+ pose) and metrics, at the estimate's receive time
@@ -281,17 +237,17 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 si[I_HAS_LT] = 1
                 si[I_LT] = th
             if rules.stale_rule(ms, fl, mc, th) != 0:
-                return 10, k, m, ncmp, nlk, nheap
+                return 10, k, m, ncmp, nlk
             if si[I_HAS_NL] == 0:
                 si[I_HAS_NL] = 1
                 si[I_NL] = th + ci[C_LINK_PER]
             elif th >= si[I_NL]:
                 si[I_NL] = th + ci[C_LINK_PER]
                 if ms[0].link_n >= linkq.shape[0]:
-                    return 11, k, m, ncmp, nlk, nheap
-                r_link, _ = rules.link_rule(ms, fl, mc, linkq, th, rlink[h, 0], rlink[h, 1], rlink[h, 2] + rlink[h, 3])
+                    return 11, k, m, ncmp, nlk
+                r_link, _ = rules.link_rule(ms, fl, mc, linkq, th, sl_l[h, 0], sl_l[h, 1], sl_l[h, 2] + sl_l[h, 3])
                 if r_link != 0:
-                    return 10, k, m, ncmp, nlk, nheap
+                    return 10, k, m, ncmp, nlk
                 lk[nlk, 0] = k
                 lk[nlk, 1] = th
                 out_tpl[m] = T_LINK
@@ -300,7 +256,7 @@ def run_kernel(k0, k1, nc, kind, sysid, rx, rt, rr, rs, rlink, ri, rf,
                 out_pub[m] = log_ns
                 m += 1
                 nlk += 1
-    return 0, k1, m, ncmp, nlk, nheap
+    return 0, k1, m, ncmp, nlk
 
 
 # ------------------------------------------------------------------------------------------------ Python side
@@ -359,47 +315,6 @@ def _rows_of_block(blk):
     return kind, rx, rt, rr, rlink, ri, rf
 
 
-def _row_of_sample(s, tag):
-    """One carried (pending) sample as a row: (t, kind, link(5), ints(6), floats(28)); None if the kernel does
-    not model it (an InvalidEstimate)."""
-    c = _KIND.get(type(s))
-    if c is None:
-        return None
-    rx, snap = tag
-    ints = [0] * 6
-    fl = [0.0] * 28
-    ints[0] = s.system_id
-    if c == 0:
-        ints[1], ints[2] = s.counter, s.status
-        fl[0:4] = s.rates
-        fl[4] = s.temperature_c
-    elif c == 1:
-        ints[1], ints[2] = s.acs_time_us, s.counter
-        fl[0:4] = s.q
-        fl[4:10] = s.cov
-    elif c == 2:
-        ints[1], ints[2] = s.gyros_in_use, s.status
-        fl[0:4] = s.q
-        fl[4:7] = s.bias
-        fl[7:28] = s.cov
-    else:
-        ints[1:6] = (s.mode, s.gyro_count, s.acs_accepted, s.acs_rejected, s.resets)
-        fl[0] = s.cpu_load
-    return (s.time_us, c, (snap.frames_in, snap.lost_packets, snap.crc_failures, snap.malformed, rx), ints, fl)
-
-
-def _sample_of_row(c, t, ints, fl):
-    """The sample object of a row (the values the decoder gives: Python ints and floats)."""
-    sid = ints[0]
-    if c == 0:
-        return GyroSample(sid, t, ints[1], tuple(fl[0:4]), ints[2], fl[4])
-    if c == 1:
-        return AcsAttitude(sid, t, ints[1], tuple(fl[0:4]), tuple(fl[4:10]), ints[2])
-    if c == 2:
-        return OnboardEstimate(sid, t, tuple(fl[0:4]), tuple(fl[4:7]), tuple(fl[7:28]), ints[1], ints[2])
-    return PayloadStatus(sid, t, ints[1], ints[2], ints[3], ints[4], ints[5], fl[0])
-
-
 def block_samples(blk) -> list:
     """The samples the station accepted from a batch ``BlockRunner.process`` has taken, in item order: what the
     batch's ``Received`` items would carry read one by one (``summary.json`` ``counts`` counts them). An item the
@@ -421,7 +336,7 @@ def block_samples(blk) -> list:
         for k in range(k0, end):
             c = int(kind[k])
             if c >= 0:
-                out.append(_sample_of_row(c, int(rt[k]), ri[k].tolist(), rf[k].tolist()))
+                out.append(RO.sample_of_row(c, int(rt[k]), ri[k].tolist(), rf[k].tolist()))
     return out
 
 
@@ -509,32 +424,25 @@ class BlockRunner:
     def _run(self, blk, st, rows, k0: int, stop: int) -> int:
         """Kernel over items ``k0..stop`` of the block; on a bail-out, again up to the item it stopped before (on
         the state as imported), committing that part. Returns where the source now is in the block."""
-        kind, rx, rt_new, rr_new, rlink_new, ri_new, rf_new = rows
-        carry = st["carry"]
-        nc = len(carry[0])
-        rt = np.concatenate((carry[0], rt_new))
-        rr = np.concatenate((carry[1], rr_new))
-        rlink = np.concatenate((carry[2], rlink_new))
-        ri = np.concatenate((carry[3], ri_new))
-        rf = np.concatenate((carry[4], rf_new))
-        rs = np.concatenate((carry[5], np.zeros(blk.n, np.int64)))
+        kind, rx, rt, _, rlink, ri, rf = rows
         n = blk.n
         end = stop
         for attempt in range(2):
-            s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in st.items() if k != "carry"}
-            cap = 3 * n + 4 * (n + nc) + 8
+            s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in st.items()}
+            npend = int(st["ro"][0]["n"])
+            cap = 3 * n + 4 * (n + npend) + 8
             out_tpl = np.empty(cap, np.int64)
             out_row = np.empty(cap, np.int64)
             out_log = np.empty(cap, np.int64)
             out_pub = np.empty(cap, np.int64)
-            cmp_i = np.empty((n + nc + 1, 7), np.int64)
-            cmp_f = np.empty((n + nc + 1, 45), np.float64)
-            lk = np.empty((n + nc + 1, 2), np.int64)
-            rs_run = rs.copy()
-            code, k, m, ncmp, nlk, nheap = run_kernel(
-                k0, end, nc, kind, blk.sysid, rx, rt, rr, rs_run, rlink, ri, rf,
+            cmp_i = np.empty((n + npend + 1, 7), np.int64)
+            cmp_f = np.empty((n + npend + 1, 45), np.float64)
+            lk = np.empty((n + npend + 1, 2), np.int64)
+            code, k, m, ncmp, nlk = run_kernel(
+                k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
                 s["si"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
-                s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"], s["heap"], s["nheap"],
+                s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"],
+                s["ro"], s["heap"], s["keys"], s["free"], s["ints"], s["floats"], s["link"], s["has_row"], s["has_item"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
             if code == 0:
                 break
@@ -547,7 +455,7 @@ class BlockRunner:
             raise AssertionError("block kernel stopped twice")
         self._record(blk, k0, end, rows, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
                      cmp_f[:ncmp], lk[:nlk])
-        self._export(blk, k0, end, s, int(nheap), rt, rr, rs_run, rlink, ri, rf, cmp_i[:ncmp], cmp_f[:ncmp], nc)
+        self._export(blk, k0, end, s, rt, ri, cmp_i[:ncmp], cmp_f[:ncmp])
         self.kernel_items += end - k0
         blk.kernel_ranges.append((k0, end))
         return end
@@ -570,27 +478,20 @@ class BlockRunner:
         h0, h1 = ch.diff_angle, ch.bias_diff
         if (h0.lo, h0.per_decade, h0.n_bins) != (h1.lo, h1.per_decade, h1.n_bins):
             return None
-        carried = []
-        for t, rank, seq, smp, tag in ro._heap:
-            row = _row_of_sample(smp, tag)
-            if row is None or smp.system_id != sid:
+        for slot in ro.pending_slots().tolist():  # the pending samples the station pushed: their rows
+            if ro.has_row[slot]:
+                continue
+            row = RO.row_of_sample(*ro.items[slot])
+            if row is None:
                 return None
-            carried.append((row, seq))
-        carried.sort(key=lambda x: (x[0][0], x[0][1], x[1]))
-        nc = len(carried)
-        c_t = np.array([r[0] for r, _ in carried], np.int64)
-        c_r = np.array([r[1] for r, _ in carried], np.int64)
-        c_l = np.array([r[2] for r, _ in carried], np.int64).reshape(nc, 5)
-        c_i = np.array([r[3] for r, _ in carried], np.int64).reshape(nc, 6)
-        c_f = np.array([r[4] for r, _ in carried], np.float64).reshape(nc, 28)
-        c_s = np.array([q for _, q in carried], np.int64)
+            ro.ints[slot], ro.floats[slot], ro.link[slot] = row
+            ro.has_row[slot] = 1
         lim = self._validator.limits
         si = np.zeros(NSI, np.int64)
         for has, at, v in ((I_HAS_LT, I_LT, ch.last_time_us), (I_HAS_NL, I_NL, ch.next_link_us)):
             if v is not None:
                 si[has], si[at] = 1, v
         hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
-        si[I_NEWEST], si[I_RU], si[I_SEQ] = ro._newest, ro.released_until, ro._seq
         si[I_RAW], si[I_LASTRX] = station.raw_units, station.last_rx_ns
         for c, name in enumerate(_NAMES):
             last = self._validator._last.get((sid, name))
@@ -603,16 +504,15 @@ class BlockRunner:
         cf[D_FS] = lim.gyro_full_scale_rad_s
         cf[D_QTOL], cf[D_JUMP] = lim.quaternion_norm_tol, lim.max_time_jump_s * 1e6
         cf[D_HLO], cf[D_HPD], cf[D_R2D] = h0.lo, h0.per_decade, _R2D
-        heap = np.zeros(HEAP_CAP, np.int64)
-        heap[:nc] = np.arange(nc)  # sorted rows: a valid heap
         return {"si": si, "ci": ci, "cf": cf, "ms": mon.state, "fl": mon.flag_state,
                 "mc": mon.constants, "gw": mon.gyro_window, "ref": ref.state, "rmd": ref.model,
                 "q": ref.q, "b": ref.b, "P": ref.P, "cp": ref.checkpoints, "recent": ref.recent, "hc": hc,
-                "hs": np.concatenate((h0.totals, h1.totals)), "nisw": mon.nis_window, "linkq": mon.link_window, "heap": heap, "nheap": nc,
-                "carry": (c_t, c_r, c_l, c_i, c_f, c_s), "sid": sid}
+                "hs": np.concatenate((h0.totals, h1.totals)), "nisw": mon.nis_window, "linkq": mon.link_window,
+                "ro": ro.state, "heap": ro.heap, "keys": ro.keys, "free": ro.free, "ints": ro.ints,
+                "floats": ro.floats, "link": ro.link, "has_row": ro.has_row, "has_item": ro.has_item, "sid": sid}
 
     # ---------------------------------------------------------------------------------------------- state out
-    def _export(self, blk, k0, end, s, nheap, rt, rr, rs, rlink, ri, rf, cmp_i, cmp_f, nc) -> None:
+    def _export(self, blk, k0, end, s, rt, ri, cmp_i, cmp_f) -> None:
         """Copy the kernel's state after items ``k0..end-1`` back into the station's objects and the source."""
         station, src = self.station, self.source
         sid = s["sid"]
@@ -635,22 +535,17 @@ class BlockRunner:
         if len(cmp_f):
             ch.last_metrics = _metrics_dict(cmp_i[-1].tolist(), cmp_f[-1].tolist(), list(self._raised))
 
-        # the reorder window: the samples still pending, and the keys a duplicate could match
-        ru = si[I_RU]
-        heap = sorted(s["heap"][:nheap].tolist(), key=lambda r: (int(rt[r]), int(rr[r]), int(rs[r])))
-        pend = []
-        for r in heap:
-            smp = _sample_of_row(int(rr[r]), int(rt[r]), ri[r].tolist(), rf[r].tolist())
-            lnk = rlink[r].tolist()
-            pend.append((int(rt[r]), int(rr[r]), int(rs[r]), smp,
-                         (lnk[4], LinkSnapshot(lnk[0], lnk[1], lnk[2], lnk[3]))))
-        ro._heap = pend
-        ro._newest, ro.released_until, ro._seq = si[I_NEWEST], ru, si[I_SEQ]
+        # the reorder window's arrays, and the keys a duplicate could match
+        for name in ("heap", "keys", "free", "ints", "floats", "link", "has_row", "has_item"):
+            getattr(ro, name)[:] = s[name]
+        ro.state[:] = s["ro"]
+        ru = ro.released_until
         seen = {k: v for k, v in ro._seen.items() if v >= ru}
-        rows = np.concatenate((np.arange(nc), np.arange(nc + k0, nc + end)))  # carried and taken, not others
-        for r in rows[rt[rows] >= ru].tolist():
-            c, t = int(rr[r]), int(rt[r])
-            seen[(_CLASSES[c], t, int(ri[r, 2]) if c == 1 else int(ri[r, 1]) if c == 0 else None)] = t
+        kinds = blk.kind
+        for k in np.flatnonzero(rt[k0:end] >= ru).tolist():
+            c, t = int(kinds[k0 + k]), int(rt[k0 + k])
+            if 0 <= c < len(RO.CLASSES):  # (not a unit without a sample)
+                seen[(RO.CLASSES[c], t, int(ri[k0 + k, 2]) if c == 1 else int(ri[k0 + k, 1]) if c == 0 else None)] = t
         ro._seen = seen
 
         counts = {}
@@ -769,14 +664,17 @@ def warm_up_kernel() -> None:
     from gse.station.monitor import Monitor
     from gse.station.monitor_config import MonitorConfig
     from gse.station.reference import ReferenceFilter
+    from gse.station.reorder import ReorderBuffer
 
     mon = Monitor(MonitorConfig())
     ref = ReferenceFilter(StationConfig().reference_settings())
     i1, f1 = np.zeros(1, np.int64), np.zeros(1, np.float64)
     i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
-    run_kernel(0, 0, 0, i1, i1, i1, i1, i1, i1, i2, i2, f2, i1, i1, f1, mon.state, mon.flag_state, mon.constants,
+    ro = ReorderBuffer(1, {})
+    run_kernel(0, 0, i1, i1, i1, i1, i2, i2, f2, i1, i1, f1, mon.state, mon.flag_state, mon.constants,
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
-               np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, i1, 0, i1, i1, i1, i1, i2, f2, i2)
+               np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
+               ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2)
 
 
 def warm_up_parts() -> None:

@@ -15,11 +15,9 @@ decoded samples) and are handled by ``Station.process``; nothing else feeds the 
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import numpy as np
 
@@ -31,6 +29,7 @@ from gse.station import rules
 from gse.station.config import StationConfig
 from gse.station.monitor import Event, FlagRecord, Monitor
 from gse.station.reference import ReferenceFilter
+from gse.station.reorder import LinkSnapshot, ReorderBuffer
 
 @dataclass(frozen=True, slots=True)
 class InvalidEstimate:
@@ -41,18 +40,6 @@ class InvalidEstimate:
     system_id: int
     time_us: int
     reason: str
-
-
-class LinkSnapshot(NamedTuple):
-    """The link counters right after one raw unit was decoded: what the monitor's link check sees for the samples
-    of that unit, so LINK_DEGRADED follows the data in payload-time order rather than how far the decoder has read
-    ahead (exact for datagram and frame links; within one read chunk for byte streams). A named tuple: one is made
-    per raw unit, and a tuple is made in a third of a frozen dataclass's time."""
-
-    frames_in: int
-    lost_packets: int
-    crc_failures: int
-    malformed: int
 
 
 #: Receive times (ns since the Unix epoch) from 2^63 on cannot be MCAP log times (u64, and int64 in numpy): a raw
@@ -111,68 +98,6 @@ class Histogram:
         if self.n == 0:
             return {"max": None, "p95": None, "rms": None, "n": 0}
         return {"max": self.max, "p95": self.percentile(95.0), "rms": math.sqrt(self.sum_sq / self.n), "n": self.n}
-
-
-class ReorderBuffer:
-    """Puts samples of one payload in payload-time order within ``window_us`` of payload time.
-
-    ``push`` returns the ``(sample, tag)`` pairs that can be released (in order); ``flush`` the rest. A sample older than the last
-    released one is ``late``; a repeat of one already seen (same type, time and counter) is a ``duplicate``.
-    """
-
-    def __init__(self, window_us: int) -> None:
-        self.window_us = window_us
-        self._heap: list = []
-        self._seq = 0
-        self._newest = -(1 << 62)
-        self.released_until = -(1 << 62)
-        self._seen: dict = {}  # key -> time_us, for duplicates, pruned behind the window
-        self.late = 0
-        self.duplicate = 0
-
-    @staticmethod
-    def _key(s):
-        return (type(s), s.time_us, getattr(s, "counter", None))
-
-    def push(self, s, tag) -> list:
-        self.add(s, tag)
-        return self.release()
-
-    def add(self, s, tag) -> None:
-        """Take a sample without releasing anything yet (``release`` after a whole raw unit). ``tag`` travels with
-        it (the station's: receive time and link snapshot)."""
-        t = s.time_us
-        if t < self.released_until:
-            self.late += 1
-            return
-        key = self._key(s)
-        if key in self._seen:
-            self.duplicate += 1
-            return
-        self._seen[key] = t
-        heapq.heappush(self._heap, (t, _RANK.get(type(s), 9), self._seq, s, tag))
-        self._seq += 1
-        if t > self._newest:
-            self._newest = t
-
-    def release(self) -> list:
-        """Samples older than the newest by more than the window, in order."""
-        return self._release(self._newest - self.window_us)
-
-    def flush(self) -> list:
-        return self._release(1 << 62)
-
-    def _release(self, until: int) -> list:
-        out = []
-        h = self._heap
-        while h and h[0][0] <= until:
-            t, _r, _q, s, lt = heapq.heappop(h)
-            self.released_until = t
-            out.append((s, lt))
-        if len(self._seen) > 4 * len(h) + 64:
-            floor = self.released_until
-            self._seen = {k: v for k, v in self._seen.items() if v >= floor}
-        return out
 
 
 @dataclass
@@ -333,7 +258,7 @@ class Station:
                 reference=ref,
                 monitor=Monitor(self.config.monitor, system_id=system_id, geometry=self._ref_settings.geometry,
                                 reference=ref),  # its bias history is isolation evidence (Monitor.isolate_bias)
-                reorder=ReorderBuffer(self._window_us),
+                reorder=ReorderBuffer(self._window_us, _RANK),
             )
             self.channels[system_id] = ch
         return ch
