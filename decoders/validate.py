@@ -201,6 +201,17 @@ class Validator:
             self.clock_resets += 1
         return None if reason == 0 else TIME_REASONS[reason - TIME_BACKWARDS]
 
+    def newest(self, system_id: int, type_name: str) -> int | None:
+        """The newest accepted time (µs) of a stream (``system_id``, sample type name), or None before any."""
+        return self._last.get((system_id, type_name))
+
+    def accept_newest(self, system_id: int, type_name: str, time_us: int) -> None:
+        """``time_us`` was accepted as the stream's newest time (by the block kernel's ``time_step``): the stream is
+        then on its own time line, with no clock-reset candidate pending."""
+        key = (system_id, type_name)
+        self._last[key] = time_us
+        self._pending.pop(key, None)
+
     def _check_values(self, s) -> str | None:
         kr = value_row(s)
         if kr is None:

@@ -181,8 +181,6 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (sl_i[h, 2] & EST_DIVERGED) != 0, False)
                 if ra != 0 or rb != 0 or rc != 0:
                     return 10, k, m, ncmp, nlk
-                angle, att_d2, bias_d2, bnorm = cmp_out[0], cmp_out[4], cmp_out[10], cmp_out[9]
-                att_ok, bias_ok = cmp_out[5] != 0.0, cmp_out[11] != 0.0
                 # the records: reference estimate (+ pose) and metrics, at the estimate's receive time
                 ci_ = cmp_i[ncmp]
                 cf_ = cmp_f[ncmp]
@@ -193,30 +191,9 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 ci_[4] = log_ns // 1000000000
                 ci_[5] = log_ns % 1000000000
                 ci_[6] = th
-                for j in range(4):
-                    cf_[j] = q[j]
-                for j in range(3):
-                    cf_[4 + j] = b[j]
-                p = 7
-                for a in range(6):
-                    for c in range(a, 6):
-                        cf_[p] = P[a, c]
-                        p += 1
-                cf_[28] = rst.last_nis if rst.has_last_nis else np.nan
+                REF.record_numbers(ref, q, b, P, cf_[0:29])
                 r2d = cf[D_R2D]
-                cf_[29] = angle * r2d
-                cf_[30] = att_d2 if att_ok else np.nan
-                cf_[31] = cmp_out[6] * r2d
-                cf_[32] = cmp_out[7] * r2d
-                cf_[33] = cmp_out[8] * r2d
-                cf_[34] = bnorm * r2d
-                cf_[35] = bias_d2 if bias_ok else np.nan
-                for j in range(6):
-                    cf_[36 + j] = cmp_out[12 + j] if cmp_out[18 + j] != 0.0 else np.nan
-                mon = ms[0]
-                cf_[42] = mon.last_nis if mon.has_last_nis else np.nan
-                cf_[43] = mon.parity * r2d if mon.has_parity else np.nan
-                cf_[44] = mon.parity_chi2 if mon.has_parity else np.nan
+                rules.metrics_numbers(ms, cmp_out, r2d, cf_[29:45])
                 pub_e = rst.time_us * 1000
                 for tp in (T_REF, T_REF_POSE):
                     out_tpl[m] = tp
@@ -230,8 +207,8 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 out_pub[m] = th * 1000
                 m += 1
                 ncmp += 1
-                rules.histogram_add(hc[0], hs, 0, angle * r2d, cf[D_HLO], cf[D_HPD])
-                rules.histogram_add(hc[1], hs, 1, bnorm * r2d, cf[D_HLO], cf[D_HPD])
+                rules.histogram_add(hc[0], hs, 0, cf_[29], cf[D_HLO], cf[D_HPD])  # the metrics' angle and bias norm
+                rules.histogram_add(hc[1], hs, 1, cf_[34], cf[D_HLO], cf[D_HPD])
             # every sample: PayloadChannel.last_time_us, Monitor.on_time (STALE_DATA), the link check
             if si[I_HAS_LT] == 0 or th > si[I_LT]:
                 si[I_HAS_LT] = 1
@@ -494,12 +471,12 @@ class BlockRunner:
         hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
         si[I_RAW], si[I_LASTRX] = station.raw_units, station.last_rx_ns
         for c, name in enumerate(_NAMES):
-            last = self._validator._last.get((sid, name))
+            last = self._validator.newest(sid, name)
             if last is not None:
                 si[I_HAS_V0 + 2 * c], si[I_V0 + 2 * c] = 1, last
 
         ci = np.zeros(NCI, np.int64)
-        ci[C_SID], ci[C_LINK_PER], ci[C_WINDOW] = sid, station._link_period_us, station._window_us
+        ci[C_SID], ci[C_LINK_PER], ci[C_WINDOW] = sid, station.link_period_us, station.window_us
         cf = np.zeros(NCF, np.float64)
         cf[D_FS] = lim.gyro_full_scale_rad_s
         cf[D_QTOL], cf[D_JUMP] = lim.quaternion_norm_tol, lim.max_time_jump_s * 1e6
@@ -533,20 +510,17 @@ class BlockRunner:
             hist.counts[:] = s["hc"][h]
             hist.totals[0] = s["hs"][h]
         if len(cmp_f):
-            ch.last_metrics = _metrics_dict(cmp_i[-1].tolist(), cmp_f[-1].tolist(), list(self._raised))
+            last_i = cmp_i[-1].tolist()
+            ch.last_metrics = rules.metrics_dict(last_i[6], last_i[0], cmp_f[-1, 29:45].tolist(), False,
+                                                 list(self._raised))
 
         # the reorder window's arrays, and the keys a duplicate could match
         for name in ("heap", "keys", "free", "ints", "floats", "link", "has_row", "has_item"):
             getattr(ro, name)[:] = s[name]
         ro.state[:] = s["ro"]
-        ru = ro.released_until
-        seen = {k: v for k, v in ro._seen.items() if v >= ru}
-        kinds = blk.kind
-        for k in np.flatnonzero(rt[k0:end] >= ru).tolist():
-            c, t = int(kinds[k0 + k]), int(rt[k0 + k])
-            if 0 <= c < len(RO.CLASSES):  # (not a unit without a sample)
-                seen[(RO.CLASSES[c], t, int(ri[k0 + k, 2]) if c == 1 else int(ri[k0 + k, 1]) if c == 0 else None)] = t
-        ro._seen = seen
+        kinds, taken = blk.kind[k0:end].tolist(), rt[k0:end].tolist()
+        ro.note_seen([(RO.CLASSES[c], t, int(ri[k0 + j, 2]) if c == 1 else int(ri[k0 + j, 1]) if c == 0 else None)
+                      for j, (c, t) in enumerate(zip(kinds, taken)) if 0 <= c < len(RO.CLASSES)])
 
         counts = {}
         for c in range(4):
@@ -554,9 +528,7 @@ class BlockRunner:
             if k:
                 station.counts[_COUNT[c]] += k
                 counts[_NAMES[c]] = k
-                key = (sid, _NAMES[c])
-                self._validator._last[key] = si[I_V0 + 2 * c]
-                self._validator._pending.pop(key, None)
+                self._validator.accept_newest(sid, _NAMES[c], si[I_V0 + 2 * c])
         station.raw_units, station.last_rx_ns = si[I_RAW], si[I_LASTRX]
         src.commit_block(k0, end, counts)
 
@@ -631,21 +603,6 @@ class BlockRunner:
 #: Sample kind -> its record template (ints: system_id, time_us and the row table's ints of the kind; floats: the
 #: row table's floats of the kind — the same order as the sample's fields, ``_rows_of_block``).
 _SAMPLE_TEMPLATE = {0: BR.GYRO, 1: BR.ACS, 2: BR.ESTIMATE, 3: BR.STATUS}
-
-
-def _metrics_dict(ci, cf, flags) -> dict:
-    """The metrics dict ``Monitor.on_compare`` returned for a kernel comparison row (None where NaN)."""
-
-    def v(x):
-        return None if x != x else x
-
-    return {
-        "time_us": ci[6], "system_id": ci[0], "diff_angle_deg": cf[29], "att_d2": v(cf[30]),
-        "bias_diff_dps": cf[31:34], "bias_diff_norm_dps": cf[34], "bias_d2": v(cf[35]),
-        "sigma_ratio": [v(x) for x in cf[36:42]], "ref_nis": v(cf[42]), "parity_dps": v(cf[43]),
-        "parity_chi2": v(cf[44]), "suspended": False, "flags": flags,
-    }
-
 
 
 def warm_up() -> None:

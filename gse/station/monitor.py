@@ -140,6 +140,7 @@ class Monitor:
         self.geometry = geometry if geometry is not None else Geometry.from_layout("tetra_z")
         self._records: list[FlagRecord] = []
         self._open: dict[str, FlagRecord] = {}
+        self._metrics_out = np.empty(len(rules.METRICS_NUMBERS))
         g, rc, lc, sc = config.gyro_fault, config.reference_inconsistent, config.link_degraded, config.stale_data
         ac, bc, cc = config.attitude_divergence, config.bias_divergence, config.covariance_mismatch
         v = np.array([float(x) for x in self.geometry.parity])
@@ -555,23 +556,9 @@ class Monitor:
                  "worst_factor": worst if math.isfinite(worst) else None},
                 f"sigma ratios {[round(q, 3) for q in ratios if q is not None]} vs [{lo:g}, {hi:g}]"))
 
-        m = self.state[0]
-        has_par = bool(m["has_parity"])
-        metrics = {
-            "time_us": t,
-            "system_id": onb.system_id,
-            "diff_angle_deg": angle * _R2D,
-            "att_d2": att_d2,
-            "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D],
-            "bias_diff_norm_dps": bnorm * _R2D,
-            "bias_d2": bias_d2,
-            "sigma_ratio": ratios,
-            "ref_nis": float(m["last_nis"]) if m["has_last_nis"] else None,
-            "parity_dps": float(m["parity"]) * _R2D if has_par else None,
-            "parity_chi2": float(m["parity_chi2"]) if has_par else None,
-            "suspended": susp,
-            "flags": self._raised_list(),
-        }
+        nums = self._metrics_out
+        rules.metrics_numbers(self.state, cmp, _R2D, nums)
+        metrics = rules.metrics_dict(t, onb.system_id, nums.tolist(), susp, self._raised_list())
         return metrics, events
 
     # ---------------------------------------------------------------------------------------------------- link

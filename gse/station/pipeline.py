@@ -137,8 +137,8 @@ class Station:
         self.bad_receive_times = 0  # raw units whose receive time was out of range: the last good one used
         self.events: list[dict] = []  # bounded by the number of flag changes, not by the log length
         self._ref_settings = config.reference_settings()
-        self._window_us = int(config.station.reorder_window_s * 1e6)
-        self._link_period_us = int(config.station.link_stats_period_s * 1e6)
+        self.window_us = int(config.station.reorder_window_s * 1e6)  # the reorder window (payload µs)
+        self.link_period_us = int(config.station.link_stats_period_s * 1e6)  # between link checks (payload µs)
         self.last_rx_ns = 0  # the last valid receive time (ns): the ground clock of the run
         self.first_rx_ns = 0  # the first valid receive time (ns): with the last, the run's span on the ground clock
         #: LINK_SILENT (ground clock): ns without a received raw unit that raise it; its raises (with the payload
@@ -258,7 +258,7 @@ class Station:
                 reference=ref,
                 monitor=Monitor(self.config.monitor, system_id=system_id, geometry=self._ref_settings.geometry,
                                 reference=ref),  # its bias history is isolation evidence (Monitor.isolate_bias)
-                reorder=ReorderBuffer(self._window_us, _RANK),
+                reorder=ReorderBuffer(self.window_us, _RANK),
             )
             self.channels[system_id] = ch
         return ch
@@ -308,9 +308,9 @@ class Station:
             ch.last_time_us = t
         events += mon.on_time(t)
         if ch.next_link_us is None:
-            ch.next_link_us = t + self._link_period_us
+            ch.next_link_us = t + self.link_period_us
         elif t >= ch.next_link_us:
-            ch.next_link_us = t + self._link_period_us
+            ch.next_link_us = t + self.link_period_us
             events += mon.on_link(t, link)
             if self.recorder is not None:
                 d = self.link_stats.as_dict()

@@ -45,7 +45,6 @@ from gse.station.rules import CHECKPOINT, CHECKPOINT_ROWS, SATURATED, checkpoint
 
 _TRIU3 = np.triu_indices(3)
 _TRIU6 = np.triu_indices(6)
-_TRIU6_FLAT = _TRIU6[0] * 6 + _TRIU6[1]  # the same 21 entries of a flattened 6×6
 
 
 def sym_from_upper(values, n: int) -> np.ndarray:
@@ -318,6 +317,23 @@ def on_acs(rs, md, q, b, P, cp, t_us, counter, qm, R):
     return missing, True, nis, accepted
 
 
+@njit(cache=True)
+def record_numbers(rs, q, b, P, out):
+    """The ``/reference/estimate`` record's numbers into ``out`` (float64, 29): q (4, scalar-last), b (3, rad/s),
+    P's upper triangle (21, row-major), the last ACS input's NIS (NaN: none yet or not attempted)."""
+    s = rs[0]
+    for j in range(4):
+        out[j] = q[j]
+    for j in range(3):
+        out[4 + j] = b[j]
+    p = 7
+    for a in range(6):
+        for c in range(a, 6):
+            out[p] = P[a, c]
+            p += 1
+    out[28] = s.last_nis if s.has_last_nis else np.nan
+
+
 def warm_up() -> None:
     """Load (or compile) the reference's rules now, on throw-away data (not at the first telemetry sample)."""
     from gse.station.config import StationConfig
@@ -326,6 +342,7 @@ def warm_up() -> None:
     ref.on_gyro(GyroSample(1, 1, 1, (0.0, 0.0, 0.0, 0.0), 0, 20.0))
     ref.on_acs(AcsAttitude(1, 2, 0, (0.0, 0.0, 0.0, 1.0), (1e-4, 0.0, 0.0, 1e-4, 0.0, 1e-4), 0))
     ref.on_acs(AcsAttitude(1, 3, 1, (0.0, 0.0, 0.0, 1.0), (1e-4, 0.0, 0.0, 1e-4, 0.0, 1e-4), 0))
+    ref.as_dict(1)
 
 
 def _opt(has, v):
@@ -568,12 +585,14 @@ class ReferenceFilter:
     def as_dict(self, system_id: int) -> dict:
         """The estimate for the recorder's ``/reference/estimate`` topic (numpy arrays for q, bias and the cov upper
         triangle, which the recorder's encoder writes as JSON arrays without a per-float Python conversion)."""
+        f = np.empty(29)
+        record_numbers(self.state, self.q, self.b, self.P, f)
         return {
             "system_id": system_id,
             "time_us": int(self.time_us),
-            "q": self.q.copy(),
-            "bias": self.b.copy(),
-            "cov": self.P.take(_TRIU6_FLAT),
+            "q": f[0:4],
+            "bias": f[4:7],
+            "cov": f[7:28],
             "nis": self.last_nis,
             "updates": self.updates,
             "rejected": self.rejected,

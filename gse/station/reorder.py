@@ -275,6 +275,16 @@ class ReorderBuffer:
             self._seen = {k: v for k, v in self._seen.items() if v >= floor}
         return out
 
+    def note_seen(self, keys) -> None:
+        """Samples taken elsewhere (the kernel): their ``(type, time_us, counter)`` keys, for the duplicate count;
+        keys behind the window are dropped."""
+        floor = self.released_until
+        seen = {k: v for k, v in self._seen.items() if v >= floor}
+        for key in keys:
+            if key[1] >= floor:
+                seen[key] = key[1]
+        self._seen = seen
+
     def pending_slots(self) -> np.ndarray:
         """The slots in the window (heap order)."""
         return self.heap[:int(self.state[0]["n"])].copy()

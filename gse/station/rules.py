@@ -501,6 +501,42 @@ def comparison_numbers(oq, ob, oc, rq, rb, rP, out):
     return out
 
 
+#: The metrics record's numbers (``metrics_numbers``), by name: ``/monitor/metrics`` and ``Monitor.on_compare``'s
+#: dict hold these (NaN: None).
+METRICS_NUMBERS = ("diff_angle_deg", "att_d2", "bias_diff_x_dps", "bias_diff_y_dps", "bias_diff_z_dps",
+                   "bias_diff_norm_dps", "bias_d2", "sigma_ratio_att_x", "sigma_ratio_att_y", "sigma_ratio_att_z",
+                   "sigma_ratio_bias_x", "sigma_ratio_bias_y", "sigma_ratio_bias_z", "ref_nis", "parity_dps",
+                   "parity_chi2")
+
+
+@njit(cache=True)
+def metrics_numbers(ms, cmp, r2d, out):
+    """The numbers of one comparison's metrics record into ``out`` (float64, 16; ``METRICS_NUMBERS``' order), from
+    its ``comparison_numbers`` ``cmp`` and the monitor state ``ms``: degrees for angles and rates (``r2d``), NaN
+    where a value is not computable (a D², a σ ratio) or not there yet (the last finite NIS, the parity residual)."""
+    m = ms[0]
+    out[0] = cmp[0] * r2d
+    out[1] = cmp[4] if cmp[5] != 0.0 else np.nan
+    out[2], out[3], out[4] = cmp[6] * r2d, cmp[7] * r2d, cmp[8] * r2d
+    out[5] = cmp[9] * r2d
+    out[6] = cmp[10] if cmp[11] != 0.0 else np.nan
+    for j in range(6):
+        out[7 + j] = cmp[12 + j] if cmp[18 + j] != 0.0 else np.nan
+    out[13] = m.last_nis if m.has_last_nis else np.nan
+    out[14] = m.parity * r2d if m.has_parity else np.nan
+    out[15] = m.parity_chi2 if m.has_parity else np.nan
+
+
+def metrics_dict(time_us: int, system_id: int, numbers, suspended: bool, flags: list) -> dict:
+    """The metrics record (JSON-ready; docs/monitor.md) of ``metrics_numbers``' 16 ``numbers`` (a list; NaN → None)."""
+    v = [None if x != x else x for x in numbers]
+    return {
+        "time_us": time_us, "system_id": system_id, "diff_angle_deg": v[0], "att_d2": v[1],
+        "bias_diff_dps": v[2:5], "bias_diff_norm_dps": v[5], "bias_d2": v[6], "sigma_ratio": v[7:13],
+        "ref_nis": v[13], "parity_dps": v[14], "parity_chi2": v[15], "suspended": suspended, "flags": flags,
+    }
+
+
 @njit(cache=True)
 def compare_rule(ms, fl, mc, cmp, t_us, diverged, suspended):
     """The three comparison flags of one onboard estimate at ``t_us``, from its numbers ``cmp``
