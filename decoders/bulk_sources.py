@@ -35,7 +35,7 @@ from .bulk_mavlink import (LAYOUTS, SAMPLE_FIELDS, SAMPLE_MAKERS, TLOG_LOOKAHEAD
                            validate_frames)
 from .mavlink_sources import (READ_SIZE, RXQ_OVFL_SPACE, SerialSource, TcpSource, TlogSource, UdpSource,
                               kernel_drops, tlog_cut_record, wait_readable)
-from .samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+from .samples import KIND
 from .source import Received
 
 DEFAULT_BLOCK = 256 << 10
@@ -539,9 +539,9 @@ class BulkUdpSource(StreamBatched, UdpSource):
         self._stream_batch(times, datas)
         return True
 
-#: Item kinds of a ``SampleBlock``: the sample type codes of ``gse.station.block_station`` (its payload-time rank).
+#: Item kinds of a ``SampleBlock``: the kind codes of ``decoders.samples.KIND``, per message id.
 KIND_OF_MSG = {}
-for _cls, _code in ((GyroSample, 0), (AcsAttitude, 1), (OnboardEstimate, 2), (PayloadStatus, 3)):
+for _cls, _code in KIND.items():
     KIND_OF_MSG[next(m for m, lay in LAYOUTS.items() if lay.name == SAMPLE_FIELDS[_cls][0])] = _code
 #: Message ids that give a sample.
 _SAMPLE_MSGS = np.array(sorted(SAMPLE_MAKERS), np.int64)

@@ -153,8 +153,12 @@ class FilterReset:
 
 Sample = Union[GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus, AcsStimulus, FilterReset]
 
-#: Samples the payload sends to the ground.
+#: Samples the payload sends to the ground. A type's index here is its *kind code* everywhere (the row tables of the
+#: block station, ``decoders.validate.value_reason``'s ``kind``, the reorder window's rank of samples stamped with
+#: one payload time).
 DOWNLINK_TYPES = (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus)
+#: A downlink sample type's kind code.
+KIND = {c: i for i, c in enumerate(DOWNLINK_TYPES)}
 #: Commands the ground sends to the payload.
 UPLINK_TYPES = (AcsStimulus, FilterReset)
 

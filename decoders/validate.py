@@ -33,14 +33,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .samples import AcsAttitude, AcsStimulus, GyroSample, OnboardEstimate, PayloadStatus
+from .samples import KIND, AcsAttitude, AcsStimulus, GyroSample, OnboardEstimate, PayloadStatus
 
 DEFAULT_GYRO_FULL_SCALE_RAD_S = math.radians(300.0)
 
 #: ``value_reason`` codes: index into this tuple (0: accepted).
 VALUE_REASONS = (None, "non_finite", "quaternion_norm", "rate_beyond_full_scale", "covariance_negative")
 #: Sample kinds of a value row (``value_reason``): the row's layout per kind is the sample's float fields in order.
-GYRO, ATTITUDE, ESTIMATE, STATUS = 0, 1, 2, 3
+GYRO, ATTITUDE, ESTIMATE, STATUS = (KIND[c] for c in (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus))
 
 
 @dataclass

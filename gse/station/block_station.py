@@ -27,7 +27,7 @@ from numba import njit
 
 from decoders.bulk_sources import NO_SAMPLE
 from decoders.samples import EST_DIVERGED
-from decoders.validate import time_step, value_reason
+from decoders.validate import jump_us, time_step, value_reason
 
 from gse.recording import block_record as BR
 from gse.station import reference as REF
@@ -46,16 +46,24 @@ TOPICS = ("/raw/mavlink", "/payload/gyro", "/payload/acs_attitude", "/payload/ac
           "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
           "/monitor/metrics", "/link/stats")
 
-# The station's state in the kernel: integers ``si`` (indices). The reference's and the monitor's state are their
-# own (``REFERENCE_STATE`` and the ``gse.station.rules`` records, passed as they are).
-(I_HAS_LT, I_LT, I_HAS_NL, I_NL, I_RAW, I_LASTRX,
- I_C0, I_C1, I_C2, I_C3, I_HAS_V0, I_V0, I_HAS_V1, I_V1, I_HAS_V2, I_V2, I_HAS_V3, I_V3) = range(18)
-NSI = 18
-# Constants ``ci`` / ``cf`` of the station and the validator (each set by ``_import``).
-(C_SID, C_LINK_PER, C_WINDOW) = range(3)
-NCI = 3
-(D_FS, D_QTOL, D_JUMP, D_HLO, D_HPD, D_R2D) = range(6)
-NCF = 6
+_i8, _f8 = np.int64, np.float64
+
+#: The kernel's own state: the station's counters and times that the per-item objects keep as attributes (the
+#: reference's, the monitor's and the reorder window's state are their own records, passed as they are). ``has_*``
+#: say whether the field next to it holds a value yet; arrays are by kind code.
+KERNEL_STATE = np.dtype([
+    ("raw_units", _i8), ("last_rx_ns", _i8),  # Station.raw_units, Station.last_rx_ns
+    ("counts", _i8, 4),  # samples taken (Station.counts)
+    ("has_last_time", _i8), ("last_time_us", _i8),  # PayloadChannel.last_time_us
+    ("has_next_link", _i8), ("next_link_us", _i8),  # PayloadChannel.next_link_us
+    ("has_newest", _i8, 4), ("newest_us", _i8, 4),  # the validator's newest accepted time of each stream
+])
+#: The kernel's constants, from the station, the validator's limits and the histograms (``_import``, set by name).
+KERNEL_CONSTANTS = np.dtype([
+    ("system_id", _i8), ("link_period_us", _i8), ("window_us", _i8),  # payload µs
+    ("full_scale_rad_s", _f8), ("quaternion_norm_tol", _f8), ("jump_us", _f8),  # the validator's limits
+    ("hist_lo", _f8), ("hist_per_decade", _f8), ("r2d", _f8),
+])
 
 #: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again.
 RETRY = 32
@@ -67,7 +75,7 @@ BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected
 
 @njit(cache=True)
 def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
-               si, ci, cf, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
+               ks, kc, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
                ro, heap, keys, free, sl_i, sl_f, sl_l, has_row, has_item,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
@@ -81,16 +89,18 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
     qm = np.empty(4)
     R = np.empty((3, 3))
     cmp_out = np.empty(25)
-    sid = ci[C_SID]
-    window = ci[C_WINDOW]
+    st = ks[0]
+    c = kc[0]
+    sid = c.system_id
+    window = c.window_us
     for k in range(k0, k1):
         kd = kind[k]
         if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
             t_rx = rx[k]
             if t_rx <= 0:
                 return 3, k, m, ncmp, nlk
-            si[I_RAW] += 1
-            si[I_LASTRX] = t_rx
+            st.raw_units += 1
+            st.last_rx_ns = t_rx
             out_tpl[m] = T_RAW
             out_row[m] = k
             out_log[m] = t_rx
@@ -106,20 +116,19 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             return 3, k, m, ncmp, nlk
         t = rt[k]
         # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check
-        if value_reason(kd, rf[k], cf[D_FS], cf[D_QTOL]) != 0:
+        if value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) != 0:
             return 4, k, m, ncmp, nlk
         # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a time
         # refused, or at or behind the newest (the reorder window's case), is Station.process's with the
         # validator's whole state, clock-reset count included)
-        hv = I_HAS_V0 + 2 * kd
-        tr, newest, _, _, _, _ = time_step(t, si[hv] != 0, si[hv + 1], 0, 0, cf[D_JUMP], False, 0, 1)
+        tr, newest, _, _, _, _ = time_step(t, st.has_newest[kd] != 0, st.newest_us[kd], 0, 0, c.jump_us, False, 0, 1)
         if tr != 0 or not newest:
             return 5, k, m, ncmp, nlk
-        si[hv] = 1
-        si[hv + 1] = t
+        st.has_newest[kd] = 1
+        st.newest_us[kd] = t
         # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
-        si[I_RAW] += 1
-        si[I_LASTRX] = t_rx
+        st.raw_units += 1
+        st.last_rx_ns = t_rx
         pub = t * 1000
         out_tpl[m] = T_RAW
         out_row[m] = k
@@ -138,7 +147,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             out_log[m] = t_rx
             out_pub[m] = pub
             m += 1
-        si[I_C0 + kd] += 1
+        st.counts[kd] += 1
         slot = RO.push(ro, heap, keys, free, t, kd)
         if slot == RO.LATE:
             return 6, k, m, ncmp, nlk
@@ -192,8 +201,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 ci_[5] = log_ns % 1000000000
                 ci_[6] = th
                 REF.record_numbers(ref, q, b, P, cf_[0:29])
-                r2d = cf[D_R2D]
-                rules.metrics_numbers(ms, cmp_out, r2d, cf_[29:45])
+                rules.metrics_numbers(ms, cmp_out, c.r2d, cf_[29:45])
                 pub_e = rst.time_us * 1000
                 for tp in (T_REF, T_REF_POSE):
                     out_tpl[m] = tp
@@ -207,19 +215,19 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 out_pub[m] = th * 1000
                 m += 1
                 ncmp += 1
-                rules.histogram_add(hc[0], hs, 0, cf_[29], cf[D_HLO], cf[D_HPD])  # the metrics' angle and bias norm
-                rules.histogram_add(hc[1], hs, 1, cf_[34], cf[D_HLO], cf[D_HPD])
+                rules.histogram_add(hc[0], hs, 0, cf_[29], c.hist_lo, c.hist_per_decade)  # the metrics' angle and bias norm
+                rules.histogram_add(hc[1], hs, 1, cf_[34], c.hist_lo, c.hist_per_decade)
             # every sample: PayloadChannel.last_time_us, Monitor.on_time (STALE_DATA), the link check
-            if si[I_HAS_LT] == 0 or th > si[I_LT]:
-                si[I_HAS_LT] = 1
-                si[I_LT] = th
+            if st.has_last_time == 0 or th > st.last_time_us:
+                st.has_last_time = 1
+                st.last_time_us = th
             if rules.stale_rule(ms, fl, mc, th) != 0:
                 return 10, k, m, ncmp, nlk
-            if si[I_HAS_NL] == 0:
-                si[I_HAS_NL] = 1
-                si[I_NL] = th + ci[C_LINK_PER]
-            elif th >= si[I_NL]:
-                si[I_NL] = th + ci[C_LINK_PER]
+            if st.has_next_link == 0:
+                st.has_next_link = 1
+                st.next_link_us = th + c.link_period_us
+            elif th >= st.next_link_us:
+                st.next_link_us = th + c.link_period_us
                 if ms[0].link_n >= linkq.shape[0]:
                     return 11, k, m, ncmp, nlk
                 r_link, _ = rules.link_rule(ms, fl, mc, linkq, th, sl_l[h, 0], sl_l[h, 1], sl_l[h, 2] + sl_l[h, 3])
@@ -417,7 +425,7 @@ class BlockRunner:
             lk = np.empty((n + npend + 1, 2), np.int64)
             code, k, m, ncmp, nlk = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
-                s["si"], s["ci"], s["cf"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
+                s["ks"], s["kc"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
                 s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"],
                 s["ro"], s["heap"], s["keys"], s["free"], s["ints"], s["floats"], s["link"], s["has_row"], s["has_item"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
@@ -464,24 +472,24 @@ class BlockRunner:
             ro.ints[slot], ro.floats[slot], ro.link[slot] = row
             ro.has_row[slot] = 1
         lim = self._validator.limits
-        si = np.zeros(NSI, np.int64)
-        for has, at, v in ((I_HAS_LT, I_LT, ch.last_time_us), (I_HAS_NL, I_NL, ch.next_link_us)):
-            if v is not None:
-                si[has], si[at] = 1, v
+        ks = np.zeros(1, KERNEL_STATE)
+        st = ks[0]
+        if ch.last_time_us is not None:
+            st["has_last_time"], st["last_time_us"] = 1, ch.last_time_us
+        if ch.next_link_us is not None:
+            st["has_next_link"], st["next_link_us"] = 1, ch.next_link_us
         hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
-        si[I_RAW], si[I_LASTRX] = station.raw_units, station.last_rx_ns
+        st["raw_units"], st["last_rx_ns"] = station.raw_units, station.last_rx_ns
         for c, name in enumerate(_NAMES):
             last = self._validator.newest(sid, name)
             if last is not None:
-                si[I_HAS_V0 + 2 * c], si[I_V0 + 2 * c] = 1, last
-
-        ci = np.zeros(NCI, np.int64)
-        ci[C_SID], ci[C_LINK_PER], ci[C_WINDOW] = sid, station.link_period_us, station.window_us
-        cf = np.zeros(NCF, np.float64)
-        cf[D_FS] = lim.gyro_full_scale_rad_s
-        cf[D_QTOL], cf[D_JUMP] = lim.quaternion_norm_tol, lim.max_time_jump_s * 1e6
-        cf[D_HLO], cf[D_HPD], cf[D_R2D] = h0.lo, h0.per_decade, _R2D
-        return {"si": si, "ci": ci, "cf": cf, "ms": mon.state, "fl": mon.flag_state,
+                st["has_newest"][c], st["newest_us"][c] = 1, last
+        kc = rules.named_record(
+            KERNEL_CONSTANTS, "kernel constants", system_id=sid, link_period_us=station.link_period_us,
+            window_us=station.window_us, full_scale_rad_s=lim.gyro_full_scale_rad_s,
+            quaternion_norm_tol=lim.quaternion_norm_tol, jump_us=float(jump_us(lim)), hist_lo=h0.lo,
+            hist_per_decade=h0.per_decade, r2d=_R2D)
+        return {"ks": ks, "kc": kc, "ms": mon.state, "fl": mon.flag_state,
                 "mc": mon.constants, "gw": mon.gyro_window, "ref": ref.state, "rmd": ref.model,
                 "q": ref.q, "b": ref.b, "P": ref.P, "cp": ref.checkpoints, "recent": ref.recent, "hc": hc,
                 "hs": np.concatenate((h0.totals, h1.totals)), "nisw": mon.nis_window, "linkq": mon.link_window,
@@ -495,7 +503,7 @@ class BlockRunner:
         sid = s["sid"]
         ch = station.channels[sid]
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
-        si = s["si"].tolist()
+        st = s["ks"][0]
         ref.state[:] = s["ref"]  # the reference's rule state and arrays, as the kernel left them
         ref.q[:], ref.b[:], ref.P[:], ref.recent[:] = s["q"], s["b"], s["P"], s["recent"]
         ref.checkpoints[:] = s["cp"]
@@ -504,8 +512,8 @@ class BlockRunner:
         mon.nis_window[:] = s["nisw"]
         mon.link_window[:] = s["linkq"]
         mon.gyro_window[:] = s["gw"]
-        ch.last_time_us = si[I_LT] if si[I_HAS_LT] else None
-        ch.next_link_us = si[I_NL] if si[I_HAS_NL] else None
+        ch.last_time_us = int(st["last_time_us"]) if st["has_last_time"] else None
+        ch.next_link_us = int(st["next_link_us"]) if st["has_next_link"] else None
         for h, hist in enumerate((ch.diff_angle, ch.bias_diff)):
             hist.counts[:] = s["hc"][h]
             hist.totals[0] = s["hs"][h]
@@ -524,12 +532,12 @@ class BlockRunner:
 
         counts = {}
         for c in range(4):
-            k = si[I_C0 + c]
+            k = int(st["counts"][c])
             if k:
                 station.counts[_COUNT[c]] += k
                 counts[_NAMES[c]] = k
-                self._validator.accept_newest(sid, _NAMES[c], si[I_V0 + 2 * c])
-        station.raw_units, station.last_rx_ns = si[I_RAW], si[I_LASTRX]
+                self._validator.accept_newest(sid, _NAMES[c], int(st["newest_us"][c]))
+        station.raw_units, station.last_rx_ns = int(st["raw_units"]), int(st["last_rx_ns"])
         src.commit_block(k0, end, counts)
 
     # ---------------------------------------------------------------------------------------------- records
@@ -625,10 +633,11 @@ def warm_up_kernel() -> None:
 
     mon = Monitor(MonitorConfig())
     ref = ReferenceFilter(StationConfig().reference_settings())
-    i1, f1 = np.zeros(1, np.int64), np.zeros(1, np.float64)
+    i1 = np.zeros(1, np.int64)
     i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
     ro = ReorderBuffer(1, {})
-    run_kernel(0, 0, i1, i1, i1, i1, i2, i2, f2, i1, i1, f1, mon.state, mon.flag_state, mon.constants,
+    kc = rules.named_record(KERNEL_CONSTANTS, "kernel constants", **{n: 0 for n in KERNEL_CONSTANTS.names})
+    run_kernel(0, 0, i1, i1, i1, i1, i2, i2, f2, np.zeros(1, KERNEL_STATE), kc, mon.state, mon.flag_state, mon.constants,
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
                np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
                ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2)

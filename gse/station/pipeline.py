@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from decoders.samples import AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.samples import KIND, AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus
 from decoders.source import Received
 from decoders.stats import LinkStats
 
@@ -49,8 +49,9 @@ RX_TIME_LIMIT_NS = 1 << 63
 #: Rejection reasons that say the payload's values are bad (its time stamp is then still trusted).
 _VALUE_REASONS = frozenset({"non_finite", "quaternion_norm", "covariance_negative"})
 
-#: Processing order of samples stamped with the same payload time.
-_RANK = {GyroSample: 0, AcsAttitude: 1, OnboardEstimate: 2, InvalidEstimate: 2, PayloadStatus: 3}
+#: Processing order of samples stamped with the same payload time: their kind code (an invalid estimate's is the
+#: estimate's).
+_RANK = {**KIND, InvalidEstimate: KIND[OnboardEstimate]}
 #: summary.json ``counts`` names per sample type.
 COUNT_NAMES = {GyroSample: "gyro", AcsAttitude: "acs_attitude", OnboardEstimate: "estimate",
                PayloadStatus: "status", AcsStimulus: "stimulus", FilterReset: "reset"}

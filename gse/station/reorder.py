@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from decoders.samples import AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.samples import DOWNLINK_TYPES, KIND, AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
 
 _i8 = np.int64
 
@@ -37,9 +37,8 @@ class LinkSnapshot(NamedTuple):
     malformed: int
 
 
-#: The sample classes a row can hold, by kind code (``decoders.bulk_sources``'s; also their rank at one time).
-CLASSES = (GyroSample, AcsAttitude, OnboardEstimate, PayloadStatus)
-KIND = {c: i for i, c in enumerate(CLASSES)}
+#: The sample classes a row can hold, by kind code (``decoders.samples.KIND``; also their rank at one time).
+CLASSES = DOWNLINK_TYPES
 
 #: The window's scalars: the newest time pushed, the time of the last slot released, the arrival sequence, the
 #: heap's fill and the free slots' count (µs of payload time).
