@@ -1,13 +1,14 @@
 """The first run is what a user sees: the README's main job on a fresh install with an empty compile cache, and
 the README's two install commands in that order (non-editable, then editable) into one virtualenv.
 
-These run real ``pip install`` and ``gse replay`` subprocesses (about two minutes together on a 2-core machine; the
-eight runs of the warm install three at a time).
+These run real ``pip install`` and ``gse`` subprocesses: the cold run is most of it (its compile), the eight runs of
+the warm install go one after the other in one process of the install.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 import shutil
@@ -22,6 +23,34 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+#: the warm runs of an install, in one process of it: writes a.tlog and a.log (the static scenario, seed 3), then
+#: runs each ``gse`` command line of ``sys.argv[1]`` (``{name: argv}``, into ``out/<name>``, without report.html:
+#: it is written after the run's compilations are counted, and draws with matplotlib, not numba) through the
+#: console script's entry point, keeping its exit code and stderr; prints them with whether prepare() found the
+#: cache warm and the compilations since it finished, as JSON on its last line
+WARM_RUNS = """
+import contextlib, io, json, sys
+from gse.cli import main
+from gse.cli import startup
+from replay.payload import simulate
+from replay.recordings import write_can, write_tlog
+from replay.scenario import load_scenario
+
+s = list(simulate(load_scenario("static"), seed=3))
+write_tlog("a.tlog", s)
+write_can("a.log", s)
+done, prepared = {}, None
+for name, argv in json.loads(sys.argv[1]).items():
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        if prepared is None:
+            prepared = {"cold": startup.prepare()["cold"]}  # what the first command's own prepare() would do
+        code = main([*argv, "--out", f"out/{name}", "--quiet", "--no-report"])
+    done[name] = (code, err.getvalue())
+print(json.dumps({"runs": done, "prepared": prepared, "compiled": startup.compiles_since_prepare()}))
+"""
+
+
 def _run(cmd, env, cwd, timeout=900):
     return subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
@@ -29,9 +58,11 @@ def _run(cmd, env, cwd, timeout=900):
 @pytest.fixture(scope="module")
 def install_venv(tmp_path_factory):
     """A virtualenv that sees this interpreter's packages (the declared dependencies, already installed) but not
-    gse: ``pip install .`` then installs gse itself, as the README's first command does."""
+    gse: ``pip install .`` then installs gse itself, as the README's first command does. Its ``python -m pip`` is
+    this interpreter's pip, seen through the system site-packages and run by the venv's python, so it installs
+    into the venv (a pip of its own, from ensurepip, only where this interpreter has none)."""
     d = tmp_path_factory.mktemp("venv")
-    venv.EnvBuilder(system_site_packages=True, with_pip=True).create(d / "v")
+    venv.EnvBuilder(system_site_packages=True, with_pip=importlib.util.find_spec("pip") is None).create(d / "v")
     return d / "v"
 
 
@@ -88,40 +119,26 @@ def test_readme_main_job_on_a_fresh_install_then_editable(install_venv, tmp_path
         assert not list((site / pkg).rglob("*.nbi")) and not list((site / pkg).rglob("*.nbc")), pkg
 
     # later runs of the same install: nothing is said about compiling, and no path compiles anything while it
-    # reads (a type the warm-up missed would be compiled now: the first replay's run compiled only what it met)
-    gse = str(v / "bin" / "gse")
-    py = str(v / "bin" / "python")
-    r = _run([py, "-c", "from replay.payload import simulate; from replay.scenario import load_scenario; "
-              "from replay.recordings import write_tlog, write_can; "
-              "s = list(simulate(load_scenario('static'), seed=3)); write_tlog('a.tlog', s); write_can('a.log', s)"],
-             env, work)
-    assert r.returncode == 0, r.stderr[-3000:]
+    # reads (a type the warm-up missed would be compiled now: the first replay's run compiled only what it met).
+    # The eight runs go through gse's own entry point (the console script's ``gse.cli:main``) one after the other
+    # in one process of the install (WARM_RUNS): each process would load the same cache entries after the same
+    # stamp check, and a type the warm-up missed is compiled by whichever run meets it first, which its
+    # ``compiled_during_run`` counts; the process's count since prepare() is every run's together.
     runs = {"again": ["replay", "static"], "tcp": ["replay", "gyro_stuck", "--link", "tcp"],
             "can": ["replay", "gyro_stuck", "--link", "can"], "serial": ["replay", "static", "--link", "serial"],
             "an_tlog": ["analyze", "a.tlog"], "an_log": ["analyze", "a.log"],
             "an_mcap": ["analyze", "out/demo/run.mcap"], "an_can_mcap": ["analyze", "out/can/run.mcap"]}
-    # three at a time (they are independent, and mostly wait on their links); an_can_mcap reads the can run's log
-    def check(name, p):
-        out, err = p.communicate(timeout=900)
+    r = _run([str(v / "bin" / "python"), "-c", WARM_RUNS, json.dumps(runs)], env, work)
+    assert r.returncode == 0, (r.stdout[-3000:], r.stderr[-3000:])
+    done = json.loads(r.stdout.strip().splitlines()[-1])
+    assert list(done["runs"]) == list(runs)
+    for name, (code, err) in done["runs"].items():
         want = 1 if name == "an_can_mcap" else 0  # the gyro_stuck run fails, as its scenario expects
-        assert p.returncode == want, (name, out[-2000:], err[-2000:])
+        assert code == want, (name, code, err[-2000:])
         assert "compiling" not in err, name
         assert json.loads((work / f"out/{name}/summary.json").read_text())["startup"]["compiled_during_run"] == 0, \
             name
-
-    todo, running = list(runs), {}
-    try:
-        while todo or running:
-            while todo and len(running) < 3 and (todo[0] != "an_can_mcap" or "can" not in running):
-                name = todo.pop(0)
-                running[name] = subprocess.Popen([gse, *runs[name], "--out", f"out/{name}", "--quiet"], env=env,
-                                                 cwd=work, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            name = next(iter(running))
-            check(name, running.pop(name))
-    finally:
-        for p in running.values():
-            p.kill()
-            p.communicate()
+    assert done["prepared"] == {"cold": False} and done["compiled"] == 0, done
 
     # README command 2 over command 1: pip install -e . into the same venv; gse must still work (the package
     # directories left behind by the first install must not shadow the editable one)
