@@ -367,6 +367,17 @@ def short_run(tmp_path_factory):
     return write_run(tmp_path_factory.mktemp("short") / "run.mcap", seconds=20.0, hostile=False)
 
 
+@pytest.fixture(scope="module")
+def head_log(tmp_path_factory):
+    """A complete log without a message (the recorder opened and closed): the page's head is the summary's and
+    the log's path, whatever the log holds (write_report puts nothing read from it there but a truncation or
+    parse warning, which neither log has), and a log with nothing to plot renders without drawing a figure. The
+    tests of the head's texts use it; what depends on the plotted data uses ``short_run``."""
+    p = tmp_path_factory.mktemp("head") / "run.mcap"
+    Recorder(p, transport="mavlink").close()
+    return p
+
+
 def _head(text: str) -> str:
     """The page from its title to the flags table: the head the tests read."""
     return text[: text.index("<h2>Flags</h2>")]
@@ -379,11 +390,11 @@ EXPECT_FAILED = {"expected_verdict": "pass", "verdict": "pass", "expected_flags"
                  "too_late": {"BIAS_DIVERGENCE": 12.300000000000001}, "matched": False}
 
 
-def test_failed_expectation_is_the_headline_not_a_green_pass(short_run, tmp_path):
+def test_failed_expectation_is_the_headline_not_a_green_pass(head_log, tmp_path):
     s = summary("pass")
     s["expectation"] = EXPECT_FAILED
     s["replay"] = {"scenario": "gyro_stuck", "link": "udp", "payload_error": None, "stimulator_error": None}
-    text = R.write_report(short_run, s, tmp_path / "r.html").read_text()
+    text = R.write_report(head_log, s, tmp_path / "r.html").read_text()
     head = _head(text)
     assert "class='verdict pass'" not in head  # no big green PASS
     assert "<span class='verdict fail'>EXPECTATION NOT MATCHED</span>" in head
@@ -395,16 +406,16 @@ def test_failed_expectation_is_the_headline_not_a_green_pass(short_run, tmp_path
     assert "replay.scenario" in head and "gyro_stuck" in head
 
 
-def test_matched_expectation_of_a_failing_scenario(short_run, tmp_path):
+def test_matched_expectation_of_a_failing_scenario(head_log, tmp_path):
     s = summary("fail")
     s["expectation"] = dict(EXPECT_FAILED, expected_verdict="fail", verdict="fail", missing=[], unexpected=[],
                             too_late={}, matched=True)
-    head = _head(R.write_report(short_run, s, tmp_path / "r.html").read_text())
+    head = _head(R.write_report(head_log, s, tmp_path / "r.html").read_text())
     assert "<span class='verdict pass'>EXPECTATION MATCHED</span>" in head
     assert "station verdict <span class='verdict small fail'>FAIL</span>" in head
     assert "latency from the fault start: BIAS_DIVERGENCE 12.3 s" in head
     s["replay"] = {"payload_error": "RuntimeError('payload thread died')", "stimulator_error": None}
-    head = _head(R.write_report(short_run, s, tmp_path / "r2.html").read_text())
+    head = _head(R.write_report(head_log, s, tmp_path / "r2.html").read_text())
     assert "<span class='verdict fail'>REPLAY ERROR</span>" in head and "payload thread died" in head
 
 
@@ -428,12 +439,12 @@ def test_inconclusive_verdict_has_its_own_colour_and_its_reasons(short_run, tmp_
     assert "Verdict for this payload: <span class='verdict small inconclusive'>" in text
 
 
-def test_inconclusive_replay_is_not_said_to_match(short_run, tmp_path):
+def test_inconclusive_replay_is_not_said_to_match(head_log, tmp_path):
     s = summary("inconclusive")
     s["verdict_reasons"] = [{"reason": "no_telemetry", "message": "nothing was heard"}]
     for matched in (True, False):
         s["expectation"] = dict(EXPECT_FAILED, verdict="inconclusive", matched=matched)
-        head = _head(R.write_report(short_run, s, tmp_path / "r.html").read_text())
+        head = _head(R.write_report(head_log, s, tmp_path / "r.html").read_text())
         assert "<span class='verdict inconclusive'>EXPECTATION NOT CHECKED</span>" in head
         assert "MATCHED" not in head
         assert "<code>no_telemetry</code>: nothing was heard" in head
@@ -444,41 +455,40 @@ CHECK = {"log": "in/run.mcap", "recorded_result": True, "recorded_verdict": "pas
          "max_attitude_diff_rad": 0.0, "max_bias_diff_rad_s": 0.0, "worst_time_s": None, "reproduced": True}
 
 
-def test_log_replay_shows_reproduced_or_not(short_run, tmp_path):
+def test_log_replay_shows_reproduced_or_not(head_log, tmp_path):
     s = summary("pass")
     s["replay_check"] = CHECK
-    head = _head(R.write_report(short_run, s, tmp_path / "r.html").read_text())
+    head = _head(R.write_report(head_log, s, tmp_path / "r.html").read_text())
     assert "<span class='verdict pass'>REPRODUCED</span>" in head and "991 reference estimates compared" in head
     s["replay_check"] = dict(CHECK, reproduced=False, same_flags=False, max_attitude_diff_rad=2.5e-6)
-    head = _head(R.write_report(short_run, s, tmp_path / "r.html").read_text())
+    head = _head(R.write_report(head_log, s, tmp_path / "r.html").read_text())
     assert "<span class='verdict fail'>NOT REPRODUCED</span>" in head
     assert "largest attitude difference 2.5e-06 rad (tolerance 1e-09 rad)" in head and "same flags: False" in head
     for check in (dict(CHECK, recorded_result=False, recorded_verdict=None, reproduced=False, note="lost in a cut"),
                   {k: v for k, v in CHECK.items() if k != "recorded_result"} | {"recorded_verdict": None,
                                                                                 "reproduced": False}):
         s["replay_check"] = check
-        head = _head(R.write_report(short_run, s, tmp_path / "r.html").read_text())
+        head = _head(R.write_report(head_log, s, tmp_path / "r.html").read_text())
         assert "<span class='verdict inconclusive'>LOG REPLAY NOT CHECKED</span>" in head
         assert ("lost in a cut" if "note" in check else "its gse.result record") in head
         assert "REPRODUCED" not in head
 
 
 def test_old_and_partial_summaries_render(short_run, tmp_path):
+    texts = []
     for s in ({"verdict": "pass", "expectation": {"matched": False}}, {"verdict": "fail", "replay_check": {}},
               {"expectation": {}, "verdict_reasons": "x"}, {"verdict": "inconclusive", "verdict_reasons": [None, 3]}):
-        text = R.write_report(short_run, s, tmp_path / "r.html").read_text()
-        assert "plot failed" not in text and "</html>" in text
-    head = _head(R.write_report(short_run, {"verdict": "pass", "expectation": {"matched": False}},
-                                tmp_path / "r.html").read_text())
-    assert "EXPECTATION NOT MATCHED" in head
+        texts.append(R.write_report(short_run, s, tmp_path / f"r{len(texts)}.html").read_text())
+        assert "plot failed" not in texts[-1] and "</html>" in texts[-1]
+    assert "EXPECTATION NOT MATCHED" in _head(texts[0])  # the first summary's page
 
 
-def test_flag_evidence_numbers_are_rounded(short_run, tmp_path):
+def test_flag_evidence_numbers_are_rounded(head_log, tmp_path):
     s = summary("pass")
     s["flags"] = [{"name": "STALE_DATA", "raised_s": 1.0999999999999999, "cleared_s": 34.1, "system_id": 1,
                    "evidence": {"age_s": {"acs": 1.0999999999999999, "gyro": 0.0}, "since_s": 1.0999999999999999,
                                 "stale": ["estimate"], "last_seen_s": {"acs": None}, "threshold": 3.0}}]
-    text = R.write_report(short_run, s, tmp_path / "r.html").read_text()
+    text = R.write_report(head_log, s, tmp_path / "r.html").read_text()
     flags = text[text.index("<h2>Flags</h2>"):text.index("<h2>Metrics</h2>")]
     assert "1.0999999999999999" not in flags
     for row in ("<th>age_s.acs</th><td class='num'>1.1</td><td class='unit'>s</td>",
@@ -489,12 +499,12 @@ def test_flag_evidence_numbers_are_rounded(short_run, tmp_path):
         assert row in flags
 
 
-def test_wall_clock_start_is_seconds_and_its_date_beside(short_run, tmp_path):
+def test_wall_clock_start_is_seconds_and_its_date_beside(head_log, tmp_path):
     s = summary("pass")
     s["wall_clock"] = {"started_unix_s": 1797520550.8916736, "elapsed_s": 35.77}
-    head = _head(R.write_report(short_run, s, tmp_path / "r.html").read_text())
+    head = _head(R.write_report(head_log, s, tmp_path / "r.html").read_text())
     assert "<tr><th>wall_clock.started_unix_s</th><td>1797520550.892</td></tr>" in head
     assert "<tr><th>wall_clock.started_utc</th><td>2026-12-17T15:15:50+00:00</td></tr>" in head
     s["wall_clock"]["started_utc"] = "2026-12-17T15:15:50Z"  # a summary that has it: shown as written, once
-    head = _head(R.write_report(short_run, s, tmp_path / "r.html").read_text())
+    head = _head(R.write_report(head_log, s, tmp_path / "r.html").read_text())
     assert head.count("wall_clock.started_utc") == 1 and "2026-12-17T15:15:50Z" in head
