@@ -7,11 +7,11 @@ the tests below (outcome, latency, determinism, re-analysis of the recorded file
 first (tests/shared_runs.py). The outcome tests are split into work units by link and seed (``xdist_group``,
 tests/conftest.py), so that the workers share the replays; the tests that compare runs of several units come after.
 
-The 20-seed false-alarm check of the nominal scenarios runs in-process: ``replay.payload.simulate`` through the
-MAVLink encoder and decoder (the wire format, float32 fields included) into ``gse.station.pipeline.Station``, with no socket
-and no MCAP. These are the same packets in the same order as a UDP replay at max speed
-(``test_inprocess_twin_matches_link_replay`` checks that the summaries are identical), about 1.4 s per 100 s run
-instead of about 3 s.
+The 20-seed false-alarm check of the nominal scenarios runs without a link: ``replay.payload.simulate`` encoded as
+MAVLink 2 (the wire format, float32 fields included) into a ``.tlog``, analysed as ``gse analyze`` does (the
+station's block path). These are the same packets in the same order as a UDP replay at max speed
+(``test_inprocess_twin_matches_link_replay`` checks that the summaries are identical), about 0.5 CPU s per 100 s
+run (most of it the simulation) instead of about 0.8 for the replay and 2 s of its wall time.
 """
 
 from __future__ import annotations
@@ -21,15 +21,12 @@ import math
 
 import pytest
 
-from decoders.mavlink import MavlinkDecoder, MavlinkEncoder
-from decoders.source import Received
-from gse.cli.commands import main as gse_main
+from gse.cli.commands import analyze_file, main as gse_main
 from gse.recording.logread import read_messages
 from gse.station.monitor_config import DEFAULT_FAIL_ON, FLAG_NAMES
-from gse.station.pipeline import Station
 from shared_runs import shared
 from replay.payload import simulate
-from replay.recordings import PAYLOAD_COMPONENT
+from replay.recordings import write_tlog
 from replay.scenario import bundled_scenarios, load_scenario
 from replay.scenario_sections import (Expectation, expectation, first_fault_s, link_settings, monitor_config,
                                       onboard_settings)
@@ -83,18 +80,14 @@ def _raised(summary) -> dict[str, float]:
     return out
 
 
-def _inprocess(name: str, seed: int) -> dict:
-    """The scenario's telemetry encoded and decoded as MAVLink 2, into a Station (no socket, no recorder): the
-    station's summary. Without the codec round trip the metrics differ in the last digits (the wire carries float32)."""
+def _inprocess(name: str, seed: int, out) -> dict:
+    """The scenario's telemetry encoded as MAVLink 2 into a ``.tlog`` under ``out``, analysed as ``gse analyze``
+    does with the scenario's station configuration (no socket, no payload thread): the station's summary. Without
+    the codec the metrics would differ in the last digits (the wire carries float32)."""
     scn = load_scenario(name)
-    cfg = station_config_for(scn)
-    st = Station(cfg)
-    enc = MavlinkEncoder(1, PAYLOAD_COMPONENT)
-    dec = MavlinkDecoder(cfg.limits())
-    for s in simulate(scn, seed):
-        pkt = enc.encode(s)
-        st.process(Received(0, "mavlink", pkt, dec.feed(pkt, 0)))
-    return st.finish()
+    tlog = out / f"{name}-{seed}.tlog"
+    write_tlog(tlog, simulate(scn, seed))
+    return analyze_file(str(tlog), out / f"{name}-{seed}", station_config_for(scn), write_report=False).summary
 
 
 # ---------------------------------------------------------------------------------------------- the set itself
@@ -235,20 +228,20 @@ def test_expectation_check_catches_wrong_outcomes(replay):
 # ---------------------------------------------------------------------------------------------- nominal, 20 seeds
 @pytest.mark.parametrize("name,seed", [pytest.param(n, seed, marks=pytest.mark.xdist_group(f"{_FILE}::nominal-{n}"),
                                                     id=f"{n}-{seed}") for n in NOMINAL for seed in range(1, 21)])
-def test_nominal_no_divergence_for_20_seeds(name, seed):
-    """No divergence (or any failing) flag on the seed's two nominal cases for seeds 1..20 (in-process twin): one
-    test per case and seed."""
-    s = _inprocess(name, seed)
+def test_nominal_no_divergence_for_20_seeds(name, seed, tmp_path):
+    """No divergence (or any failing) flag on the seed's two nominal cases for seeds 1..20 (the twin without a
+    link): one test per case and seed."""
+    s = _inprocess(name, seed, tmp_path)
     names = {f["name"] for f in s["flags"]}
     assert s["verdict"] == "pass" and not names & (set(DIVERGENCE) | set(DEFAULT_FAIL_ON)), (name, seed, sorted(names))
 
 
 @CHECKS
-def test_inprocess_twin_matches_link_replay(replay):
-    """The in-process twin used for the 20 seeds gives exactly what the UDP replay gives."""
+def test_inprocess_twin_matches_link_replay(replay, tmp_path):
+    """The twin without a link used for the 20 seeds gives exactly what the UDP replay gives."""
     for name in ("static", "onboard_wrong_dt"):
         link = replay(name, "udp", 1).summary
-        twin = _inprocess(name, 1)
+        twin = _inprocess(name, 1, tmp_path)
         assert twin["verdict"] == link["verdict"]
         assert twin["flags"] == link["flags"]
         assert twin["metrics"] == link["metrics"]
@@ -292,17 +285,31 @@ def _flag_times(summary) -> list:
     return [(f["name"], f["raised_s"], f["cleared_s"]) for f in summary["flags"]]
 
 
+@pytest.fixture(scope="module")
+def analysed(replay, tmp_path_factory):
+    """``analysed(name, link)`` → (exit code, summary) of ``gse analyze`` on the seed-1 replay's run.mcap, run once
+    per module (two tests read the one of link_corruption over UDP)."""
+    done = {}
+
+    def get(name: str, link: str):
+        if (name, link) not in done:
+            out = tmp_path_factory.mktemp(f"analyze-{name}-{link}") / "analyze"
+            code = gse_main(["analyze", str(replay(name, link, 1).paths["mcap"]), "--out", str(out), "--no-report",
+                             "--quiet"])
+            done[name, link] = code, json.loads((out / "summary.json").read_text())
+        return done[name, link]
+
+    return get
+
+
 @CHECKS
 @pytest.mark.parametrize("name,link", [("gyro_stuck", "serial"), ("link_corruption", "udp"), ("link_loss", "serial"),
                                        ("onboard_bias_sign", "can"), ("acs_outage", "udp")])
-def test_link_replay_equals_analysis_of_its_recording(replay, tmp_path, name, link):
+def test_link_replay_equals_analysis_of_its_recording(replay, analysed, name, link):
     """``gse analyze`` on the replay's run.mcap gives the verdict, flags (name, raise and clear times), metrics and
     sample counts the live replay gave."""
-    res = replay(name, link, 1)
-    live = res.summary
-    out = tmp_path / "analyze"
-    code = gse_main(["analyze", str(res.paths["mcap"]), "--out", str(out), "--no-report", "--quiet"])
-    again = json.loads((out / "summary.json").read_text())
+    live = replay(name, link, 1).summary
+    code, again = analysed(name, link)
     assert code == (0 if live["verdict"] == "pass" else 1)
     assert again["verdict"] == live["verdict"]
     assert _flag_times(again) == _flag_times(live)
@@ -316,11 +323,9 @@ def test_link_replay_equals_analysis_of_its_recording(replay, tmp_path, name, li
 
 
 @CHECKS
-def test_reanalysis_counts_the_same_link_errors(replay, tmp_path):
+def test_reanalysis_counts_the_same_link_errors(replay, analysed):
     res = replay("link_corruption", "udp", 1)
-    out = tmp_path / "analyze"
-    gse_main(["analyze", str(res.paths["mcap"]), "--out", str(out), "--no-report", "--quiet"])
-    again = json.loads((out / "summary.json").read_text())
+    _code, again = analysed("link_corruption", "udp")
     assert again["link"] == res.summary["link"]
     assert again["flags"] == res.summary["flags"]
 
