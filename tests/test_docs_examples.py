@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import re
+import resource
 import shlex
 import subprocess
 import sys
@@ -101,6 +102,12 @@ def _env() -> dict:
     return env
 
 
+def _children_cpu_s() -> float:
+    """CPU seconds (user + system) of the ended child processes so far, theirs included."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def test_every_sh_block_of_the_user_guide_runs_as_written(tmp_path):
     blocks = guide_blocks(GUIDE.read_text(encoding="utf-8"))
     skipped = [b for b in blocks if b.lang == "sh" and b.not_run is not None]
@@ -114,18 +121,18 @@ def test_every_sh_block_of_the_user_guide_runs_as_written(tmp_path):
     env = _env()
     failures, times = [], []
     for c in cmds:
-        t0 = time.monotonic()
+        t0, cpu0 = time.monotonic(), _children_cpu_s()
         try:
             p = subprocess.run(c.text, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True,
                                timeout=TIMEOUT_S, stdin=subprocess.DEVNULL)
         except subprocess.TimeoutExpired:
             failures.append(f"docs/user-guide.md:{c.line}: {c.text}\n  did not end within {TIMEOUT_S} s")
             continue
-        times.append((round(time.monotonic() - t0, 1), c.text.split("#")[0].strip()))
+        times.append((time.monotonic() - t0, _children_cpu_s() - cpu0, c.text.split("#")[0].strip()))
         if p.returncode != c.exit_code:
             failures.append(f"docs/user-guide.md:{c.line}: {c.text}\n  exit {p.returncode}, the guide says "
                             f"{c.exit_code}\n  stdout: {p.stdout[-1500:]}\n  stderr: {p.stderr[-1500:]}")
-    print("\n".join(f"{t:6.1f} s  {text}" for t, text in times))
+    print("\n".join(f"{t:6.1f} s {cpu:6.1f} CPU s  {text}" for t, cpu, text in times))
     assert not failures, "\n".join(failures)
 
 
