@@ -19,11 +19,11 @@ python-can's readers):
   ``LinkStats`` (same counters, same keys in the same order, same ``rejected_log`` entries as frame by frame), so
   a source can hand out items one at a time with the statistics of that moment.
 - ``BulkCanFileSource`` (also named ``can_sources.CanFileSource``) for ``.log`` / ``.asc`` / ``.blf``. candump
-  ``.log`` text is parsed a block at a time by a compiled parser for the canonical line form (``(secs.frac)
-  channel id#data [R|T]``, ``##F`` for FD); any other line goes through python-can's own ``CanutilsLogReader`` one
-  line at a time, and a file with bytes outside printable-ASCII lines (non-ASCII, ``\\r``) is read by python-can
-  throughout, so every input gives python-can's items and errors. ``.asc`` / ``.blf`` are parsed by python-can (the
-  bulk part is the decode).
+  ``.log`` text is parsed a block at a time by one compiled parser (``parse_log_block``), the only candump reader
+  in the package: it takes every line python-can's ``CanutilsLogReader`` takes, with the same frame (the oracle in
+  the tests), line by line — lines end at ``\\n``, ``\\r\\n`` or ``\\r``, each is UTF-8 on its own, a blank line is
+  skipped, a line python-can would reject (or not UTF-8) is a bad line: ``malformed``, and the next line is read.
+  ``.asc`` / ``.blf`` are parsed by python-can (the bulk part is the decode).
 
 Memory is bounded by the block size (``BLOCK_BYTES`` of text, ``BLOCK_FRAMES`` messages).
 """
@@ -32,9 +32,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import io
-import locale
 import math
+import sys
 from collections import deque
 from itertools import repeat
 from pathlib import Path
@@ -876,144 +875,341 @@ CanDecoder = BulkCanDecoder
 # candump .log text, a block at a time
 # ================================================================================================================
 
-_LINE_SKIP, _LINE_FRAME, _LINE_ERROR, _LINE_OTHER = 0, 1, 2, 3
+#: A line's status (``LogLines.status``): blank (skipped), a frame, an error frame, a remote frame, a bad line.
+LINE_SKIP, LINE_FRAME, LINE_ERROR, LINE_REMOTE, LINE_BAD = 0, 1, 2, 3, 4
+#: What ``_parse_lines`` leaves to Python's own number rules: a time stamp not of the form ``D+[.D*]`` / ``.D+``
+#: (below 2**53, at most 18 digits) is read by ``float()``, a remote frame's DLC is checked by ``int()``.
+_DEFER_TS, _DEFER_DLC = 1, 2
 _POW10 = np.array([10.0 ** k for k in range(23)])  # exact doubles
+#: Bytes that stand for a non-ASCII character in a line's ASCII form (``_ascii_form``; never in an ASCII line):
+#: a digit that is not decimal (``str.isdigit()`` but not ``isdecimal()``), and any other character.
+_DIGIT_CHAR, _OTHER_CHAR = 0x82, 0x80
+
+
+class _AsciiForm(dict):
+    """``str.translate`` table: a character as the compiled parser reads it, one byte each. ASCII stays; a decimal
+    digit becomes its ASCII digit (``int()`` and ``float()`` read it as that digit); a white-space character a tab
+    (``split()`` / ``strip()`` take it as white space; only an ASCII space counts before a final ``R`` / ``T``);
+    a digit that is not decimal ``_DIGIT_CHAR`` (a channel of digits must be decimal); any other character
+    ``_OTHER_CHAR``. Filled as characters are met."""
+
+    def __missing__(self, code: int) -> int:
+        ch = chr(code)
+        v = code if code < 128 else 48 + int(ch) if ch.isdecimal() else 9 if ch.isspace() else \
+            _DIGIT_CHAR if ch.isdigit() else _OTHER_CHAR
+        self[code] = v
+        return v
+
+
+_ASCII_FORM = _AsciiForm()
+
+
+def _ascii_line(raw: bytes) -> bytes:
+    """A line with non-ASCII bytes in its ASCII form: UTF-8 decoded, one byte per character (``_AsciiForm``); a
+    line that is not UTF-8 is a bad line (one ``_OTHER_CHAR``)."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return bytes([_OTHER_CHAR])
+    return text.translate(_ASCII_FORM).encode("latin-1")
+
+
+def _ascii_form(buf: bytes) -> bytes:
+    """``buf`` with each line that holds a non-ASCII byte replaced by its ``_ascii_line`` (lines end at ``\\n`` or
+    ``\\r``, which no UTF-8 sequence contains)."""
+    hi = np.flatnonzero(np.frombuffer(buf, dtype=np.uint8) >= 0x80)
+    out = []
+    pos = i = 0
+    n = len(buf)
+    while i < len(hi):
+        p = int(hi[i])
+        a = max(buf.rfind(b"\n", pos, p), buf.rfind(b"\r", pos, p), pos - 1) + 1
+        e = min((x for x in (buf.find(b"\n", p), buf.find(b"\r", p)) if x >= 0), default=n)
+        out += (buf[pos:a], _ascii_line(buf[a:e]))
+        pos = e
+        i = int(np.searchsorted(hi, e))
+    out.append(buf[pos:])
+    return b"".join(out)
+
+
+def _line_ends(buf: bytes) -> np.ndarray:
+    """Offsets of the line ends in ``buf``: every ``\\n`` and ``\\r`` (a ``\\r\\n`` also ends an empty line, which
+    is skipped as blank lines are)."""
+    arr = np.frombuffer(buf, dtype=np.uint8)
+    return np.flatnonzero((arr == 10) | (arr == 13) if b"\r" in buf else arr == 10)
+
+
+#: A byte's hex digit value, -1 if none.
+_HEX = np.full(256, -1, dtype=np.int64)
+for _i, _c in enumerate(b"0123456789abcdef"):
+    _HEX[_c] = _HEX[bytes([_c]).upper()[0]] = _i
+#: ``str.isspace()`` of a byte of a line (ASCII white space; non-ASCII white space is a tab in the ASCII form).
+_SPACE = np.zeros(256, dtype=np.bool_)
+_SPACE[[9, 10, 11, 12, 13, 28, 29, 30, 31, 32]] = True
 
 
 @njit(**_JIT)
-def _hexval(c):
-    if 48 <= c <= 57:
-        return c - 48
-    if 65 <= c <= 70:
-        return c - 55
-    if 97 <= c <= 102:
-        return c - 87
-    return -1
+def _parse_lines(buf, starts, ends, max_digits, status, defer, spans, ts_num, ts_k, can_id, ext, fd, brs, esi,
+                 dlen, doff, data, flat, chan):
+    """Every line ``buf[starts[i]:ends[i]]`` as python-can's ``CanutilsLogReader`` reads it, in its steps:
 
-
-@njit(**_JIT)
-def _parse_lines(buf, starts, ends, status, ts_num, ts_k, can_id, ext, fd, brs, dlen, data):
-    """The canonical candump line ``(D+[.D*]) CHANNEL HEX{1,8}#[#D]HEX* [ RrTt]`` (single spaces, the time's
-    digits as an integer below 2**53, ≤ 64 data bytes) as python-can's ``CanutilsLogReader`` reads it; any other
-    line is ``_LINE_OTHER`` (read by python-can itself). Empty lines are ``_LINE_SKIP``."""
+    ``line.strip()`` empty: skipped. Fields ``split()`` at white space: four if the line ends in an ASCII space
+    and ``R``/``r``/``T``/``t``, else three; the time stamp ``float(field[1:-1])``; the channel (a digit string
+    must be decimal, and within ``int()``'s ``max_digits``); the frame ``ID#DATA``: ``int(ID, 16)`` (sign, ``0x``,
+    underscores), extended if ``ID`` has more than 3 characters; ``DATA`` ``#F...`` for FD (``F`` one decimal
+    digit: bit 0 BRS, bit 1 ESI), then ``R[DLC]`` (remote) or bytes ``int(DATA[i:i+2], 16)`` in 0..255 (the last
+    may be one character); an id with bits 29 and 7 set (two's complement, as Python's ``&``) is an error frame
+    (id 0, extended, no data). Anything else raises in python-can: a bad line. Time stamps outside the fast
+    digits form and remote DLCs are left to Python (``defer``, ``spans``: their text). Data bytes go to ``flat``
+    (from ``doff``) and the first ``data.shape[1]`` to ``data``. Returns the bytes used in ``flat``."""
+    width = data.shape[1]
+    fo = 0
     for li in range(starts.shape[0]):
         a = starts[li]
         b = ends[li]
-        status[li] = 3
+        while a < b and _SPACE[buf[a]]:
+            a += 1
+        while b > a and _SPACE[buf[b - 1]]:
+            b -= 1
         if a == b:
-            status[li] = 0
-            continue
+            continue  # LINE_SKIP
+        status[li] = 4
+        # field 1, the time stamp: float(field[1:-1])
         p = a
-        if buf[p] != 40:  # (
-            continue
-        p += 1
+        while p < b and not _SPACE[buf[p]]:
+            p += 1
+        q = a + 1
+        e = p - 1
+        if e <= q:
+            continue  # float("")
         num = 0
         nd = 0
         k = 0
-        while p < b and 48 <= buf[p] <= 57:
-            num = num * 10 + (buf[p] - 48)
+        while q < e and 48 <= buf[q] <= 57:
+            num = num * 10 + (buf[q] - 48)
             nd += 1
-            p += 1
-        if nd == 0:
-            continue
-        if p < b and buf[p] == 46:  # .
-            p += 1
-            while p < b and 48 <= buf[p] <= 57:
-                num = num * 10 + (buf[p] - 48)
+            q += 1
+        if q < e and buf[q] == 46:  # .
+            q += 1
+            while q < e and 48 <= buf[q] <= 57:
+                num = num * 10 + (buf[q] - 48)
                 nd += 1
                 k += 1
-                p += 1
-        if nd > 18 or num >= 9007199254740992 or p + 1 >= b or buf[p] != 41 or buf[p + 1] != 32:  # ")" " "; 2**53
-            continue
-        p += 2
-        c0 = p
-        while p < b and 33 <= buf[p] <= 126:
-            p += 1
-        if p == c0 or p >= b or buf[p] != 32:
-            continue
-        p += 1
-        cid = 0
-        nh = 0
-        while p < b and nh <= 8:
-            h = _hexval(buf[p])
-            if h < 0:
-                break
-            cid = cid * 16 + h
-            nh += 1
-            p += 1
-        if nh == 0 or nh > 8 or p >= b or buf[p] != 35:  # #
-            continue
-        p += 1
-        isfd = False
+                q += 1
         flags = 0
-        if p < b and buf[p] == 35:
+        if not (q == e and 1 <= nd <= 18 and num < 9007199254740992):  # 2**53
+            flags = 1
+            spans[li, 0] = a + 1
+            spans[li, 1] = e
+        # field 2, the channel: str.isdigit() then int()
+        while p < b and _SPACE[buf[p]]:
             p += 1
-            if p >= b or not 48 <= buf[p] <= 57:
+        c0 = p
+        digits = True
+        odd = False
+        while p < b and not _SPACE[buf[p]]:
+            x = buf[p]
+            if x == 0x82:
+                odd = True
+            elif not 48 <= x <= 57:
+                digits = False
+            p += 1
+        if p == c0 or (digits and (odd or (max_digits > 0 and p - c0 > max_digits))):
+            continue
+        chan[li, 0] = c0
+        chan[li, 1] = p
+        # field 3, the frame: ID#DATA, ID by int(ID, 16)
+        while p < b and _SPACE[buf[p]]:
+            p += 1
+        f0 = p
+        neg = False
+        if p < b and (buf[p] == 43 or buf[p] == 45):  # + -
+            neg = buf[p] == 45
+            p += 1
+        if p + 1 < b and buf[p] == 48 and (buf[p + 1] | 32) == 120:  # 0x 0X, then one underscore allowed
+            p += 2
+            if p < b and buf[p] == 95:
+                p += 1
+        if p < b and buf[p] == 95:
+            continue
+        v = 0
+        nh = 0
+        under = False
+        good = True
+        while p < b:
+            x = buf[p]
+            if x == 35:  # #
+                break
+            if x == 95:  # _
+                if under:
+                    good = False
+                    break
+                under = True
+            else:
+                hv = _HEX[x]
+                if hv < 0:  # not a hex digit, or the field ends without a "#"
+                    good = False
+                    break
+                v = ((v << 4) | hv) & 0xFFFFFFFF
+                nh += 1
+                under = False
+            p += 1
+        if not good or p == b or under or nh == 0:
+            continue
+        if neg:
+            v = (0x100000000 - v) & 0xFFFFFFFF
+        isext = p - f0 > 3
+        p += 1
+        # DATA: [#F] then R[DLC] or the bytes
+        isfd = False
+        fdf = 0
+        if p < b and buf[p] == 35:  # ##F
+            if p + 1 >= b or not 48 <= buf[p + 1] <= 57:
                 continue
             isfd = True
-            flags = buf[p] - 48
-            p += 1
-        nb = 0
-        good = True
-        while p + 1 < b:
-            h1 = _hexval(buf[p])
-            if h1 < 0:
-                break
-            h2 = _hexval(buf[p + 1])
-            if h2 < 0:
-                break
-            if nb == 64:
-                good = False
-                break
-            data[li, nb] = h1 * 16 + h2
-            nb += 1
+            fdf = buf[p + 1] - 48
             p += 2
-        if not good:
-            continue
-        if p != b:
-            c = buf[p + 1] if p + 1 < b else 0
-            if not (p + 2 == b and buf[p] == 32 and (c == 82 or c == 114 or c == 84 or c == 116)):  # " R" " t" ...
+        remote = p < b and (buf[p] | 32) == 114  # R r
+        nb = 0
+        if remote:
+            p += 1
+            d0 = p
+            while p < b and not _SPACE[buf[p]]:
+                p += 1
+            if p > d0:
+                flags |= 2
+                spans[li, 2] = d0
+                spans[li, 3] = p
+        else:
+            while p < b:
+                h1 = _HEX[buf[p]]
+                h2 = _HEX[buf[p + 1]] if p + 1 < b else -1
+                if h1 >= 0 and h2 >= 0:
+                    val = h1 * 16 + h2
+                    p += 2
+                else:
+                    x = buf[p]
+                    if _SPACE[x]:
+                        break  # the end of the field
+                    if p + 1 < b and not _SPACE[buf[p + 1]]:  # a pair: "+h" or "-0" are bytes too
+                        y = buf[p + 1]
+                        if x == 43 and h2 >= 0:
+                            val = h2
+                        elif x == 45 and y == 48:
+                            val = 0
+                        else:
+                            good = False
+                            break
+                        p += 2
+                    elif h1 >= 0:  # the field's last character
+                        val = h1
+                        p += 1
+                    else:
+                        good = False
+                        break
+                flat[fo + nb] = val
+                if nb < width:
+                    data[li, nb] = val
+                nb += 1
+            if not good:
                 continue
+        # field 4 if the line ends in " R" / " T" (python-can's is_rx), else none
+        while p < b and _SPACE[buf[p]]:
+            p += 1
+        if p < b:
+            last = buf[b - 1] | 32
+            if not (p == b - 1 and buf[b - 2] == 32 and (last == 114 or last == 116)):
+                continue
+        elif b - a >= 2 and buf[b - 2] == 32 and ((buf[b - 1] | 32) == 114 or (buf[b - 1] | 32) == 116):
+            continue  # three fields, but python-can splits four
+        defer[li] = flags
         ts_num[li] = num
         ts_k[li] = k
-        can_id[li] = cid
-        ext[li] = nh > 3
+        if (v & 0x20000000) and (v & 0x80):  # Message(is_error_frame=True)
+            status[li] = 2
+            ext[li] = True
+            for j in range(min(nb, width)):
+                data[li, j] = 0
+            continue
+        status[li] = 3 if remote else 1
+        can_id[li] = v & 0x1FFFFFFF
+        ext[li] = isext
         fd[li] = isfd
-        brs[li] = (flags & 1) != 0
+        brs[li] = (fdf & 1) != 0
+        esi[li] = (fdf & 2) != 0
         dlen[li] = nb
-        status[li] = 2 if (cid & 0x20000000) and (cid & 0x80) else 1
+        doff[li] = fo
+        fo += nb
+    return fo
 
 
-def parse_log_block(buf: bytes, width: int = 64 + _PAD):
-    """Parse complete candump lines in ``buf`` (split at ``\\n``; the last line may lack it).
+@dataclasses.dataclass
+class LogLines:
+    """``parse_log_block``'s result, one entry per line: ``status`` (``LINE_*``), and for a frame (``LINE_FRAME``,
+    ``LINE_ERROR``, ``LINE_REMOTE``) python-can's message fields: ``ts`` (s, float64), ``can_id`` (29 bits),
+    ``ext``, ``fd``, ``brs``, ``esi``, ``dlen`` (data bytes) at ``blob[doff:doff + dlen]``, ``data`` (``(lines,
+    width)`` uint8: the first ``width`` bytes, zero-padded), ``chan`` (the channel field's offsets in ``text``, the
+    lines as parsed: ``buf`` with each non-ASCII line in its ASCII form)."""
 
-    Returns per line: ``status`` (skip / frame / error frame / other), ``ts`` (s, float64: ``num / 10**k``, the
-    correctly rounded value ``float()`` gives, both operands being exact doubles), ``can_id`` (the id field as
-    written, before the 29-bit mask), ``ext``, ``fd``, ``brs``, ``dlen`` (data bytes) and ``data``
-    (``(lines, width)`` uint8), plus line ``starts`` and ``ends`` (byte offsets).
+    status: np.ndarray
+    ts: np.ndarray
+    can_id: np.ndarray
+    ext: np.ndarray
+    fd: np.ndarray
+    brs: np.ndarray
+    esi: np.ndarray
+    dlen: np.ndarray
+    doff: np.ndarray
+    data: np.ndarray
+    blob: bytes
+    chan: np.ndarray
+    text: bytes
+
+
+def parse_log_block(buf: bytes, width: int = 64 + _PAD) -> LogLines:
+    """Parse the candump lines in ``buf`` (each ended by ``\\n``, ``\\r\\n`` or ``\\r``; the last may lack it) as
+    python-can's ``CanutilsLogReader`` reads each on its own (``_parse_lines``), the time stamps as ``float()``
+    gives them (``num / 10**k`` of the digits, correctly rounded as both operands are exact doubles; any other
+    form by ``float()`` itself). A line is UTF-8 text: one that is not is a bad line, like one python-can rejects.
     """
-    arr = np.frombuffer(buf, dtype=np.uint8)
-    nl = np.flatnonzero(arr == 10)
-    ends = nl if (not len(arr) or arr[-1] == 10) else np.append(nl, len(arr))
-    starts = np.empty_like(ends)
-    if len(ends):
-        starts[0] = 0
-        starts[1:] = ends[:-1] + 1
-    nlines = len(ends)
-    status = np.zeros(nlines, dtype=np.int8)
-    ts_num = np.zeros(nlines, dtype=np.int64)
-    ts_k = np.zeros(nlines, dtype=np.int64)
-    can_id = np.zeros(nlines, dtype=np.int64)
-    ext = np.zeros(nlines, dtype=bool)
-    fd = np.zeros(nlines, dtype=bool)
-    brs = np.zeros(nlines, dtype=bool)
-    dlen = np.zeros(nlines, dtype=np.int64)
-    data = np.zeros((nlines, width), dtype=np.uint8)
-    if nlines:
-        _parse_lines(arr, starts.astype(np.int64), ends.astype(np.int64), status, ts_num, ts_k, can_id, ext, fd,
-                     brs, dlen, data)
+    text = buf if buf.isascii() else _ascii_form(buf)
+    arr = np.frombuffer(text, dtype=np.uint8)
+    ends = _line_ends(text)
+    if len(arr) and arr[-1] != 10 and arr[-1] != 13:
+        ends = np.append(ends, len(arr))
+    starts = np.zeros_like(ends)
+    starts[1:] = ends[:-1] + 1
+    n = len(ends)
+    status = np.zeros(n, dtype=np.int8)
+    defer = np.zeros(n, dtype=np.int8)
+    spans = np.zeros((n, 4), dtype=np.int64)
+    ts_num = np.zeros(n, dtype=np.int64)
+    ts_k = np.zeros(n, dtype=np.int64)
+    can_id = np.zeros(n, dtype=np.int64)
+    ext = np.zeros(n, dtype=bool)
+    fd = np.zeros(n, dtype=bool)
+    brs = np.zeros(n, dtype=bool)
+    esi = np.zeros(n, dtype=bool)
+    dlen = np.zeros(n, dtype=np.int64)
+    doff = np.zeros(n, dtype=np.int64)
+    data = np.zeros((n, width), dtype=np.uint8)
+    flat = np.empty(len(arr), dtype=np.uint8)
+    chan = np.zeros((n, 2), dtype=np.int64)
+    used = 0
+    if n:
+        used = _parse_lines(arr, starts, ends, sys.get_int_max_str_digits(), status, defer, spans, ts_num, ts_k,
+                            can_id, ext, fd, brs, esi, dlen, doff, data, flat, chan)
     ts = ts_num.astype(np.float64) / _POW10[ts_k]
-    return status, ts, can_id, ext, fd, brs, dlen, data, starts, ends
+    for li in np.flatnonzero(defer).tolist():  # Python's own number rules (a rare form)
+        a, b, c, e = spans[li].tolist()
+        try:
+            if defer[li] & _DEFER_TS:
+                ts[li] = float(text[a:b])
+            if defer[li] & _DEFER_DLC:
+                int(text[c:e])
+        except ValueError:
+            status[li] = LINE_BAD
+    return LogLines(status, ts, can_id, ext, fd, brs, esi, dlen, doff, data, flat[:used].tobytes(), chan, text)
 
 
 # ================================================================================================================
@@ -1021,37 +1217,14 @@ def parse_log_block(buf: bytes, width: int = 64 + _PAD):
 # ================================================================================================================
 
 BLOCK_BYTES = 1 << 20  #: candump text read per block
-BLOCK_FRAMES = 8192  #: python-can messages read ahead per block (.asc, .blf, unusual .log)
+BLOCK_FRAMES = 8192  #: lines (.log) or python-can messages (.asc, .blf) per block
 _EV_MALFORMED, _EV_FAIL = -2, -3  # events of a block: frame index (>= 0, error frames too), or these
-#: The frame python-can's candump reader gives for an error-frame line (``Message(is_error_frame=True)``: no id, no
-#: data, its default extended id).
-ERROR_FRAME = CanFrame(0, b"", True, False, False, True)
 
 
 def from_message(msg) -> CanFrame:
     """Our CanFrame for a python-can Message."""
     return CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
                     msg.is_error_frame)
-
-
-def _ascii_locale() -> bool:
-    """True if python-can's text encoding (the locale's) reads ASCII bytes as ASCII."""
-    try:
-        return bytes(range(128)).decode(locale.getpreferredencoding(False)) == "".join(map(chr, range(128)))
-    except (LookupError, UnicodeDecodeError):
-        return False
-
-
-def _plain_ascii(path: Path) -> bool:
-    """True if the file has only ASCII bytes and no ``\\r`` (lines are then split at ``\\n`` alone, as python-can's
-    text reader splits them). Read in blocks."""
-    with open(path, "rb") as f:
-        while True:
-            chunk = f.read(BLOCK_BYTES)
-            if not chunk:
-                return True
-            if b"\r" in chunk or (np.frombuffer(chunk, dtype=np.uint8) >= 0x80).any():
-                return False
 
 
 def _rx_ns(ts: float) -> int | None:
@@ -1063,15 +1236,17 @@ def _rx_ns(ts: float) -> int | None:
 
 class BulkCanFileSource(Source):
     """A recorded CAN file (``.log``, ``.asc``, ``.blf``) as a source, a block of the file at a time; iteration ends
-    at the end of the file. Items are python-can's messages as ``Received`` (receive time: the file's time stamp);
+    at the end of the file. Items are the file's frames as ``Received`` (receive time: the file's time stamp);
     a time stamp that is not a time and a remote frame count as ``malformed``, error frames are items (the decoder
-    counts them as CRC failures). A file that stops parsing part way ends there: ``error`` holds the reason and
-    ``stats.malformed`` counts it once. At the end ``truncated`` says whether the file was not read whole (it
-    stopped at an ``error``, or it ends in the middle of a record: ``ends_cut``).
+    counts them as CRC failures). At the end ``truncated`` says whether the file was not read whole (it stopped at
+    an ``error``, or it ends in the middle of a record: ``ends_cut``).
 
-    ``.log`` files of printable-ASCII lines are parsed by ``parse_log_block`` (lines it does not recognise by
-    python-can's reader, one line each); other ``.log`` files and ``.asc`` / ``.blf`` by python-can's readers.
-    ``block_bytes`` (text per block) and ``block_frames`` (python-can messages per block) bound the memory.
+    ``.log`` text is parsed by ``parse_log_block`` alone, a line at a time as python-can's ``CanutilsLogReader``
+    reads it: a blank line is skipped, a line python-can would reject (or that is not UTF-8) counts once as
+    ``malformed`` and reading goes on at the next line, so a ``.log`` never ends at an ``error``. ``.asc`` /
+    ``.blf`` are read by python-can's readers: one that stops part way ends the file there (``error`` holds the
+    reason, ``stats.malformed`` counts it once). ``block_bytes`` (text per block) and ``block_frames`` (lines or
+    python-can messages per block) bound the memory.
     """
 
     transport = "can"
@@ -1096,7 +1271,7 @@ class BulkCanFileSource(Source):
         self._file = None
         self._reader = None
         try:
-            if suffix == ".log" and _ascii_locale() and _plain_ascii(self.path):
+            if suffix == ".log":
                 self._file = open(self.path, "rb")  # noqa: SIM115 - closed by close()
             else:
                 self._reader = open_reader(self.path)
@@ -1141,72 +1316,42 @@ class BulkCanFileSource(Source):
             self._message_event(msg, rx, frames, events)
 
     def _load_text(self, rx, frames, events):
-        """Parse the next block of lines; returns its FrameBlock when every frame came from the compiled parser."""
+        """Parse the next block of lines (``parse_log_block``): its events, receive times and the frames' fields
+        (``frames``: one tuple of lists); returns its FrameBlock, or None if no line was complete."""
         chunk = self._file.read(self.block_bytes)
         if not chunk:
             self._eof = True
             buf, self._tail = self._tail, b""
         else:
             buf = self._tail + chunk
-            cut = buf.rfind(b"\n") + 1
+            cut = max(buf.rfind(b"\n"), buf.rfind(b"\r")) + 1
             if cut == 0:  # a line longer than a block: keep reading
                 self._tail = buf
                 return None
             buf, self._tail = buf[:cut], buf[cut:]
         if not buf:
             return None
-        nl = np.flatnonzero(np.frombuffer(buf, dtype=np.uint8) == 10)
+        nl = _line_ends(buf)
         if len(nl) > self.block_frames:  # at most block_frames lines (the data array is lines x width bytes)
             cut = int(nl[self.block_frames - 1]) + 1
             buf, self._tail = buf[:cut], buf[cut:] + self._tail
             self._eof = False
-        width = self.decoder.width
-        status, ts, can_id, ext, fd, brs, dlen, data, starts, ends = parse_log_block(buf, width)
-        err = status == _LINE_ERROR  # an error frame: python-can's Message(is_error_frame=True), ERROR_FRAME
-        framed = (status == _LINE_FRAME) | err
-        ok_ts = np.abs(ts) < 1e11
-        x = ts * 1e9
-        big = framed & ok_ts & (x >= 9.2e18)  # beyond int64: Python's int(round())
-        rx_a = np.where(framed & ok_ts & ~big, np.rint(x), 0.0).astype(np.int64)
-        ids_a = np.where(err, 0, can_id & 0x1FFFFFFF)
-        ext, fd, brs, dlen = ext | err, fd & ~err, brs & ~err, np.where(err, 0, dlen)
-        blob = data.tobytes()
-        if not (status == _LINE_OTHER).any():  # every line parsed: the events at once
-            fl = np.flatnonzero(framed & ok_ts)
-            code = np.full(len(status), _EV_MALFORMED)
-            code[fl] = np.arange(len(fl))
-            events += code[status != _LINE_SKIP].tolist()
-            rx += rx_a[fl].tolist()
-            for j in np.flatnonzero(big[fl]).tolist():
-                rx[j] = int(round(ts[fl[j]] * 1e9))
-            n_l = dlen[fl].tolist()
-            frames.append((ids_a[fl].tolist(), [blob[o:o + n] for o, n in zip((fl * width).tolist(), n_l)],
-                           ext[fl].tolist(), fd[fl].tolist(), brs[fl].tolist(), err[fl].tolist()))  # CanFrame fields
-            return FrameBlock(ids_a[fl], ext[fl], dlen[fl], data[fl], err[fl])
-        # lines python-can reads itself, one by one, in order
-        st_l, ok_l, big_l, rx_l = status.tolist(), ok_ts.tolist(), big.tolist(), rx_a.tolist()
-        ids_l, ext_l, fd_l, brs_l, dlen_l = ids_a.tolist(), ext.tolist(), fd.tolist(), brs.tolist(), dlen.tolist()
-        for li, code in enumerate(st_l):
-            if code == _LINE_FRAME or code == _LINE_ERROR:
-                if not ok_l[li]:
-                    events.append(_EV_MALFORMED)
-                    continue
-                events.append(len(frames))
-                rx.append(int(round(float(ts[li]) * 1e9)) if big_l[li] else rx_l[li])
-                o = li * width
-                frames.append(ERROR_FRAME if code == _LINE_ERROR else
-                              _Frame(ids_l[li], blob[o:o + dlen_l[li]], ext_l[li], fd_l[li], brs_l[li], False))
-            elif code == _LINE_OTHER:
-                try:
-                    msgs = list(READERS[".log"](io.StringIO(buf[starts[li]:ends[li] + 1].decode("ascii"))))
-                except Exception as e:  # noqa: BLE001 - the reference ends the file at this line
-                    self._fail = f"{self.path}: {type(e).__name__}: {e}"
-                    events.append(_EV_FAIL)
-                    self._eof = True
-                    break
-                for msg in msgs:
-                    self._message_event(msg, rx, frames, events)
-        return None  # frames from python-can among them: the block is made from the frames
+        lines = parse_log_block(buf, self.decoder.width)
+        status, ts = lines.status, lines.ts
+        err = status == LINE_ERROR
+        fl = np.flatnonzero(((status == LINE_FRAME) | err) & (np.abs(ts) < 1e11))  # items; other lines malformed
+        code = np.full(len(status), _EV_MALFORMED)
+        code[fl] = np.arange(len(fl))
+        events += code[status != LINE_SKIP].tolist()
+        x = ts[fl] * 1e9
+        big = np.abs(x) >= 9.2e18  # beyond int64: Python's int(round())
+        rx += np.rint(np.where(big, 0.0, x)).astype(np.int64).tolist()
+        for j in np.flatnonzero(big).tolist():
+            rx[j] = int(round(float(ts[fl[j]]) * 1e9))
+        ids, ext, dlen, blob = lines.can_id[fl], lines.ext[fl], lines.dlen[fl], lines.blob
+        frames.append((ids.tolist(), [blob[o:o + n] for o, n in zip(lines.doff[fl].tolist(), dlen.tolist())],
+                       ext.tolist(), lines.fd[fl].tolist(), lines.brs[fl].tolist(), err[fl].tolist()))  # CanFrame's
+        return FrameBlock(ids, ext, dlen, lines.data[fl], err[fl])
 
     def _load(self) -> bool:
         """Read and decode the next block; False at the end of the file."""
@@ -1216,7 +1361,7 @@ class BulkCanFileSource(Source):
             rx: list = []
             frames: list = []
             events: list = []
-            block = parsed = None
+            parsed = None
             if self._file is not None:
                 parsed = self._load_text(rx, frames, events)
             else:

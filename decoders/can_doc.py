@@ -79,13 +79,22 @@ between good ones counts only where it failed.
 ## Files and buses
 
 `decoders.can_sources.open_can_source(spec)` opens `can:<interface>:<channel>[:<bitrate>]` (any python-can bus,
-FD on) or a candump `.log`, Vector `.asc` or `.blf` file (python-can readers; receive times from the file:
-`.log` and `.blf` to the microsecond, `.asc` relative offsets to the microsecond on top of the header date,
-which has millisecond resolution). `CanFileWriter` / `write_can_file` write the same formats. After its end a file
-source's `truncated` says whether it was not read whole (`gse analyze`: `input_truncated`): python-can's reader
-stopped at an `error`, or the file ends in the middle of a record — a `.log` whose last line has no newline, an
-`.asc` without its closing `End TriggerBlock` line, a `.blf` shorter than its header's file size or ending inside
-an object.
+FD on) or a candump `.log` (our parser, below), Vector `.asc` or `.blf` file (python-can's readers); receive
+times from the file: `.log` and `.blf` to the microsecond, `.asc` relative offsets to the microsecond on top of
+the header date, which has millisecond resolution. `CanFileWriter` / `write_can_file` write the same formats
+(python-can's writers). After its end a file source's `truncated` says whether it was not read whole
+(`gse analyze`: `input_truncated`): python-can's `.asc`/`.blf` reader stopped at an `error`, or the file ends in
+the middle of a record — a `.log` whose last line has no line end, an `.asc` without its closing
+`End TriggerBlock` line, a `.blf` shorter than its header's file size or ending inside an object.
+
+A candump `.log` is read line by line, each line as python-can's `CanutilsLogReader` reads it (`candump -L`
+format, `(time) channel id#data [R|T]`, `##F` for FD): the same lines taken and the same frames (time stamp,
+id, extended for ids of more than 3 characters, FD, BRS, data; remote and error frames). Lines end at `\\n`,
+`\\r\\n` or a lone `\\r` (python-can's universal newlines); each line is UTF-8 on its own. A blank line is skipped.
+A line python-can would reject — a comment, garbage, a field it cannot read — or a line that is not UTF-8 is a
+bad line: it counts once as `malformed` and reading goes on at the next line (a `.log` never stops at an
+`error`). A frame line whose time stamp is not a time (infinite, NaN, 10^11 s or more) and a remote frame count
+as `malformed` too.
 
 In code: `CanDecoder(limits)` (`decoders.bulk_can.BulkCanDecoder`, the one CAN decoder): `feed(frame) ->
 [samples]`, `feed_many(frames) -> [[samples], ...]` or `decode(FrameBlock) -> BlockResult` (counts applied per
@@ -101,15 +110,18 @@ of one. Each rule exists once: `MessageLayout` (`decoders/bulk_can.py`) turns an
 one numpy column per signal from the layouts cantools holds for the DBC (start bit, length, Intel or Motorola
 order, sign, IEEE float, scale, offset, multiplexer); one compiled pass applies the `seq` gaps and the estimate's
 pairing; `decoders.validate.value_reasons` (the validator's `value_reason`) checks the values of the samples' rows;
-a second compiled pass keeps the validator's time line. `BulkCanFileSource` parses candump lines in a compiled
-pass; any line it does not recognise, and any file with non-ASCII bytes or carriage returns, is read by
-python-can's own reader. `tests/test_bulk_can.py` checks it against independent oracles: every signal of every
+a second compiled pass keeps the validator's time line. `BulkCanFileSource` parses candump text in a compiled
+pass (`parse_log_block`: every form python-can takes; time stamps other than plain digits are read by Python's
+`float()`, as python-can reads them), the package's one candump reader; python-can's `CanutilsLogReader` is the
+tests' oracle (`tests/test_bulk_can_log.py`: every line and every field of python-can's message on adversarial
+and mutated lines, and files with CRLF, lone CR, non-ASCII bytes, comments and cut lines read item for item).
+`tests/test_bulk_can.py` checks the decoder and the source against independent oracles: every signal of every
 message against cantools' `decode_message` (same Python type, same float bits), on random payloads and on
 Motorola, unaligned, scaled and multiplexed layouts that our DBC does not use; samples and every `LinkStats`
 counter after each frame against `tests/can_helpers.py`'s `ReferenceDecoder` (cantools' decode of each frame, the
 rules above frame by frame, the validator) on clean, lossy, corrupted and arbitrary streams cut into blocks
-anywhere; and items and counters after each `read()` against `ReferenceFileSource` (python-can's readers) on
-clean, odd, broken and fuzzed files.
+anywhere; and items and counters after each `read()` against `ReferenceFileSource` (python-can's readers; a
+`.log` line by line) on clean, odd, broken and fuzzed files.
 
 ## Frames
 """

@@ -1,9 +1,9 @@
 """CAN log files by suffix: python-can's readers and writers for candump ``.log``, Vector ``.asc`` and ``.blf``
 (the BLF reader guarded against a corrupt object), and whether a file ends in the middle of a record.
 
-What the CAN file source (``decoders.bulk_can.BulkCanFileSource``) reads files through: ``.asc`` and ``.blf``
-(and a ``.log`` with non-ASCII bytes, or a line its compiled parser does not take) by python-can's readers. The
-imports go one way: ``can_sources`` and ``can`` → ``bulk_can`` → ``can_files``.
+What the CAN file source (``decoders.bulk_can.BulkCanFileSource``) reads ``.asc`` and ``.blf`` through (a
+candump ``.log`` it parses itself: ``bulk_can.parse_log_block``; python-can's ``CanutilsLogReader`` stays here
+for the tests, its oracle). The imports go one way: ``can_sources`` and ``can`` → ``bulk_can`` → ``can_files``.
 """
 
 from __future__ import annotations
@@ -67,9 +67,9 @@ def open_reader(path: Path):
 
 def ends_cut(path: Path, reader=None) -> bool:
     """True if the CAN log ``path`` ends in the middle of a record, as far as its format (and python-can's reader,
-    ``reader``, after reading it) tell: a ``.log`` whose last line has no newline; an ``.asc`` whose last line is
-    not its closing ``End TriggerBlock``; a ``.blf`` shorter than its header's file size, or whose last object
-    python-can's reader was left holding only a part of."""
+    ``reader``, after reading it) tell: a ``.log`` whose last line has no line end (``\\n`` or ``\\r``); an
+    ``.asc`` whose last line is not its closing ``End TriggerBlock``; a ``.blf`` shorter than its header's file
+    size, or whose last object python-can's reader was left holding only a part of."""
     suffix = path.suffix.lower()
     try:
         size = os.path.getsize(path)
@@ -79,7 +79,7 @@ def ends_cut(path: Path, reader=None) -> bool:
     except OSError:
         return False
     if suffix == ".log":
-        return bool(end) and not end.endswith(b"\n")
+        return bool(end) and not end.endswith((b"\n", b"\r"))
     if suffix == ".asc":
         lines = end.rstrip().splitlines()
         return not lines or lines[-1].strip().lower() != b"end triggerblock"

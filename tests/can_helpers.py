@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
 import struct
 from pathlib import Path
@@ -71,7 +72,7 @@ def encode_all(samples, system_id=None) -> list:
 # The package has one CAN decoder (decoders.bulk_can.BulkCanDecoder, a block at a time) and one file source
 # (BulkCanFileSource). The tests compare them with these: every frame decoded by cantools' ``Message.decode`` on
 # its own, the accounting rules of docs/protocol-can.md written out frame by frame, the Validator's checks; files
-# read by python-can's readers message by message.
+# read by python-can's readers message by message (a candump .log line by line: python_can_lines).
 
 def _cov(d, n):
     return tuple(d[f"cov_{i}"] for i in range(n))
@@ -175,10 +176,63 @@ class ReferenceDecoder:
         return []
 
 
+def python_can_line(raw: bytes):
+    """python-can's ``CanutilsLogReader`` on the one candump line ``raw`` (no line end), decoded as UTF-8: the
+    Message it gives, None (a blank line, skipped), or the exception it raised (``UnicodeDecodeError``: the line
+    is not UTF-8)."""
+    import can
+
+    try:
+        msgs = list(can.CanutilsLogReader(io.StringIO(raw.decode("utf-8"))))
+    except Exception as e:  # noqa: BLE001 - every way python-can rejects a line
+        return e
+    assert len(msgs) <= 1
+    return msgs[0] if msgs else None
+
+
+def python_can_lines(path):
+    """``python_can_line`` of every line of the candump file ``path``, the lines split as python-can's text
+    reader splits them (universal newlines: ``bytes.splitlines`` ends a line at ``\\n``, ``\\r\\n`` and ``\\r``)."""
+    for raw in Path(path).read_bytes().splitlines():
+        yield python_can_line(raw)
+
+
+def snapshot(stats) -> tuple:
+    """Every counter, the rejection log, and the key order of each Counter (insertion order, as feed adds keys)."""
+    order = [list(c) for c in (stats.lost_by_stream, stats.counts, stats.rejected, stats.rejected_by_source)]
+    return stats.as_dict(), list(stats.rejected_log), order
+
+
+def assert_same_as_can_file_source(path, **kw) -> tuple[int, object]:
+    """Read ``path`` with ``ReferenceFileSource`` and ``BulkCanFileSource(path, **kw)`` in lock step: the same
+    items and the same stats after every read, the same ``error`` and ``truncated`` at the end. Returns the
+    number of items and the reference."""
+    from decoders.bulk_can import BulkCanFileSource
+
+    ref = ReferenceFileSource(path)
+    bulk = BulkCanFileSource(path, **kw)
+    n = 0
+    while True:
+        a, b = ref.read(), bulk.read()
+        assert a == b, n
+        if a is not None:
+            assert a.raw.data == b.raw.data and type(a.raw) is type(b.raw)
+        assert snapshot(bulk.stats) == snapshot(ref.stats), n
+        assert ref.exhausted == bulk.exhausted
+        if a is None:
+            break
+        n += 1
+    assert bulk.read() is None and bulk.exhausted
+    assert bulk.error == ref.error and bulk.truncated == ref.truncated
+    return n, ref
+
+
 class ReferenceFileSource(Source):
     """The oracle file source: python-can's reader of the file (``decoders.can_files.open_reader``), a message at
     a time, each frame fed to a ``ReferenceDecoder``; the rules of docs/protocol-can.md (a time stamp that is not
-    a time and a remote frame count as malformed; a reader error ends the file, counted once)."""
+    a time and a remote frame count as malformed; a reader error ends the file, counted once). A candump ``.log``
+    is read a line at a time (``python_can_lines``): a line python-can rejects counts once as malformed and the
+    next line is read."""
 
     transport = "can"
     is_file = True
@@ -190,8 +244,12 @@ class ReferenceFileSource(Source):
         self.path = Path(path)
         self.decoder = ReferenceDecoder(limits)
         self.stats = self.decoder.stats
-        self._reader = open_reader(self.path)
-        self._it = iter(self._reader)
+        if self.path.suffix.lower() == ".log":
+            self._reader = None
+            self._it = python_can_lines(self.path)
+        else:
+            self._reader = open_reader(self.path)
+            self._it = iter(self._reader)
         self.error = None
         self.truncated = False
 
@@ -207,6 +265,11 @@ class ReferenceFileSource(Source):
                 self.error = f"{self.path}: {type(e).__name__}: {e}"
                 self.stats.malformed += 1
                 break
+            if msg is None:  # a blank line
+                continue
+            if isinstance(msg, Exception):  # a line python-can rejects
+                self.stats.malformed += 1
+                continue
             ts = msg.timestamp
             if not (isinstance(ts, (int, float)) and math.isfinite(ts) and abs(ts) < 1e11):
                 self.stats.malformed += 1
@@ -226,5 +289,6 @@ class ReferenceFileSource(Source):
     def close(self) -> None:
         if not getattr(self, "_closed", False):
             self._closed = True
-            self._reader.stop()
+            if self._reader is not None:
+                self._reader.stop()
         super().close()

@@ -15,12 +15,14 @@ import struct
 import cantools
 import numpy as np
 import pytest
-from can_helpers import ReferenceDecoder, ReferenceFileSource, downlink, encode_all, one_of_each
+from can_helpers import (ReferenceDecoder, ReferenceFileSource, assert_same_as_can_file_source, downlink,
+                         encode_all, one_of_each, snapshot)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from reliability_helpers import samples as simulated
 
-from decoders.bulk_can import BulkCanDecoder, BulkCanFileSource, FrameBlock, MessageLayout, parse_log_block
+from decoders.bulk_can import (LINE_ERROR, LINE_FRAME, BulkCanDecoder, BulkCanFileSource, FrameBlock, MessageLayout,
+                               parse_log_block)
 from decoders.can import NODE_MASK, CanEncoder, load_database
 from decoders.can_sources import open_can_source, write_can_file
 from decoders.samples import GyroSample, OnboardEstimate
@@ -94,12 +96,6 @@ def sim_frames(seconds: float = 20.0) -> tuple:
     a, b = sim_samples(seconds, 1), sim_samples(seconds, 2)
     merged = sorted(a + b, key=lambda s: (getattr(s, "time_us", 0), s.system_id))
     return tuple(encode_all(one_of_each()) + encode_all(merged))
-
-
-def snapshot(stats) -> tuple:
-    """Every counter, the rejection log, and the key order of each Counter (insertion order, as feed adds keys)."""
-    order = [list(c) for c in (stats.lost_by_stream, stats.counts, stats.rejected, stats.rejected_by_source)]
-    return stats.as_dict(), list(stats.rejected_log), order
 
 
 # --- (a) signal values against cantools -------------------------------------------------------------------------
@@ -425,26 +421,6 @@ def test_other_layouts_of_the_same_messages_match_can_decoder():
 
 # --- (c) the file source against python-can's readers (ReferenceFileSource) -----------------------------------------
 
-def assert_same_as_can_file_source(path, **kw) -> tuple[int, object]:
-    """Read ``path`` with both sources in lock step: the same items and the same stats after every read."""
-    ref = ReferenceFileSource(path)
-    bulk = BulkCanFileSource(path, **kw)
-    n = 0
-    while True:
-        a, b = ref.read(), bulk.read()
-        assert a == b, n
-        if a is not None:
-            assert a.raw.data == b.raw.data and type(a.raw) is type(b.raw)
-        assert snapshot(bulk.stats) == snapshot(ref.stats), n
-        assert ref.exhausted == bulk.exhausted
-        if a is None:
-            break
-        n += 1
-    assert bulk.read() is None and bulk.exhausted
-    assert bulk.error == ref.error
-    return n, ref
-
-
 @functools.lru_cache(maxsize=1)
 def _log_lines() -> list[str]:
     import tempfile
@@ -507,21 +483,29 @@ def test_log_with_odd_lines_matches_can_file_source(tmp_path, block_bytes):
 
 
 @pytest.mark.parametrize("bad", ["garbage", "(1.0) can0 123", "(1.0) can0 123#00 X", "(1.0) can0 123##X00",
-                                 "(1.0) can0 12G#00", "(1.0) can0 123#R5x", "(x) can0 123#00", "(1.0) can0 #00"])
-def test_a_line_python_can_rejects_ends_the_file_as_in_can_file_source(tmp_path, bad):
+                                 "(1.0) can0 12G#00", "(1.0) can0 123#R5x", "(x) can0 123#00", "(1.0) can0 #00",
+                                 "# a comment", "(1.0) can0 123##", "(1.0) can0 123#-1"])
+def test_a_line_python_can_rejects_is_malformed_and_the_next_line_is_read(tmp_path, bad):
     lines = list(_log_lines())
     path = tmp_path / "bad.log"
     path.write_text("\n".join(lines[:300] + [bad] + lines[300:]) + "\n", encoding="ascii")
     n, ref = assert_same_as_can_file_source(path, block_bytes=5000)
-    assert n == 300 and ref.error and ref.stats.malformed == 1
+    assert n == len(lines) and ref.error is None and ref.stats.malformed == 1
 
 
-@pytest.mark.parametrize("variant", ["crlf", "non_ascii", "bad_utf8", "cut_last_line", "no_newline"])
-def test_files_read_by_python_can_throughout_match_can_file_source(tmp_path, variant):
+@pytest.mark.parametrize("variant", ["crlf", "cr", "cr_end", "non_ascii", "bad_utf8", "cut_last_line",
+                                     "no_newline"])
+def test_line_ends_and_non_ascii_bytes_match_can_file_source(tmp_path, variant):
+    """CRLF, lone CR, a non-ASCII character or a byte that is not UTF-8 inside a frame line, a cut last line: our
+    parser throughout, line by line as python-can reads each (a line that is not UTF-8 is one bad line)."""
     text = "\n".join(_log_lines()) + "\n"
     data = text.encode()
     if variant == "crlf":
         data = text.replace("\n", "\r\n").encode()
+    elif variant == "cr":
+        data = text.replace("\n", "\r").encode()
+    elif variant == "cr_end":  # the last line ended by CR alone
+        data = data[:-1] + b"\r"
     elif variant == "non_ascii":
         data = data[:4000] + "µ".encode() + data[4000:]
     elif variant == "bad_utf8":
@@ -532,8 +516,10 @@ def test_files_read_by_python_can_throughout_match_can_file_source(tmp_path, var
         data = data[:-1]
     path = tmp_path / f"{variant}.log"
     path.write_bytes(data)
-    n, ref = assert_same_as_can_file_source(path, block_frames=50)
-    assert n > 0
+    for block_bytes in (1 << 20, 4097):
+        n, ref = assert_same_as_can_file_source(path, block_frames=50, block_bytes=block_bytes)
+        assert ref.error is None and n >= len(_log_lines()) - 2
+        assert ref.stats.malformed <= 1 and ref.truncated == (variant in ("cut_last_line", "no_newline"))
 
 
 _CANDUMP_CHARS = st.text(alphabet=st.sampled_from(list("0123456789ABCDEFabcdef#()._-xXrRtTeEn \n\t\x0b\r")),
@@ -577,26 +563,25 @@ def test_asc_and_blf_match_can_file_source(tmp_path, suffix):
     assert n == len(frames)
 
 
-def test_the_writers_lines_take_the_compiled_parser():
-    """Every line CanFileWriter / candump -L writes (FD with flags, 64 bytes, R/T, error frames) is parsed by the
-    compiled parser, not left to python-can (equivalent, but 5x slower)."""
+def test_the_writers_lines_are_frames_of_the_parser():
+    """Every line CanFileWriter / candump -L writes (FD with flags, 64 bytes, R/T, error frames) is a frame."""
     lines = list(_log_lines()) + ["(1767225601.000001) can0 20000080#0000000000000000", "(0.5) vcan0 7FF#",
                                   "(1.25) can1 00000123##0" + "AA" * 64 + " T", "(12.000000) 3 1#01"]
-    status = parse_log_block(("\n".join(lines) + "\n").encode())[0]
-    assert (status != 3).all()
-    assert (status == 1).sum() == len(lines) - 1 and (status == 2).sum() == 1
+    status = parse_log_block(("\n".join(lines) + "\n").encode()).status
+    assert (status == LINE_FRAME).sum() == len(lines) - 1 and (status == LINE_ERROR).sum() == 1
 
 
 def test_parse_log_block_reads_times_as_float_does():
+    """The compiled digits form (``num / 10**k``, below 2**53) and every other form (``float()``) alike."""
     rng = random.Random(5)
     stamps = [f"{rng.randrange(10**rng.randint(1, 11))}.{rng.randrange(10**6):06d}" for _ in range(2000)]
-    stamps += ["0.1", "0.3", "1767225601.999999", "9007199254.740991", "4503599627.3704995", "1."]
+    stamps += ["0.1", "0.3", "1767225601.999999", "9007199254.740991", "4503599627.3704995", "1.", ".5",
+               "1767225601.123456789012", "-1.5", "+2", "1e3", "1_0.5", "inf", "-nan", "1e400", "0" * 30 + "1.5"]
     buf = "".join(f"({s}) can0 123#00\n" for s in stamps).encode()
-    status, ts = parse_log_block(buf)[:2]
-    exact = [int(s.replace(".", "")) < 2**53 for s in stamps]  # else the line is left to python-can
-    assert (status == 1).tolist() == exact and (status == 3).tolist() == [not e for e in exact]
-    assert 1000 < sum(exact) < len(stamps)
-    assert all(same(t, float(s)) for t, s, e in zip(ts.tolist(), stamps, exact) if e)
+    lines = parse_log_block(buf)
+    exact = [s.replace(".", "").isdigit() and int(s.replace(".", "")) < 2**53 for s in stamps]
+    assert (lines.status == LINE_FRAME).all() and 1000 < sum(exact) < len(stamps) - 16
+    assert all(same(t, float(s)) for t, s in zip(lines.ts.tolist(), stamps))
 
 
 def test_open_can_source_uses_the_bulk_source_for_log_files(tmp_path):
