@@ -54,13 +54,12 @@ _i8, _f8 = np.int64, np.float64
 KERNEL_STATE = np.dtype([
     ("raw_units", _i8), ("last_rx_ns", _i8),  # Station.raw_units, Station.last_rx_ns
     ("counts", _i8, 4),  # samples taken (Station.counts)
-    ("has_last_time", _i8), ("last_time_us", _i8),  # PayloadChannel.last_time_us
-    ("has_next_link", _i8), ("next_link_us", _i8),  # PayloadChannel.next_link_us
     ("has_newest", _i8, 4), ("newest_us", _i8, 4),  # the validator's newest accepted time of each stream
 ])
 #: The kernel's constants, from the station, the validator's limits and the histograms (``_import``, set by name).
 KERNEL_CONSTANTS = np.dtype([
     ("system_id", _i8), ("link_period_us", _i8), ("window_us", _i8),  # payload µs
+    ("recorded", _i8), ("silence_ns", _i8),  # LINK_SILENT on a recording's receive times (ns)
     ("full_scale_rad_s", _f8), ("quaternion_norm_tol", _f8), ("jump_us", _f8),  # the validator's limits
     ("hist_lo", _f8), ("hist_per_decade", _f8), ("r2d", _f8),
 ])
@@ -70,12 +69,13 @@ RETRY = 32
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
-        6: "late", 7: "gyro gap", 9: "ACS gap", 10: "flag transition", 11: "link window", 12: "reorder heap full"}
+        6: "late", 7: "gyro gap", 9: "ACS gap", 10: "flag transition", 11: "link window", 12: "reorder heap full",
+        14: "silence"}
 
 
 @njit(cache=True)
 def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
-               ks, kc, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
+               ks, kc, chs, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
                ro, heap, keys, free, sl_i, sl_f, sl_l, has_row, has_item,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
@@ -95,10 +95,12 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
     window = c.window_us
     for k in range(k0, k1):
         kd = kind[k]
+        t_rx = rx[k]
+        if t_rx <= 0:
+            return 3, k, m, ncmp, nlk
+        if c.recorded != 0 and rules.silence_over(st.last_rx_ns, t_rx, c.silence_ns):
+            return 14, k, m, ncmp, nlk  # LINK_SILENT raises and clears here: Station.process
         if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
-            t_rx = rx[k]
-            if t_rx <= 0:
-                return 3, k, m, ncmp, nlk
             st.raw_units += 1
             st.last_rx_ns = t_rx
             out_tpl[m] = T_RAW
@@ -111,9 +113,6 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             return 1, k, m, ncmp, nlk
         if sysid[k] != sid:
             return 2, k, m, ncmp, nlk
-        t_rx = rx[k]
-        if t_rx <= 0:
-            return 3, k, m, ncmp, nlk
         t = rt[k]
         # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check
         if value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) != 0:
@@ -217,17 +216,10 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 ncmp += 1
                 rules.histogram_add(hc[0], hs, 0, cf_[29], c.hist_lo, c.hist_per_decade)  # the metrics' angle and bias norm
                 rules.histogram_add(hc[1], hs, 1, cf_[34], c.hist_lo, c.hist_per_decade)
-            # every sample: PayloadChannel.last_time_us, Monitor.on_time (STALE_DATA), the link check
-            if st.has_last_time == 0 or th > st.last_time_us:
-                st.has_last_time = 1
-                st.last_time_us = th
+            # every sample: Monitor.on_time (STALE_DATA), the channel's times and the link check
             if rules.stale_rule(ms, fl, mc, th) != 0:
                 return 10, k, m, ncmp, nlk
-            if st.has_next_link == 0:
-                st.has_next_link = 1
-                st.next_link_us = th + c.link_period_us
-            elif th >= st.next_link_us:
-                st.next_link_us = th + c.link_period_us
+            if rules.channel_time(chs, th, c.link_period_us):
                 if ms[0].link_n >= linkq.shape[0]:
                     return 11, k, m, ncmp, nlk
                 r_link, _ = rules.link_rule(ms, fl, mc, linkq, th, sl_l[h, 0], sl_l[h, 1], sl_l[h, 2] + sl_l[h, 3])
@@ -359,40 +351,15 @@ class BlockRunner:
         rows = None
         blk.kernel_ranges, blk.read_items = [], []  # what took each item (``block_samples``)
         self._blk = blk
-        heard = self._silence_ends(blk)
         while src.block_pos < n:
             k0 = src.block_pos
-            i = int(np.searchsorted(heard, k0))
-            stop = int(heard[i]) if i < len(heard) else n
-            if stop == k0:  # LINK_SILENT raises or clears at this item: Station.process
-                self._python(1)
-                continue
             if not blk.signed:
                 if rows is None:
                     rows = _rows_of_block(blk)
                 st = self._import(blk)
-                if st is not None and self._run(blk, st, rows, k0, stop) == stop:
+                if st is not None and self._run(blk, st, rows, k0, n) == n:
                     continue
-            self._python(min(RETRY, stop - src.block_pos))
-
-    def _silence_ends(self, blk) -> np.ndarray:
-        """Items of ``blk`` that end a silence of the ground clock (LINK_SILENT, ``Station._heard``): in a
-        recording, received more than ``Station.silence_ns`` after the last valid receive time before them; the
-        first valid item while the flag is raised. Sorted item indices."""
-        station = self.station
-        rx = blk.rx_ns
-        valid = (rx > 0) & (rx < RX_TIME_LIMIT_NS)
-        before = np.where(valid, rx, 0)
-        at = np.maximum.accumulate(np.where(valid, np.arange(len(rx)), -1))  # last valid item up to k
-        prev = np.empty(len(rx), np.int64)
-        prev[0] = station.last_rx_ns
-        if len(rx) > 1:
-            j = at[:-1]
-            prev[1:] = np.where(j >= 0, before[np.maximum(j, 0)], station.last_rx_ns)
-        ends = valid & (prev > 0) & (rx - prev > station.silence_ns) if station.recorded else np.zeros(len(rx), bool)
-        if station.silent and valid.any():
-            ends[int(np.argmax(valid))] = True  # the first unit heard while LINK_SILENT is raised clears it
-        return np.flatnonzero(ends)
+            self._python(min(RETRY, n - src.block_pos))
 
     def _python(self, count: int) -> None:
         station, src = self.station, self.source
@@ -425,7 +392,7 @@ class BlockRunner:
             lk = np.empty((n + npend + 1, 2), np.int64)
             code, k, m, ncmp, nlk = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
-                s["ks"], s["kc"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
+                s["ks"], s["kc"], s["chs"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
                 s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"],
                 s["ro"], s["heap"], s["keys"], s["free"], s["ints"], s["floats"], s["link"], s["has_row"], s["has_item"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
@@ -456,7 +423,8 @@ class BlockRunner:
         (sid, ch), = station.channels.items()
         self._import_sid = sid
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
-        if not ref.initialised or ref.excluded_gyro is not None or mon.suspended or not mon.state[0]["has_t0"]:
+        if (not ref.initialised or ref.excluded_gyro is not None or mon.suspended or not mon.state[0]["has_t0"]
+                or station.silent):
             return None
         raised = mon.raised
         self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run
@@ -474,10 +442,6 @@ class BlockRunner:
         lim = self._validator.limits
         ks = np.zeros(1, KERNEL_STATE)
         st = ks[0]
-        if ch.last_time_us is not None:
-            st["has_last_time"], st["last_time_us"] = 1, ch.last_time_us
-        if ch.next_link_us is not None:
-            st["has_next_link"], st["next_link_us"] = 1, ch.next_link_us
         hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
         st["raw_units"], st["last_rx_ns"] = station.raw_units, station.last_rx_ns
         for c, name in enumerate(_NAMES):
@@ -486,10 +450,10 @@ class BlockRunner:
                 st["has_newest"][c], st["newest_us"][c] = 1, last
         kc = rules.named_record(
             KERNEL_CONSTANTS, "kernel constants", system_id=sid, link_period_us=station.link_period_us,
-            window_us=station.window_us, full_scale_rad_s=lim.gyro_full_scale_rad_s,
+            window_us=station.window_us, recorded=station.recorded, silence_ns=station.silence_ns, full_scale_rad_s=lim.gyro_full_scale_rad_s,
             quaternion_norm_tol=lim.quaternion_norm_tol, jump_us=float(jump_us(lim)), hist_lo=h0.lo,
             hist_per_decade=h0.per_decade, r2d=_R2D)
-        return {"ks": ks, "kc": kc, "ms": mon.state, "fl": mon.flag_state,
+        return {"ks": ks, "kc": kc, "chs": ch.times, "ms": mon.state, "fl": mon.flag_state,
                 "mc": mon.constants, "gw": mon.gyro_window, "ref": ref.state, "rmd": ref.model,
                 "q": ref.q, "b": ref.b, "P": ref.P, "cp": ref.checkpoints, "recent": ref.recent, "hc": hc,
                 "hs": np.concatenate((h0.totals, h1.totals)), "nisw": mon.nis_window, "linkq": mon.link_window,
@@ -512,8 +476,7 @@ class BlockRunner:
         mon.nis_window[:] = s["nisw"]
         mon.link_window[:] = s["linkq"]
         mon.gyro_window[:] = s["gw"]
-        ch.last_time_us = int(st["last_time_us"]) if st["has_last_time"] else None
-        ch.next_link_us = int(st["next_link_us"]) if st["has_next_link"] else None
+        ch.times[:] = s["chs"]
         for h, hist in enumerate((ch.diff_angle, ch.bias_diff)):
             hist.counts[:] = s["hc"][h]
             hist.totals[0] = s["hs"][h]
@@ -637,7 +600,8 @@ def warm_up_kernel() -> None:
     i2, f2 = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.float64)
     ro = ReorderBuffer(1, {})
     kc = rules.named_record(KERNEL_CONSTANTS, "kernel constants", **{n: 0 for n in KERNEL_CONSTANTS.names})
-    run_kernel(0, 0, i1, i1, i1, i1, i2, i2, f2, np.zeros(1, KERNEL_STATE), kc, mon.state, mon.flag_state, mon.constants,
+    run_kernel(0, 0, i1, i1, i1, i1, i2, i2, f2, np.zeros(1, KERNEL_STATE), kc, np.zeros(1, rules.CHANNEL_STATE),
+               mon.state, mon.flag_state, mon.constants,
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
                np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
                ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2)

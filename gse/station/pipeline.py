@@ -46,6 +46,11 @@ class InvalidEstimate:
 #: unit stamped outside [0, 2^63) — a corrupt file time stamp — is counted and recorded at the last good time.
 RX_TIME_LIMIT_NS = 1 << 63
 
+# The station's clock rules (gse/station/rules.py); the silence rule in its Python form, cheaper from Python than a
+# compiled call (the block kernel calls the compiled one).
+_channel_time = rules.channel_time
+_silence_over = rules.silence_over.py_func
+
 #: Rejection reasons that say the payload's values are bad (its time stamp is then still trusted).
 _VALUE_REASONS = frozenset({"non_finite", "quaternion_norm", "covariance_negative"})
 
@@ -112,11 +117,14 @@ class PayloadChannel:
     diff_angle: Histogram = field(default_factory=Histogram)
     bias_diff: Histogram = field(default_factory=Histogram)
     gaps: Counter = field(default_factory=Counter)
-    first_time_us: int | None = None
-    last_time_us: int | None = None
-    next_link_us: int | None = None
+    times: np.ndarray = field(default_factory=lambda: np.zeros(1, rules.CHANNEL_STATE))  # rules.channel_time
     last_metrics: dict | None = None
     invalid_estimates: int = 0  # onboard estimates the decoder rejected for their values
+
+    first_time_us = property(lambda self: int(self.times[0]["first_us"]) if self.times[0]["has_times"] else None,
+                             doc="the first payload time processed (µs), None before any")
+    last_time_us = property(lambda self: int(self.times[0]["last_us"]) if self.times[0]["has_times"] else None,
+                            doc="the latest payload time processed (µs), None before any")
 
 
 class Station:
@@ -156,15 +164,14 @@ class Station:
     def quiet(self, now_ns: int) -> None:
         """Nothing arrived on a live link up to ``now_ns`` (host clock): raises LINK_SILENT once the silence
         has lasted ``link_silence_s``. A recording's silences are found from its receive times (``process``)."""
-        last = self.last_rx_ns
-        if not self.silent and last and now_ns - last > self.silence_ns:
+        if not self.silent and _silence_over(self.last_rx_ns, now_ns, self.silence_ns):
             self._silence_raise()
 
     def _heard(self, rx: int) -> None:
         """A raw unit received at ``rx`` (ns), before ``last_rx_ns`` moves to it: ends a silence, or finds one in
         a recording's receive times."""
         last = self.last_rx_ns
-        if not self.silent and self.recorded and last and rx - last > self.silence_ns:
+        if not self.silent and self.recorded and _silence_over(last, rx, self.silence_ns):
             self._silence_raise()
         if self.silent:
             self.silent = False
@@ -203,7 +210,7 @@ class Station:
             self.bad_receive_times += 1
             rx = log_at = self.last_rx_ns
         elif rx:
-            if self.silent or (self.recorded and self.last_rx_ns and rx - self.last_rx_ns > self.silence_ns):
+            if self.silent or (self.recorded and _silence_over(self.last_rx_ns, rx, self.silence_ns)):
                 self._heard(rx)
             if not self.first_rx_ns:
                 self.first_rx_ns = rx
@@ -303,15 +310,8 @@ class Station:
             ch.invalid_estimates += 1
             events += mon.on_invalid_estimates(t, 1, {s.reason: 1})
         # PayloadStatus: counted and recorded only.
-        if ch.last_time_us is None or t > ch.last_time_us:
-            if ch.last_time_us is None:
-                ch.first_time_us = t
-            ch.last_time_us = t
         events += mon.on_time(t)
-        if ch.next_link_us is None:
-            ch.next_link_us = t + self.link_period_us
-        elif t >= ch.next_link_us:
-            ch.next_link_us = t + self.link_period_us
+        if _channel_time(ch.times, t, self.link_period_us):
             events += mon.on_link(t, link)
             if self.recorder is not None:
                 d = self.link_stats.as_dict()

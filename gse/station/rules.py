@@ -622,6 +622,42 @@ def histogram_add(counts, hs, i, x, lo, per_decade):
     counts[b] += 1
 
 
+# ------------------------------------------------------------------------------------------------ the station's clocks
+#: One payload's times (``PayloadChannel``): the first and last payload time processed, and when the next link check
+#: is due (µs); ``has_*`` say whether the field next to it holds a value yet.
+CHANNEL_STATE = np.dtype([("has_times", _i8), ("first_us", _i8), ("last_us", _i8), ("has_next_link", _i8),
+                          ("next_link_us", _i8)])
+
+
+@njit(cache=True)
+def channel_time(cs, t_us, link_period_us):
+    """A sample of payload time ``t_us`` processed: the channel's first and last times, and whether the link check
+    (LINK_DEGRADED, a ``/link/stats`` record) is due now — every ``link_period_us`` of payload time, the first one a
+    period after the first sample."""
+    c = cs[0]
+    if c.has_times == 0:
+        c.has_times = 1
+        c.first_us = t_us
+        c.last_us = t_us
+    elif t_us > c.last_us:
+        c.last_us = t_us
+    if c.has_next_link == 0:
+        c.has_next_link = 1
+        c.next_link_us = t_us + link_period_us
+        return False
+    if t_us >= c.next_link_us:
+        c.next_link_us = t_us + link_period_us
+        return True
+    return False
+
+
+@njit(cache=True)
+def silence_over(last_rx_ns, rx_ns, silence_ns):
+    """LINK_SILENT's rule on the ground clock: more than ``silence_ns`` passed between the last receive time
+    ``last_rx_ns`` (0 before any) and ``rx_ns`` (a raw unit received then, or the host clock of a quiet live link)."""
+    return last_rx_ns > 0 and rx_ns - last_rx_ns > silence_ns
+
+
 # ------------------------------------------------------------------------------------------------ the reference's history
 #: The reference's state just before an ACS update (after propagating to its time) and the measurement it then
 #: took: what a rewind restarts from (``ReferenceFilter.rewind_without``). q scalar-last, b and u rad/s, P of
