@@ -29,32 +29,31 @@ from pathlib import Path
 
 import pytest
 
-#: the long work units in the order they are handed out, with their seconds on the quiet 2-core machine (the
-#: first ones from ``pytest --durations``; the others their CPU seconds, 2026-12-17): all ``slow``. The two longest
-#: first (each is one test), then the replays, which partly wait on their links, before the clusters. A unit is a
-#: file's name or an ``xdist_group`` a file sets (``file::unit``).
+#: the long work units in the order they are handed out, with their seconds on the 2-core machine (the first ones
+#: from ``pytest --durations``; the others their CPU seconds, 2026-12-17; those marked 12-18 from the whole suite's
+#: ``--durations`` on 2026-12-18, with other work on the machine): all ``slow``. The two longest first (each is one
+#: test), then the replays and the tests that wait on real-time runs (test_trust, test_simulate), which partly wait
+#: on their links, before the clusters. A unit is a file's name or an ``xdist_group`` a file sets (``file::unit``).
 LONG = {
-    "test_docs_examples.py": 161,
-    "test_first_run.py": 148,
+    "test_docs_examples.py": 120,  # 12-18
+    "test_first_run.py": 84,  # 12-18: the eight warm runs in one process
     "test_replay_scenarios.py::udp-1": 70,
     "test_replay_scenarios.py::udp-2": 75,
     "test_campaign.py": 120,
+    "test_trust.py": 80,  # 12-18
     "test_replay_scenarios.py::serial-1": 50,
     "test_replay_scenarios.py::serial-2": 50,
     "test_montecarlo_dask.py": 60,
-    "test_report.py": 50,
+    "test_simulate.py": 40,  # 12-18 (75 with a run that waited 30 s for a killed payload)
+    "test_report.py": 25,  # 12-18: the head's tests on a log with nothing to plot
     "test_block_station.py": 37,
     "test_truth_property.py": 40,
-    "test_trust.py": 45,
     "test_station.py": 26,
     "test_report_pictures.py": 24,
     "test_replay_scenarios.py::can-1": 35,
     "test_replay_scenarios.py::can-2": 35,
-    "test_replay_scenarios.py::nominal-static": 30,
-    "test_replay_scenarios.py::nominal-spin_40rpm": 30,
     "test_block_record.py": 18,
     "test_cli_replay.py": 30,
-    "test_simulate.py": 25,
     "test_montecarlo.py": 15,
     "test_raw_reader.py": 15,
     "test_bulk_mavlink.py": 12,
@@ -62,6 +61,8 @@ LONG = {
     "test_recovery.py": 15,
     "test_examples.py": 10,
     "test_fuzz.py": 10,
+    "test_replay_scenarios.py::nominal-static": 10,  # 12-18: analysed as .tlog (-n 0: 9 s)
+    "test_replay_scenarios.py::nominal-spin_40rpm": 10,  # 12-18 (-n 0: 10 s)
 }
 #: long units handed out after every other one: they compare the runs of several units above
 LAST = {"test_replay_scenarios.py::checks": 30}
