@@ -43,7 +43,7 @@ import numpy as np
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion
 
 from .can_files import FILE_SUFFIXES, READERS, ends_cut, open_reader
-from .samples import (AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus,
+from .samples import (KIND, AcsAttitude, AcsStimulus, FilterReset, GyroSample, OnboardEstimate, PayloadStatus,
                       fast_constructor)
 from .source import CanFrame, Received, Source, SourceError
 from .stats import LinkStats
@@ -1218,7 +1218,7 @@ def parse_log_block(buf: bytes, width: int = 64 + _PAD) -> LogLines:
 
 BLOCK_BYTES = 1 << 20  #: candump text read per block
 BLOCK_FRAMES = 8192  #: lines (.log) or python-can messages (.asc, .blf) per block
-_EV_MALFORMED, _EV_FAIL = -2, -3  # events of a block: frame index (>= 0, error frames too), or these
+EV_MALFORMED, EV_FAIL = -2, -3  # events of a block: frame index (>= 0, error frames too), or these
 
 
 def from_message(msg) -> CanFrame:
@@ -1234,7 +1234,211 @@ def _rx_ns(ts: float) -> int | None:
     return int(round(ts * 1e9))
 
 
-class BulkCanFileSource(Source):
+class CanSampleBlock:
+    """One decoded block of a CAN source as columns, for ``gse.station.block_station`` (the CAN counterpart of
+    ``decoders.bulk_sources.SampleBlock``). Items are the block's frames, in order; per item ``k``: ``rx_ns``
+    (receive time, ns; −1 where it does not fit in int64), ``kind`` (the sample's kind code, ``decoders.samples.KIND``;
+    ``NO_SAMPLE`` for a frame that completed no sample; −1 otherwise: a rejected sample, one not newer than the last
+    of its stream, a type the block station does not model), ``sysid``, ``row`` (its index among the items of its
+    kind), ``samples[k]`` (the sample it completed, or None), ``frame(k)``, and the link counters after it
+    (``frames_in``, ``lost``, ``crc``, ``malformed``). The samples were validated when the block was decoded
+    (``validated``): the station does not check them again."""
+
+    transport = "can"
+    raw_topic = "/raw/can"
+    signed = False
+    validated = True
+
+    def __init__(self, src: "BulkCanFileSource", items: list, base: LinkStats) -> None:
+        from .bulk_sources import NO_SAMPLE
+
+        res = src._result
+        self.source = src
+        self.items = items  # (event position, frame index) of each item
+        n = self.n = len(items)
+        frames = [e for _, e in items]
+        self.samples = [res.samples[e] for e in frames]
+        rx = [src._rx[e] for e in frames]
+        self.rx_ns = np.array([t if 0 <= t < (1 << 63) else -1 for t in rx], np.int64)
+        kind = np.full(n, NO_SAMPLE, np.int64)
+        sysid = np.zeros(n, np.int64)
+        newest = src._newest
+        for k, (smp, e) in enumerate(zip(self.samples, frames)):
+            if res.res[e] > 0:  # rejected: the station counts it (an invalid estimate is its input)
+                kind[k] = -1
+            elif smp is not None:
+                c = KIND.get(type(smp))
+                key = (smp.system_id, type(smp))
+                t = smp.time_us
+                if c is None or (key in newest and t <= newest[key]):
+                    kind[k] = -1
+                else:
+                    kind[k] = c
+                    sysid[k] = smp.system_id
+                if key not in newest or t > newest[key]:
+                    newest[key] = t
+        self.kind, self.sysid = kind, sysid
+        row = np.zeros(n, np.int64)
+        for c in range(len(KIND)):
+            idx = np.flatnonzero(kind == c)
+            row[idx] = np.arange(len(idx))
+        self.row = row
+        # the link counters after each item, from the counters at the block's start
+        fin = lost = crc = mal = 0
+        cols = np.zeros((n, 4), np.int64)
+        ev = src._events
+        pos = src._pos
+        for k, (p, e) in enumerate(items):
+            for q in range(pos, p):  # malformed lines before the item
+                if ev[q] < 0:
+                    mal += 1
+            pos = p + 1
+            kd = res.kind[e]
+            if kd == _KIND_DECODED:
+                fin += 1
+                lost += res.gap[e]
+            elif kd == _KIND_MALFORMED:
+                mal += 1
+            elif kd == _KIND_ERROR:
+                crc += 1
+            cols[k] = fin, lost, crc, mal
+        self.frames_in = base.frames_in + cols[:, 0]
+        self.lost = base.lost_packets + cols[:, 1]
+        self.crc = base.crc_failures + cols[:, 2]
+        self.malformed = base.malformed + cols[:, 3]
+
+    def frame(self, k: int) -> CanFrame:
+        """Item ``k``'s frame."""
+        return self.source._frame(self.items[k][1])
+
+    def first_sample(self) -> tuple[int, int] | None:
+        """(receive time ns, payload time µs) of the block's first sample, or None (a HIL stimulus's anchor)."""
+        for t, smp in zip(self.rx_ns.tolist(), self.samples):
+            if smp is not None and getattr(smp, "time_us", None) is not None:
+                return t, smp.time_us
+        return None
+
+
+class CanItems:
+    """What the CAN sources share: the current decoded block (``_result``; ``_events``: per event the frame index,
+    or ``EV_MALFORMED`` / ``EV_FAIL``; ``_rx``: receive time per frame; ``_frames`` or the parser's ``_fields``)
+    handed out one frame at a time (``read``) or as a ``CanSampleBlock`` (``next_block``, for the block station).
+    A source provides ``_next(timeout)`` (decode the next block; False at the end or on a timeout) and
+    ``_failed()`` (an ``EV_FAIL`` event: the file ends there)."""
+
+    def _init_items(self) -> None:
+        self._events: list = []
+        self._pos = 0
+        self._rx: list = []
+        self._frames: list | None = []
+        self._fields = None
+        self._result: BlockResult | None = None
+        self._block: CanSampleBlock | None = None
+        self._k = 0
+        self._newest: dict = {}  # (system_id, type) -> the newest payload time of its accepted samples in blocks
+
+    def _failed(self) -> None:  # pragma: no cover - a bus has no such event
+        pass
+
+    # ------------------------------------------------------------------ the block path
+    def next_block(self, timeout: float | None = None) -> CanSampleBlock | None:
+        """The next decoded block as columns (``CanSampleBlock``; None at the end of the file), for
+        ``gse.station.block_station``: the station takes its items with ``commit_block`` or one by one with
+        ``read()``, the same items either way. Only between blocks."""
+        if self._block is not None and self.block_pos < self._block.n:
+            raise RuntimeError("next_block between blocks only")
+        st = self.stats
+        while not self._stopped:
+            while self._pos < len(self._events):  # what is left of the last block: malformed lines, an end
+                e = self._events[self._pos]
+                self._pos += 1
+                st.malformed += 1
+                if e != EV_MALFORMED:
+                    self._failed()
+                    return None
+            if not self._next(timeout):
+                return None
+            items = [(p, e) for p, e in enumerate(self._events) if e >= 0]
+            self._block = CanSampleBlock(self, items, st)
+            self._k = 0
+            return self._block
+        return None
+
+    @property
+    def unread(self) -> int:
+        """Frames of the current block not handed out yet (a live run processes them before it ends)."""
+        return sum(1 for e in self._events[self._pos:] if e >= 0)
+
+    @property
+    def block_pos(self) -> int:
+        """The next item of the current block that ``read()`` would return."""
+        return self._k if self._block is not None else 0
+
+    def commit_block(self, start: int, end: int, counts: dict) -> None:
+        """The station took items ``start..end-1`` of the current block (``start`` = ``block_pos``): their counts
+        (and the malformed lines before them) are applied as ``read()`` would have."""
+        blk = self._block
+        st = self.stats
+        res = self._result
+        ev = self._events
+        stop = blk.items[end - 1][0] + 1
+        for p in range(self._pos, stop):
+            e = ev[p]
+            if e >= 0:
+                res.apply(st, e)
+            else:
+                st.malformed += 1
+        self._pos = stop
+        self._k = end
+
+    def stats_at(self, k: int, counts: dict, start: int = 0) -> dict:
+        """``stats.as_dict()`` as it will be after item ``k`` of the current block (the source at ``block_pos``)."""
+        import copy
+
+        st = copy.deepcopy(self.stats)
+        res = self._result
+        ev = self._events
+        for p in range(self._pos, self._block.items[k][0] + 1):
+            e = ev[p]
+            if e >= 0:
+                res.apply(st, e)
+            else:
+                st.malformed += 1
+        return st.as_dict()
+
+    def _frame(self, e: int) -> CanFrame:
+        if self._fields is None:
+            return self._frames[e]
+        ids, datas, ext, fd, brs, err = self._fields
+        return _Frame(ids[e], datas[e], ext[e], fd[e], brs[e], err[e])
+
+    # ------------------------------------------------------------------ Source
+    def read(self, timeout: float | None = None) -> Received | None:
+        st = self.stats
+        while not self._stopped:
+            pos = self._pos
+            if pos >= len(self._events):
+                if not self._next(timeout):
+                    return None
+                continue
+            self._pos = pos + 1
+            e = self._events[pos]
+            if e >= 0:  # items are made as they are read: they die young, as the reference's do
+                res = self._result
+                res.apply(st, e)
+                smp = res.samples[e]
+                if self._block is not None:
+                    self._k += 1
+                return Received(self._rx[e], "can", self._frame(e), [] if smp is None else [smp])
+            st.malformed += 1
+            if e != EV_MALFORMED:
+                self._failed()
+                return None
+        return None
+
+
+
+class BulkCanFileSource(CanItems, Source):
     """A recorded CAN file (``.log``, ``.asc``, ``.blf``) as a source, a block of the file at a time; iteration ends
     at the end of the file. Items are the file's frames as ``Received`` (receive time: the file's time stamp);
     a time stamp that is not a time and a remote frame count as ``malformed``, error frames are items (the decoder
@@ -1280,12 +1484,7 @@ class BulkCanFileSource(Source):
             raise SourceError(f"{path}: cannot read CAN log: {e}") from None
         self._tail = b""
         self._eof = False
-        self._events: list = []
-        self._pos = 0
-        self._rx: list = []
-        self._frames: list | None = []
-        self._fields = None
-        self._result: BlockResult | None = None
+        self._init_items()
         self._fail: str | None = None
 
     # ------------------------------------------------------------------ blocks
@@ -1293,9 +1492,9 @@ class BulkCanFileSource(Source):
         """One python-can message as an event of the block."""
         t = _rx_ns(msg.timestamp)
         if t is None:
-            events.append(_EV_MALFORMED)
+            events.append(EV_MALFORMED)
         elif msg.is_remote_frame and not msg.is_error_frame:
-            events.append(_EV_MALFORMED)
+            events.append(EV_MALFORMED)
         else:
             events.append(len(frames))
             rx.append(t)
@@ -1310,7 +1509,7 @@ class BulkCanFileSource(Source):
                 return
             except Exception as e:  # noqa: BLE001 - a corrupt or truncated record ends the file
                 self._fail = f"{self.path}: {type(e).__name__}: {e}"
-                events.append(_EV_FAIL)
+                events.append(EV_FAIL)
                 self._eof = True
                 return
             self._message_event(msg, rx, frames, events)
@@ -1340,7 +1539,7 @@ class BulkCanFileSource(Source):
         status, ts = lines.status, lines.ts
         err = status == LINE_ERROR
         fl = np.flatnonzero(((status == LINE_FRAME) | err) & (np.abs(ts) < 1e11))  # items; other lines malformed
-        code = np.full(len(status), _EV_MALFORMED)
+        code = np.full(len(status), EV_MALFORMED)
         code[fl] = np.arange(len(fl))
         events += code[status != LINE_SKIP].tolist()
         x = ts[fl] * 1e9
@@ -1379,36 +1578,15 @@ class BulkCanFileSource(Source):
             self._pos = 0
             return True
 
-    # ------------------------------------------------------------------ Source
-    def read(self, timeout: float | None = None) -> Received | None:
-        st = self.stats
-        while not self._stopped:
-            pos = self._pos
-            if pos >= len(self._events):
-                if not self._load():
-                    self._finish()
-                    return None
-                continue
-            self._pos = pos + 1
-            e = self._events[pos]
-            if e >= 0:  # items are made as they are read: they die young, as the reference's do
-                res = self._result
-                res.apply(st, e)
-                smp = res.samples[e]
-                if self._fields is None:
-                    frame = self._frames[e]
-                else:
-                    ids, datas, ext, fd, brs, err = self._fields
-                    frame = _Frame(ids[e], datas[e], ext[e], fd[e], brs[e], err[e])
-                return Received(self._rx[e], "can", frame, [] if smp is None else [smp])
-            if e == _EV_MALFORMED:
-                st.malformed += 1
-            else:
-                self.error = self._fail
-                st.malformed += 1
-                self._finish()
-                return None
-        return None
+    def _next(self, timeout) -> bool:
+        if self._load():
+            return True
+        self._finish()
+        return False
+
+    def _failed(self) -> None:
+        self.error = self._fail
+        self._finish()
 
     def _finish(self) -> None:
         self.truncated = self.error is not None or ends_cut(self.path, self._reader)

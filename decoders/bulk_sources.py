@@ -563,6 +563,10 @@ class SampleBlock:
     ``crc`` (``malformed`` does not change inside a batch). ``signed``: the link checks signatures (items carry
     signing outcomes the block station does not model)."""
 
+    transport = "mavlink"
+    raw_topic = "/raw/mavlink"
+    validated = False  # the station checks the samples' values and times (the kernel, or Station.process)
+
     def __init__(self, src: Batched) -> None:
         self.source = src
         n = self.n = src._ni

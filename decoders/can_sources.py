@@ -23,9 +23,9 @@ from pathlib import Path
 
 import can
 
-from .bulk_can import BLOCK_FRAMES, BulkCanDecoder, BulkCanFileSource, FrameBlock, from_message
+from .bulk_can import EV_MALFORMED, BLOCK_FRAMES, BulkCanDecoder, BulkCanFileSource, FrameBlock, CanItems, from_message
 from .can_files import FILE_SUFFIXES, WRITERS
-from .source import CanFrame, Received, Source, SourceError
+from .source import CanFrame, Source, SourceError
 
 _DAY_NS = 86_400 * 10**9
 
@@ -41,14 +41,15 @@ def to_message(frame: CanFrame, rx_time_ns: int | None = None) -> can.Message:
                        is_error_frame=frame.is_error_frame)
 
 
-class CanBusSource(Source):
+class CanBusSource(CanItems, Source):
     """A live python-can bus. ``read`` blocks up to ``timeout`` s; ``send`` puts a frame on the same bus.
 
     When a frame arrives, every frame queued behind it (and, with ``coalesce_s``, those arriving within that time
     of it) is taken too, up to ``max_block``, and decoded as one block; ``read`` then hands the items out one at a
     time, each with the statistics of its moment. (A block costs about as much as a few hundred frames in it: on a
     busy bus a few milliseconds of ``coalesce_s`` keep the cost per frame low, at the price of that latency; the
-    default 0 adds none, so an uplink frame is acted on as soon as it is read.)"""
+    default 0 adds none, so an uplink frame is acted on as soon as it is read.) ``next_block`` hands a decoded block
+    to the block station whole (``decoders.bulk_can.CanSampleBlock``)."""
 
     transport = "can"
 
@@ -61,27 +62,10 @@ class CanBusSource(Source):
         self.bus = bus
         self.name = name
         self.max_block = max(1, int(max_block))
-        self._queue: list = []  # (rx_time_ns, frame or None for a remote frame) of the block, in order
-        self._pos = 0
-        self._j = 0  # the next frame of the decoded block
-        self._result = None
+        self._init_items()
 
-    def read(self, timeout: float | None = None) -> Received | None:
-        while not self._stopped:
-            if self._pos < len(self._queue):
-                rx, frame = self._queue[self._pos]
-                self._pos += 1
-                if frame is None:  # a remote frame: counted, not decoded
-                    self.stats.malformed += 1
-                    continue
-                j = self._j
-                self._j = j + 1
-                self._result.apply(self.stats, j)
-                smp = self._result.samples[j]
-                return Received(rx, "can", frame, [] if smp is None else [smp])
-            if not self._receive(timeout):
-                return None
-        return None
+    def _next(self, timeout) -> bool:
+        return self._receive(timeout)
 
     def _recv(self, wait: float):
         try:
@@ -122,7 +106,17 @@ class CanBusSource(Source):
                     msg = self._recv(wait)
         frames = [f for _, f in queue if f is not None]
         self._result = self.decoder.decode(FrameBlock.from_frames(frames, self.decoder.width))
-        self._queue, self._pos, self._j = queue, 0, 0
+        events: list = []  # per queued frame its index among the decoded ones; a remote frame: malformed
+        j = 0
+        for _, f in queue:
+            if f is None:
+                events.append(EV_MALFORMED)
+            else:
+                events.append(j)
+                j += 1
+        self._events, self._pos = events, 0
+        self._rx = [rx for rx, f in queue if f is not None]
+        self._frames, self._fields = frames, None
         return True
 
     def send(self, frame: CanFrame, timeout: float | None = 1.0) -> None:

@@ -164,3 +164,73 @@ def test_mcap_replay_same_bytes(tmp_path, name):
     assert got == ref
     assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
     assert info["kernel_items"] > 0.3 * ref["raw_units"], info
+
+
+# ------------------------------------------------------------------------------------------------ CAN files
+def _can_run(path, out, block, block_frames):
+    from decoders.bulk_can import BulkCanFileSource
+
+    src = BulkCanFileSource(path, block_frames=block_frames)
+    res = run_station(src, out, StationConfig(), source_desc="test", write_report=False, block=block)
+    s = dict(res.summary)
+    info = s.pop("block_path", None)
+    for k in ("wall_clock", "outputs"):
+        s.pop(k)
+    return s, (out / "run.mcap").read_bytes(), info
+
+
+@pytest.mark.parametrize("name,block_frames,corrupt", [("static", 2000, False), ("gyro_bias_step", 700, False),
+                                                       ("static", 1500, True)])
+def test_can_file_same_bytes(tmp_path, name, block_frames, corrupt):
+    """A candump .log through the block station: the kernel takes the CAN block's samples (decoded and validated
+    by the CAN decoder, a block at a time) and the per-item station the rest; same MCAP bytes and summary as one
+    ``Station.process`` per frame. Corrupted: dropped and garbled lines (malformed lines, lost frames, gaps)."""
+    from replay.recordings import write_can
+
+    scn = dataclasses.replace(load_scenario(name), duration_s=120.0)
+    path = tmp_path / "x.log"
+    write_can(path, simulate(scn, seed=5))
+    if corrupt:
+        rng = random.Random(4)
+        lines = path.read_bytes().splitlines(keepends=True)
+        for i in sorted(rng.sample(range(len(lines)), 60), reverse=True):
+            if rng.random() < 0.5:
+                del lines[i]
+            else:
+                lines[i] = b"garbage " + lines[i][::-1]
+        path.write_bytes(b"".join(lines))
+    ref, ref_mcap, none = _can_run(path, tmp_path / "item", False, block_frames)
+    got, got_mcap, info = _can_run(path, tmp_path / "block", True, block_frames)
+    assert none is None and got == ref
+    assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
+    assert info["kernel_items"] + info["python_items"] == ref["raw_units"]
+    # (with a gyro excluded after GYRO_FAULT the kernel stands aside: its reference record has no excluded gyro)
+    assert info["kernel_items"] > (0.5 if name == "static" else 0.1) * ref["raw_units"]
+    if corrupt:
+        assert ref["link"]["malformed"] > 0 and ref["link"]["lost_packets"] > 0 and info["stops"]
+
+
+def test_can_mcap_replay_same_bytes(tmp_path):
+    """A CAN run's own MCAP log analysed again: its raw CAN channel in blocks through the kernel
+    (``McapCanSource``) or one unit at a time (``McapRawSource``, the reference) writes the same file."""
+    from decoders.bulk_can import BulkCanFileSource
+    from gse.recording.mcap_source import McapCanSource, McapRawSource, open_mcap
+    from replay.recordings import write_can
+
+    path = tmp_path / "x.log"
+    write_can(path, simulate(dataclasses.replace(load_scenario("static"), duration_s=120.0), seed=6))
+    run_station(BulkCanFileSource(path), tmp_path / "first", StationConfig(), write_report=False)
+    log = tmp_path / "first" / "run.mcap"
+    assert isinstance(open_mcap(log), McapCanSource)
+    out = {}
+    for kind, src, block in (("item", McapRawSource(log), False), ("block", McapCanSource(log), True)):
+        res = run_station(src, tmp_path / kind, StationConfig(), source_desc="test", write_report=False,
+                          block=block)
+        s = dict(res.summary)
+        for k in ("wall_clock", "outputs"):
+            s.pop(k)
+        out[kind] = (s, s.pop("block_path", None), (tmp_path / kind / "run.mcap").read_bytes())
+    (ref, _, ref_mcap), (got, info, got_mcap) = out["item"], out["block"]
+    assert got == ref
+    assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
+    assert info["kernel_items"] > 0.5 * ref["raw_units"], info

@@ -597,6 +597,7 @@ def _summary_without_paths(summary: dict) -> dict:
     out = dict(summary)
     for k in ("wall_clock", "outputs", "source"):
         out.pop(k)
+    out.pop("block_path", None)  # which path took the items (the reference source has no blocks)
     return out
 
 

@@ -402,7 +402,6 @@ def _hil_stimulus(args, source, on_item):
     (the offset is learned from the payload's first telemetry)."""
     import time
 
-    from decoders.bulk_sources import SampleBlock
     from decoders.links import has_peer
     from replay.runner import Pacer, Stimulator
     from replay.scenario import ScenarioError, load_scenario
@@ -416,7 +415,7 @@ def _hil_stimulus(args, source, on_item):
 
     def learn(station, item):
         # scenario time 0 is the payload time of the first telemetry heard; it then runs in real time
-        if offset[0] is None and isinstance(item, SampleBlock):  # a batch of the block path
+        if offset[0] is None and hasattr(item, "first_sample"):  # a batch of the block path
             first = item.first_sample()
             if first is not None:
                 rx_ns, t = first

@@ -14,7 +14,7 @@ import os
 from collections import deque
 from itertools import islice
 
-from decoders.bulk_can import CanDecoder, FrameBlock
+from decoders.bulk_can import CanDecoder, FrameBlock, CanItems
 from decoders.bulk_mavlink import BulkMavlinkDecoder
 from decoders.bulk_sources import DEFAULT_BLOCK, StreamBatched
 from decoders.mavlink import MavlinkDecoder
@@ -168,12 +168,48 @@ class McapStreamSource(StreamBatched, McapRawSource):
         return self._tail()
 
 
+class McapCanSource(CanItems, McapRawSource):
+    """The raw channel of a CAN log re-decoded ``CAN_BLOCK`` raw units at a time: item for item what
+    ``McapRawSource`` gives, and whole blocks (``next_block``, ``decoders.bulk_can.CanSampleBlock``) for
+    ``gse.station.block_station``."""
+
+    def __init__(self, path, *, limits=None) -> None:
+        super().__init__(path, limits=limits)
+        if self.transport != "can":
+            self.close()
+            raise SourceError(f"{self.path}: not a CAN log")
+        self.decoder = self._decoder_for("can")
+        self._init_items()
+
+    def _next(self, timeout) -> bool:
+        if self._stopped:
+            return False
+        batch = [] if self._peek is None else [self._peek]
+        self._peek = None
+        batch += islice(self._it, CAN_BLOCK - len(batch))
+        if not batch:
+            self.decoder.flush()
+            self._stopped = True  # read to the end: exhausted
+            return False
+        frames = [x.raw for x in batch]
+        self._result = self.decoder.decode(FrameBlock.from_frames(frames, self.decoder.width))
+        self._events, self._pos = list(range(len(batch))), 0
+        self._rx = [x.rx_time_ns for x in batch]
+        self._frames, self._fields = frames, None
+        return True
+
+
 def open_mcap(path, *, limits=None, signing_key=None) -> McapRawSource:
-    """A gse MCAP log as a source: a MAVLink log in batches (``McapStreamSource``, which the block station takes),
-    a CAN log through ``McapRawSource`` (its raw units decoded a block at a time)."""
+    """A gse MCAP log as a source, in blocks the block station takes: a MAVLink log in batches
+    (``McapStreamSource``), a CAN log a block of raw units at a time (``McapCanSource``); a log without raw units
+    through ``McapRawSource``."""
     try:
         return McapStreamSource(path, limits=limits, signing_key=signing_key)
     except SourceError:
         if not os.path.isfile(os.fspath(path)):
             raise
+    try:
+        return McapCanSource(path, limits=limits)
+    except SourceError:
+        pass
     return McapRawSource(path, limits=limits, signing_key=signing_key)

@@ -122,6 +122,17 @@ def _log_level(level: Any, kind: Any) -> int:
     return MS.LOG_LEVELS["WARNING" if kind == "raise" else "INFO"]
 
 
+
+def can_raw_message(frame: CanFrame, rx_time_ns: int) -> bytes:
+    """The ``/raw/can`` message of one frame (JSON): receive time, id, flags, data as base64; ``is_error_frame``
+    only on error frames."""
+    msg = {"rx_time_ns": rx_time_ns, "arbitration_id": frame.arbitration_id, "is_extended_id": frame.is_extended_id,
+           "is_fd": frame.is_fd, "bitrate_switch": frame.bitrate_switch}
+    if frame.is_error_frame:  # the key only on error frames: every other frame's record stays as it was
+        msg["is_error_frame"] = True
+    msg["data"] = base64.b64encode(frame.data).decode("ascii")
+    return _encode_fast(msg).encode()
+
 class Recorder:
     """Writes one run to an MCAP file. Use as a context manager or call ``close()``.
 
@@ -319,20 +330,14 @@ class Recorder:
         t = received.rx_time_ns
         at = t if log_time_ns is None else log_time_ns
         if isinstance(raw, CanFrame):
-            msg = {"rx_time_ns": t, "arbitration_id": raw.arbitration_id, "is_extended_id": raw.is_extended_id,
-                   "is_fd": raw.is_fd, "bitrate_switch": raw.bitrate_switch}
-            if raw.is_error_frame:  # the key only on error frames: every other frame's record stays as it was
-                msg["is_error_frame"] = True
-            msg["data"] = base64.b64encode(raw.data).decode("ascii")
-            topic = "/raw/can"
-        elif type(t) is int:  # the common case, formatted directly (same bytes as the JSON encoder: base64
+            self._write("/raw/can", at, can_raw_message(raw, t), at)
+            return
+        if type(t) is int:  # the common case, formatted directly (same bytes as the JSON encoder: base64
             # text needs no escaping, an int prints as %d)
             self._write("/raw/mavlink", at, b'{"rx_time_ns":%d,"data":"%s"}' % (t, base64.b64encode(raw)), at)
             return
-        else:
-            msg = {"rx_time_ns": t, "data": base64.b64encode(raw).decode("ascii")}
-            topic = "/raw/mavlink"
-        self._write(topic, at, _encode_fast(msg).encode(), at)
+        msg = {"rx_time_ns": t, "data": base64.b64encode(raw).decode("ascii")}
+        self._write("/raw/mavlink", at, _encode_fast(msg).encode(), at)
 
     def sample(self, sample, log_time_ns: int) -> None:
         """Record a typed sample on its topic (``mcap_schemas.SAMPLE_TOPICS``); attitudes also as PoseInFrame.

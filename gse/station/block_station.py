@@ -42,7 +42,7 @@ _COUNT = ("gyro", "acs_attitude", "estimate", "status")
 
 # Output templates (``out_tpl``): what each record is rendered from.
 T_RAW, T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS, T_REF, T_REF_POSE, T_METRICS, T_LINK = range(11)
-TOPICS = ("/raw/mavlink", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_attitude/pose", "/payload/estimate",
+TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_attitude/pose", "/payload/estimate",
           "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
           "/monitor/metrics", "/link/stats")
 
@@ -60,6 +60,7 @@ KERNEL_STATE = np.dtype([
 KERNEL_CONSTANTS = np.dtype([
     ("system_id", _i8), ("link_period_us", _i8), ("window_us", _i8),  # payload µs
     ("recorded", _i8), ("silence_ns", _i8),  # LINK_SILENT on a recording's receive times (ns)
+    ("validated", _i8),  # the block's samples were validated when it was decoded (a CAN block)
     ("full_scale_rad_s", _f8), ("quaternion_norm_tol", _f8), ("jump_us", _f8),  # the validator's limits
     ("hist_lo", _f8), ("hist_per_decade", _f8), ("r2d", _f8),
 ])
@@ -114,17 +115,20 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
         if sysid[k] != sid:
             return 2, k, m, ncmp, nlk
         t = rt[k]
-        # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check
-        if value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) != 0:
+        # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check (a block
+        # validated when decoded has only samples accepted as the newest of their stream)
+        if c.validated == 0 and value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) != 0:
             return 4, k, m, ncmp, nlk
         # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a time
         # refused, or at or behind the newest (the reorder window's case), is Station.process's with the
         # validator's whole state, clock-reset count included)
-        tr, newest, _, _, _, _ = time_step(t, st.has_newest[kd] != 0, st.newest_us[kd], 0, 0, c.jump_us, False, 0, 1)
-        if tr != 0 or not newest:
-            return 5, k, m, ncmp, nlk
-        st.has_newest[kd] = 1
-        st.newest_us[kd] = t
+        if c.validated == 0:
+            tr, newest, _, _, _, _ = time_step(t, st.has_newest[kd] != 0, st.newest_us[kd], 0, 0, c.jump_us, False,
+                                               0, 1)
+            if tr != 0 or not newest:
+                return 5, k, m, ncmp, nlk
+            st.has_newest[kd] = 1
+            st.newest_us[kd] = t
         # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
         st.raw_units += 1
         st.last_rx_ns = t_rx
@@ -238,14 +242,22 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
 
 # ------------------------------------------------------------------------------------------------ Python side
 def _rows_of_block(blk):
-    """The row table's part for a block's items: (kind, rx, rt, rr, rlink, ri, rf), one row per item (after the
-    carried rows in the kernel's table)."""
+    """The row table for a block's items: (kind, rx, rt, rr, rlink, ri, rf), one row per item: a MAVLink block's
+    from its message records, a CAN block's from its samples (``reorder.row_of_sample``)."""
     n = blk.n
     rt = np.zeros(n, np.int64)
     ri = np.zeros((n, 6), np.int64)
     rf = np.zeros((n, 28), np.float64)
     kind = blk.kind.copy()
-    for code, rec in blk.records.items():
+    if blk.transport == "can":
+        for k in np.flatnonzero(kind >= 0).tolist():
+            smp = blk.samples[k]
+            if not (0 <= smp.time_us < 1 << 62 and 0 <= getattr(smp, "acs_time_us", 0) < 1 << 62):
+                kind[k] = -1
+                continue
+            rt[k] = smp.time_us
+            ri[k], rf[k], _ = RO.row_of_sample(smp, (0, RO.LinkSnapshot(0, 0, 0, 0)))
+    for code, rec in getattr(blk, "records", {}).items():
         idx = np.flatnonzero(blk.kind == code)
         if not len(idx):
             continue
@@ -450,7 +462,8 @@ class BlockRunner:
                 st["has_newest"][c], st["newest_us"][c] = 1, last
         kc = rules.named_record(
             KERNEL_CONSTANTS, "kernel constants", system_id=sid, link_period_us=station.link_period_us,
-            window_us=station.window_us, recorded=station.recorded, silence_ns=station.silence_ns, full_scale_rad_s=lim.gyro_full_scale_rad_s,
+            window_us=station.window_us, recorded=station.recorded, silence_ns=station.silence_ns,
+            validated=blk.validated, full_scale_rad_s=lim.gyro_full_scale_rad_s,
             quaternion_norm_tol=lim.quaternion_norm_tol, jump_us=float(jump_us(lim)), hist_lo=h0.lo,
             hist_per_decade=h0.per_decade, r2d=_R2D)
         return {"ks": ks, "kc": kc, "chs": ch.times, "ms": mon.state, "fl": mon.flag_state,
@@ -499,7 +512,8 @@ class BlockRunner:
             if k:
                 station.counts[_COUNT[c]] += k
                 counts[_NAMES[c]] = k
-                self._validator.accept_newest(sid, _NAMES[c], int(st["newest_us"][c]))
+                if not blk.validated:
+                    self._validator.accept_newest(sid, _NAMES[c], int(st["newest_us"][c]))
         station.raw_units, station.last_rx_ns = int(st["raw_units"]), int(st["last_rx_ns"])
         src.commit_block(k0, end, counts)
 
@@ -510,12 +524,19 @@ class BlockRunner:
         rec = self.station.recorder
         if rec is None or not len(out_tpl):
             return
-        if self._tpl_cids is None:
-            self._tpl_cids = np.array([rec.channel_id(t) for t in TOPICS], np.uint16)
+        if self._tpl_cids is None:  # the raw topic of the block's transport only: no channel the run would not have
+            self._tpl_cids = np.array([rec.channel_id(blk.raw_topic if i == T_RAW else t) for i, t in enumerate(TOPICS)],
+                                      np.uint16)
         kind, rx, rt, _, _, ri, rf = rows  # the row table's columns (one row per item): what the samples' JSON holds
         parts = [None] * len(TOPICS)
         first = np.zeros(len(TOPICS), np.int64)  # row of each part's first message
-        parts[T_RAW] = BR.render_raw(rx[k0:end], blk.buf, blk.starts[k0:end], blk.ends[k0:end])
+        if blk.transport == "can":
+            from gse.recording.recorder import can_raw_message
+
+            parts[T_RAW] = BR.literal_part([can_raw_message(blk.frame(k), t)
+                                            for k, t in zip(range(k0, end), rx[k0:end].tolist())])
+        else:
+            parts[T_RAW] = BR.render_raw(rx[k0:end], blk.buf, blk.starts[k0:end], blk.ends[k0:end])
         first[T_RAW] = k0
         for code, tpl, n_int, n_float in ((0, T_GYRO, 3, 5), (1, T_ACS, 3, 10), (2, T_EST, 3, 28),
                                           (3, T_STATUS, 6, 1)):
@@ -621,6 +642,6 @@ def warm_up_parts() -> None:
     BR.warm_up()
     with tempfile.TemporaryDirectory() as d:
         with Recorder(f"{d}/warm.mcap", transport="mavlink", threaded=False) as rec:
-            rec.write_parts(np.array([rec.channel_id(TOPICS[T_RAW])], np.uint16), np.ones(1, np.int64),
+            rec.write_parts(np.array([rec.channel_id("/raw/mavlink")], np.uint16), np.ones(1, np.int64),
                             np.ones(1, np.int64), [BR.literal_part([b"{}"])], np.zeros(1, np.int64),
                             np.zeros(1, np.int64))
