@@ -540,9 +540,10 @@ class BlockResult:
             st.rejected_by_source[f"{rej[0]}/{rej[1]}"] += 1
             st.rejected_log.append(rej)
 
-    def apply_all(self, st: LinkStats) -> None:
-        """Every frame's counts (the same totals, keys and key order as applying them one by one)."""
-        length, kind, gap, inc, res, tidx = self._arrays
+    def apply_all(self, st: LinkStats, lo: int = 0, hi: int | None = None) -> None:
+        """Every frame's counts (the same totals, keys and key order as applying them one by one); with ``lo``,
+        ``hi``: frames ``lo..hi-1``."""
+        length, kind, gap, inc, res, tidx = (a[lo:hi] for a in self._arrays)
         if not len(length):
             return
         dec = kind == _KIND_DECODED
@@ -553,7 +554,7 @@ class BlockResult:
         st.malformed += int((kind == _KIND_MALFORMED).sum())
         st.crc_failures += int((kind == _KIND_ERROR).sum())
         st.bytes_skipped += int(length[~dec].sum())
-        for j in np.flatnonzero((gap != 0) | (inc != 0) | (res > 0)).tolist():  # in frame order: key order kept
+        for j in (np.flatnonzero((gap != 0) | (inc != 0) | (res > 0)) + lo).tolist():  # frame order: key order kept
             g = self.gap[j]
             if g:
                 st.lost_packets += g
@@ -569,7 +570,7 @@ class BlockResult:
         if acc.size:
             types, first, counts = np.unique(tidx[acc], return_index=True, return_counts=True)
             for t in np.argsort(first, kind="stable").tolist():  # first-occurrence order, as feed inserts keys
-                st.counts[self.tname[int(acc[first[t]])]] += int(counts[t])
+                st.counts[self.tname[lo + int(acc[first[t]])]] += int(counts[t])
 
 
 class BulkCanDecoder:
@@ -1254,6 +1255,7 @@ class CanSampleBlock:
 
         res = src._result
         self.source = src
+        self._columns = None
         self.items = items  # (event position, frame index) of each item
         n = self.n = len(items)
         frames = [e for _, e in items]
@@ -1311,6 +1313,27 @@ class CanSampleBlock:
         """Item ``k``'s frame."""
         return self.source._frame(self.items[k][1])
 
+    def frame_columns(self):
+        """The items' frames as columns: ``(ids, extended, fd, bitrate_switch, error, data, starts, ends)`` —
+        int64 arrays, and the data bytes of frame k at ``data[starts[k]:ends[k]]`` (uint8)."""
+        if self._columns is not None:
+            return self._columns
+        src = self.source
+        idx = [e for _, e in self.items]
+        if src._fields is not None:  # the candump parser's columns
+            ids, datas, ext, fd, brs, err = src._fields
+            cols = [np.asarray(c, np.int64)[idx] if len(idx) else np.zeros(0, np.int64) for c in (ids, ext, fd, brs, err)]
+            data = [datas[e] for e in idx]
+        else:
+            fr = [src._frames[e] for e in idx]
+            cols = [np.array([getattr(f, a) for f in fr], np.int64) for a in
+                    ("arbitration_id", "is_extended_id", "is_fd", "bitrate_switch", "is_error_frame")]
+            data = [f.data for f in fr]
+        ends = np.cumsum(np.fromiter(map(len, data), np.int64, len(data)))
+        starts = ends - np.fromiter(map(len, data), np.int64, len(data))
+        self._columns = (*cols, np.frombuffer(b"".join(map(bytes, data)), np.uint8), starts, ends)
+        return self._columns
+
     def first_sample(self) -> tuple[int, int] | None:
         """(receive time ns, payload time µs) of the block's first sample, or None (a HIL stimulus's anchor)."""
         for t, smp in zip(self.rx_ns.tolist(), self.samples):
@@ -1336,6 +1359,7 @@ class CanItems:
         self._block: CanSampleBlock | None = None
         self._k = 0
         self._newest: dict = {}  # (system_id, type) -> the newest payload time of its accepted samples in blocks
+        self._stats_ahead: list | None = None  # stats_at's: [source position, event reached, its LinkStats]
 
     def _failed(self) -> None:  # pragma: no cover - a bus has no such event
         pass
@@ -1378,32 +1402,30 @@ class CanItems:
         """The station took items ``start..end-1`` of the current block (``start`` = ``block_pos``): their counts
         (and the malformed lines before them) are applied as ``read()`` would have."""
         blk = self._block
-        st = self.stats
-        res = self._result
-        ev = self._events
         stop = blk.items[end - 1][0] + 1
-        for p in range(self._pos, stop):
-            e = ev[p]
-            if e >= 0:
-                res.apply(st, e)
-            else:
-                st.malformed += 1
+        self._result.apply_all(self.stats, blk.items[start][1], blk.items[end - 1][1] + 1)  # frames in order
+        self.stats.malformed += (stop - self._pos) - (end - start)  # the other events: malformed lines
         self._pos = stop
         self._k = end
 
     def stats_at(self, k: int, counts: dict, start: int = 0) -> dict:
-        """``stats.as_dict()`` as it will be after item ``k`` of the current block (the source at ``block_pos``)."""
+        """``stats.as_dict()`` as it will be after item ``k`` of the current block (the source at ``block_pos``).
+        Asked for increasing ``k`` (the link records of a kernel run), each call carries on from the last."""
         import copy
 
-        st = copy.deepcopy(self.stats)
-        res = self._result
-        ev = self._events
-        for p in range(self._pos, self._block.items[k][0] + 1):
+        stop = self._block.items[k][0] + 1
+        c = self._stats_ahead
+        if c is None or c[0] != self._pos or c[1] > stop:
+            c = [self._pos, self._pos, copy.deepcopy(self.stats)]
+        st, res, ev = c[2], self._result, self._events
+        for p in range(c[1], stop):
             e = ev[p]
             if e >= 0:
                 res.apply(st, e)
             else:
                 st.malformed += 1
+        c[1] = stop
+        self._stats_ahead = c
         return st.as_dict()
 
     def _frame(self, e: int) -> CanFrame:

@@ -543,3 +543,32 @@ def test_write_parts_is_write_block_of_the_assembled_messages(tmp_path, monkeypa
     with pytest.raises(IndexError):
         Recorder(tmp_path / "x.mcap", transport="mavlink").write_parts(cids[:1], logs[:1], pubs[:1], parts,
                                                                       np.array([9]), np.array([0]))
+
+
+def test_raw_can_rendering_is_the_recorders_can_message():
+    """``render_raw``'s CAN form writes ``recorder.can_raw_message`` of every frame: standard and extended ids,
+    FD and bit-rate switch, error frames, empty and 64-byte data, receive times of every width."""
+    import random
+
+    from decoders.source import CanFrame
+    from gse.recording import block_record as BR
+    from gse.recording.recorder import can_raw_message
+
+    rng = random.Random(11)
+    frames, rx = [], []
+    for i in range(400):
+        ext = rng.random() < 0.5
+        n = rng.choice([0, 1, 2, 3, 5, 8, 12, 64])
+        frames.append(CanFrame(rng.randrange(1 << (29 if ext else 11)), bytes(rng.randrange(256) for _ in range(n)),
+                               ext, rng.random() < 0.3, rng.random() < 0.3, rng.random() < 0.1))
+        rx.append(rng.choice([1, 10 ** rng.randrange(19), rng.randrange(1 << 63)]))
+    data = [f.data for f in frames]
+    ends = np.cumsum([len(d) for d in data])
+    starts = ends - np.array([len(d) for d in data])
+    flags = np.array([f.is_extended_id * BR.CAN_EXTENDED | f.is_fd * BR.CAN_FD | f.bitrate_switch * BR.CAN_BRS
+                      | f.is_error_frame * BR.CAN_ERROR for f in frames])
+    out, off = BR.render_raw(np.array(rx), np.frombuffer(b"".join(data), np.uint8), starts, ends,
+                             np.array([f.arbitration_id for f in frames]), flags)
+    got = [bytes(out[off[i]:off[i + 1]]) for i in range(len(frames))]
+    assert got == [can_raw_message(f, t) for f, t in zip(frames, rx)]
+    assert any(f.is_error_frame for f in frames) and any(f.is_fd for f in frames)

@@ -289,6 +289,16 @@ _RAW_HEAD = np.frombuffer(b'{"rx_time_ns":' + bytes(8), dtype=np.uint8).copy()  
 _RAW_MID = np.frombuffer(b',"data":"' + bytes(8), dtype=np.uint8).copy()
 _RAW_TAIL = np.frombuffer(b'"}' + bytes(8), dtype=np.uint8).copy()
 _RAW_FIXED = 14 + 9 + 2
+# the CAN frame's fields between the receive time and the data (``recorder.can_raw_message``)
+_CAN_ID = np.frombuffer(b',"arbitration_id":' + bytes(8), dtype=np.uint8).copy()
+_CAN_EXT = np.frombuffer(b',"is_extended_id":' + bytes(8), dtype=np.uint8).copy()
+_CAN_FD = np.frombuffer(b',"is_fd":' + bytes(8), dtype=np.uint8).copy()
+_CAN_BRS = np.frombuffer(b',"bitrate_switch":' + bytes(8), dtype=np.uint8).copy()
+_CAN_ERR = np.frombuffer(b',"is_error_frame":true' + bytes(8), dtype=np.uint8).copy()
+_TRUE = np.frombuffer(b"true" + bytes(8), dtype=np.uint8).copy()
+_FALSE = np.frombuffer(b"false" + bytes(8), dtype=np.uint8).copy()
+#: CAN frame flags (``render_raw``'s ``flags``)
+CAN_EXTENDED, CAN_FD, CAN_BRS, CAN_ERROR = 1, 2, 4, 8
 # base64 of every 12-bit value: its two characters as a u64 (first character in the low byte)
 _B64_PAIRS = (_B64[np.arange(4096) >> 6].astype(np.uint64) | (_B64[np.arange(4096) & 63].astype(np.uint64) << 8))
 _U8, _U12, _U16, _U24, _U32, _U40, _U48 = (np.uint64(k) for k in (8, 12, 16, 24, 32, 40, 48))
@@ -303,8 +313,15 @@ def _put_piece(out, p, piece, ln):
     return p + ln
 
 
+@njit(cache=True, inline="always")
+def _put_bool(out, p, v):
+    if v:
+        return _put_piece(out, p, _TRUE, 4)
+    return _put_piece(out, p, _FALSE, 5)
+
+
 @njit(cache=True)
-def _render_raw(rx, buf, starts, ends):
+def _render_raw(rx, buf, starts, ends, can, ids, flags):
     n = rx.shape[0]
     nb = buf.shape[0]
     total = 0
@@ -313,6 +330,10 @@ def _render_raw(rx, buf, starts, ends):
         if ln < 0 or starts[i] < 0 or ends[i] > nb:
             raise ValueError("raw span out of the buffer (need 0 <= start <= end <= len(buf))")
         total += _RAW_FIXED + _int_len(rx[i]) + 4 * ((ln + 2) // 3)
+        if can:
+            f = flags[i]
+            total += 18 + _int_len(ids[i]) + 18 + 9 + 18 + (22 if f & CAN_ERROR else 0)
+            total += (4 if f & CAN_EXTENDED else 5) + (4 if f & CAN_FD else 5) + (4 if f & CAN_BRS else 5)
     out = np.empty(total + 16, dtype=np.uint8)  # slack for the 8-byte stores
     offsets = np.empty(n + 1, dtype=np.int64)
     p = 0
@@ -320,6 +341,18 @@ def _render_raw(rx, buf, starts, ends):
         offsets[i] = p
         p = _put_piece(out, p, _RAW_HEAD, 14)
         p = _put_int(out, p, rx[i])
+        if can:
+            f = flags[i]
+            p = _put_piece(out, p, _CAN_ID, 18)
+            p = _put_int(out, p, ids[i])
+            p = _put_piece(out, p, _CAN_EXT, 18)
+            p = _put_bool(out, p, f & CAN_EXTENDED)
+            p = _put_piece(out, p, _CAN_FD, 9)
+            p = _put_bool(out, p, f & CAN_FD)
+            p = _put_piece(out, p, _CAN_BRS, 18)
+            p = _put_bool(out, p, f & CAN_BRS)
+            if f & CAN_ERROR:
+                p = _put_piece(out, p, _CAN_ERR, 22)
         p = _put_piece(out, p, _RAW_MID, 9)
         s = starts[i]
         e = ends[i]
@@ -361,11 +394,13 @@ def _render_raw(rx, buf, starts, ends):
     return out[:total], offsets
 
 
-def render_raw(rx_ns: np.ndarray, buf: np.ndarray, starts: np.ndarray, ends: np.ndarray
+def render_raw(rx_ns: np.ndarray, buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, ids=None, flags=None
                ) -> tuple[np.ndarray, np.ndarray]:
     """``/raw/mavlink`` messages: row i is ``b'{"rx_time_ns":%d,"data":"%s"}' % (rx_ns[i],
     base64.b64encode(bytes(buf[starts[i]:ends[i]])))`` (what ``Recorder.raw`` writes for a MAVLink unit with an
-    int receive time). ``rx_ns``, ``starts``, ``ends`` int64 (n,), ``buf`` uint8. Returns ``(data, offsets)``."""
+    int receive time). ``rx_ns``, ``starts``, ``ends`` int64 (n,), ``buf`` uint8. Returns ``(data, offsets)``.
+    With ``ids`` and ``flags`` (int64 (n,): ``CAN_EXTENDED | CAN_FD | CAN_BRS | CAN_ERROR``): ``/raw/can``
+    messages, ``recorder.can_raw_message`` of frame i (its data ``buf[starts[i]:ends[i]]``)."""
     rx = np.ascontiguousarray(rx_ns, dtype=np.int64)
     st = np.ascontiguousarray(starts, dtype=np.int64)
     en = np.ascontiguousarray(ends, dtype=np.int64)
@@ -375,7 +410,10 @@ def render_raw(rx_ns: np.ndarray, buf: np.ndarray, starts: np.ndarray, ends: np.
     if b.dtype != np.uint8:
         raise TypeError(f"buf must be uint8, not {b.dtype}")
     b = np.ascontiguousarray(b).reshape(-1)
-    return _render_raw(rx, b, st, en)
+    if ids is None:
+        return _render_raw(rx, b, st, en, False, st, st)
+    return _render_raw(rx, b, st, en, True, np.ascontiguousarray(ids, dtype=np.int64),
+                       np.ascontiguousarray(flags, dtype=np.int64))
 
 
 # -- putting parts together ---------------------------------------------------------------------------------------

@@ -250,13 +250,19 @@ def _rows_of_block(blk):
     rf = np.zeros((n, 28), np.float64)
     kind = blk.kind.copy()
     if blk.transport == "can":
+        lim = 1 << 62  # a time the row cannot hold (from 2**62 µs on, or negative): the per-item station's
         for k in np.flatnonzero(kind >= 0).tolist():
-            smp = blk.samples[k]
-            if not (0 <= smp.time_us < 1 << 62 and 0 <= getattr(smp, "acs_time_us", 0) < 1 << 62):
+            x = blk.samples[k]
+            if not (0 <= x.time_us < lim and 0 <= getattr(x, "acs_time_us", 0) < lim):
                 kind[k] = -1
-                continue
-            rt[k] = smp.time_us
-            ri[k], rf[k], _ = RO.row_of_sample(smp, (0, RO.LinkSnapshot(0, 0, 0, 0)))
+        idx = np.flatnonzero(kind >= 0)
+        if len(idx):
+            tag = (0, RO.LinkSnapshot(0, 0, 0, 0))
+            smp = [blk.samples[k] for k in idx.tolist()]
+            rows = [RO.row_of_sample(x, tag) for x in smp]
+            ri[idx] = np.array([r[0] for r in rows], np.int64)
+            rf[idx] = np.array([r[1] for r in rows], np.float64)
+            rt[idx] = np.array([x.time_us for x in smp], np.int64)
     for code, rec in getattr(blk, "records", {}).items():
         idx = np.flatnonzero(blk.kind == code)
         if not len(idx):
@@ -531,10 +537,10 @@ class BlockRunner:
         parts = [None] * len(TOPICS)
         first = np.zeros(len(TOPICS), np.int64)  # row of each part's first message
         if blk.transport == "can":
-            from gse.recording.recorder import can_raw_message
-
-            parts[T_RAW] = BR.literal_part([can_raw_message(blk.frame(k), t)
-                                            for k, t in zip(range(k0, end), rx[k0:end].tolist())])
+            ids, ext, fd, brs, err, data, starts, ends = blk.frame_columns()
+            flags = ext * BR.CAN_EXTENDED | fd * BR.CAN_FD | brs * BR.CAN_BRS | err * BR.CAN_ERROR
+            parts[T_RAW] = BR.render_raw(rx[k0:end], data, starts[k0:end], ends[k0:end], ids[k0:end],
+                                         flags[k0:end])
         else:
             parts[T_RAW] = BR.render_raw(rx[k0:end], blk.buf, blk.starts[k0:end], blk.ends[k0:end])
         first[T_RAW] = k0
