@@ -122,8 +122,8 @@ def test_gse_analyze_summary_is_the_same_through_both_paths(logs, transport, tmp
     for s in (s_bulk, s_ref):
         s.pop("outputs")
         s.pop("wall_clock")
-    info = s_bulk.pop("block_path", None)  # a MAVLink log goes through the block station: how, not what
-    assert (info is not None) == (transport == "mavlink") and "block_path" not in s_ref
+    info = s_bulk.pop("block_path", None)  # both logs go through the block station: how, not what
+    assert info is not None and info["kernel_items"] > 0 and "block_path" not in s_ref
     assert s_bulk == s_ref
     assert s_bulk["raw_units"] > 2000
 
@@ -541,3 +541,27 @@ def test_mutated_exact_forms(tmp_path):
             rec._write(topic, T0 + i, base, T0 + i)
     it = same(path)
     assert it.bulk_chunks > 20 and it.slow > 1000 and it.skipped > 1000
+
+
+def test_can_block_source_on_whole_and_cut_logs(logs, tmp_path):
+    """``McapCanSource`` (a CAN log in blocks, what ``open_mcap`` opens) hands out, item by item, what the reference
+    ``McapRawSource(bulk=False)`` does — the same items and statistics at every item — and ends a cut log the same
+    way (``truncated``, ``read_error``)."""
+    from gse.recording.mcap_source import McapCanSource
+
+    data = logs["can"].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    for n in [len(data)] + random.Random(3).sample(range(len(data) // 10, len(data)), 3):
+        cut.write_bytes(data[:n])
+        ref, new = McapRawSource(cut, bulk=False), McapCanSource(cut)
+        k = 0
+        while True:
+            a, b = ref.read(), new.read()
+            assert (b is None) == (a is None)
+            if a is None:
+                break
+            assert _key(b) == _key(a) and new.stats.as_dict() == ref.stats.as_dict()
+            k += 1
+        assert k > 100 and new.exhausted
+        assert (new.truncated, new.read_error) == (ref.truncated, ref.read_error)
+        assert new.truncated == (n < len(data))
