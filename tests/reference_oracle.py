@@ -67,8 +67,8 @@ class NumpyReference(ReferenceFilter):
 
     def on_gyro(self, g):
         s = self._s
-        missing = missing_between(int(s["gyro_counter"]), g.counter, 32) if s["has_gyro_counter"] else 0
-        s["has_gyro_counter"], s["gyro_counter"] = 1, g.counter
+        missing = missing_between(int(s["counter"][0]), g.counter, 32) if s["has_counter"][0] else 0
+        s["has_counter"][0], s["counter"][0] = 1, g.counter
         sat = g.status & SATURATED
         if sat:
             s["saturated_samples"] += 1
@@ -93,8 +93,8 @@ class NumpyReference(ReferenceFilter):
         from gse.station.reference import Gap, sym_from_upper
 
         s = self._s
-        missing = missing_between(int(s["acs_counter"]), a.counter, 16) if s["has_acs_counter"] else 0
-        s["has_acs_counter"], s["acs_counter"] = 1, a.counter
+        missing = missing_between(int(s["counter"][1]), a.counter, 16) if s["has_counter"][1] else 0
+        s["has_counter"][1], s["counter"][1] = 1, a.counter
         gap = Gap("acs", missing, a.time_us) if missing else None
         R = sym_from_upper(a.cov, 3)
         qm = np.asarray(a.q, dtype=float)

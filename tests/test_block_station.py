@@ -146,14 +146,22 @@ def test_config_variants_same_bytes(tmp_path):
 def test_mcap_replay_same_bytes(tmp_path, name):
     """``gse analyze`` of a station's own MCAP log: its raw channel in batches through the kernel
     (``McapStreamSource``) or one unit at a time (``McapRawSource``, the reference) writes the same file."""
-    from gse.recording.mcap_source import McapRawSource, McapStreamSource
+    from gse.recording.mcap_source import McapStreamSource
 
     path = _tlog(tmp_path / "a.tlog", name, duration_s=200.0)
     run_station(BulkTlogSource(path), tmp_path / "first", StationConfig(), write_report=False)
     log = tmp_path / "first" / "run.mcap"
+    ref, info = _mcap_both_ways(tmp_path, log, McapStreamSource(log, max_units=900))
+    assert info["kernel_items"] > 0.3 * ref["raw_units"], info
+
+
+def _mcap_both_ways(tmp_path, log, block_source):
+    """A station MCAP log analysed by the per-item station (``McapRawSource``, the reference) and by the block
+    station on ``block_source``: the same summary and MCAP bytes. Returns (summary, block_path)."""
+    from gse.recording.mcap_source import McapRawSource
+
     out = {}
-    for kind, src, block in (("item", McapRawSource(log), False), ("block", McapStreamSource(log, max_units=900),
-                                                                   True)):
+    for kind, src, block in (("item", McapRawSource(log), False), ("block", block_source, True)):
         res = run_station(src, tmp_path / kind, StationConfig(), source_desc="test", write_report=False,
                           block=block)
         s = dict(res.summary)
@@ -163,7 +171,7 @@ def test_mcap_replay_same_bytes(tmp_path, name):
     (ref, _, ref_mcap), (got, info, got_mcap) = out["item"], out["block"]
     assert got == ref
     assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
-    assert info["kernel_items"] > 0.3 * ref["raw_units"], info
+    return ref, info
 
 
 # ------------------------------------------------------------------------------------------------ CAN files
@@ -214,7 +222,7 @@ def test_can_mcap_replay_same_bytes(tmp_path):
     """A CAN run's own MCAP log analysed again: its raw CAN channel in blocks through the kernel
     (``McapCanSource``) or one unit at a time (``McapRawSource``, the reference) writes the same file."""
     from decoders.bulk_can import BulkCanFileSource
-    from gse.recording.mcap_source import McapCanSource, McapRawSource, open_mcap
+    from gse.recording.mcap_source import McapCanSource, open_mcap
     from replay.recordings import write_can
 
     path = tmp_path / "x.log"
@@ -222,15 +230,5 @@ def test_can_mcap_replay_same_bytes(tmp_path):
     run_station(BulkCanFileSource(path), tmp_path / "first", StationConfig(), write_report=False)
     log = tmp_path / "first" / "run.mcap"
     assert isinstance(open_mcap(log), McapCanSource)
-    out = {}
-    for kind, src, block in (("item", McapRawSource(log), False), ("block", McapCanSource(log), True)):
-        res = run_station(src, tmp_path / kind, StationConfig(), source_desc="test", write_report=False,
-                          block=block)
-        s = dict(res.summary)
-        for k in ("wall_clock", "outputs"):
-            s.pop(k)
-        out[kind] = (s, s.pop("block_path", None), (tmp_path / kind / "run.mcap").read_bytes())
-    (ref, _, ref_mcap), (got, info, got_mcap) = out["item"], out["block"]
-    assert got == ref
-    assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
+    ref, info = _mcap_both_ways(tmp_path, log, McapCanSource(log))
     assert info["kernel_items"] > 0.5 * ref["raw_units"], info

@@ -1,18 +1,21 @@
 """The block station: ``Station.process`` compiled over a whole decoded batch, for the steady state of a file.
 
-``BlockRunner`` takes a ``decoders.bulk_sources.SampleBlock`` (a batch of a ``.tlog`` as columns) and runs its
+``BlockRunner`` takes a ``decoders.bulk_sources.SampleBlock`` (a MAVLink batch as columns) or a
+``decoders.bulk_can.CanSampleBlock`` (a CAN decoder's block) and runs its
 items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
-time checks, the reorder window, the reference MEKF (``gse.estimation.kernel``), the monitor's tests and their persistence,
+time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
 Python: an event (any flag raising or clearing, a suspension), an input gap, a rejected or late sample, a second
-payload, signing, an excluded gyro, a stream the kernel does not model. Flags that stay raised are modelled (the
+payload, signing, an excluded gyro, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
 metrics list them). At the first such item the kernel stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
 batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
 
-The per-item ``Station`` stays the reference: the kernel's state is the Python objects' state copied into arrays
-(``_import``) before each run and copied back (``_export``) after each commit, so the two paths can alternate at
-any item, and ``tests/test_block_station.py`` checks that both write the same MCAP bytes and the same summary.
+Both paths call the same rules on the same records: the monitor's (``gse.station.rules``), the reference's
+(``gse.station.reference``), the reorder window's (``gse.station.reorder``) and the channel's clocks. Each kernel
+run takes a copy of them (``_import``; the station's own counters and the validator's newest times as the named
+``KERNEL_STATE`` record) and a commit copies them back (``_export``), so the two paths can alternate at any item;
+``tests/test_block_station.py`` checks that both write the same MCAP bytes and the same summary.
 
 Records are rendered from the kernel's numbers by ``gse.recording.block_record`` templates (the bytes ``gse.recording.recorder``
 writes) and handed to the recorder in one ``Recorder.write_block`` call per batch.
@@ -508,9 +511,11 @@ class BlockRunner:
         for name in ("heap", "keys", "free", "ints", "floats", "link", "has_row", "has_item"):
             getattr(ro, name)[:] = s[name]
         ro.state[:] = s["ro"]
-        kinds, taken = blk.kind[k0:end].tolist(), rt[k0:end].tolist()
-        ro.note_seen([(RO.CLASSES[c], t, int(ri[k0 + j, 2]) if c == 1 else int(ri[k0 + j, 1]) if c == 0 else None)
-                      for j, (c, t) in enumerate(zip(kinds, taken)) if 0 <= c < len(RO.CLASSES)])
+        # (only the taken samples not behind the window: a duplicate of an older one is late anyway)
+        kd = blk.kind[k0:end]
+        live = (k0 + np.flatnonzero((rt[k0:end] >= ro.released_until) & (kd >= 0) & (kd < len(RO.CLASSES)))).tolist()
+        ro.note_seen([(RO.CLASSES[c], int(rt[k]), int(ri[k, 2]) if c == 1 else int(ri[k, 1]) if c == 0 else None)
+                      for k, c in zip(live, blk.kind[live].tolist())])
 
         counts = {}
         for c in range(4):

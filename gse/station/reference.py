@@ -122,7 +122,7 @@ _i8, _f8 = np.int64, np.float64
 REFERENCE_STATE = np.dtype([
     ("started", _i8),  # the filter has started (at the first ACS attitude)
     ("has_time", _i8), ("time_us", _i8),  # filter time (payload clock, µs), from the first input on
-    ("has_gyro_counter", _i8), ("gyro_counter", _i8), ("has_acs_counter", _i8), ("acs_counter", _i8),
+    ("has_counter", _i8, 2), ("counter", _i8, 2),  # the last input counter of each stream (GYRO, ACS)
     ("gyro_used", _i8), ("acs_used", _i8),  # inputs taken
     ("updates", _i8), ("rejected", _i8),  # ACS updates applied / refused by the NIS gate
     ("nis", _f8),  # the last update's NIS (NaN when not attempted)
@@ -176,6 +176,20 @@ def reference_state() -> np.ndarray:
     rs[0]["noise_out"] = rs[0]["excluded"] = rs[0]["last_accepted"] = -1
     rs[0]["nis"] = np.nan
     return rs
+
+
+#: Input streams (``REFERENCE_STATE.counter``): the gyro samples' 32-bit counter, the ACS attitudes' 16-bit one.
+GYRO, ACS = 0, 1
+
+
+@njit(cache=True)
+def _input_gap(s, stream, counter, bits):
+    """Inputs missing on ``stream`` between its last counter and ``counter`` (a ``bits``-wide wrapping counter:
+    ``missing_between``; 0 for the first); records ``counter``."""
+    missing = missing_between(s.counter[stream], counter, bits) if s.has_counter[stream] != 0 else 0
+    s.has_counter[stream] = 1
+    s.counter[stream] = counter
+    return missing
 
 
 @njit(cache=True)
@@ -241,11 +255,7 @@ def on_gyro(rs, md, q, b, P, recent, t_us, counter, r0, r1, r2, r3, status):
     gyro is excluded its raw readings go to the ``recent`` ring (rows ``t_us, r0..r3, status``). Returns the number
     of samples missing before it (0: none)."""
     s = rs[0]
-    missing = 0
-    if s.has_gyro_counter != 0:
-        missing = missing_between(s.gyro_counter, counter, 32)
-    s.has_gyro_counter = 1
-    s.gyro_counter = counter
+    missing = _input_gap(s, GYRO, counter, 32)
     sat = status & SATURATED
     if sat:
         s.saturated_samples += 1
@@ -276,11 +286,7 @@ def on_acs(rs, md, q, b, P, cp, t_us, counter, qm, R):
     tried (False at the start), its NIS (NaN when not attempted) and whether the gate accepted it."""
     s = rs[0]
     m = md[0]
-    missing = 0
-    if s.has_acs_counter != 0:
-        missing = missing_between(s.acs_counter, counter, 16)
-    s.has_acs_counter = 1
-    s.acs_counter = counter
+    missing = _input_gap(s, ACS, counter, 16)
     if s.started == 0:
         n = math.sqrt(qm[0] * qm[0] + qm[1] * qm[1] + qm[2] * qm[2] + qm[3] * qm[3])
         for j in range(4):
@@ -393,8 +399,8 @@ class ReferenceFilter:
                         doc="the last ACS update's NIS (NaN: not attempted; None before any)")
     last_accepted = property(lambda self: None if self._s["last_accepted"] < 0 else bool(self._s["last_accepted"]),
                              doc="whether the gate accepted the last ACS input (None before any)")
-    last_gyro_counter = property(lambda self: _opt(self._s["has_gyro_counter"], int(self._s["gyro_counter"])))
-    last_acs_counter = property(lambda self: _opt(self._s["has_acs_counter"], int(self._s["acs_counter"])))
+    last_gyro_counter = property(lambda self: _opt(self._s["has_counter"][GYRO], int(self._s["counter"][GYRO])))
+    last_acs_counter = property(lambda self: _opt(self._s["has_counter"][ACS], int(self._s["counter"][ACS])))
     saturated_samples = property(lambda self: int(self._s["saturated_samples"]),
                                  doc="gyro samples with a saturation bit: that gyro left out for the sample")
     unobservable_samples = property(lambda self: int(self._s["unobservable_samples"]),
