@@ -99,10 +99,10 @@ def _other_parts() -> None:
     parse_log_block(b"(0.000000) vcan0 123#00\n")
 
 
-def _exercise(transport: str) -> None:
+def _exercise(transport: str, block: bool = True) -> None:
     """On a cold cache: short real runs through every path of ``transport`` ("mavlink": a .tlog through the block
-    station and its MCAP log; "can": a candump .log and its MCAP log), so that every type a run meets is compiled
-    into the cache now."""
+    station and its MCAP log; "can": a candump .log and its MCAP log; ``block=False``: through the per-item
+    station), so that every type a run meets is compiled into the cache now."""
     import tempfile
 
     from decoders.can import CanEncoder
@@ -129,8 +129,9 @@ def _exercise(transport: str) -> None:
             with TlogWriter(path) as tlog:
                 for s in _still_payload(20.0):
                     tlog.write(mav.encode(s), epoch_us + s.time_us)
-        run_station(open_source(path, limits=cfg.limits()), f"{d}/file", cfg, write_report=False)
-        run_station(open_mcap(f"{d}/file/run.mcap", limits=cfg.limits()), f"{d}/mcap", cfg, write_report=False)
+        run_station(open_source(path, limits=cfg.limits()), f"{d}/file", cfg, write_report=False, block=block)
+        run_station(open_mcap(f"{d}/file/run.mcap", limits=cfg.limits()), f"{d}/mcap", cfg, write_report=False,
+                    block=block)
 
 
 def _still_payload(seconds: float):
@@ -195,12 +196,14 @@ def prepare(*, quiet: bool = False, stream=None) -> dict:
     _other_parts()  # ... while this process compiles (or, warm, loads) the rest
     if cold:
         _done = True  # the runs call prepare() again
-        _exercise("can")
+        _exercise("can", block=False)  # (not the block kernel: the child is compiling it)
         if child is not None:
             child.wait()
     _kernel_parts()  # loaded from the cache (the child wrote it; compiled here if the child could not run)
-    if cold and child is None:
-        _exercise("mavlink")
+    if cold:
+        _exercise("can")  # the CAN block path, on the kernel the child compiled
+        if child is None:
+            _exercise("mavlink")
     seconds = time.perf_counter() - t0
     if cold:
         if not quiet:

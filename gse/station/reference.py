@@ -193,6 +193,14 @@ def _input_gap(s, stream, counter, bits):
 
 
 @njit(cache=True)
+def _held(s):
+    """The held rate as a plain array (the MEKF kernels are compiled for plain arrays, not a record's field)."""
+    u = np.empty(3)
+    u[0], u[1], u[2] = s.u[0], s.u[1], s.u[2]
+    return u
+
+
+@njit(cache=True)
 def propagate_to(rs, md, q, b, P, t_us):
     """Advance the filter to ``t_us`` with the held rate and the process noise of the gyros it came from (no-op
     before the start or for a time not ahead)."""
@@ -202,10 +210,11 @@ def propagate_to(rs, md, q, b, P, t_us):
     m = md[0]
     dt = (t_us - s.time_us) * 1e-6
     i = s.noise_out + 1
+    u = _held(s)
     if m.has_off[i] != 0:
-        K.propagate_full(q, b, P, s.u, dt, m.qd[i], m.qoff[i], m.max_step_s)
+        K.propagate_full(q, b, P, u, dt, m.qd[i], m.qoff[i], m.max_step_s)
     else:
-        K.propagate(q, b, P, s.u, dt, m.qd[i], m.max_step_s)
+        K.propagate(q, b, P, u, dt, m.qd[i], m.max_step_s)
     s.time_us = t_us
 
 
@@ -306,7 +315,7 @@ def on_acs(rs, md, q, b, P, cp, t_us, counter, qm, R):
         s.last_accepted = 1
         return missing, False, np.nan, True
     propagate_to(rs, md, q, b, P, t_us)
-    checkpoint(cp, s.acs_used % cp.shape[0], t_us, q, b, P, s.u, qm, R)
+    checkpoint(cp, s.acs_used % cp.shape[0], t_us, q, b, P, _held(s), qm, R)
     nis, code = K.update(q, b, P, qm, R, m.gate, True)
     if code == 1:
         s.updates += 1
