@@ -14,7 +14,8 @@ from decoders.samples import AcsAttitude, GyroSample
 from gse.station import rules
 from gse.station.config import StationConfig
 from gse.station.monitor import Monitor
-from gse.station.monitor_config import MonitorConfig, burst_count, burst_rate, cusum_threshold, exceedance_probability
+from gse.station.monitor_config import (GyroFaultConfig, MonitorConfig, burst_count, burst_rate, cusum_threshold,
+                                        exceedance_probability)
 from gse.station.reference import ReferenceFilter
 
 from test_monitor import DT_US, US, gyro_stream, started
@@ -45,8 +46,26 @@ def test_cusum_threshold_gives_the_in_control_run_length_it_promises():
             alarms += 1
             gp = gn = 0.0
     assert len(z) / alarms == pytest.approx(arl0, rel=0.15)
-    # the default: ARL0 1e5 samples (a false alarm per 2.8 h of 10 Hz samples), h ≈ 7.05
+    # ARL0 1e5 samples (a crossing per 2.8 h of 10 Hz samples): h ≈ 7.05; the default 1e7: h ≈ 10.12
     assert cusum_threshold(0.75, 1e5) == pytest.approx(7.05, abs=0.01)
+    assert cusum_threshold(0.75, GyroFaultConfig().cusum_arl0) == pytest.approx(10.12, abs=0.01)
+
+
+def test_the_flag_raises_falsely_less_often_than_the_cusum_crosses():
+    """The real rule on healthy white gyro noise, at a small ARL₀ (300 samples, h = 3.18) so that false raises
+    happen: each false raise needs bad evaluations held 0.5 s, which begins with a crossing of h (or rarer
+    single-sample runs), so the flag raises at most n/ARL₀ times; it does raise (the CUSUM is live). Measured: 44
+    raises where the CUSUM crosses about 1,000 times (the persistence absorbs most crossings; bench/gyro_false_alarm.py
+    measures the default)."""
+    cfg = MonitorConfig.from_dict({"gyro_fault": {"cusum_arl0": 300.0}})
+    m = Monitor(cfg)
+    rng = np.random.default_rng(5)
+    n = 300_000
+    raises = 0
+    for i, (a, b, c, d) in enumerate((rng.standard_normal((n, 4)) * cfg.gyro_noise).tolist()):
+        g, _ = rules.gyro_rule(m.state, m.flag_state, m.constants, m.gyro_window, i * DT_US, a, b, c, d, 0)
+        raises += g == 1
+    assert 0 < raises <= n / 300.0
 
 
 def test_the_rule_runs_the_documented_cusum_on_the_normalised_parity():
@@ -444,13 +463,17 @@ def test_the_flag_does_not_clear_while_a_slow_ramp_is_still_there():
     clear needs only the CUSUMs below h/2 for 5 s) some seeds clear while the shift is still about k (the CUSUM's
     drift μ − k ≤ 0 lets it fall); with it (99 %) the mean z of the 50 samples of the good run, √50·μ ≈ 5 for
     μ ≈ 0.7, fails n·mean² ≤ 6.63 with probability ≥ 0.99 at each try, and no seed clears. A fault that ends
-    still clears within clear_s of the CUSUMs' return (tests/test_monitor.py)."""
+    still clears within clear_s of the CUSUMs' return (tests/test_monitor.py). At the CUSUM's ARL₀ of 1e5 samples
+    (h = 7.05, a user's choice for a faster CUSUM): at the default 1e7 (h = 10.12) the CUSUMs' h/2 guard alone
+    already holds the flag on these seeds, and the mean test is the second guard."""
     k0, n = 600, 600 + 1500
-    loose = MonitorConfig.from_dict({"gyro_fault": {"clear_confidence": 1.0 - 1e-12}})
+    arl0 = {"cusum_arl0": 1e5}
+    tight = MonitorConfig.from_dict({"gyro_fault": arl0})
+    loose = MonitorConfig.from_dict({"gyro_fault": {**arl0, "clear_confidence": 1.0 - 1e-12}})
     cleared_loose = 0
     for seed in range(12):
         samples = _white(n, seed=300 + seed, ramp=(k0, 1, 0.01 * DEG))
-        m = started()
+        m = started(tight)
         ev = [e for s in samples for e in m.on_gyro(s)]
         assert [e.kind for e in ev] == ["raise"], (seed, [(e.kind, e.time_us / US) for e in ev])
         m2 = started(loose)

@@ -149,7 +149,9 @@ class GyroFaultConfig(FlagConfig):
     offset: float = _rate(0.0)
     skip_saturated: bool = True
     cusum_k: float = 0.75
-    cusum_arl0: float = 1e5
+    #: 1e7: the flag's false raises (the persistence absorbs most crossings of h) measured at about 1 per 2.5e8
+    #: healthy samples, within the k of n's budget of 1e-8 per sample (docs/monitor.md)
+    cusum_arl0: float = 1e7
     #: k of n: GYRO_FAULT raises at once when ``burst_k`` single-sample exceedances fall within the last
     #: ``burst_window_s`` of tested samples; ``burst_k`` 0 derives it from ``burst_false_alarm`` (``burst_count``)
     burst_window_s: float = 3.0
