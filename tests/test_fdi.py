@@ -464,8 +464,9 @@ def test_the_flag_does_not_clear_while_a_slow_ramp_is_still_there():
     drift μ − k ≤ 0 lets it fall); with it (99 %) the mean z of the 50 samples of the good run, √50·μ ≈ 5 for
     μ ≈ 0.7, fails n·mean² ≤ 6.63 with probability ≥ 0.99 at each try, and no seed clears. A fault that ends
     still clears within clear_s of the CUSUMs' return (tests/test_monitor.py). At the CUSUM's ARL₀ of 1e5 samples
-    (h = 7.05, a user's choice for a faster CUSUM): at the default 1e7 (h = 10.12) the CUSUMs' h/2 guard alone
-    already holds the flag on these seeds, and the mean test is the second guard."""
+    (h = 7.05, a user's choice for a faster CUSUM): at the default 1e7 (h = 10.12) the raise comes later in the
+    ramp, its shift already past k, and the CUSUMs alone hold the flag on these seeds (the mean test is then the
+    second guard)."""
     k0, n = 600, 600 + 1500
     arl0 = {"cusum_arl0": 1e5}
     tight = MonitorConfig.from_dict({"gyro_fault": arl0})

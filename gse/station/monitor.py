@@ -160,7 +160,8 @@ class Monitor:
             gyro_enabled=g.enabled, skip_saturated=g.skip_saturated, parity_vector=v,
             parity_inv_var=1.0 / (self._sigma_e * self._sigma_e), gyro_threshold=g.threshold,
             offset_n_max=max(1, int(round(g.offset_tau_s * config.gyro_rate_hz))), stuck_samples=g.stuck_samples or 0,
-            cusum_k=g.cusum_k, cusum_h=cusum_threshold(g.cusum_k, g.cusum_arl0),
+            cusum_k=g.cusum_k, cusum_h=(h := cusum_threshold(g.cusum_k, g.cusum_arl0)),
+            cusum_gate=min(g.cusum_gate, 0.5 * h),
             burst_k=self._burst_k, burst_n=self._burst_n, clear_window=self._clear_window,
             clear_mean_chi2=NormalDist().inv_cdf(0.5 + 0.5 * g.clear_confidence) ** 2,  # χ²(1) quantile
             saturation_enabled=config.gyro_saturated.enabled,

@@ -138,7 +138,7 @@ class GyroFaultConfig(FlagConfig):
     k of n: ``burst_k`` exceedances of the single-sample test among the last ``burst_window_s`` of samples (the
     earliest at least ``persistence_s`` old) raise too; k derived by ``burst_count`` from the test's
     per-sample false-alarm probability and ``burst_false_alarm``. While raised, the clear needs both CUSUMs
-    below h/2 and the mean z of the ``clear_s`` good run within χ²(1) at ``clear_confidence``
+    below the gate (``cusum_gate``) and the mean z of the ``clear_s`` good run within χ²(1) at ``clear_confidence``
     (docs/monitor.md, "Clearing on the evidence")."""
 
     threshold: float = 15.14
@@ -152,13 +152,17 @@ class GyroFaultConfig(FlagConfig):
     #: 1e7: the flag's false raises (the persistence absorbs most crossings of h) measured at about 1 per 2.5e8
     #: healthy samples, within the k of n's budget of 1e-8 per sample (docs/monitor.md)
     cusum_arl0: float = 1e7
+    #: σ of z: the offset learns, and a raised flag's sample counts as good, only while both CUSUMs are below
+    #: ``min(cusum_gate, h/2)``. Healthy CUSUMs sit at or above 3.5 in 0.4 % of samples (k = 0.75); the gate
+    #: does not follow h (set by a run's false-alarm budget), so a slow drift is not learned longer at a higher h
+    cusum_gate: float = 3.5
     #: k of n: GYRO_FAULT raises at once when ``burst_k`` single-sample exceedances fall within the last
     #: ``burst_window_s`` of tested samples; ``burst_k`` 0 derives it from ``burst_false_alarm`` (``burst_count``)
     burst_window_s: float = 3.0
     burst_false_alarm: float = 1e-8
     burst_k: int = 0
     #: the clear (hysteresis on the evidence): while raised a sample is good only when it passes the tests and both
-    #: CUSUMs are below h/2, and the flag clears after a good run of ``clear_s`` only when the mean z of its
+    #: CUSUMs are below the gate, and the flag clears after a good run of ``clear_s`` only when the mean z of its
     #: samples passes ``n·mean² ≤ χ²(1).ppf(clear_confidence)``
     clear_confidence: float = 0.99
 
@@ -335,7 +339,7 @@ _FLAG_CLASSES = {
 
 # Fields that must be > 0 (others that are numbers must be ≥ 0).
 _POSITIVE = {"gyro_rate_hz", "acs_rate_hz", "estimate_rate_hz", "offset_tau_s", "window", "window_s",
-             "gyro_noise", "min_gap_gyro", "min_gap_acs", "cusum_k", "cusum_arl0", "burst_window_s",
+             "gyro_noise", "min_gap_gyro", "min_gap_acs", "cusum_k", "cusum_arl0", "cusum_gate", "burst_window_s",
              "burst_false_alarm"}
 
 

@@ -65,6 +65,7 @@ MONITOR_STATE = np.dtype([
 MONITOR_CONSTANTS = np.dtype([
     ("gyro_enabled", _i8), ("skip_saturated", _i8), ("parity_vector", _f8, 4), ("parity_inv_var", _f8),
     ("gyro_threshold", _f8), ("offset_n_max", _i8), ("stuck_samples", _i8), ("cusum_k", _f8), ("cusum_h", _f8),
+    ("cusum_gate", _f8),  # the offset learns, and a raised flag's sample is good, only with both CUSUMs below it
     ("burst_k", _i8), ("burst_n", _i8), ("clear_window", _i8), ("clear_mean_chi2", _f8),
     ("saturation_enabled", _i8), ("saturation_min_gyros", _i8),
     ("ref_enabled", _i8), ("ref_window", _i8), ("ref_threshold", _f8), ("ref_max_rejections", _i8),
@@ -192,7 +193,7 @@ def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
     when at least ``burst_k`` single-sample exceedances lie within the last ``burst_n`` tested samples and the
     earliest of them is at least the persistence old (k of n: the count an intermittent fault, spikes, builds
     while it breaks every run; k from the binomial tail of the test's 1e-4, ``monitor_config.burst_count``).
-    While raised, a sample is bad also while either CUSUM is at or above h/2, and the clear (a good run of
+    While raised, a sample is bad also while either CUSUM is at or above ``cusum_gate``, and the clear (a good run of
     ``clear_s``) needs the mean z of the last ``clear_window`` tested samples (the run's) to pass
     ``n·mean² ≤ clear_mean_chi2`` (χ²(1)); a failing one is a bad evaluation, so the next try is a fresh run:
     the flag does not clear while a fault is still there, e.g. a ramp whose shift has not yet passed k
@@ -200,7 +201,8 @@ def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
     fault is gone, and remembers where it last left 0 (the change time). A saturated sample is not
     parity-tested (``skip_saturated``). The offset tracks ``v·b_s`` (a running mean over the first
     ``offset_n_max`` samples, then an exponential average with that length), learned only from samples that pass,
-    while both CUSUMs are below h/2, the flag is not raised and no bad run is open: a fault is never learned.
+    while both CUSUMs are below ``cusum_gate``, the flag is not raised and no bad run is open: a fault is never
+    learned.
     Every sample goes into ``gyro_window`` (the isolation's evidence). Returns the transitions of
     ``(GYRO_FAULT, GYRO_SATURATED)``."""
     m = ms[0]
@@ -291,11 +293,11 @@ def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
             burst = cnt >= kk and t_us - first >= p.persist_us
         bad = BAD if (stuck or alarm or exceed) else GOOD
         if p.raised != 0:
-            # hysteresis on the evidence: raised, a sample is good only with both CUSUMs below h/2 (where the
+            # hysteresis on the evidence: raised, a sample is good only with both CUSUMs below the gate (where the
             # offset learning resumes), and the clear also needs the mean z of the last clear_window tested
             # samples (the good run's: clear_s) consistent with 0, n·mean² ≤ χ²(1) at clear_confidence; a
             # failing mean is a bad evaluation: the next try is a fresh good run (independent samples)
-            if m.cusum_pos >= 0.5 * h or m.cusum_neg >= 0.5 * h:
+            if m.cusum_pos >= c.cusum_gate or m.cusum_neg >= c.cusum_gate:
                 bad = BAD
             elif (bad == GOOD and p.run_bad == GOOD and p.has_last and t_us > p.last_us
                     and p.held_us + (t_us - p.last_us) >= p.clear_us):
@@ -307,8 +309,8 @@ def gyro_rule(ms, fl, mc, gyro_window, t_us, r0, r1, r2, r3, status):
         if burst:
             r = persist(fl, F_GYRO, t_us, BAD, chi2)
             return (r if r != 0 else raise_now(fl, F_GYRO, t_us, first, chi2)), r_sat
-        if (bad == GOOD and p.raised == 0 and p.run_bad != BAD and m.cusum_pos < 0.5 * h
-                and m.cusum_neg < 0.5 * h):
+        if (bad == GOOD and p.raised == 0 and p.run_bad != BAD and m.cusum_pos < c.cusum_gate
+                and m.cusum_neg < c.cusum_gate):
             k = m.offset_n + 1
             if k <= c.offset_n_max:
                 m.offset_n = k
