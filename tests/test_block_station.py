@@ -10,11 +10,13 @@ item, and take over again after. Small blocks make many hand-overs in a short lo
 from __future__ import annotations
 
 import dataclasses
+import json
 import random
 import time
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from decoders.bulk_sources import BulkTlogSource
 from gse.station import block_station as BS
@@ -87,6 +89,20 @@ def test_fault_scenarios_same_bytes(tmp_path, name, block_size):
     assert info["kernel_items"] > 0 and info["python_items"] > 0
     if ref["flags"]:  # a flag raised after the start-up: the kernel stopped at it and Python took the event
         assert info["stops"], info
+
+
+def test_kernel_runs_while_a_gyro_is_excluded(tmp_path):
+    """A 10σ step on gyro 1 at 30 s: GYRO_FAULT names it and the reference leaves it out for the rest of the run.
+    The kernel takes the 3-gyro reference's items too (its records say ``"excluded_gyro": 1``, as the per-item
+    station's; same bytes), not only the 30 s before the fault."""
+    path = _tlog(tmp_path / "step10.tlog", "gyro_step_10sigma", duration_s=150.0)
+    ref, info = assert_same(tmp_path, path, 4000)
+    assert ref["payloads"]["1"]["reference"]["excluded_gyro"] == 1
+    assert info["kernel_items"] > 0.9 * ref["raw_units"], info
+    with open(tmp_path / "block" / "run.mcap", "rb") as f:
+        excluded = [json.loads(m.data)["excluded_gyro"] for _, _, m in make_reader(f).iter_messages(
+            topics=["/reference/estimate"])]
+    assert excluded[0] is None and excluded[-1] == 1
 
 
 def test_kernel_takes_over_again_while_flags_stay_raised(tmp_path):

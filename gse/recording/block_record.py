@@ -532,7 +532,8 @@ STATUS = Template.from_format(b'{"system_id":%i,"time_us":%i,"mode":%i,"gyro_cou
 POSE = Template.from_format(b'{"timestamp":{"sec":%i,"nsec":%i},"frame_id":"inertial",'
                             b'"pose":{"position":{"x":0.0,"y":0.0,"z":0.0},'
                             b'"orientation":{"x":%f,"y":%f,"z":%f,"w":%f}}}')
-#: ``/reference/estimate``, ``ReferenceFilter.as_dict`` with ``excluded_gyro`` None. ints: system_id, time_us,
+#: ``/reference/estimate``, ``ReferenceFilter.as_dict`` with ``excluded_gyro`` None (``reference_template``: with a
+#: gyro left out). ints: system_id, time_us,
 #: updates, rejected; floats: q 4, bias 3, cov 21, nis (NaN for None)
 REFERENCE = Template.from_format(b'{"system_id":%i,"time_us":%i,"q":' + _F4 + b',"bias":' + _F3 + b',"cov":' + _F21
                                  + b',"nis":%f,"updates":%i,"rejected":%i,"excluded_gyro":null}')
@@ -545,6 +546,19 @@ METRICS = Template.from_format(b'{"time_us":%i,"system_id":%i,"diff_angle_deg":%
 
 
 _METRICS_BY_FLAGS: dict = {(): METRICS}
+_REFERENCE_BY_EXCLUDED: dict = {None: REFERENCE}
+
+
+def reference_template(excluded: int | None) -> Template:
+    """``REFERENCE`` for an estimate made while gyro ``excluded`` (0..3) is left out (None: all four): the same
+    slots, ``"excluded_gyro"`` its number as ``ReferenceFilter.as_dict`` writes it."""
+    t = _REFERENCE_BY_EXCLUDED.get(excluded)
+    if t is None:
+        tail = REFERENCE.pieces[-1]
+        assert tail.endswith(b'"excluded_gyro":null}')
+        pieces = list(REFERENCE.pieces[:-1]) + [tail[:-len(b"null}")] + b"%d}" % int(excluded)]
+        t = _REFERENCE_BY_EXCLUDED[excluded] = Template(pieces, REFERENCE.slots)
+    return t
 
 
 def metrics_template(flags: tuple[str, ...]) -> Template:

@@ -6,7 +6,7 @@ items through one compiled kernel that does what ``Station.process`` does item b
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
 Python: an event (any flag raising or clearing, a suspension), an input gap, a rejected or late sample, a second
-payload, signing, an excluded gyro, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
+payload, signing, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
 metrics list them). At the first such item the kernel stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
 batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
@@ -356,6 +356,7 @@ class BlockRunner:
         self._validator = source.decoder.validator
         self._tpl_cids = None
         self._raised: tuple = ()
+        self._excluded: int | None = None  # the gyro the reference leaves out in this kernel run
 
     def summary(self) -> dict:
         """summary.json ``block_path``: raw units taken by the kernel and item by item, and why the kernel
@@ -436,17 +437,18 @@ class BlockRunner:
     # ---------------------------------------------------------------------------------------------- state in
     def _import(self, blk):
         """The station's state as the kernel's arrays, or None when the kernel cannot take over here (no single
-        initialised payload, a suspended comparison, an excluded gyro (its reference record is not the template's),
-        a carried sample it does not model)."""
+        initialised payload, a suspended comparison, a silent link, a carried sample it does not model). A gyro
+        left out after GYRO_FAULT isolated it is the reference's own state (``reference.hold``), and its record says
+        so (``block_record.reference_template``)."""
         station = self.station
         if len(station.channels) != 1:
             return None
         (sid, ch), = station.channels.items()
         self._import_sid = sid
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
-        if (not ref.initialised or ref.excluded_gyro is not None or mon.suspended or not mon.state[0]["has_t0"]
-                or station.silent):
+        if not ref.initialised or mon.suspended or not mon.state[0]["has_t0"] or station.silent:
             return None
+        self._excluded = ref.excluded_gyro  # (it changes only at a GYRO_FAULT transition: a stop)
         raised = mon.raised
         self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run
         h0, h1 = ch.diff_angle, ch.bias_diff
@@ -569,7 +571,7 @@ class BlockRunner:
                 pose_i[:, 1] = lg % 1_000_000_000
                 parts[tpl + 1], first[tpl + 1] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4])), lo
         if len(cmp_i):
-            parts[T_REF] = BR.REFERENCE.render(np.ascontiguousarray(cmp_i[:, 0:4]),
+            parts[T_REF] = BR.reference_template(self._excluded).render(np.ascontiguousarray(cmp_i[:, 0:4]),
                                                np.ascontiguousarray(cmp_f[:, 0:29]))
             parts[T_REF_POSE] = BR.POSE.render(np.ascontiguousarray(cmp_i[:, 4:6]),
                                                np.ascontiguousarray(cmp_f[:, 0:4]))
