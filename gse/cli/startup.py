@@ -7,8 +7,10 @@ station while a live link keeps sending and a simulated payload keeps its clock,
 station calls :func:`prepare` first, and replay starts the payload only after it.
 
 On a cold cache (the first run after an install or an upgrade) :func:`prepare` says so in one line on stderr,
-with the time it took, and compiles in two processes at once: the block station's kernel (the largest) in a
-child process that writes it to the cache, everything else here; then it loads the kernel from the cache. A
+with the time it took, and compiles in two processes at once, no function in both: the block station's kernel
+(the largest) and the estimation functions it calls in a child process that writes them to the cache, the
+decoders and the recorder here; then it loads the child's part from the cache and runs short real runs through
+every path, which compile what is left. A
 stamp file in the cache directory, keyed by the compiled modules' sources and the numba and Python versions,
 records that the cache is complete.
 """
@@ -74,29 +76,41 @@ def _kernel_parts() -> None:
     warm_up_kernel()
 
 
-def _other_parts() -> None:
-    """Every other compiled function, each called once on throw-away data with the types a run uses."""
+def _estimation_parts() -> None:
+    """The reference filter's, the monitor's and the reorder window's compiled functions, on throw-away data (most
+    of them the block kernel compiles as its callees: compiled where the kernel is)."""
+    from gse.estimation import kernel
+
+    from gse.station import monitor, reference, reorder
+
+    kernel.warm_up()
+    reference.warm_up()
+    reorder.warm_up()
+    monitor.warm_up()
+
+
+def _io_parts() -> None:
+    """The decoders', the recorder's and the MCAP reader's compiled functions, on throw-away data."""
     from decoders.bulk_can import BulkCanDecoder, parse_log_block
     from decoders.can import CanEncoder
     from decoders.samples import GyroSample
 
     from gse.station import block_station
 
-    from gse.estimation import kernel
-
-    from gse.station import monitor, reference, reorder
-
     from gse.recording import raw_reader
 
-    kernel.warm_up()
-    reference.warm_up()
-    reorder.warm_up()
-    monitor.warm_up()
     raw_reader.warm_up()
     block_station.warm_up_parts()
     frames = CanEncoder(1).encode(GyroSample(1, 1000, 0, (0.0, 0.0, 0.0, 0.0), 0, 20.0))
     BulkCanDecoder().feed_many(frames)
     parse_log_block(b"(0.000000) vcan0 123#00\n")
+
+
+def _other_parts() -> None:
+    """Every compiled function but the block kernel, each called once on throw-away data with the types a run
+    uses."""
+    _estimation_parts()
+    _io_parts()
 
 
 def _exercise(transport: str, block: bool = True) -> None:
@@ -151,11 +165,10 @@ def _still_payload(seconds: float):
 
 
 def _child() -> None:
-    """The child process's half of a cold start: the block kernel, then the MAVLink paths."""
-    global _done
+    """The child process's half of a cold start: the block kernel and the estimation parts it calls (the parent
+    compiles the decoders and the recorder meanwhile: no function compiled in both)."""
     _kernel_parts()
-    _done = True
-    _exercise("mavlink")
+    _estimation_parts()
 
 
 def _compile_in_child() -> subprocess.Popen | None:
@@ -192,18 +205,18 @@ def prepare(*, quiet: bool = False, stream=None) -> dict:
         if not quiet:
             print("gse: first run of this install: compiling the station's numerical kernels into "
                   f"{cache_dir()} (once, about 30 s)...", end="", file=stream, flush=True)
-        child = _compile_in_child()  # the block kernel and the MAVLink paths ...
-    _other_parts()  # ... while this process compiles (or, warm, loads) the rest
+        child = _compile_in_child()  # the block kernel and the estimation parts ...
+    if child is None:
+        _other_parts()  # warm: loaded from the cache (cold without a child: compiled here)
+    else:
+        _io_parts()  # ... while this process compiles the decoders and the recorder
+        child.wait()
+        _estimation_parts()  # loaded from the cache the child wrote
+    _kernel_parts()  # (compiled here if the child could not run)
     if cold:
         _done = True  # the runs call prepare() again
-        _exercise("can", block=False)  # (not the block kernel: the child is compiling it)
-        if child is not None:
-            child.wait()
-    _kernel_parts()  # loaded from the cache (the child wrote it; compiled here if the child could not run)
-    if cold:
-        _exercise("can")  # the CAN block path, on the kernel the child compiled
-        if child is None:
-            _exercise("mavlink")
+        for transport, block in (("mavlink", True), ("can", True), ("can", False)):
+            _exercise(transport, block)  # what is left of the types runs meet (little: mostly loaded)
     seconds = time.perf_counter() - t0
     if cold:
         if not quiet:
