@@ -408,8 +408,10 @@ class _ChunkBatched(StreamBatched):
 
     def read(self, timeout: float | None = None) -> Received | None:
         item = super().read(timeout)
-        if item is not None and self._flush_item and not item.samples:
-            return None
+        if item is not None and self._flush_item:
+            if not item.samples:
+                return None
+            item.flush = True
         return item
 
 

@@ -210,7 +210,7 @@ class TcpSource(MavlinkSource):
             samples = self.decoder.flush()
             if not self.server:
                 self._stopped = True
-            return Received(time.time_ns(), self.transport, b"", samples) if samples else None
+            return Received(time.time_ns(), self.transport, b"", samples, flush=True) if samples else None
         return self._received(data, time.time_ns())
 
     def send(self, data: bytes) -> None:
@@ -380,7 +380,7 @@ class TlogSource(MavlinkSource):
         if p >= n:
             self._stopped = True
             tail = self.decoder.flush()
-            return Received(self._rx_ns(), self.transport, b"", tail) if tail else None
+            return Received(self._rx_ns(), self.transport, b"", tail, flush=True) if tail else None
         flen = self._record_at(p)
         if flen:
             t_us = int.from_bytes(buf[p:p + 8], "big")

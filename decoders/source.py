@@ -40,12 +40,15 @@ class Received:
 
     ``rx_time_ns``: ground receive time (host clock, ns since the Unix epoch; for files, the time stamp the file
     recorded). ``transport``: ``"mavlink"`` or ``"can"``. ``raw``: the bytes as read (MAVLink) or the frame (CAN).
+    ``flush``: the decoder's flush at the end of a link, connection or log (frames it held back, e.g. behind a false
+    start): samples, but no raw unit read (``raw`` empty; the station's ``raw_units`` does not count it).
     """
 
     rx_time_ns: int
     transport: str
     raw: bytes | CanFrame
     samples: list = field(default_factory=list)
+    flush: bool = False
 
 
 class Source(abc.ABC):
@@ -81,7 +84,7 @@ class Source(abc.ABC):
         if dec is None or self.is_file:
             return None
         samples = dec.flush()
-        return Received(time.time_ns(), self.transport, b"", samples) if samples else None
+        return Received(time.time_ns(), self.transport, b"", samples, flush=True) if samples else None
 
     def stop(self) -> None:
         """Ask a blocking ``read`` / the iterator to finish (safe from another thread or a signal handler)."""

@@ -185,6 +185,56 @@ def test_live_block_path_records_what_the_per_item_station_does(tmp_path, name):
 
 
 
+@pytest.mark.parametrize("block", [True, False], ids=["block", "per_item"])
+def test_frame_held_at_the_end_is_decoded_and_no_raw_unit_is_added(tmp_path, block):
+    """A live run that ends on garbage whose false marker holds a real frame behind it (the marker announces more
+    bytes than came): the decoder's flush at the end (``Source.drain``) decodes the frame, and ``raw_units`` stays
+    the number of datagrams received (the flush reads none), as the recorded raw channel has them."""
+    from gse.cli.run import StopFlag
+
+    pkts = _packets(3.0, heartbeats=False)
+    held = pkts[-1]
+    pieces = pkts[:-1] + [b"\xfd\xff\x00\x00"] + [held]  # MAVLink 2 marker, length 255: decided only at the flush
+    cfg = station_config_for(dataclasses.replace(load_scenario("static"), duration_s=3.0))
+    src = BulkUdpSource("127.0.0.1", 0, listen=True)
+    _send(src.address[1], pieces)  # queued in the socket before the station reads
+    stop = StopFlag()
+
+    def watch(station, item):  # (the block path calls it once a batch)
+        if item is None and station.raw_units >= len(pieces):
+            stop.set(interrupted=False)
+
+    res = run_station(src, tmp_path / "run", cfg, stop=stop, on_item=watch, duration_s=30.0, write_report=False,
+                      block=block)
+    s = res.summary
+    assert s["raw_units"] == len(pieces) == s["recorded"]["/raw/mavlink"]
+    assert sum(s["counts"].values()) == len(pkts)  # the held frame too, decoded by the flush
+    assert s["link"]["frames_in"] == len(pkts) and s["link"]["bytes_skipped"] == 4
+
+
+def test_frame_held_at_a_tcp_disconnect_is_decoded_and_no_raw_unit_is_added(tmp_path):
+    """The same on ``tcp:`` (a client): the server sends the stream with the false start before its last frame and
+    closes; the disconnect's flush is one more item with that frame's sample, and no raw unit."""
+    from decoders.links import open_source
+
+    pkts = _packets(3.0, heartbeats=False)
+    stream = b"".join(pkts[:-1]) + b"\xfd\xff\x00\x00" + pkts[-1]
+    cfg = station_config_for(dataclasses.replace(load_scenario("static"), duration_s=3.0))
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    src = open_source("tcp:127.0.0.1:%d" % srv.getsockname()[1])
+    conn, _ = srv.accept()
+    conn.sendall(stream)
+    conn.close()
+    res = run_station(src, tmp_path / "run", cfg, duration_s=30.0, write_report=False)
+    srv.close()
+    s = res.summary
+    assert sum(s["counts"].values()) == len(pkts)  # the held frame too, decoded by the disconnect's flush
+    assert s["raw_units"] == s["recorded"]["/raw/mavlink"] == s["block_path"]["kernel_items"] + \
+        s["block_path"]["python_items"] - 1  # the flush item is an item, not a raw unit
+    assert s["link"]["frames_in"] == len(pkts) and s["link"]["bytes_skipped"] == 4
+
 # ------------------------------------------------------------------------------------------------ MCAP replay
 def _raw_log(path, pieces, t0=1_765_000_000_000_000_000):
     """An MCAP log whose raw channel holds ``pieces`` as received raw units, 1 ms apart."""

@@ -82,7 +82,7 @@ class McapRawSource(Source):
                 tail = self._decoder.flush()
                 self._stopped = True
                 if tail:
-                    return Received(rx_time_ns=0, transport=self.transport, raw=b"", samples=tail)
+                    return Received(rx_time_ns=0, transport=self.transport, raw=b"", samples=tail, flush=True)
             self._stopped = True
             return None
         dec = self._decoder_for(r.transport)
@@ -154,7 +154,7 @@ class McapStreamSource(StreamBatched, McapRawSource):
             return None
         self._tail_done = True
         samples = self.decoder.flush()
-        return Received(rx_time_ns=0, transport="mavlink", raw=b"", samples=samples) if samples else None
+        return Received(rx_time_ns=0, transport="mavlink", raw=b"", samples=samples, flush=True) if samples else None
 
     def read(self, timeout: float | None = None) -> Received | None:
         if self._k < self._ni:

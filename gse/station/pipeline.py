@@ -203,7 +203,8 @@ class Station:
     def process(self, item: Received) -> None:
         """Record one raw unit and its samples, and run what is ready through reference and monitor."""
         rec = self.recorder
-        self.raw_units += 1
+        if not item.flush:  # (a decoder's flush reads no raw unit)
+            self.raw_units += 1
         rx = item.rx_time_ns
         log_at = None  # the raw unit's log time if not its own receive time
         if not 0 <= rx < RX_TIME_LIMIT_NS:  # a file's time stamp that is no time (MCAP times are u64 ns)
