@@ -549,28 +549,28 @@ _METRICS_BY_FLAGS: dict = {(): METRICS}
 _REFERENCE_BY_EXCLUDED: dict = {None: REFERENCE}
 
 
+def _variant(base: Template, cache: dict, key, old_end: bytes, new_end) -> Template:
+    """``base`` with its text's end ``old_end`` replaced by ``new_end()`` (the same slots), made once per ``key``."""
+    t = cache.get(key)
+    if t is None:
+        tail = base.pieces[-1]
+        assert tail.endswith(old_end)
+        t = cache[key] = Template(list(base.pieces[:-1]) + [tail[:-len(old_end)] + new_end()], base.slots)
+    return t
+
+
 def reference_template(excluded: int | None) -> Template:
     """``REFERENCE`` for an estimate made while gyro ``excluded`` (0..3) is left out (None: all four): the same
     slots, ``"excluded_gyro"`` its number as ``ReferenceFilter.as_dict`` writes it."""
-    t = _REFERENCE_BY_EXCLUDED.get(excluded)
-    if t is None:
-        tail = REFERENCE.pieces[-1]
-        assert tail.endswith(b'"excluded_gyro":null}')
-        pieces = list(REFERENCE.pieces[:-1]) + [tail[:-len(b"null}")] + b"%d}" % int(excluded)]
-        t = _REFERENCE_BY_EXCLUDED[excluded] = Template(pieces, REFERENCE.slots)
-    return t
+    return _variant(REFERENCE, _REFERENCE_BY_EXCLUDED, excluded, b'"excluded_gyro":null}',
+                    lambda: b'"excluded_gyro":%d}' % int(excluded))
 
 
 def metrics_template(flags: tuple[str, ...]) -> Template:
     """``METRICS`` for a comparison made while the flags ``flags`` (names, in ``FLAG_NAMES`` order) are raised:
     the same slots, ``"flags"`` listing them as ``Monitor.on_compare`` does (orjson's text of the list)."""
-    t = _METRICS_BY_FLAGS.get(flags)
-    if t is None:
-        tail = METRICS.pieces[-1]
-        assert tail.endswith(b'"flags":[]}')
-        pieces = list(METRICS.pieces[:-1]) + [tail[:-len(b'[]}')] + orjson.dumps(list(flags)) + b"}"]
-        t = _METRICS_BY_FLAGS[flags] = Template(pieces, METRICS.slots)
-    return t
+    return _variant(METRICS, _METRICS_BY_FLAGS, flags, b'"flags":[]}',
+                    lambda: b'"flags":' + orjson.dumps(list(flags)) + b"}")
 
 
 # -- the recorder's chunking of a block ---------------------------------------------------------------------------

@@ -572,7 +572,7 @@ class BlockRunner:
                 parts[tpl + 1], first[tpl + 1] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4])), lo
         if len(cmp_i):
             parts[T_REF] = BR.reference_template(self._excluded).render(np.ascontiguousarray(cmp_i[:, 0:4]),
-                                               np.ascontiguousarray(cmp_f[:, 0:29]))
+                                                                        np.ascontiguousarray(cmp_f[:, 0:29]))
             parts[T_REF_POSE] = BR.POSE.render(np.ascontiguousarray(cmp_i[:, 4:6]),
                                                np.ascontiguousarray(cmp_f[:, 0:4]))
             mi = np.empty((len(cmp_i), 2), np.int64)
