@@ -559,7 +559,8 @@ class SampleBlock:
 
     Per item ``k``: ``rx_ns`` (receive time, ns since the Unix epoch; −1 where it does not fit in int64),
     ``kind`` (0 gyro, 1 ACS attitude, 2 onboard estimate, 3 status; ``NO_SAMPLE`` for raw bytes without a sample;
-    −1 otherwise: several frames, a frame the block station does not model, an empty unit), ``sysid``, ``row``
+    −1 otherwise: several frames, a frame the block station does not model, an empty unit, a decoder's flush
+    (``Received.flush``: no raw unit, so ``Station.process``'s), ``sysid``, ``row``
     (its row in ``records[kind]``, the payloads as the message's structured dtype, wire values as the decoder reads
     them), the raw unit ``buf[starts[k]:ends[k]]``, and the link counters after it: ``frames_in``, ``lost``,
     ``crc`` (``malformed`` does not change inside a batch). ``signed``: the link checks signatures (items carry
@@ -598,6 +599,8 @@ class SampleBlock:
             none = np.ones(n, np.bool_)
         self.starts, self.ends = src._starts_arr, src._ends_arr
         kind[none & (self.ends > self.starts)] = NO_SAMPLE
+        if getattr(src, "_flush_item", False):  # a link's flush after a disconnect (_ChunkBatched): not a raw unit
+            kind[:] = -1
         self.kind, self.row = kind, row
         self.rx_ns = src.rx_ns()
         self.buf = src._arr

@@ -112,7 +112,44 @@ def test_kernel_takes_over_again_while_flags_stay_raised(tmp_path):
     ref, info = assert_same(tmp_path, path, 3000)
     assert {f["name"] for f in ref["flags"]} >= {"ATTITUDE_DIVERGENCE", "COVARIANCE_MISMATCH"}
     assert all(f["cleared_s"] is None for f in ref["flags"])
-    assert info["kernel_items"] > 0.85 * ref["raw_units"] and set(info["stops"]) == {"flag transition"}
+    assert info["kernel_items"] > 0.85 * ref["raw_units"], info
+    # it stops at the transitions, and once where the start-up's suspension ends (the comparison starts)
+    assert set(info["stops"]) == {"flag transition", "comparison resumes"}, info
+    assert info["stops"]["comparison resumes"] == 1, info
+
+
+@pytest.mark.parametrize("burst", [1, 6])
+def test_lost_packets_kernel_takes_short_gaps_and_suspensions(tmp_path, burst, monkeypatch):
+    """A log with packets lost: single losses (burst 1) leave gaps too short to suspend the comparison, which the
+    kernel takes without stopping (``rules.input_gap_rule``); bursts of six lose enough gyro samples to suspend it,
+    and the kernel runs on through the suspension (its metrics ``"suspended": true``, no histogram) until the
+    comparison resumes. Same bytes and summary as the per-item station either way."""
+    monkeypatch.setattr(BS, "RETRY", 2)  # Python takes two items after a stop: the rest is the kernel's
+    rng = random.Random(burst)
+    samples, drop = [], 0
+    for s in simulate(dataclasses.replace(load_scenario("static"), duration_s=400.0), seed=3):
+        if drop == 0 and s.time_us > 20_000_000 and rng.random() < 0.01:
+            drop = burst
+        if drop:
+            drop -= 1
+            continue
+        samples.append(s)
+    path = tmp_path / "lossy.tlog"
+    write_tlog(path, samples)
+    ref, info = assert_same(tmp_path, path, None)
+    mon = ref["payloads"]["1"]["reference"]
+    assert mon["gaps"].get("gyro", 0) > 10, mon
+    stops = info["stops"]
+    if burst == 1:  # every gap too short to suspend: none stops the kernel
+        assert "gyro gap" not in stops and "ACS gap" not in stops, info
+        assert info["kernel_items"] > 0.95 * ref["raw_units"], info
+    else:  # each suspension and each resume is a stop; between them the kernel runs
+        assert stops.get("gyro gap", 0) > 0 and stops.get("comparison resumes", 0) > 1, info
+        assert info["kernel_items"] > 0.8 * ref["raw_units"], info
+        suspended = sum(json.loads(m.data)["suspended"] for _, _, m in make_reader(
+            open(tmp_path / "block" / "run.mcap", "rb")).iter_messages(topics=["/monitor/metrics"]))
+        # (an item through Python writes at most one metrics record: the others are the kernel's)
+        assert suspended > 2 * info["python_items"], (suspended, info)
 
 
 def test_corrupted_file_same_bytes(tmp_path):

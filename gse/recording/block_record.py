@@ -566,11 +566,13 @@ def reference_template(excluded: int | None) -> Template:
                     lambda: b'"excluded_gyro":%d}' % int(excluded))
 
 
-def metrics_template(flags: tuple[str, ...]) -> Template:
-    """``METRICS`` for a comparison made while the flags ``flags`` (names, in ``FLAG_NAMES`` order) are raised:
-    the same slots, ``"flags"`` listing them as ``Monitor.on_compare`` does (orjson's text of the list)."""
-    return _variant(METRICS, _METRICS_BY_FLAGS, flags, b'"flags":[]}',
-                    lambda: b'"flags":' + orjson.dumps(list(flags)) + b"}")
+def metrics_template(flags: tuple[str, ...], suspended: bool = False) -> Template:
+    """``METRICS`` for a comparison made while the flags ``flags`` (names, in ``FLAG_NAMES`` order) are raised and
+    the comparison is ``suspended`` or not: the same slots, ``"suspended"`` and ``"flags"`` as ``Monitor.on_compare``
+    writes them (orjson's text of the list)."""
+    return _variant(METRICS, _METRICS_BY_FLAGS, (flags, bool(suspended)), b'"suspended":false,"flags":[]}',
+                    lambda: b'"suspended":' + (b"true" if suspended else b"false") + b',"flags":'
+                    + orjson.dumps(list(flags)) + b"}")
 
 
 # -- the recorder's chunking of a block ---------------------------------------------------------------------------

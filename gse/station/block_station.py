@@ -5,9 +5,11 @@
 items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
-Python: an event (any flag raising or clearing, a suspension), an input gap, a rejected or late sample, a second
-payload, signing, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
-metrics list them). At the first such item the kernel stops; the items before it
+Python: an event (any flag raising or clearing, the comparison suspended by an input gap or resuming), a rejected
+or late sample, a second payload, signing, a silence of the link, a stream the kernel does not model. Flags that
+stay raised are modelled (the metrics list them), and so are input gaps too short to suspend the comparison and the
+stretch while it is suspended (``rules.input_gap_rule``, ``rules.settle_rule``). At the first such item the kernel
+stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
 batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
 
@@ -74,7 +76,7 @@ RETRY = 32
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
         6: "late", 7: "gyro gap", 9: "ACS gap", 10: "flag transition", 11: "link window", 12: "reorder heap full",
-        14: "silence"}
+        14: "silence", 15: "comparison resumes"}
 
 
 @njit(cache=True)
@@ -173,9 +175,10 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             hk = keys[h, 1]
             log_ns = sl_l[h, 4]
             if hk == 0:  # gyro: ReferenceFilter.on_gyro, Monitor.on_gyro
-                if REF.on_gyro(ref, rmd, q, b, P, recent, th, sl_i[h, 1], sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3],
-                               sl_i[h, 2]) > 0:
-                    return 7, k, m, ncmp, nlk  # the monitor suspends the comparison: Station._handle
+                miss = REF.on_gyro(ref, rmd, q, b, P, recent, th, sl_i[h, 1], sl_f[h, 0], sl_f[h, 1], sl_f[h, 2],
+                                   sl_f[h, 3], sl_i[h, 2])
+                if miss > 0 and rules.input_gap_rule(ms, mc, th, rules.GAP_GYRO, miss) != 0:
+                    return 7, k, m, ncmp, nlk  # the comparison is suspended now (an event): Station._handle
                 rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3], sl_i[h, 2])
                 if rg != 0 or rsat != 0:
                     return 10, k, m, ncmp, nlk
@@ -185,15 +188,19 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 R[2, 0], R[2, 1], R[2, 2] = sl_f[h, 6], sl_f[h, 8], sl_f[h, 9]
                 qm[0], qm[1], qm[2], qm[3] = sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3]
                 missing, _, nis, accepted = REF.on_acs(ref, rmd, q, b, P, cp, th, sl_i[h, 2], qm, R)
-                if missing > 0:  # (the filter has started: _import)
-                    return 9, k, m, ncmp, nlk
+                if missing > 0 and rules.input_gap_rule(ms, mc, th, rules.GAP_ACS, missing) != 0:
+                    return 9, k, m, ncmp, nlk  # (the filter has started: _import)
                 if rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted) != 0:
                     return 10, k, m, ncmp, nlk
+                if rules.settle_rule(ms, mc, th, accepted) != 0:
+                    return 15, k, m, ncmp, nlk  # the comparison resumes (an event)
                 rules.acs_rule(ms, th)
             elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
                 REF.propagate_to(ref, rmd, q, b, P, th)
                 rules.comparison_numbers(sl_f[h, 0:4], sl_f[h, 4:7], sl_f[h, 7:28], q, b, P, cmp_out)
-                ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (sl_i[h, 2] & EST_DIVERGED) != 0, False)
+                suspended = ms[0].suspended != 0
+                ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (sl_i[h, 2] & EST_DIVERGED) != 0,
+                                                   suspended)
                 if ra != 0 or rb != 0 or rc != 0:
                     return 10, k, m, ncmp, nlk
                 # the records: reference estimate (+ pose) and metrics, at the estimate's receive time
@@ -221,8 +228,9 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 out_pub[m] = th * 1000
                 m += 1
                 ncmp += 1
-                rules.histogram_add(hc[0], hs, 0, cf_[29], c.hist_lo, c.hist_per_decade)  # the metrics' angle and bias norm
-                rules.histogram_add(hc[1], hs, 1, cf_[34], c.hist_lo, c.hist_per_decade)
+                if not suspended:  # the metrics' angle and bias norm
+                    rules.histogram_add(hc[0], hs, 0, cf_[29], c.hist_lo, c.hist_per_decade)
+                    rules.histogram_add(hc[1], hs, 1, cf_[34], c.hist_lo, c.hist_per_decade)
             # every sample: Monitor.on_time (STALE_DATA), the channel's times and the link check
             if rules.stale_rule(ms, fl, mc, th) != 0:
                 return 10, k, m, ncmp, nlk
@@ -357,6 +365,7 @@ class BlockRunner:
         self._tpl_cids = None
         self._raised: tuple = ()
         self._excluded: int | None = None  # the gyro the reference leaves out in this kernel run
+        self._suspended = False  # whether the comparison is suspended in this kernel run
 
     def summary(self) -> dict:
         """summary.json ``block_path``: raw units taken by the kernel and item by item, and why the kernel
@@ -437,7 +446,7 @@ class BlockRunner:
     # ---------------------------------------------------------------------------------------------- state in
     def _import(self, blk):
         """The station's state as the kernel's arrays, or None when the kernel cannot take over here (no single
-        initialised payload, a suspended comparison, a silent link, a carried sample it does not model). A gyro
+        initialised payload, a silent link, a carried sample it does not model). A gyro
         left out after GYRO_FAULT isolated it is the reference's own state (``reference.hold``), and its record says
         so (``block_record.reference_template``)."""
         station = self.station
@@ -446,8 +455,9 @@ class BlockRunner:
         (sid, ch), = station.channels.items()
         self._import_sid = sid
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
-        if not ref.initialised or mon.suspended or not mon.state[0]["has_t0"] or station.silent:
+        if not ref.initialised or not mon.state[0]["has_t0"] or station.silent:
             return None
+        self._suspended = mon.suspended  # (it changes only at a suspension or a resume: a stop)
         self._excluded = ref.excluded_gyro  # (it changes only at a GYRO_FAULT transition: a stop)
         raised = mon.raised
         self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run
@@ -506,7 +516,7 @@ class BlockRunner:
             hist.totals[0] = s["hs"][h]
         if len(cmp_f):
             last_i = cmp_i[-1].tolist()
-            ch.last_metrics = rules.metrics_dict(last_i[6], last_i[0], cmp_f[-1, 29:45].tolist(), False,
+            ch.last_metrics = rules.metrics_dict(last_i[6], last_i[0], cmp_f[-1, 29:45].tolist(), self._suspended,
                                                  list(self._raised))
 
         # the reorder window's arrays, and the keys a duplicate could match
@@ -578,8 +588,8 @@ class BlockRunner:
             mi = np.empty((len(cmp_i), 2), np.int64)
             mi[:, 0] = cmp_i[:, 6]
             mi[:, 1] = cmp_i[:, 0]
-            # the raised flags cannot change inside a kernel run (a raise or a clear stops it)
-            parts[T_METRICS] = BR.metrics_template(self._raised).render(mi, np.ascontiguousarray(cmp_f[:, 29:45]))
+            # the raised flags and the suspension cannot change inside a kernel run (each change stops it)
+            parts[T_METRICS] = BR.metrics_template(self._raised, self._suspended).render(mi, np.ascontiguousarray(cmp_f[:, 29:45]))
         if len(lk):
             from gse.recording.recorder import encode_json
 

@@ -48,6 +48,8 @@ FALSE_ISOLATION_RATE = 2e-3
 COMPARISON = "COMPARISON"
 #: The flags a suspension holds (their evaluations count neither way while suspended).
 SUSPENDED_FLAGS = ("ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH")
+#: ``rules.SUSPEND_*`` codes as the events' evidence names them
+_REASONS = {rules.SUSPEND_NONE: None, rules.SUSPEND_START: "start", rules.SUSPEND_GAP: "input gap"}
 
 # Indices into the 21-number upper triangle (row-major) of a 6×6 covariance.
 _AXES = ("att_x", "att_y", "att_z", "bias_x", "bias_y", "bias_z")
@@ -173,7 +175,8 @@ class Monitor:
             stale_enabled=sc.enabled, stale_gyro_us=stale[0], stale_acs_us=stale[1], stale_est_us=stale[2],
             att_enabled=ac.enabled, att_threshold=ac.threshold, att_min_diff=ac.min_diff,
             bias_enabled=bc.enabled, bias_threshold=bc.threshold, bias_min_diff=bc.min_diff,
-            cov_enabled=cc.enabled, cov_threshold=cc.threshold)
+            cov_enabled=cc.enabled, cov_threshold=cc.threshold,
+            settle_updates=config.settle_updates, min_gap=(config.min_gap_gyro, config.min_gap_acs))
         self.flag_state = rules.flag_states([(config.flag(n).persistence_s, config.flag(n).clear_s)
                                              for n in FLAG_NAMES])
         self.state = np.zeros(1, rules.MONITOR_STATE)
@@ -182,19 +185,11 @@ class Monitor:
         self.link_window = np.zeros((16, rules.LINK_COLUMNS), np.int64)
         self.gyro_window = np.zeros((rules.GYRO_WINDOW_ROWS, rules.GYRO_WINDOW_COLUMNS))
 
-        # Comparison suspension.
+        # Comparison suspension (``rules.input_gap_rule``, ``rules.settle_rule``): at start until settle_updates
+        # accepted reference updates
         self._settle = config.settle_updates
-        self._suspended = bool(config.settle_at_start and self._settle > 0)
-        self._suspend_reason = "start" if self._suspended else None
-        self._suspend_since: int | None = None
-        self._settled = 0
-        self._gaps = {"gyro": 0, "acs": 0}
-        self._gap_events = 0
-        self._suspended_us = 0
-        self._suspensions = 0
-        self._min_gap = {"gyro": config.min_gap_gyro, "acs": config.min_gap_acs}
-        self._gap_totals: dict[str, int] = {}  # missing inputs per stream over the run
-        self._gaps_ignored = 0  # gaps too short to suspend (or suspension off)
+        if config.settle_at_start and self._settle > 0:
+            self.state[0]["suspended"], self.state[0]["suspend_reason"] = 1, rules.SUSPEND_START
 
     # ---------------------------------------------------------------------------------------------------- flags
     def _step(self, name: str, t_us: int, r: int, evidence: dict, message: str) -> Event:
@@ -438,62 +433,45 @@ class Monitor:
                  "max_rejections": rc.max_rejections, "nis": self.nis_window[:n, 0].tolist()},
                 f"mean NIS {mean:.2f} over {n} updates (threshold {rc.threshold:.3f}), "
                 f"{rej} gate rejections (max {rc.max_rejections})"))
-        if accepted and self._suspended:
-            self._settled += 1
-            if self._settled >= self._settle:
-                events.append(self._resume(time_us))
+        if rules.settle_rule(self.state, self.constants, time_us, bool(accepted)):
+            events.append(self._resumed(time_us))
         return events
 
     # ---------------------------------------------------------------------------------------------------- gaps
     def on_input_gap(self, time_us: int, what: str, count: int) -> list[Event]:
         """The reference missed ``count`` inputs of stream ``what`` ("gyro" or "acs"): suspend the divergence and
-        covariance tests until ``settle_updates`` reference updates have been applied after the (last) gap.
+        covariance tests until ``settle_updates`` reference updates have been applied after the (last) gap
+        (``rules.input_gap_rule``).
 
         An info event is emitted when the comparison goes from running to suspended; further gaps while suspended
         restart the settle count silently and are tallied in the resume event's evidence. Gaps shorter than
         ``min_gap_gyro`` / ``min_gap_acs`` inputs do not suspend; they are counted in ``summary()``.
         """
-        self._tick(time_us)
         count = int(count)
-        self._gap_totals[what] = self._gap_totals.get(what, 0) + count
-        if self._settle <= 0 or count < self._min_gap.get(what, 1):
-            self._gaps_ignored += 1
+        if not rules.input_gap_rule(self.state, self.constants, time_us, rules.GAP_STREAMS.index(what), count):
             return []
-        self._gaps[what] = self._gaps.get(what, 0) + count
-        self._gap_events += 1
-        self._settled = 0
-        if self._suspended:
-            return []
-        self._suspended = True
-        self._suspend_reason = "input gap"
-        self._suspend_since = time_us
-        self._suspensions += 1
-        self._gaps = {"gyro": 0, "acs": 0}
-        self._gaps[what] = int(count)
-        self._gap_events = 1
-        ev = {"what": what, "count": int(count), "settle_updates": self._settle, "suspends": list(SUSPENDED_FLAGS)}
+        ev = {"what": what, "count": count, "settle_updates": self._settle, "suspends": list(SUSPENDED_FLAGS)}
         msg = (f"comparison suspended: the reference missed {count} {what} input(s); divergence and covariance tests "
                f"resume after {self._settle} reference updates")
         return [Event(time_us, COMPARISON, "info", msg, ev, self.system_id)]
 
-    def _resume(self, time_us: int) -> Event:
-        start = self._suspend_reason == "start"
-        since = self._suspend_since
+    def _resumed(self, time_us: int) -> Event:
+        """The info event of the comparison resuming (or starting) at ``time_us``: ``rules.settle_rule`` left the
+        suspension's numbers in the state."""
+        m = self.state[0]
+        start = int(m["suspend_reason"]) == rules.SUSPEND_START
+        since = int(m["suspend_since_us"]) if m["has_suspend_since"] else None
         dur = (time_us - since) if since is not None else 0
-        if not start:
-            self._suspended_us += max(dur, 0)
-        ev = {"reason": self._suspend_reason, "updates": self._settled, "settle_updates": self._settle,
+        settled = int(m["settled"])
+        ev = {"reason": _REASONS[int(m["suspend_reason"])], "updates": settled, "settle_updates": self._settle,
               "suspended_s": dur * 1e-6 if since is not None else None}
         if start:
-            msg = f"comparison started after {self._settled} reference updates"
+            msg = f"comparison started after {settled} reference updates"
         else:
-            ev.update(gaps=self._gap_events, missing=dict(self._gaps))
-            msg = (f"comparison resumed after {self._settled} reference updates; suspended {dur * 1e-6:.2f} s "
-                   f"across {self._gap_events} input gap(s) (missing {dict(self._gaps)})")
-        self._suspended = False
-        self._suspend_reason = None
-        self._suspend_since = None
-        self._settled = 0
+            gaps = {n: int(m["gap_missing"][i]) for i, n in enumerate(rules.GAP_STREAMS)}
+            ev.update(gaps=int(m["gap_events"]), missing=gaps)
+            msg = (f"comparison resumed after {settled} reference updates; suspended {dur * 1e-6:.2f} s "
+                   f"across {int(m['gap_events'])} input gap(s) (missing {gaps})")
         return Event(time_us, COMPARISON, "info", msg, ev, self.system_id)
 
     def on_invalid_estimates(self, time_us: int, count: int, reasons: dict | None = None) -> list[Event]:
@@ -518,7 +496,7 @@ class Monitor:
         """
         t = onb.time_us
         cmp = compare_numbers(onb, ref_q, ref_b, ref_P)
-        susp = self._suspended
+        susp = bool(self.state[0]["suspended"])
         diverged = bool(onb.status & EST_DIVERGED)  # the payload says its own filter has diverged
         ra, rb, rc, worst = rules.compare_rule(self.state, self.flag_state, self.constants, cmp, t, diverged, susp)
         (angle, dx, dy, dz, att_d2, att_ok, bx, by, bz, bnorm, bias_d2, bias_ok,
@@ -626,15 +604,17 @@ class Monitor:
             rec = self._open.get(name)
             events.append(Event(time_us, name, "info", f"{name} still raised at end of run",
                                 {"raised_s": rec.raised_s if rec else None, "open": True}, self.system_id))
-        if self._suspended:
-            if self._suspend_reason != "start" and self._suspend_since is not None:
-                self._suspended_us += max(time_us - self._suspend_since, 0)
-                self._suspend_since = time_us
-            msg = ("comparison never started: " if self._suspend_reason == "start" else
+        m = self.state[0]
+        if m["suspended"]:
+            reason = _REASONS[int(m["suspend_reason"])]
+            if reason != "start" and m["has_suspend_since"]:
+                m["suspended_us"] += max(time_us - int(m["suspend_since_us"]), 0)
+                m["suspend_since_us"] = time_us
+            msg = ("comparison never started: " if reason == "start" else
                    "comparison suspended at end of run: ") + \
-                f"{self._settled} of {self._settle} reference updates applied"
+                f"{int(m['settled'])} of {self._settle} reference updates applied"
             events.append(Event(time_us, COMPARISON, "info", msg,
-                                {"reason": self._suspend_reason, "updates": self._settled,
+                                {"reason": reason, "updates": int(m["settled"]),
                                  "settle_updates": self._settle}, self.system_id))
         return events
 
@@ -655,12 +635,19 @@ class Monitor:
     @property
     def suspended(self) -> bool:
         """True while the comparison is suspended (at start or after an input gap)."""
-        return self._suspended
+        return bool(self.state[0]["suspended"])
+
+    def missing_inputs(self) -> dict:
+        """Inputs the reference missed over the run, per stream that had a gap ("acs", "gyro")."""
+        m = self.state[0]
+        return {n: int(m["missing"][i]) for i, n in sorted(enumerate(rules.GAP_STREAMS), key=lambda x: x[1])
+                if m["has_missing"][i]}
 
     def summary(self) -> dict:
         """JSON-ready monitor totals for summary.json (beyond ``flags`` and ``verdict``)."""
-        return {"suspensions": self._suspensions, "suspended_s": self._suspended_us * 1e-6,
-                "missing_inputs": dict(sorted(self._gap_totals.items())), "gaps_not_suspending": self._gaps_ignored,
+        m = self.state[0]
+        return {"suspensions": int(m["suspensions"]), "suspended_s": int(m["suspended_us"]) * 1e-6,
+                "missing_inputs": self.missing_inputs(), "gaps_not_suspending": int(m["gaps_ignored"]),
                 "parity_offset_dps": float(self.state[0]["offset"]) * _R2D, "raised": self._raised_list(),
                 "verdict": self.verdict()}
 

@@ -116,7 +116,6 @@ class PayloadChannel:
     reorder: ReorderBuffer
     diff_angle: Histogram = field(default_factory=Histogram)
     bias_diff: Histogram = field(default_factory=Histogram)
-    gaps: Counter = field(default_factory=Counter)
     times: np.ndarray = field(default_factory=lambda: np.zeros(1, rules.CHANNEL_STATE))  # rules.channel_time
     last_metrics: dict | None = None
     invalid_estimates: int = 0  # onboard estimates the decoder rejected for their values
@@ -283,13 +282,11 @@ class Station:
         if cls is GyroSample:
             gap = ref.on_gyro(s)
             if gap is not None:
-                ch.gaps["gyro"] += gap.count
                 events += mon.on_input_gap(gap.time_us, gap.what, gap.count)
             events += mon.on_gyro(s)
         elif cls is AcsAttitude:
             nis, accepted, gap = ref.on_acs(s)
             if gap is not None:
-                ch.gaps["acs"] += gap.count
                 events += mon.on_input_gap(gap.time_us, gap.what, gap.count)
             if nis is not None:
                 events += mon.on_reference_update(t, nis, accepted)
@@ -390,7 +387,7 @@ class Station:
                     "excluded_gyro": ref.excluded_gyro,
                     "saturated_samples": ref.saturated_samples,
                     "rate_unobservable_samples": ref.unobservable_samples,
-                    "gaps": dict(sorted(ch.gaps.items())),
+                    "gaps": ch.monitor.missing_inputs(),
                 },
                 "time_s": None if ch.first_time_us is None else [ch.first_time_us * 1e-6, ch.last_time_us * 1e-6],
                 "late": ch.reorder.late,

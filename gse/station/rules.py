@@ -59,7 +59,19 @@ MONITOR_STATE = np.dtype([
     ("zwin", _f8, 256),  # z of the last tested samples (ring, row tested_n mod clear_window): the clear's mean test
     ("nis_n", _i8), ("last_nis", _f8), ("has_last_nis", _i8),  # the NIS window's fill and the last finite NIS
     ("link_n", _i8),  # the link window's fill
+    # the comparison's suspension (``input_gap_rule``, ``settle_rule``): whether suspended and why (``SUSPEND_*``),
+    # since when (a gap's time; none for the start), accepted updates since, and this suspension's gaps and missing
+    # inputs per stream (gyro, ACS); over the run: suspensions, suspended µs, missing inputs per stream (``has_``:
+    # a gap of that stream was seen), gaps too short to suspend
+    ("suspended", _i8), ("suspend_reason", _i8), ("suspend_since_us", _i8), ("has_suspend_since", _i8),
+    ("settled", _i8), ("gap_events", _i8), ("gap_missing", _i8, 2),
+    ("suspensions", _i8), ("suspended_us", _i8), ("missing", _i8, 2), ("has_missing", _i8, 2), ("gaps_ignored", _i8),
 ])
+#: ``suspend_reason``: not suspended, suspended at start, suspended after an input gap
+SUSPEND_NONE, SUSPEND_START, SUSPEND_GAP = 0, 1, 2
+#: Input streams of ``input_gap_rule`` (index of ``gap_missing``, ``missing``, ``has_missing``; ``min_gap``)
+GAP_GYRO, GAP_ACS = 0, 1
+GAP_STREAMS = ("gyro", "acs")
 
 #: The monitor's constants (``monitor_constants``): rad, rad/s, µs, χ² values.
 MONITOR_CONSTANTS = np.dtype([
@@ -75,6 +87,7 @@ MONITOR_CONSTANTS = np.dtype([
     ("att_enabled", _i8), ("att_threshold", _f8), ("att_min_diff", _f8),
     ("bias_enabled", _i8), ("bias_threshold", _f8), ("bias_min_diff", _f8),
     ("cov_enabled", _i8), ("cov_threshold", _f8),
+    ("settle_updates", _i8), ("min_gap", _i8, 2),  # the suspension: accepted updates to resume; inputs that suspend
 ])
 
 #: Columns of ``link_window``: payload time (µs), frames, lost packets, bad frames (CRC failures + malformed).
@@ -600,6 +613,51 @@ def invalid_estimate_rule(fl, mc, t_us, count):
     if not mc[0].att_enabled or count <= 0:
         return 0
     return persist(fl, F_ATT, t_us, BAD, float(count))
+
+
+# ------------------------------------------------------------------------------------------------ suspension
+@njit(cache=True)
+def input_gap_rule(ms, mc, t_us, stream, count):
+    """The reference missed ``count`` inputs of ``stream`` (``GAP_GYRO``, ``GAP_ACS``) at ``t_us``: counted; a gap
+    of at least ``min_gap`` inputs (with ``settle_updates`` > 0) suspends the comparison, or restarts the settle
+    count of a suspension. Returns 1 when the comparison goes from running to suspended now (an info event), else 0."""
+    m, c = ms[0], mc[0]
+    if not m.has_t0:
+        m.t0_us, m.has_t0 = t_us, 1
+    m.missing[stream] += count
+    m.has_missing[stream] = 1
+    if c.settle_updates <= 0 or count < c.min_gap[stream]:
+        m.gaps_ignored += 1
+        return 0
+    m.settled = 0
+    if m.suspended:
+        m.gap_missing[stream] += count
+        m.gap_events += 1
+        return 0
+    m.suspended, m.suspend_reason = 1, SUSPEND_GAP
+    m.suspend_since_us, m.has_suspend_since = t_us, 1
+    m.suspensions += 1
+    m.gap_missing[:] = 0
+    m.gap_missing[stream] = count
+    m.gap_events = 1
+    return 1
+
+
+@njit(cache=True)
+def settle_rule(ms, mc, t_us, accepted):
+    """A reference update at ``t_us`` (``accepted`` by its gate): while suspended, an accepted one counts towards
+    ``settle_updates``. Returns 1 when the comparison resumes (or starts) now, else 0; the suspension's reason,
+    start, updates, gaps and missing inputs stay in the state (the event's evidence) until the next one."""
+    m, c = ms[0], mc[0]
+    if not accepted or not m.suspended:
+        return 0
+    m.settled += 1
+    if m.settled < c.settle_updates:
+        return 0
+    if m.suspend_reason != SUSPEND_START and m.has_suspend_since:
+        m.suspended_us += max(t_us - m.suspend_since_us, 0)
+    m.suspended = 0
+    return 1
 
 
 # ------------------------------------------------------------------------------------------------ statistics
