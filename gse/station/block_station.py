@@ -70,8 +70,10 @@ KERNEL_CONSTANTS = np.dtype([
     ("hist_lo", _f8), ("hist_per_decade", _f8), ("r2d", _f8),
 ])
 
-#: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again.
-RETRY = 32
+#: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again: few,
+#: since a kernel run that stops at once costs little (``_import`` and one short call) and an item through Python
+#: ~45 µs (2026-12-25, a log with an overloaded link's losses: 2 → 7.0 s, 32 → 9.2–14.5 s).
+RETRY = 2
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
@@ -366,6 +368,7 @@ class BlockRunner:
         self._raised: tuple = ()
         self._excluded: int | None = None  # the gyro the reference leaves out in this kernel run
         self._suspended = False  # whether the comparison is suspended in this kernel run
+        self._index_of = None  # the block ``_block_index`` holds
 
     def summary(self) -> dict:
         """summary.json ``block_path``: raw units taken by the kernel and item by item, and why the kernel
@@ -541,6 +544,18 @@ class BlockRunner:
         src.commit_block(k0, end, counts)
 
     # ---------------------------------------------------------------------------------------------- records
+    def _block_index(self, blk, kind):
+        """Per block, once: the items of each sample kind (0..3) and the running count of each kind's items up to
+        and including item k (``cum[k]``, for the link records' sample counts)."""
+        if self._index_of is not blk:
+            of_kind = [np.flatnonzero(blk.kind == c) for c in range(4)]
+            onehot = np.zeros((blk.n, 4), np.int64)
+            ok = np.flatnonzero(kind >= 0)
+            onehot[ok, kind[ok]] = 1
+            self._index = of_kind, np.cumsum(onehot, axis=0)
+            self._index_of = blk
+        return self._index
+
     def _record(self, blk, k0, end, rows, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk) -> None:
         """Render the records of items ``k0..end-1`` (``out_*``: template, row, log and publish time of each, in
         write order) and hand them to the recorder in one ``Recorder.write_parts``."""
@@ -561,9 +576,10 @@ class BlockRunner:
         else:
             parts[T_RAW] = BR.render_raw(rx[k0:end], blk.buf, blk.starts[k0:end], blk.ends[k0:end])
         first[T_RAW] = k0
+        of_kind, cum = self._block_index(blk, kind)
         for code, tpl, n_int, n_float in ((0, T_GYRO, 3, 5), (1, T_ACS, 3, 10), (2, T_EST, 3, 28),
                                           (3, T_STATUS, 6, 1)):
-            idx = np.flatnonzero(blk.kind == code)  # the items of that kind, in the order of their ``blk.row``
+            idx = of_kind[code]  # the items of that kind, in the order of their ``blk.row``
             lo, hi = np.searchsorted(idx, (k0, end)).tolist()
             if lo == hi:
                 continue
@@ -593,14 +609,11 @@ class BlockRunner:
         if len(lk):
             from gse.recording.recorder import encode_json
 
-            onehot = np.zeros((blk.n, 4), np.int64)
-            ok = kind >= 0
-            ok[:k0] = False  # items before k0 were read (and counted) by the source already
-            onehot[np.flatnonzero(ok), kind[ok]] = 1
-            cum = np.cumsum(onehot, axis=0)
+            before = cum[k0 - 1] if k0 else 0  # items before k0 were read (and counted) by the source already
             lits = []
             for k, t in lk.tolist():
-                cnt = {_NAMES[c]: int(cum[k, c]) for c in range(4) if cum[k, c]}
+                taken = (cum[k] - before).tolist()
+                cnt = {_NAMES[c]: taken[c] for c in range(4) if taken[c]}
                 d = self.source.stats_at(k, cnt, k0)
                 d["time_us"] = t
                 d["system_id"] = int(self._import_sid)
@@ -609,11 +622,14 @@ class BlockRunner:
         empty = (np.zeros(0, np.uint8), np.zeros(1, np.int64))
         parts = [p if p is not None else empty for p in parts]
         row = out_row.copy()
-        of_item = np.isin(out_tpl, (T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS))
+        of_item = _OF_ITEM[out_tpl]
         row[of_item] = blk.row[out_row[of_item]]
         row -= first[out_tpl]
         rec.write_parts(self._tpl_cids[out_tpl], out_log, out_pub, parts, out_tpl, row)
 
+
+#: The templates whose rows are the block's sample rows (``blk.row``), by template
+_OF_ITEM = np.isin(np.arange(len(TOPICS)), (T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS))
 
 #: Sample kind -> its record template (ints: system_id, time_us and the row table's ints of the kind; floats: the
 #: row table's floats of the kind — the same order as the sample's fields, ``_rows_of_block``).
