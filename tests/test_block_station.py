@@ -113,17 +113,16 @@ def test_kernel_takes_over_again_while_flags_stay_raised(tmp_path):
     assert {f["name"] for f in ref["flags"]} >= {"ATTITUDE_DIVERGENCE", "COVARIANCE_MISMATCH"}
     assert all(f["cleared_s"] is None for f in ref["flags"])
     assert info["kernel_items"] > 0.85 * ref["raw_units"], info
-    # it stops at the transitions, and once where the start-up's suspension ends (the comparison starts)
-    assert set(info["stops"]) == {"flag transition", "comparison resumes"}, info
-    assert info["stops"]["comparison resumes"] == 1, info
+    assert set(info["stops"]) == {"flag transition"}, info  # (the start-up's suspension ends in the kernel)
 
 
 @pytest.mark.parametrize("burst", [1, 6])
 def test_lost_packets_kernel_takes_short_gaps_and_suspensions(tmp_path, burst, monkeypatch):
     """A log with packets lost: single losses (burst 1) leave gaps too short to suspend the comparison, which the
-    kernel takes without stopping (``rules.input_gap_rule``); bursts of six lose enough gyro samples to suspend it,
-    and the kernel runs on through the suspension (its metrics ``"suspended": true``, no histogram) until the
-    comparison resumes. Same bytes and summary as the per-item station either way."""
+    kernel takes without stopping (``rules.input_gap_rule``); bursts of six lose enough gyro samples to suspend it:
+    the kernel records the suspension's event and runs on through it (its metrics ``"suspended": true``, no
+    histogram), and records the resume's event (``rules.settle_rule``). Same bytes and summary as the per-item
+    station either way."""
     monkeypatch.setattr(BS, "RETRY", 2)  # Python takes two items after a stop: the rest is the kernel's
     rng = random.Random(burst)
     samples, drop = [], 0
@@ -140,16 +139,18 @@ def test_lost_packets_kernel_takes_short_gaps_and_suspensions(tmp_path, burst, m
     mon = ref["payloads"]["1"]["reference"]
     assert mon["gaps"].get("gyro", 0) > 10, mon
     stops = info["stops"]
-    if burst == 1:  # every gap too short to suspend: none stops the kernel
-        assert "gyro gap" not in stops and "ACS gap" not in stops, info
-        assert info["kernel_items"] > 0.95 * ref["raw_units"], info
-    else:  # each suspension and each resume is a stop; between them the kernel runs
-        assert stops.get("gyro gap", 0) > 0 and stops.get("comparison resumes", 0) > 1, info
-        assert info["kernel_items"] > 0.8 * ref["raw_units"], info
-        suspended = sum(json.loads(m.data)["suspended"] for _, _, m in make_reader(
-            open(tmp_path / "block" / "run.mcap", "rb")).iter_messages(topics=["/monitor/metrics"]))
-        # (an item through Python writes at most one metrics record: the others are the kernel's)
+    assert set(stops) <= {"flag transition"}, info  # no gap, suspension or resume stops the kernel
+    assert info["kernel_items"] > 0.95 * ref["raw_units"], info
+    if burst > 1:  # suspensions and resumes, their events made in the kernel (the per-item station's bytes)
+        with open(tmp_path / "block" / "run.mcap", "rb") as f:
+            msgs = [(c.topic, json.loads(m.data)) for _, c, m in make_reader(f).iter_messages(
+                topics=["/monitor/metrics", "/monitor/events"])]
+        suspended = sum(d["suspended"] for t, d in msgs if t == "/monitor/metrics")
+        notes = [d["message"].split()[1] for t, d in msgs if t == "/monitor/events" and d["flag"] == "COMPARISON"]
+        # (an item through Python writes at most one metrics record: the others are the kernel's; with no stop at a
+        # gap or a resume, the suspensions' and resumes' events after the start-up are the kernel's too)
         assert suspended > 2 * info["python_items"], (suspended, info)
+        assert notes.count("suspended:") >= 2 and notes.count("resumed") >= 2, (notes, info)
 
 
 def test_corrupted_file_same_bytes(tmp_path):

@@ -90,6 +90,28 @@ except ImportError:  # pragma: no cover - orjson is a declared dependency
     _orjson = None
 
 
+def event_records(d: dict, log_time_ns: int) -> tuple[tuple[str, bytes, int], tuple[str, bytes, int]]:
+    """The two messages of a monitor event ``d`` (``Event.as_dict``) logged at ``log_time_ns``, as (topic, data,
+    publish time ns): on ``/monitor/events`` the event, and on ``/monitor/log`` a ``foxglove.Log`` line — ``name`` =
+    ``d["name"]`` (the flag), ``level`` = ``d["level"]`` (name or 0..5) or WARNING for a raise and INFO otherwise,
+    ``message`` = ``d["message"]`` or "<kind> <evidence>". Both are published at the event's payload time."""
+    pub = int(d["time_us"]) * 1000 if "time_us" in d else log_time_ns
+    kind = d.get("kind", "")
+    message = d.get("message")
+    if not message:
+        evidence = d.get("evidence")
+        message = f"{kind} {encode_json(evidence).decode()}".strip() if evidence else str(kind)
+    log = {
+        "timestamp": _stamp(log_time_ns),
+        "level": _log_level(d.get("level"), kind),
+        "message": str(message),
+        "name": str(d.get("name", "gse.station.monitor")),
+        "file": "",
+        "line": 0,
+    }
+    return ("/monitor/events", encode_json(d), pub), ("/monitor/log", encode_json(log), pub)
+
+
 def encode_json(obj: Any) -> bytes:
     """Compact JSON bytes; non-finite floats become ``null``; numpy values become plain numbers/lists. The same
     values whichever encoder writes them (orjson, or the standard library's C encoder as a fallback)."""
@@ -383,27 +405,10 @@ class Recorder:
         self._write("/monitor/metrics", log_time_ns, encode_json(d), pub)
 
     def event(self, d: dict, log_time_ns: int) -> None:
-        """Record a monitor event on ``/monitor/events`` and as a ``foxglove.Log`` line on ``/monitor/log``.
-
-        Log fields: ``name`` = ``d["name"]`` (the flag), ``level`` = ``d["level"]`` (name or 0..5) or WARNING for a
-        raise and INFO otherwise, ``message`` = ``d["message"]`` or "<kind> <evidence>".
-        """
-        pub = int(d["time_us"]) * 1000 if "time_us" in d else log_time_ns
-        self._write("/monitor/events", log_time_ns, encode_json(d), pub)
-        kind = d.get("kind", "")
-        message = d.get("message")
-        if not message:
-            evidence = d.get("evidence")
-            message = f"{kind} {encode_json(evidence).decode()}".strip() if evidence else str(kind)
-        log = {
-            "timestamp": _stamp(log_time_ns),
-            "level": _log_level(d.get("level"), kind),
-            "message": str(message),
-            "name": str(d.get("name", "gse.station.monitor")),
-            "file": "",
-            "line": 0,
-        }
-        self._write("/monitor/log", log_time_ns, encode_json(log), pub)
+        """Record a monitor event on ``/monitor/events`` and as a ``foxglove.Log`` line on ``/monitor/log``
+        (``event_records``)."""
+        for topic, data, pub in event_records(d, log_time_ns):
+            self._write(topic, log_time_ns, data, pub)
 
     def link_stats(self, d: dict, log_time_ns: int) -> None:
         """Record a ``LinkStats.as_dict()`` snapshot on ``/link/stats``."""

@@ -46,10 +46,18 @@ _NAMES = tuple(c.__name__ for c in RO.CLASSES)
 _COUNT = ("gyro", "acs_attitude", "estimate", "status")
 
 # Output templates (``out_tpl``): what each record is rendered from.
-T_RAW, T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS, T_REF, T_REF_POSE, T_METRICS, T_LINK = range(11)
+(T_RAW, T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS, T_REF, T_REF_POSE, T_METRICS, T_LINK,
+ T_METRICS_SUSPENDED, T_EVENT, T_EVENT_LOG) = range(14)
 TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_attitude/pose", "/payload/estimate",
           "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
-          "/monitor/metrics", "/link/stats")
+          "/monitor/metrics", "/link/stats", "/monitor/metrics", "/monitor/events", "/monitor/log")
+
+# The kernel's event rows (``evr``): the item, payload time (µs) and log time (ns), suspended (the stream and its missing inputs) or
+# resumed (the suspension's reason, updates, start, gaps and missing inputs per stream; ``Monitor.resumed_event``).
+(EV_ITEM, EV_KIND, EV_TIME, EV_LOG, EV_STREAM, EV_COUNT, EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS,
+ EV_MISSING_GYRO, EV_MISSING_ACS) = (0, 1, 2, 3, 4, 5, 4, 5, 6, 7, 8, 9, 10)
+EV_COLUMNS = 11
+EV_SUSPENDED, EV_RESUMED = 0, 1
 
 _i8, _f8 = np.int64, np.float64
 
@@ -77,22 +85,24 @@ RETRY = 2
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
-        6: "late", 7: "gyro gap", 9: "ACS gap", 10: "flag transition", 11: "link window", 12: "reorder heap full",
-        14: "silence", 15: "comparison resumes"}
+        6: "late", 10: "flag transition", 11: "link window", 12: "reorder heap full", 14: "silence"}
 
 
 @njit(cache=True)
 def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                ks, kc, chs, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
                ro, heap, keys, free, sl_i, sl_f, sl_l, has_row, has_item,
-               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk):
+               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr):
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
     state, then its heap, keys, free slots, the slots' rows and their flags: ``gse.station.reorder``). Returns
-    ``(code, k, n_out, n_cmp, n_link)``: code 0 when every item was taken, else the bail-out code and the item it
-    stopped before (state then unusable)."""
+    ``(code, k, n_out, n_cmp, n_link, n_events)``: code 0 when every item was taken, else the bail-out code and the
+    item it stopped before (state then unusable). The comparison's suspensions and resumes are rows of ``evr``
+    (``EV_*`` columns), recorded after the records of the sample that made them, as ``Station._handle`` emits its
+    events."""
     m = 0
     ncmp = 0
     nlk = 0
+    nev = 0
     rst = ref[0]
     qm = np.empty(4)
     R = np.empty((3, 3))
@@ -105,9 +115,9 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
         kd = kind[k]
         t_rx = rx[k]
         if t_rx <= 0:
-            return 3, k, m, ncmp, nlk
+            return 3, k, m, ncmp, nlk, nev
         if c.recorded != 0 and rules.silence_over(st.last_rx_ns, t_rx, c.silence_ns):
-            return 14, k, m, ncmp, nlk  # LINK_SILENT raises and clears here: Station.process
+            return 14, k, m, ncmp, nlk, nev  # LINK_SILENT raises and clears here: Station.process
         if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
             st.raw_units += 1
             st.last_rx_ns = t_rx
@@ -118,14 +128,14 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             m += 1
             continue
         if kd < 0:
-            return 1, k, m, ncmp, nlk
+            return 1, k, m, ncmp, nlk, nev
         if sysid[k] != sid:
-            return 2, k, m, ncmp, nlk
+            return 2, k, m, ncmp, nlk, nev
         t = rt[k]
         # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check (a block
         # validated when decoded has only samples accepted as the newest of their stream)
         if c.validated == 0 and value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) != 0:
-            return 4, k, m, ncmp, nlk
+            return 4, k, m, ncmp, nlk, nev
         # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a time
         # refused, or at or behind the newest (the reorder window's case), is Station.process's with the
         # validator's whole state, clock-reset count included)
@@ -133,7 +143,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             tr, newest, _, _, _, _ = time_step(t, st.has_newest[kd] != 0, st.newest_us[kd], 0, 0, c.jump_us, False,
                                                0, 1)
             if tr != 0 or not newest:
-                return 5, k, m, ncmp, nlk
+                return 5, k, m, ncmp, nlk, nev
             st.has_newest[kd] = 1
             st.newest_us[kd] = t
         # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
@@ -160,9 +170,9 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
         st.counts[kd] += 1
         slot = RO.push(ro, heap, keys, free, t, kd)
         if slot == RO.LATE:
-            return 6, k, m, ncmp, nlk
+            return 6, k, m, ncmp, nlk, nev
         if slot == RO.FULL:
-            return 12, k, m, ncmp, nlk
+            return 12, k, m, ncmp, nlk, nev
         sl_i[slot, :] = ri[k, :]
         sl_f[slot, :] = rf[k, :]
         sl_l[slot, :] = rlink[k, :]
@@ -176,14 +186,15 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             th = keys[h, 0]
             hk = keys[h, 1]
             log_ns = sl_l[h, 4]
+            e0 = nev  # this sample's events: evr[e0:nev]
             if hk == 0:  # gyro: ReferenceFilter.on_gyro, Monitor.on_gyro
                 miss = REF.on_gyro(ref, rmd, q, b, P, recent, th, sl_i[h, 1], sl_f[h, 0], sl_f[h, 1], sl_f[h, 2],
                                    sl_f[h, 3], sl_i[h, 2])
                 if miss > 0 and rules.input_gap_rule(ms, mc, th, rules.GAP_GYRO, miss) != 0:
-                    return 7, k, m, ncmp, nlk  # the comparison is suspended now (an event): Station._handle
+                    nev = _note_suspended(evr, nev, k, th, log_ns, rules.GAP_GYRO, miss)
                 rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3], sl_i[h, 2])
                 if rg != 0 or rsat != 0:
-                    return 10, k, m, ncmp, nlk
+                    return 10, k, m, ncmp, nlk, nev
             elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
                 R[0, 0], R[0, 1], R[0, 2] = sl_f[h, 4], sl_f[h, 5], sl_f[h, 6]
                 R[1, 0], R[1, 1], R[1, 2] = sl_f[h, 5], sl_f[h, 7], sl_f[h, 8]
@@ -191,11 +202,17 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 qm[0], qm[1], qm[2], qm[3] = sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3]
                 missing, _, nis, accepted = REF.on_acs(ref, rmd, q, b, P, cp, th, sl_i[h, 2], qm, R)
                 if missing > 0 and rules.input_gap_rule(ms, mc, th, rules.GAP_ACS, missing) != 0:
-                    return 9, k, m, ncmp, nlk  # (the filter has started: _import)
+                    nev = _note_suspended(evr, nev, k, th, log_ns, rules.GAP_ACS, missing)  # (the filter has started: _import)
                 if rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted) != 0:
-                    return 10, k, m, ncmp, nlk
-                if rules.settle_rule(ms, mc, th, accepted) != 0:
-                    return 15, k, m, ncmp, nlk  # the comparison resumes (an event)
+                    return 10, k, m, ncmp, nlk, nev
+                if rules.settle_rule(ms, mc, th, accepted) != 0:  # the comparison resumes: its numbers now
+                    mr = ms[0]
+                    ev_ = evr[nev]
+                    ev_[EV_ITEM], ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = k, EV_RESUMED, th, log_ns
+                    ev_[EV_REASON], ev_[EV_SETTLED], ev_[EV_HAS_SINCE] = mr.suspend_reason, mr.settled, mr.has_suspend_since
+                    ev_[EV_SINCE], ev_[EV_GAPS] = mr.suspend_since_us, mr.gap_events
+                    ev_[EV_MISSING_GYRO], ev_[EV_MISSING_ACS] = mr.gap_missing[0], mr.gap_missing[1]
+                    nev += 1
                 rules.acs_rule(ms, th)
             elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
                 REF.propagate_to(ref, rmd, q, b, P, th)
@@ -204,7 +221,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (sl_i[h, 2] & EST_DIVERGED) != 0,
                                                    suspended)
                 if ra != 0 or rb != 0 or rc != 0:
-                    return 10, k, m, ncmp, nlk
+                    return 10, k, m, ncmp, nlk, nev
                 # the records: reference estimate (+ pose) and metrics, at the estimate's receive time
                 ci_ = cmp_i[ncmp]
                 cf_ = cmp_f[ncmp]
@@ -215,6 +232,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 ci_[4] = log_ns // 1000000000
                 ci_[5] = log_ns % 1000000000
                 ci_[6] = th
+                ci_[7] = suspended
                 REF.record_numbers(ref, q, b, P, cf_[0:29])
                 rules.metrics_numbers(ms, cmp_out, c.r2d, cf_[29:45])
                 pub_e = rst.time_us * 1000
@@ -224,7 +242,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                     out_log[m] = log_ns
                     out_pub[m] = pub_e
                     m += 1
-                out_tpl[m] = T_METRICS
+                out_tpl[m] = T_METRICS_SUSPENDED if suspended else T_METRICS
                 out_row[m] = ncmp
                 out_log[m] = log_ns
                 out_pub[m] = th * 1000
@@ -235,13 +253,13 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                     rules.histogram_add(hc[1], hs, 1, cf_[34], c.hist_lo, c.hist_per_decade)
             # every sample: Monitor.on_time (STALE_DATA), the channel's times and the link check
             if rules.stale_rule(ms, fl, mc, th) != 0:
-                return 10, k, m, ncmp, nlk
+                return 10, k, m, ncmp, nlk, nev
             if rules.channel_time(chs, th, c.link_period_us):
                 if ms[0].link_n >= linkq.shape[0]:
-                    return 11, k, m, ncmp, nlk
+                    return 11, k, m, ncmp, nlk, nev
                 r_link, _ = rules.link_rule(ms, fl, mc, linkq, th, sl_l[h, 0], sl_l[h, 1], sl_l[h, 2] + sl_l[h, 3])
                 if r_link != 0:
-                    return 10, k, m, ncmp, nlk
+                    return 10, k, m, ncmp, nlk, nev
                 lk[nlk, 0] = k
                 lk[nlk, 1] = th
                 out_tpl[m] = T_LINK
@@ -250,7 +268,24 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 out_pub[m] = log_ns
                 m += 1
                 nlk += 1
-    return 0, k1, m, ncmp, nlk
+            for e in range(e0, nev):  # Station._emit: the sample's events after its other records
+                for tp in (T_EVENT, T_EVENT_LOG):
+                    out_tpl[m] = tp
+                    out_row[m] = e
+                    out_log[m] = log_ns
+                    out_pub[m] = evr[e, EV_TIME] * 1000
+                    m += 1
+    return 0, k1, m, ncmp, nlk, nev
+
+
+@njit(cache=True)
+def _note_suspended(evr, nev, k, t_us, log_ns, stream, count):
+    """The comparison suspended at item ``k`` (payload time ``t_us``, logged at ``log_ns``) by ``count`` missing
+    inputs of ``stream``: row ``nev`` of ``evr``; returns the number of rows."""
+    ev_ = evr[nev]
+    ev_[EV_ITEM], ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = k, EV_SUSPENDED, t_us, log_ns
+    ev_[EV_STREAM], ev_[EV_COUNT] = stream, count
+    return nev + 1
 
 
 # ------------------------------------------------------------------------------------------------ Python side
@@ -367,7 +402,6 @@ class BlockRunner:
         self._tpl_cids = None
         self._raised: tuple = ()
         self._excluded: int | None = None  # the gyro the reference leaves out in this kernel run
-        self._suspended = False  # whether the comparison is suspended in this kernel run
         self._index_of = None  # the block ``_block_index`` holds
 
     def summary(self) -> dict:
@@ -421,15 +455,16 @@ class BlockRunner:
             out_row = np.empty(cap, np.int64)
             out_log = np.empty(cap, np.int64)
             out_pub = np.empty(cap, np.int64)
-            cmp_i = np.empty((n + npend + 1, 7), np.int64)
+            cmp_i = np.empty((n + npend + 1, 8), np.int64)
             cmp_f = np.empty((n + npend + 1, 45), np.float64)
             lk = np.empty((n + npend + 1, 2), np.int64)
-            code, k, m, ncmp, nlk = run_kernel(
+            evr = np.zeros((2 * (n + npend) + 2, EV_COLUMNS), np.int64)
+            code, k, m, ncmp, nlk, nev = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
                 s["ks"], s["kc"], s["chs"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
                 s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"],
                 s["ro"], s["heap"], s["keys"], s["free"], s["ints"], s["floats"], s["link"], s["has_row"], s["has_item"],
-                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk)
+                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr)
             if code == 0:
                 break
             why = BAIL.get(int(code), str(code))
@@ -439,8 +474,9 @@ class BlockRunner:
                 return k0
         else:  # pragma: no cover - the second run covers only items the first one took
             raise AssertionError("block kernel stopped twice")
+        events = self._events(s["sid"], evr[:nev])
         self._record(blk, k0, end, rows, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
-                     cmp_f[:ncmp], lk[:nlk])
+                     cmp_f[:ncmp], lk[:nlk], events)
         self._export(blk, k0, end, s, rt, ri, cmp_i[:ncmp], cmp_f[:ncmp])
         self.kernel_items += end - k0
         blk.kernel_ranges.append((k0, end))
@@ -460,7 +496,6 @@ class BlockRunner:
         ref, mon, ro = ch.reference, ch.monitor, ch.reorder
         if not ref.initialised or not mon.state[0]["has_t0"] or station.silent:
             return None
-        self._suspended = mon.suspended  # (it changes only at a suspension or a resume: a stop)
         self._excluded = ref.excluded_gyro  # (it changes only at a GYRO_FAULT transition: a stop)
         raised = mon.raised
         self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run
@@ -519,7 +554,7 @@ class BlockRunner:
             hist.totals[0] = s["hs"][h]
         if len(cmp_f):
             last_i = cmp_i[-1].tolist()
-            ch.last_metrics = rules.metrics_dict(last_i[6], last_i[0], cmp_f[-1, 29:45].tolist(), self._suspended,
+            ch.last_metrics = rules.metrics_dict(last_i[6], last_i[0], cmp_f[-1, 29:45].tolist(), bool(last_i[7]),
                                                  list(self._raised))
 
         # the reorder window's arrays, and the keys a duplicate could match
@@ -556,7 +591,26 @@ class BlockRunner:
             self._index_of = blk
         return self._index
 
-    def _record(self, blk, k0, end, rows, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk) -> None:
+    def _events(self, sid: int, evr) -> list[tuple[dict, int]]:
+        """The kernel run's events (``evr`` rows) as ``Monitor`` builds them, each with its log time (ns), handed to
+        the station in order (``Station.note_event``: its list and the live display) as ``Station._emit`` does."""
+        if not len(evr):
+            return []
+        mon = self.station.channels[sid].monitor
+        out = []
+        for r in evr.tolist():
+            t = r[EV_TIME]
+            if r[EV_KIND] == EV_SUSPENDED:
+                e = mon.suspended_event(t, rules.GAP_STREAMS[r[EV_STREAM]], r[EV_COUNT])
+            else:
+                e = mon.resumed_event(t, r[EV_REASON], r[EV_SETTLED], r[EV_SINCE] if r[EV_HAS_SINCE] else None,
+                                      r[EV_GAPS], [r[EV_MISSING_GYRO], r[EV_MISSING_ACS]])
+            d = e.as_dict()
+            self.station.note_event(d)
+            out.append((d, r[EV_LOG]))
+        return out
+
+    def _record(self, blk, k0, end, rows, out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, events) -> None:
         """Render the records of items ``k0..end-1`` (``out_*``: template, row, log and publish time of each, in
         write order) and hand them to the recorder in one ``Recorder.write_parts``."""
         rec = self.station.recorder
@@ -596,16 +650,32 @@ class BlockRunner:
                 pose_i[:, 0] = lg // 1_000_000_000
                 pose_i[:, 1] = lg % 1_000_000_000
                 parts[tpl + 1], first[tpl + 1] = BR.POSE.render(pose_i, np.ascontiguousarray(fl[:, 0:4])), lo
+        metrics_row = np.zeros(0, np.int64)
         if len(cmp_i):
             parts[T_REF] = BR.reference_template(self._excluded).render(np.ascontiguousarray(cmp_i[:, 0:4]),
                                                                         np.ascontiguousarray(cmp_f[:, 0:29]))
             parts[T_REF_POSE] = BR.POSE.render(np.ascontiguousarray(cmp_i[:, 4:6]),
                                                np.ascontiguousarray(cmp_f[:, 0:4]))
-            mi = np.empty((len(cmp_i), 2), np.int64)
-            mi[:, 0] = cmp_i[:, 6]
-            mi[:, 1] = cmp_i[:, 0]
-            # the raised flags and the suspension cannot change inside a kernel run (each change stops it)
-            parts[T_METRICS] = BR.metrics_template(self._raised, self._suspended).render(mi, np.ascontiguousarray(cmp_f[:, 29:45]))
+            # the raised flags cannot change inside a kernel run (a raise or a clear stops it); the suspension can:
+            # the metrics made while suspended are a part of their own (``T_METRICS_SUSPENDED``)
+            susp = cmp_i[:, 7] != 0
+            metrics_row = np.empty(len(cmp_i), np.int64)  # each comparison's row in its metrics part
+            for tpl, sel in ((T_METRICS, ~susp), (T_METRICS_SUSPENDED, susp)):
+                idx = np.flatnonzero(sel)
+                if not len(idx):
+                    continue
+                metrics_row[idx] = np.arange(len(idx))
+                mi = np.empty((len(idx), 2), np.int64)
+                mi[:, 0] = cmp_i[idx, 6]
+                mi[:, 1] = cmp_i[idx, 0]
+                parts[tpl] = BR.metrics_template(self._raised, tpl == T_METRICS_SUSPENDED).render(
+                    mi, np.ascontiguousarray(cmp_f[idx, 29:45]))
+        if events:
+            from gse.recording.recorder import event_records
+
+            recs = [event_records(d, log_ns) for d, log_ns in events]
+            parts[T_EVENT] = BR.literal_part([r[0][1] for r in recs])
+            parts[T_EVENT_LOG] = BR.literal_part([r[1][1] for r in recs])
         if len(lk):
             from gse.recording.recorder import encode_json
 
@@ -624,6 +694,8 @@ class BlockRunner:
         row = out_row.copy()
         of_item = _OF_ITEM[out_tpl]
         row[of_item] = blk.row[out_row[of_item]]
+        of_metrics = (out_tpl == T_METRICS) | (out_tpl == T_METRICS_SUSPENDED)
+        row[of_metrics] = metrics_row[out_row[of_metrics]]
         row -= first[out_tpl]
         rec.write_parts(self._tpl_cids[out_tpl], out_log, out_pub, parts, out_tpl, row)
 
@@ -664,7 +736,7 @@ def warm_up_kernel() -> None:
                mon.state, mon.flag_state, mon.constants,
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
                np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
-               ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2)
+               ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2, i2)
 
 
 def warm_up_parts() -> None:

@@ -450,28 +450,39 @@ class Monitor:
         count = int(count)
         if not rules.input_gap_rule(self.state, self.constants, time_us, rules.GAP_STREAMS.index(what), count):
             return []
+        return [self.suspended_event(time_us, what, count)]
+
+    def suspended_event(self, time_us: int, what: str, count: int) -> Event:
+        """The info event of the comparison suspended at ``time_us`` by a gap of ``count`` inputs of ``what``."""
         ev = {"what": what, "count": count, "settle_updates": self._settle, "suspends": list(SUSPENDED_FLAGS)}
         msg = (f"comparison suspended: the reference missed {count} {what} input(s); divergence and covariance tests "
                f"resume after {self._settle} reference updates")
-        return [Event(time_us, COMPARISON, "info", msg, ev, self.system_id)]
+        return Event(time_us, COMPARISON, "info", msg, ev, self.system_id)
 
     def _resumed(self, time_us: int) -> Event:
-        """The info event of the comparison resuming (or starting) at ``time_us``: ``rules.settle_rule`` left the
-        suspension's numbers in the state."""
+        """The info event of the comparison resuming (or starting) now: ``rules.settle_rule`` left the suspension's
+        numbers in the state."""
         m = self.state[0]
-        start = int(m["suspend_reason"]) == rules.SUSPEND_START
-        since = int(m["suspend_since_us"]) if m["has_suspend_since"] else None
+        return self.resumed_event(time_us, int(m["suspend_reason"]), int(m["settled"]),
+                                  int(m["suspend_since_us"]) if m["has_suspend_since"] else None,
+                                  int(m["gap_events"]), m["gap_missing"].tolist())
+
+    def resumed_event(self, time_us: int, reason: int, settled: int, since: int | None, gap_events: int,
+                      gap_missing: list) -> Event:
+        """The info event of the comparison resuming (or starting, ``reason`` ``rules.SUSPEND_START``) at
+        ``time_us`` after ``settled`` accepted updates; suspended since ``since`` (µs, None at the start) across
+        ``gap_events`` gaps that missed ``gap_missing`` inputs per stream (gyro, ACS)."""
+        start = reason == rules.SUSPEND_START
         dur = (time_us - since) if since is not None else 0
-        settled = int(m["settled"])
-        ev = {"reason": _REASONS[int(m["suspend_reason"])], "updates": settled, "settle_updates": self._settle,
+        ev = {"reason": _REASONS[reason], "updates": settled, "settle_updates": self._settle,
               "suspended_s": dur * 1e-6 if since is not None else None}
         if start:
             msg = f"comparison started after {settled} reference updates"
         else:
-            gaps = {n: int(m["gap_missing"][i]) for i, n in enumerate(rules.GAP_STREAMS)}
-            ev.update(gaps=int(m["gap_events"]), missing=gaps)
+            gaps = {n: int(gap_missing[i]) for i, n in enumerate(rules.GAP_STREAMS)}
+            ev.update(gaps=gap_events, missing=gaps)
             msg = (f"comparison resumed after {settled} reference updates; suspended {dur * 1e-6:.2f} s "
-                   f"across {int(m['gap_events'])} input gap(s) (missing {gaps})")
+                   f"across {gap_events} input gap(s) (missing {gaps})")
         return Event(time_us, COMPARISON, "info", msg, ev, self.system_id)
 
     def on_invalid_estimates(self, time_us: int, count: int, reasons: dict | None = None) -> list[Event]:

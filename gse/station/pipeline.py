@@ -335,11 +335,16 @@ class Station:
                         ch.reference.exclude_gyro(g)
                     e.evidence["reference_rewind"] = done
             d = e.as_dict()
-            self.events.append(d)
+            self.note_event(d)
             if self.recorder is not None:
                 self.recorder.event(d, log_time_ns)
-            if self.on_event is not None:
-                self.on_event(d)
+
+    def note_event(self, d: dict) -> None:
+        """An event (``Event.as_dict``) the station emits, in order: kept for the summary and shown live; its
+        records are the caller's (``Recorder.event``, or the block station's rendered parts)."""
+        self.events.append(d)
+        if self.on_event is not None:
+            self.on_event(d)
 
     # ------------------------------------------------------------------ end of run
     def finish(self) -> dict:
