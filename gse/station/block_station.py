@@ -5,10 +5,11 @@
 items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
-Python: an event (any flag raising or clearing, the comparison suspended by an input gap or resuming), a rejected
-or late sample, a second payload, signing, a silence of the link, a stream the kernel does not model. Flags that
-stay raised are modelled (the metrics list them), and so are input gaps too short to suspend the comparison and the
-stretch while it is suspended (``rules.input_gap_rule``, ``rules.settle_rule``). At the first such item the kernel
+Python: a flag raising or clearing, a rejected or late sample, a second payload, signing, a silence of the link, a
+stream the kernel does not model. Flags that stay raised are modelled (the metrics list them), and so are input
+gaps and the comparison's suspension (``rules.input_gap_rule``, ``rules.settle_rule``): the kernel notes each
+suspension and resume with its numbers (``evr``), ``Monitor.suspended_event`` / ``resumed_event`` build the event
+from them, and its records go where ``Station._emit`` would write them. At the first other item the kernel
 stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
 batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
