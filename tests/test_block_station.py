@@ -87,7 +87,7 @@ def test_fault_scenarios_same_bytes(tmp_path, name, block_size):
     path = _tlog(tmp_path / f"{name}.tlog", name)
     ref, info = assert_same(tmp_path, path, block_size)
     assert info["kernel_items"] > 0 and info["python_items"] > 0
-    if ref["flags"]:  # a flag raised after the start-up: the kernel stopped at it and Python took the event
+    if {f["name"] for f in ref["flags"]} - {"STALE_DATA"}:  # a flag the kernel stops at (STALE_DATA it takes)
         assert info["stops"], info
 
 

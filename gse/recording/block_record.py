@@ -427,6 +427,14 @@ def literal_part(messages: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
     return data, offsets
 
 
+def join_parts(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Parts one after the other as one part (its rows: the first part's, then the second's, ...)."""
+    data = np.concatenate([d[:o[-1]] for d, o in parts])
+    base = np.cumsum([0] + [int(o[-1]) for _, o in parts])
+    offsets = np.concatenate([o[:-1] + b for (_, o), b in zip(parts, base[:-1])] + [base[-1:]])
+    return data, offsets.astype(np.int64)
+
+
 @njit(cache=True)
 def _gather(data, starts, ends, rowbase, nrows, which, row):
     m = which.shape[0]

@@ -48,17 +48,21 @@ _COUNT = ("gyro", "acs_attitude", "estimate", "status")
 
 # Output templates (``out_tpl``): what each record is rendered from.
 (T_RAW, T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS, T_REF, T_REF_POSE, T_METRICS, T_LINK,
- T_METRICS_SUSPENDED, T_EVENT, T_EVENT_LOG) = range(14)
+ T_EVENT, T_EVENT_LOG) = range(13)
 TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_attitude/pose", "/payload/estimate",
           "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
-          "/monitor/metrics", "/link/stats", "/monitor/metrics", "/monitor/events", "/monitor/log")
+          "/monitor/metrics", "/link/stats", "/monitor/events", "/monitor/log")
 
-# The kernel's event rows (``evr``): the item, payload time (µs) and log time (ns), suspended (the stream and its missing inputs) or
-# resumed (the suspension's reason, updates, start, gaps and missing inputs per stream; ``Monitor.resumed_event``).
-(EV_ITEM, EV_KIND, EV_TIME, EV_LOG, EV_STREAM, EV_COUNT, EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS,
- EV_MISSING_GYRO, EV_MISSING_ACS) = (0, 1, 2, 3, 4, 5, 4, 5, 6, 7, 8, 9, 10)
-EV_COLUMNS = 11
-EV_SUSPENDED, EV_RESUMED = 0, 1
+# The kernel's event rows (``evr``): the item, payload time (µs) and log time (ns), then by kind: suspended (the
+# stream and its missing inputs), resumed (the suspension's reason, updates, start, gaps and missing inputs per
+# stream; ``Monitor.resumed_event``), STALE_DATA raised or cleared (the transition, the flag's held time and run
+# start, the monitor's first time and each stream's last time; ``Monitor.stale_event``).
+EV_ITEM, EV_KIND, EV_TIME, EV_LOG = range(4)
+EV_STREAM, EV_COUNT = 4, 5
+EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(4, 11)
+EV_TRANSITION, EV_HELD, EV_RUN_START, EV_T0, EV_SEEN = 4, 5, 6, 7, 8  # EV_SEEN..+5: has and time of gyro, ACS, est.
+EV_COLUMNS = 14
+EV_SUSPENDED, EV_RESUMED, EV_STALE = 0, 1, 2
 
 _i8, _f8 = np.int64, np.float64
 
@@ -234,6 +238,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 ci_[5] = log_ns % 1000000000
                 ci_[6] = th
                 ci_[7] = suspended
+                ci_[8] = _raised_mask(fl)  # the flags raised now (the metrics' "flags")
                 REF.record_numbers(ref, q, b, P, cf_[0:29])
                 rules.metrics_numbers(ms, cmp_out, c.r2d, cf_[29:45])
                 pub_e = rst.time_us * 1000
@@ -243,7 +248,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                     out_log[m] = log_ns
                     out_pub[m] = pub_e
                     m += 1
-                out_tpl[m] = T_METRICS_SUSPENDED if suspended else T_METRICS
+                out_tpl[m] = T_METRICS
                 out_row[m] = ncmp
                 out_log[m] = log_ns
                 out_pub[m] = th * 1000
@@ -253,8 +258,17 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                     rules.histogram_add(hc[0], hs, 0, cf_[29], c.hist_lo, c.hist_per_decade)
                     rules.histogram_add(hc[1], hs, 1, cf_[34], c.hist_lo, c.hist_per_decade)
             # every sample: Monitor.on_time (STALE_DATA), the channel's times and the link check
-            if rules.stale_rule(ms, fl, mc, th) != 0:
-                return 10, k, m, ncmp, nlk, nev
+            r_stale = rules.stale_rule(ms, fl, mc, th)
+            if r_stale != 0:  # STALE_DATA raised or cleared: its numbers now (Monitor.stale_event)
+                mr = ms[0]
+                fs = fl[rules.F_STALE]
+                ev_ = evr[nev]
+                ev_[EV_ITEM], ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = k, EV_STALE, th, log_ns
+                ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START], ev_[EV_T0] = r_stale, fs.held_us, fs.run_start_us, mr.t0_us
+                ev_[EV_SEEN], ev_[EV_SEEN + 1] = mr.has_seen_gyro, mr.seen_gyro_us
+                ev_[EV_SEEN + 2], ev_[EV_SEEN + 3] = mr.has_seen_acs, mr.seen_acs_us
+                ev_[EV_SEEN + 4], ev_[EV_SEEN + 5] = mr.has_seen_est, mr.seen_est_us
+                nev += 1
             if rules.channel_time(chs, th, c.link_period_us):
                 if ms[0].link_n >= linkq.shape[0]:
                     return 11, k, m, ncmp, nlk, nev
@@ -277,6 +291,16 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                     out_pub[m] = evr[e, EV_TIME] * 1000
                     m += 1
     return 0, k1, m, ncmp, nlk, nev
+
+
+@njit(cache=True)
+def _raised_mask(fl):
+    """Bit i set while flag i (``FLAG_NAMES`` order) is raised."""
+    mask = 0
+    for i in range(fl.shape[0]):
+        if fl[i].raised:
+            mask |= 1 << i
+    return mask
 
 
 @njit(cache=True)
@@ -401,7 +425,6 @@ class BlockRunner:
         self.bails: dict[str, int] = {}
         self._validator = source.decoder.validator
         self._tpl_cids = None
-        self._raised: tuple = ()
         self._excluded: int | None = None  # the gyro the reference leaves out in this kernel run
         self._index_of = None  # the block ``_block_index`` holds
 
@@ -456,7 +479,7 @@ class BlockRunner:
             out_row = np.empty(cap, np.int64)
             out_log = np.empty(cap, np.int64)
             out_pub = np.empty(cap, np.int64)
-            cmp_i = np.empty((n + npend + 1, 8), np.int64)
+            cmp_i = np.empty((n + npend + 1, 9), np.int64)
             cmp_f = np.empty((n + npend + 1, 45), np.float64)
             lk = np.empty((n + npend + 1, 2), np.int64)
             evr = np.zeros((2 * (n + npend) + 2, EV_COLUMNS), np.int64)
@@ -498,8 +521,6 @@ class BlockRunner:
         if not ref.initialised or not mon.state[0]["has_t0"] or station.silent:
             return None
         self._excluded = ref.excluded_gyro  # (it changes only at a GYRO_FAULT transition: a stop)
-        raised = mon.raised
-        self._raised = tuple(n for n in FLAG_NAMES if n in raised)  # the metrics' "flags" in this run
         h0, h1 = ch.diff_angle, ch.bias_diff
         if (h0.lo, h0.per_decade, h0.n_bins) != (h1.lo, h1.per_decade, h1.n_bins):
             return None
@@ -556,7 +577,7 @@ class BlockRunner:
         if len(cmp_f):
             last_i = cmp_i[-1].tolist()
             ch.last_metrics = rules.metrics_dict(last_i[6], last_i[0], cmp_f[-1, 29:45].tolist(), bool(last_i[7]),
-                                                 list(self._raised))
+                                                 list(_flag_names(last_i[8])))
 
         # the reorder window's arrays, and the keys a duplicate could match
         for name in ("heap", "keys", "free", "ints", "floats", "link", "has_row", "has_item"):
@@ -603,6 +624,10 @@ class BlockRunner:
             t = r[EV_TIME]
             if r[EV_KIND] == EV_SUSPENDED:
                 e = mon.suspended_event(t, rules.GAP_STREAMS[r[EV_STREAM]], r[EV_COUNT])
+            elif r[EV_KIND] == EV_STALE:
+                sn = r[EV_SEEN:EV_SEEN + 6]
+                e = mon.stale_event(t, r[EV_TRANSITION], r[EV_HELD], r[EV_RUN_START], r[EV_T0],
+                                    [sn[1] if sn[0] else None, sn[3] if sn[2] else None, sn[5] if sn[4] else None])
             else:
                 e = mon.resumed_event(t, r[EV_REASON], r[EV_SETTLED], r[EV_SINCE] if r[EV_HAS_SINCE] else None,
                                       r[EV_GAPS], [r[EV_MISSING_GYRO], r[EV_MISSING_ACS]])
@@ -657,20 +682,21 @@ class BlockRunner:
                                                                         np.ascontiguousarray(cmp_f[:, 0:29]))
             parts[T_REF_POSE] = BR.POSE.render(np.ascontiguousarray(cmp_i[:, 4:6]),
                                                np.ascontiguousarray(cmp_f[:, 0:4]))
-            # the raised flags cannot change inside a kernel run (a raise or a clear stops it); the suspension can:
-            # the metrics made while suspended are a part of their own (``T_METRICS_SUSPENDED``)
-            susp = cmp_i[:, 7] != 0
-            metrics_row = np.empty(len(cmp_i), np.int64)  # each comparison's row in its metrics part
-            for tpl, sel in ((T_METRICS, ~susp), (T_METRICS_SUSPENDED, susp)):
-                idx = np.flatnonzero(sel)
-                if not len(idx):
-                    continue
-                metrics_row[idx] = np.arange(len(idx))
+            # the metrics' "suspended" and "flags" (a kernel run may raise or clear STALE_DATA and suspend or resume
+            # the comparison): one rendering per combination in the run, the part's rows grouped by it
+            key = cmp_i[:, 8] * 2 + (cmp_i[:, 7] != 0)
+            metrics_row = np.empty(len(cmp_i), np.int64)  # each comparison's row in the metrics part
+            pieces, at = [], 0
+            for kv in np.unique(key).tolist():
+                idx = np.flatnonzero(key == kv)
+                metrics_row[idx] = at + np.arange(len(idx))
+                at += len(idx)
                 mi = np.empty((len(idx), 2), np.int64)
                 mi[:, 0] = cmp_i[idx, 6]
                 mi[:, 1] = cmp_i[idx, 0]
-                parts[tpl] = BR.metrics_template(self._raised, tpl == T_METRICS_SUSPENDED).render(
-                    mi, np.ascontiguousarray(cmp_f[idx, 29:45]))
+                pieces.append(BR.metrics_template(_flag_names(kv >> 1), bool(kv & 1)).render(
+                    mi, np.ascontiguousarray(cmp_f[idx, 29:45])))
+            parts[T_METRICS] = pieces[0] if len(pieces) == 1 else BR.join_parts(pieces)
         if events:
             from gse.recording.recorder import event_records
 
@@ -695,10 +721,15 @@ class BlockRunner:
         row = out_row.copy()
         of_item = _OF_ITEM[out_tpl]
         row[of_item] = blk.row[out_row[of_item]]
-        of_metrics = (out_tpl == T_METRICS) | (out_tpl == T_METRICS_SUSPENDED)
+        of_metrics = out_tpl == T_METRICS
         row[of_metrics] = metrics_row[out_row[of_metrics]]
         row -= first[out_tpl]
         rec.write_parts(self._tpl_cids[out_tpl], out_log, out_pub, parts, out_tpl, row)
+
+
+def _flag_names(mask: int) -> tuple[str, ...]:
+    """The names of the flags of bit mask ``mask`` (``_raised_mask``), in ``FLAG_NAMES`` order."""
+    return tuple(n for i, n in enumerate(FLAG_NAMES) if mask >> i & 1)
 
 
 #: The templates whose rows are the block's sample rows (``blk.row``), by template

@@ -192,13 +192,15 @@ class Monitor:
             self.state[0]["suspended"], self.state[0]["suspend_reason"] = 1, rules.SUSPEND_START
 
     # ---------------------------------------------------------------------------------------------------- flags
-    def _step(self, name: str, t_us: int, r: int, evidence: dict, message: str) -> Event:
+    def _step(self, name: str, t_us: int, r: int, evidence: dict, message: str, held_us: int | None = None,
+              run_start_us: int | None = None) -> Event:
         """The event and record of a transition ``r`` (+1 raise, −1 clear) of flag ``name``. Callers build evidence
-        and message only when a rule reported a transition."""
+        and message only when a rule reported a transition; the flag's held time and run start are its state's now
+        unless given (as the block kernel noted them at the transition)."""
         p = self.flag_state[FLAG_NAMES.index(name)]
         ev = evidence
-        ev["held_s"] = int(p["held_us"]) * 1e-6
-        ev["since_s"] = _s(int(p["run_start_us"]))
+        ev["held_s"] = int(p["held_us"] if held_us is None else held_us) * 1e-6
+        ev["since_s"] = _s(int(p["run_start_us"] if run_start_us is None else run_start_us))
         t_s = _s(t_us)
         if r > 0:
             ev["persistence_s"] = int(p["persist_us"]) * 1e-6
@@ -585,10 +587,18 @@ class Monitor:
         r = rules.stale_rule(self.state, self.flag_state, self.constants, time_us)
         if not r:
             return []
-        m, c = self.state[0], self.constants[0]
-        t0 = int(m["t0_us"])
-        seen = {n: (int(m[f"seen_{k}_us"]) if m[f"has_seen_{k}"] else None)
-                for n, k in (("gyro", "gyro"), ("acs", "acs"), ("estimate", "est"))}
+        m = self.state[0]
+        return [self.stale_event(time_us, r, None, None, int(m["t0_us"]),
+                                 [int(m[f"seen_{k}_us"]) if m[f"has_seen_{k}"] else None for k in ("gyro", "acs", "est")])]
+
+    def stale_event(self, time_us: int, r: int, held_us: int | None, run_start_us: int | None, t0_us: int,
+                    seen_us: list) -> Event:
+        """The event and record of STALE_DATA's transition ``r`` at ``time_us``: the monitor's first time ``t0_us``
+        and each stream's last time (gyro, ACS, estimate; None: never seen), µs; the flag's held time and run start
+        (None: its state's now)."""
+        c = self.constants[0]
+        t0 = t0_us
+        seen = dict(zip(("gyro", "acs", "estimate"), seen_us))
         limit = {"gyro": int(c["stale_gyro_us"]), "acs": int(c["stale_acs_us"]), "estimate": int(c["stale_est_us"])}
         age = {n: time_us - (t0 if v is None else v) for n, v in seen.items()}
         stale = [n for n in seen if age[n] > limit[n]]
@@ -598,7 +608,7 @@ class Monitor:
               "last_seen_s": {n: (_s(v) if v is not None else None) for n, v in seen.items()}}
         msg = (f"stream(s) {', '.join(stale)} not seen within their limits" if stale
                else "all streams seen within their limits")
-        return [self._step("STALE_DATA", time_us, r, ev, msg)]
+        return self._step("STALE_DATA", time_us, r, ev, msg, held_us, run_start_us)
 
     def _tick(self, t_us: int) -> None:
         m = self.state[0]
