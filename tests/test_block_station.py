@@ -87,7 +87,7 @@ def test_fault_scenarios_same_bytes(tmp_path, name, block_size):
     path = _tlog(tmp_path / f"{name}.tlog", name)
     ref, info = assert_same(tmp_path, path, block_size)
     assert info["kernel_items"] > 0 and info["python_items"] > 0
-    if {f["name"] for f in ref["flags"]} - {"STALE_DATA"}:  # a flag the kernel stops at (STALE_DATA it takes)
+    if {f["name"] for f in ref["flags"]} - {"STALE_DATA", "LINK_DEGRADED"}:  # a flag the kernel stops at
         assert info["stops"], info
 
 
@@ -268,8 +268,8 @@ def test_can_file_same_bytes(tmp_path, name, block_frames, corrupt):
     assert info["kernel_items"] + info["python_items"] == ref["raw_units"]
     # (with a gyro excluded after GYRO_FAULT the kernel stands aside: its reference record has no excluded gyro)
     assert info["kernel_items"] > (0.5 if name == "static" else 0.1) * ref["raw_units"]
-    if corrupt:
-        assert ref["link"]["malformed"] > 0 and ref["link"]["lost_packets"] > 0 and info["stops"]
+    if corrupt:  # the damage reached the station (its gaps and link flags the kernel takes: same bytes above)
+        assert ref["link"]["malformed"] > 0 and ref["link"]["lost_packets"] > 0
 
 
 def test_can_mcap_replay_same_bytes(tmp_path):

@@ -56,13 +56,16 @@ TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_atti
 # The kernel's event rows (``evr``): the item, payload time (µs) and log time (ns), then by kind: suspended (the
 # stream and its missing inputs), resumed (the suspension's reason, updates, start, gaps and missing inputs per
 # stream; ``Monitor.resumed_event``), STALE_DATA raised or cleared (the transition, the flag's held time and run
-# start, the monitor's first time and each stream's last time; ``Monitor.stale_event``).
+# start, the monitor's first time and each stream's last time; ``Monitor.stale_event``), LINK_DEGRADED raised or
+# cleared (the transition, held time, run start, the link window's first and last snapshot; its loss in ``evf``;
+# ``Monitor.link_event``).
 EV_ITEM, EV_KIND, EV_TIME, EV_LOG = range(4)
 EV_STREAM, EV_COUNT = 4, 5
 EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(4, 11)
 EV_TRANSITION, EV_HELD, EV_RUN_START, EV_T0, EV_SEEN = 4, 5, 6, 7, 8  # EV_SEEN..+5: has and time of gyro, ACS, est.
+EV_WINDOW = 7  # EV_WINDOW..+6: the link window's first time, frames, lost, bad frames, and its last frames, lost, bad
 EV_COLUMNS = 14
-EV_SUSPENDED, EV_RESUMED, EV_STALE = 0, 1, 2
+EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK = 0, 1, 2, 3
 
 _i8, _f8 = np.int64, np.float64
 
@@ -97,7 +100,7 @@ BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected
 def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                ks, kc, chs, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
                ro, heap, keys, free, sl_i, sl_f, sl_l, has_row, has_item,
-               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr):
+               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf):
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
     state, then its heap, keys, free slots, the slots' rows and their flags: ``gse.station.reorder``). Returns
     ``(code, k, n_out, n_cmp, n_link, n_events)``: code 0 when every item was taken, else the bail-out code and the
@@ -272,9 +275,19 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             if rules.channel_time(chs, th, c.link_period_us):
                 if ms[0].link_n >= linkq.shape[0]:
                     return 11, k, m, ncmp, nlk, nev
-                r_link, _ = rules.link_rule(ms, fl, mc, linkq, th, sl_l[h, 0], sl_l[h, 1], sl_l[h, 2] + sl_l[h, 3])
-                if r_link != 0:
-                    return 10, k, m, ncmp, nlk, nev
+                r_link, loss = rules.link_rule(ms, fl, mc, linkq, th, sl_l[h, 0], sl_l[h, 1], sl_l[h, 2] + sl_l[h, 3])
+                if r_link != 0:  # LINK_DEGRADED raised or cleared: its numbers now (Monitor.link_event)
+                    fs = fl[rules.F_LINK]
+                    nw = ms[0].link_n
+                    ev_ = evr[nev]
+                    ev_[EV_ITEM], ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = k, EV_LINK, th, log_ns
+                    ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START] = r_link, fs.held_us, fs.run_start_us
+                    for j in range(4):
+                        ev_[EV_WINDOW + j] = linkq[0, j]
+                    for j in range(3):
+                        ev_[EV_WINDOW + 4 + j] = linkq[nw - 1, 1 + j]
+                    evf[nev] = loss
+                    nev += 1
                 lk[nlk, 0] = k
                 lk[nlk, 1] = th
                 out_tpl[m] = T_LINK
@@ -482,13 +495,14 @@ class BlockRunner:
             cmp_i = np.empty((n + npend + 1, 9), np.int64)
             cmp_f = np.empty((n + npend + 1, 45), np.float64)
             lk = np.empty((n + npend + 1, 2), np.int64)
-            evr = np.zeros((2 * (n + npend) + 2, EV_COLUMNS), np.int64)
+            evr = np.zeros((3 * (n + npend) + 3, EV_COLUMNS), np.int64)
+            evf = np.zeros(3 * (n + npend) + 3, np.float64)
             code, k, m, ncmp, nlk, nev = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
                 s["ks"], s["kc"], s["chs"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
                 s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"],
                 s["ro"], s["heap"], s["keys"], s["free"], s["ints"], s["floats"], s["link"], s["has_row"], s["has_item"],
-                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr)
+                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf)
             if code == 0:
                 break
             why = BAIL.get(int(code), str(code))
@@ -498,7 +512,7 @@ class BlockRunner:
                 return k0
         else:  # pragma: no cover - the second run covers only items the first one took
             raise AssertionError("block kernel stopped twice")
-        events = self._events(s["sid"], evr[:nev])
+        events = self._events(s["sid"], evr[:nev], evf[:nev])
         self._record(blk, k0, end, rows, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
                      cmp_f[:ncmp], lk[:nlk], events)
         self._export(blk, k0, end, s, rt, ri, cmp_i[:ncmp], cmp_f[:ncmp])
@@ -613,14 +627,14 @@ class BlockRunner:
             self._index_of = blk
         return self._index
 
-    def _events(self, sid: int, evr) -> list[tuple[dict, int]]:
+    def _events(self, sid: int, evr, evf) -> list[tuple[dict, int]]:
         """The kernel run's events (``evr`` rows) as ``Monitor`` builds them, each with its log time (ns), handed to
         the station in order (``Station.note_event``: its list and the live display) as ``Station._emit`` does."""
         if not len(evr):
             return []
         mon = self.station.channels[sid].monitor
         out = []
-        for r in evr.tolist():
+        for r, loss in zip(evr.tolist(), evf.tolist()):
             t = r[EV_TIME]
             if r[EV_KIND] == EV_SUSPENDED:
                 e = mon.suspended_event(t, rules.GAP_STREAMS[r[EV_STREAM]], r[EV_COUNT])
@@ -628,6 +642,9 @@ class BlockRunner:
                 sn = r[EV_SEEN:EV_SEEN + 6]
                 e = mon.stale_event(t, r[EV_TRANSITION], r[EV_HELD], r[EV_RUN_START], r[EV_T0],
                                     [sn[1] if sn[0] else None, sn[3] if sn[2] else None, sn[5] if sn[4] else None])
+            elif r[EV_KIND] == EV_LINK:
+                e = mon.link_event(t, r[EV_TRANSITION], r[EV_HELD], r[EV_RUN_START], loss, r[EV_WINDOW:EV_WINDOW + 4],
+                                   [0] + r[EV_WINDOW + 4:EV_WINDOW + 7])
             else:
                 e = mon.resumed_event(t, r[EV_REASON], r[EV_SETTLED], r[EV_SINCE] if r[EV_HAS_SINCE] else None,
                                       r[EV_GAPS], [r[EV_MISSING_GYRO], r[EV_MISSING_ACS]])
@@ -768,7 +785,8 @@ def warm_up_kernel() -> None:
                mon.state, mon.flag_state, mon.constants,
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
                np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
-               ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2, i2)
+               ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2, i2,
+               np.zeros(1))
 
 
 def warm_up_parts() -> None:

@@ -567,18 +567,26 @@ class Monitor:
                                   stats.frames_in, stats.lost_packets, bad_frames)
         if not r:
             return []
-        lc = self.config.link_degraded
         n = int(self.state[0]["link_n"])
-        (t0, f0, l0, b0), (_, f1, l1, b1) = self.link_window[0].tolist(), self.link_window[n - 1].tolist()
+        return [self.link_event(time_us, r, None, None, loss, self.link_window[0].tolist(),
+                                self.link_window[n - 1].tolist())]
+
+    def link_event(self, time_us: int, r: int, held_us: int | None, run_start_us: int | None, loss: float,
+                   first: list, last: list) -> Event:
+        """The event and record of LINK_DEGRADED's transition ``r`` at ``time_us``: the window's ``loss`` and its
+        first and last snapshots (``link_window`` rows: time µs, frames, lost, bad frames); the flag's held time and
+        run start (None: its state's now)."""
+        lc = self.config.link_degraded
+        (t0, f0, l0, b0), (_, f1, l1, b1) = first, last
         df, dl, db = f1 - f0, l1 - l0, b1 - b0
         badf = db / (df + dl) if df + dl else 0.0
         win = (time_us - t0) * 1e-6
-        return [self._step(
+        return self._step(
             "LINK_DEGRADED", time_us, r,
             {"loss_fraction": loss, "threshold": lc.threshold, "bad_fraction": badf,
              "bad_fraction_max": lc.bad_fraction, "window_s": win, "frames": df, "lost": dl, "bad_frames": db},
             f"loss {100 * loss:.2f} % (limit {100 * lc.threshold:g} %), bad frames {100 * badf:.2f} % "
-            f"(limit {100 * lc.bad_fraction:g} %) over {win:.1f} s")]
+            f"(limit {100 * lc.bad_fraction:g} %) over {win:.1f} s", held_us, run_start_us)
 
     # ---------------------------------------------------------------------------------------------------- time
     def on_time(self, time_us: int) -> list[Event]:
