@@ -5,12 +5,14 @@
 items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
-Python: a flag raising or clearing, a rejected or late sample, a second payload, signing, a silence of the link, a
-stream the kernel does not model. Flags that stay raised are modelled (the metrics list them), and so are input
-gaps and the comparison's suspension (``rules.input_gap_rule``, ``rules.settle_rule``): the kernel notes each
-suspension and resume with its numbers (``evr``), ``Monitor.suspended_event`` / ``resumed_event`` build the event
-from them, and its records go where ``Station._emit`` would write them. At the first other item the kernel
-stops; the items before it
+Python: a divergence, gyro or reference flag raising or clearing, a rejected or late sample, a second payload,
+signing, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
+metrics list the flags raised at each comparison), and so are input gaps, the comparison's suspension
+(``rules.input_gap_rule``, ``rules.settle_rule``) and the link-health flags STALE_DATA and LINK_DEGRADED: the
+kernel notes each suspension, resume and link-flag transition with the numbers its event needs (``evr``/``evf``),
+``Monitor.suspended_event`` / ``resumed_event`` / ``stale_event`` / ``link_event`` build the event from them (the
+per-item station's builders), and its records go where ``Station._emit`` would write them. At the first other
+item the kernel stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
 batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
 
