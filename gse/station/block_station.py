@@ -489,7 +489,9 @@ class BlockRunner:
         for attempt in range(2):
             s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in st.items()}
             npend = int(st["ro"][0]["n"])
-            cap = 3 * n + 4 * (n + npend) + 8
+            # records: a unit's raw and sample (+ pose); per released sample its comparison's three, a link record
+            # and at most four events (suspended, resumed, STALE_DATA, LINK_DEGRADED) of two records each
+            cap = 3 * n + 12 * (n + npend) + 8
             out_tpl = np.empty(cap, np.int64)
             out_row = np.empty(cap, np.int64)
             out_log = np.empty(cap, np.int64)
@@ -497,8 +499,8 @@ class BlockRunner:
             cmp_i = np.empty((n + npend + 1, 9), np.int64)
             cmp_f = np.empty((n + npend + 1, 45), np.float64)
             lk = np.empty((n + npend + 1, 2), np.int64)
-            evr = np.zeros((3 * (n + npend) + 3, EV_COLUMNS), np.int64)
-            evf = np.zeros(3 * (n + npend) + 3, np.float64)
+            evr = np.zeros((4 * (n + npend) + 4, EV_COLUMNS), np.int64)
+            evf = np.zeros(4 * (n + npend) + 4, np.float64)
             code, k, m, ncmp, nlk, nev = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
                 s["ks"], s["kc"], s["chs"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
