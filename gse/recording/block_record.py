@@ -553,7 +553,7 @@ METRICS = Template.from_format(b'{"time_us":%i,"system_id":%i,"diff_angle_deg":%
                                + b',"ref_nis":%f,"parity_dps":%f,"parity_chi2":%f,"suspended":false,"flags":[]}')
 
 
-_METRICS_BY_FLAGS: dict = {(): METRICS}
+_METRICS_BY_FLAGS: dict = {((), False): METRICS}  # by (raised flags, suspended)
 _REFERENCE_BY_EXCLUDED: dict = {None: REFERENCE}
 
 

@@ -55,18 +55,18 @@ TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_atti
           "/payload/estimate/pose", "/payload/status", "/reference/estimate", "/reference/estimate/pose",
           "/monitor/metrics", "/link/stats", "/monitor/events", "/monitor/log")
 
-# The kernel's event rows (``evr``): the item, payload time (µs) and log time (ns), then by kind: suspended (the
+# The kernel's event rows (``evr``): the kind, payload time (µs) and log time (ns), then by kind: suspended (the
 # stream and its missing inputs), resumed (the suspension's reason, updates, start, gaps and missing inputs per
 # stream; ``Monitor.resumed_event``), STALE_DATA raised or cleared (the transition, the flag's held time and run
 # start, the monitor's first time and each stream's last time; ``Monitor.stale_event``), LINK_DEGRADED raised or
 # cleared (the transition, held time, run start, the link window's first and last snapshot; its loss in ``evf``;
 # ``Monitor.link_event``).
-EV_ITEM, EV_KIND, EV_TIME, EV_LOG = range(4)
-EV_STREAM, EV_COUNT = 4, 5
-EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(4, 11)
-EV_TRANSITION, EV_HELD, EV_RUN_START, EV_T0, EV_SEEN = 4, 5, 6, 7, 8  # EV_SEEN..+5: has and time of gyro, ACS, est.
-EV_WINDOW = 7  # EV_WINDOW..+6: the link window's first time, frames, lost, bad frames, and its last frames, lost, bad
-EV_COLUMNS = 14
+EV_KIND, EV_TIME, EV_LOG = range(3)
+EV_STREAM, EV_COUNT = 3, 4
+EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(3, 10)
+EV_TRANSITION, EV_HELD, EV_RUN_START, EV_T0, EV_SEEN = 3, 4, 5, 6, 7  # EV_SEEN..+5: has and time of gyro, ACS, est.
+EV_WINDOW = 6  # EV_WINDOW..+6: the link window's first time, frames, lost, bad frames, and its last frames, lost, bad
+EV_COLUMNS = 13
 EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK = 0, 1, 2, 3
 
 _i8, _f8 = np.int64, np.float64
@@ -201,7 +201,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 miss = REF.on_gyro(ref, rmd, q, b, P, recent, th, sl_i[h, 1], sl_f[h, 0], sl_f[h, 1], sl_f[h, 2],
                                    sl_f[h, 3], sl_i[h, 2])
                 if miss > 0 and rules.input_gap_rule(ms, mc, th, rules.GAP_GYRO, miss) != 0:
-                    nev = _note_suspended(evr, nev, k, th, log_ns, rules.GAP_GYRO, miss)
+                    nev = _note_suspended(evr, nev, th, log_ns, rules.GAP_GYRO, miss)
                 rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3], sl_i[h, 2])
                 if rg != 0 or rsat != 0:
                     return 10, k, m, ncmp, nlk, nev
@@ -212,17 +212,11 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 qm[0], qm[1], qm[2], qm[3] = sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3]
                 missing, _, nis, accepted = REF.on_acs(ref, rmd, q, b, P, cp, th, sl_i[h, 2], qm, R)
                 if missing > 0 and rules.input_gap_rule(ms, mc, th, rules.GAP_ACS, missing) != 0:
-                    nev = _note_suspended(evr, nev, k, th, log_ns, rules.GAP_ACS, missing)  # (the filter has started: _import)
+                    nev = _note_suspended(evr, nev, th, log_ns, rules.GAP_ACS, missing)  # (the filter has started: _import)
                 if rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted) != 0:
                     return 10, k, m, ncmp, nlk, nev
-                if rules.settle_rule(ms, mc, th, accepted) != 0:  # the comparison resumes: its numbers now
-                    mr = ms[0]
-                    ev_ = evr[nev]
-                    ev_[EV_ITEM], ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = k, EV_RESUMED, th, log_ns
-                    ev_[EV_REASON], ev_[EV_SETTLED], ev_[EV_HAS_SINCE] = mr.suspend_reason, mr.settled, mr.has_suspend_since
-                    ev_[EV_SINCE], ev_[EV_GAPS] = mr.suspend_since_us, mr.gap_events
-                    ev_[EV_MISSING_GYRO], ev_[EV_MISSING_ACS] = mr.gap_missing[0], mr.gap_missing[1]
-                    nev += 1
+                if rules.settle_rule(ms, mc, th, accepted) != 0:  # the comparison resumes
+                    nev = _note_resumed(evr, nev, th, log_ns, ms)
                 rules.acs_rule(ms, th)
             elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
                 REF.propagate_to(ref, rmd, q, b, P, th)
@@ -264,32 +258,14 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                     rules.histogram_add(hc[1], hs, 1, cf_[34], c.hist_lo, c.hist_per_decade)
             # every sample: Monitor.on_time (STALE_DATA), the channel's times and the link check
             r_stale = rules.stale_rule(ms, fl, mc, th)
-            if r_stale != 0:  # STALE_DATA raised or cleared: its numbers now (Monitor.stale_event)
-                mr = ms[0]
-                fs = fl[rules.F_STALE]
-                ev_ = evr[nev]
-                ev_[EV_ITEM], ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = k, EV_STALE, th, log_ns
-                ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START], ev_[EV_T0] = r_stale, fs.held_us, fs.run_start_us, mr.t0_us
-                ev_[EV_SEEN], ev_[EV_SEEN + 1] = mr.has_seen_gyro, mr.seen_gyro_us
-                ev_[EV_SEEN + 2], ev_[EV_SEEN + 3] = mr.has_seen_acs, mr.seen_acs_us
-                ev_[EV_SEEN + 4], ev_[EV_SEEN + 5] = mr.has_seen_est, mr.seen_est_us
-                nev += 1
+            if r_stale != 0:  # STALE_DATA raised or cleared
+                nev = _note_stale(evr, nev, th, log_ns, ms, fl, r_stale)
             if rules.channel_time(chs, th, c.link_period_us):
                 if ms[0].link_n >= linkq.shape[0]:
                     return 11, k, m, ncmp, nlk, nev
                 r_link, loss = rules.link_rule(ms, fl, mc, linkq, th, sl_l[h, 0], sl_l[h, 1], sl_l[h, 2] + sl_l[h, 3])
-                if r_link != 0:  # LINK_DEGRADED raised or cleared: its numbers now (Monitor.link_event)
-                    fs = fl[rules.F_LINK]
-                    nw = ms[0].link_n
-                    ev_ = evr[nev]
-                    ev_[EV_ITEM], ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = k, EV_LINK, th, log_ns
-                    ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START] = r_link, fs.held_us, fs.run_start_us
-                    for j in range(4):
-                        ev_[EV_WINDOW + j] = linkq[0, j]
-                    for j in range(3):
-                        ev_[EV_WINDOW + 4 + j] = linkq[nw - 1, 1 + j]
-                    evf[nev] = loss
-                    nev += 1
+                if r_link != 0:  # LINK_DEGRADED raised or cleared
+                    nev = _note_link(evr, evf, nev, th, log_ns, ms, fl, linkq, r_link, loss)
                 lk[nlk, 0] = k
                 lk[nlk, 1] = th
                 out_tpl[m] = T_LINK
@@ -318,13 +294,57 @@ def _raised_mask(fl):
     return mask
 
 
+# The kernel's notes of the events it does not stop at: row ``nev`` of ``evr`` (payload time ``t_us``, logged at
+# ``log_ns``) with the numbers the event's ``Monitor`` builder needs, taken now; each returns the number of rows.
 @njit(cache=True)
-def _note_suspended(evr, nev, k, t_us, log_ns, stream, count):
-    """The comparison suspended at item ``k`` (payload time ``t_us``, logged at ``log_ns``) by ``count`` missing
-    inputs of ``stream``: row ``nev`` of ``evr``; returns the number of rows."""
+def _note_suspended(evr, nev, t_us, log_ns, stream, count):
+    """The comparison suspended by ``count`` missing inputs of ``stream`` (``Monitor.suspended_event``)."""
     ev_ = evr[nev]
-    ev_[EV_ITEM], ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = k, EV_SUSPENDED, t_us, log_ns
+    ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = EV_SUSPENDED, t_us, log_ns
     ev_[EV_STREAM], ev_[EV_COUNT] = stream, count
+    return nev + 1
+
+
+@njit(cache=True)
+def _note_resumed(evr, nev, t_us, log_ns, ms):
+    """The comparison resumed: the suspension's numbers ``rules.settle_rule`` left (``Monitor.resumed_event``)."""
+    m = ms[0]
+    ev_ = evr[nev]
+    ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = EV_RESUMED, t_us, log_ns
+    ev_[EV_REASON], ev_[EV_SETTLED], ev_[EV_HAS_SINCE] = m.suspend_reason, m.settled, m.has_suspend_since
+    ev_[EV_SINCE], ev_[EV_GAPS] = m.suspend_since_us, m.gap_events
+    ev_[EV_MISSING_GYRO], ev_[EV_MISSING_ACS] = m.gap_missing[0], m.gap_missing[1]
+    return nev + 1
+
+
+@njit(cache=True)
+def _note_stale(evr, nev, t_us, log_ns, ms, fl, r):
+    """STALE_DATA's transition ``r``: the flag's held time and run start, the monitor's first time and the
+    streams' last times (``Monitor.stale_event``)."""
+    m, f = ms[0], fl[rules.F_STALE]
+    ev_ = evr[nev]
+    ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = EV_STALE, t_us, log_ns
+    ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START], ev_[EV_T0] = r, f.held_us, f.run_start_us, m.t0_us
+    ev_[EV_SEEN], ev_[EV_SEEN + 1] = m.has_seen_gyro, m.seen_gyro_us
+    ev_[EV_SEEN + 2], ev_[EV_SEEN + 3] = m.has_seen_acs, m.seen_acs_us
+    ev_[EV_SEEN + 4], ev_[EV_SEEN + 5] = m.has_seen_est, m.seen_est_us
+    return nev + 1
+
+
+@njit(cache=True)
+def _note_link(evr, evf, nev, t_us, log_ns, ms, fl, linkq, r, loss):
+    """LINK_DEGRADED's transition ``r``: the flag's held time and run start, the link window's first and last
+    snapshots, and the ``loss`` (in ``evf``; ``Monitor.link_event``)."""
+    f = fl[rules.F_LINK]
+    last = ms[0].link_n - 1
+    ev_ = evr[nev]
+    ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = EV_LINK, t_us, log_ns
+    ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START] = r, f.held_us, f.run_start_us
+    for j in range(4):
+        ev_[EV_WINDOW + j] = linkq[0, j]
+    for j in range(3):
+        ev_[EV_WINDOW + 4 + j] = linkq[last, 1 + j]
+    evf[nev] = loss
     return nev + 1
 
 

@@ -669,8 +669,7 @@ class Monitor:
     def missing_inputs(self) -> dict:
         """Inputs the reference missed over the run, per stream that had a gap ("acs", "gyro")."""
         m = self.state[0]
-        return {n: int(m["missing"][i]) for i, n in sorted(enumerate(rules.GAP_STREAMS), key=lambda x: x[1])
-                if m["has_missing"][i]}
+        return dict(sorted((n, int(m["missing"][i])) for i, n in enumerate(rules.GAP_STREAMS) if m["has_missing"][i]))
 
     def summary(self) -> dict:
         """JSON-ready monitor totals for summary.json (beyond ``flags`` and ``verdict``)."""

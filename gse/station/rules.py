@@ -622,8 +622,7 @@ def input_gap_rule(ms, mc, t_us, stream, count):
     of at least ``min_gap`` inputs (with ``settle_updates`` > 0) suspends the comparison, or restarts the settle
     count of a suspension. Returns 1 when the comparison goes from running to suspended now (an info event), else 0."""
     m, c = ms[0], mc[0]
-    if not m.has_t0:
-        m.t0_us, m.has_t0 = t_us, 1
+    _saw(m, t_us)
     m.missing[stream] += count
     m.has_missing[stream] = 1
     if c.settle_updates <= 0 or count < c.min_gap[stream]:
