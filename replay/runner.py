@@ -197,7 +197,7 @@ class PayloadRunner(threading.Thread):
         self.stimulator_done = stimulator_done  # set when the stimulator has sent its whole schedule
         self.received = received  # callable: bytes the station has read (for --speed max)
         self.window = window
-        self.bytes_out = 0
+        self.bytes_out = 0  # every byte put on the link: telemetry (after the link conditions) and HEARTBEATs
         self.scn = scn
         self.endpoint = endpoint
         self.pacer = pacer
@@ -247,6 +247,12 @@ class PayloadRunner(threading.Thread):
         self.packets_out += 1
         self.bytes_out += len(pkt.data) if hasattr(pkt, "data") else len(pkt)
 
+    def _say_hello(self) -> None:
+        pkt = self._hello()
+        self.endpoint.send(pkt)
+        self.hellos += 1
+        self.bytes_out += len(pkt)
+
     def _throttle(self) -> None:
         """At --speed max, stay at most ``window`` bytes ahead of what the station has read, so that a link without
         back-pressure (UDP) is not overrun by the replay itself."""
@@ -278,8 +284,7 @@ class PayloadRunner(threading.Thread):
         self.started = True
         # Say hello so that a listening station learns where to send the stimulus (MAVLink HEARTBEAT).
         if self._hello is not None:
-            self.endpoint.send(self._hello())
-            self.hellos += 1
+            self._say_hello()
         if not self.pacer.paced and self.expected_stimuli:
             # --speed max: the whole stimulus schedule is sent first; wait for all of it, however long the station
             # takes under load, so the run is the same at any speed. Only once the stimulator has sent everything
@@ -289,8 +294,7 @@ class PayloadRunner(threading.Thread):
                 before = self.stimuli_received
                 self._take_uplink()
                 if self._hello is not None and self.stimuli_received == 0:
-                    self.endpoint.send(self._hello())
-                    self.hellos += 1
+                    self._say_hello()
                 if self.stimuli_received != before:
                     quiet_until = None
                 elif self.stimulator_done is None or self.stimulator_done.is_set():

@@ -133,10 +133,12 @@ def replay_scenario(
     last = [time.monotonic()]
 
     def watch(station, item):
+        # The run ends when the payload has sent its last packet and the station has read every byte it sent, or,
+        # when some never arrive (a datagram the host dropped), after 0.5 s without anything new.
         now = time.monotonic()
         if item is not None:
             last[0] = now
-        if payload.done.is_set() and now - last[0] > 0.5:
+        if payload.done.is_set() and (pair.station.stats.bytes_in >= payload.bytes_out or now - last[0] > 0.5):
             stop.set(interrupted=False)
         elif now > deadline:
             stop.set(interrupted=True)
@@ -165,6 +167,7 @@ def replay_scenario(
             "speed": "max" if not math.isfinite(speed) else speed,
             "seed": seed,
             "payload_packets_sent": payload.packets_out,
+            "payload_bytes_sent": payload.bytes_out,
             "payload_heartbeats_sent": payload.hellos,
             "link_conditions": payload.link.as_dict(),
             "stimuli_scheduled": stim.scheduled,

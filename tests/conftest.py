@@ -42,7 +42,6 @@ LONG = {
     "test_campaign.py": 120,
     "test_trust.py": 80,  # 12-18
     "test_replay_scenarios.py::serial-1": 50,
-    "test_replay_scenarios.py::serial-2": 50,
     "test_montecarlo_dask.py": 60,
     "test_simulate.py": 40,  # 12-18 (75 with a run that waited 30 s for a killed payload)
     "test_report.py": 25,  # 12-18: the head's tests on a log with nothing to plot
@@ -51,7 +50,6 @@ LONG = {
     "test_station.py": 26,
     "test_report_pictures.py": 24,
     "test_replay_scenarios.py::can-1": 35,
-    "test_replay_scenarios.py::can-2": 35,
     "test_block_record.py": 18,
     "test_cli_replay.py": 30,
     "test_montecarlo.py": 15,
@@ -63,6 +61,8 @@ LONG = {
     "test_fuzz.py": 10,
     "test_replay_scenarios.py::nominal-static": 10,  # 12-18: analysed as .tlog (-n 0: 9 s)
     "test_replay_scenarios.py::nominal-spin_40rpm": 10,  # 12-18 (-n 0: 10 s)
+    "test_replay_scenarios.py::serial-2": 6,  # 12-25: seed 2 of the link scenarios only (links_of)
+    "test_replay_scenarios.py::can-2": 6,
 }
 #: long units handed out after every other one: they compare the runs of several units above
 LAST = {"test_replay_scenarios.py::checks": 30}

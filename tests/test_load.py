@@ -42,6 +42,8 @@ from reliability_helpers import short_scenario  # noqa: E402
 
 SENDER = Path(__file__).parent / "load_sender.py"
 SOAK_S = float(os.environ.get("GSE_SOAK_S", "60")) if os.environ.get("GSE_SOAK") == "1" else 5.0
+#: seconds of sending at 3 × capacity (the socket buffer overflows within milliseconds of the start)
+OVERLOAD_S = 1.5
 _BLOCK_CACHE: dict = {}
 
 
@@ -90,6 +92,17 @@ def encode(samples) -> list[bytes]:
     return out
 
 
+_PACKETS: list[bytes] = []
+
+
+def packets(n: int) -> list[bytes]:
+    """``encode(stream(n))``, built once for the largest ``n`` the tests ask for and shared (the first ``n`` of a
+    longer stream are the shorter one: the encoders' sequence numbers run on the same way)."""
+    if len(_PACKETS) < n:
+        _PACKETS[:] = encode(stream(n))
+    return _PACKETS[:n]
+
+
 def write_packets(path: Path, packets: list[bytes]) -> None:
     path.write_bytes(b"".join(len(p).to_bytes(2, "little") + p for p in packets))
 
@@ -112,7 +125,9 @@ def run_live(tmp_path: Path, packets: list[bytes], rate: float, *, tail: int = 0
             state["last"] = now
         if item is not None:
             state["last"] = now
-        elif state["proc"].poll() is not None and now - state["last"] > 1.5:
+        elif state["proc"].poll() is not None and now - state["last"] > 0.3:
+            # the sender has exited, so each of its datagrams is queued on the socket or was dropped (loopback
+            # delivers at send): nothing more can come once the queue reads empty
             stop.set(interrupted=False)
 
     res = run_station(src, tmp_path / name, cfg, source_desc="udp load", stop=stop, on_item=watch,
@@ -142,6 +157,7 @@ def capacity(tmp_path_factory):
     """The station's capacity on a clean stream: the block path, as a UDP link runs it."""
     best = _capacity(tmp_path_factory.mktemp("cap"), True)
     record("load", "capacity_pkt_s", round(best))
+    packets(int(3 * best * OVERLOAD_S))  # the longest stream the tests send, built once
     return best
 
 
@@ -156,8 +172,7 @@ def capacity_per_item(tmp_path_factory):
 def test_below_capacity_nothing_is_lost(tmp_path, capacity):
     rate = 0.4 * capacity
     n = int(rate * SOAK_S)
-    packets = encode(stream(n))
-    s, snd = run_live(tmp_path, packets, rate)
+    s, snd = run_live(tmp_path, packets(n), rate)
     link = s["link"]
     assert snd["sent"] == n
     assert link["frames_in"] == n and s["raw_units"] == n and s["recorded"]["/raw/mavlink"] == n
@@ -171,9 +186,9 @@ def test_below_capacity_nothing_is_lost(tmp_path, capacity):
 
 @pytest.mark.parametrize("factor", [3.0, 0.0], ids=["3x_capacity", "sender_max"])
 def test_above_capacity_every_drop_is_counted(tmp_path, capacity, factor):
-    n = int(3 * capacity * 4) if factor else 20_000  # 4 s of sustained overload, or one burst at full speed
-    packets = encode(stream(n))
-    s, snd = run_live(tmp_path, packets, factor * capacity, tail=40, head=40)  # factor 0: as fast as it goes
+    n = int(3 * capacity * OVERLOAD_S) if factor else 100_000  # sustained overload, or one burst at full speed
+    sent = packets(n)
+    s, snd = run_live(tmp_path, sent, factor * capacity, tail=40, head=40)  # factor 0: as fast as it goes
     link = s["link"]
     got = link["frames_in"]
     lost_seq = link["lost_packets"]
@@ -182,7 +197,7 @@ def test_above_capacity_every_drop_is_counted(tmp_path, capacity, factor):
     # MAVLink sequence numbers are 8-bit: a run of 256+ losses is counted modulo 256, never more
     assert (n - got - lost_seq) % 256 == 0 and got + lost_seq <= n
     # the gyro counter (32-bit) counts every lost gyro sample exactly
-    gyro_sent = sum(1 for p in packets if p[7] | p[8] << 8 | p[9] << 16 == GYRO_ID)
+    gyro_sent = sum(1 for p in sent if p[7] | p[8] << 8 | p[9] << 16 == GYRO_ID)
     gaps = s["payloads"]["1"]["reference"]["gaps"].get("gyro", 0)
     assert s["counts"]["gyro"] + gaps == gyro_sent
     assert s["raw_units"] == got == s["recorded"]["/raw/mavlink"]  # what arrived was recorded, all of it
@@ -202,7 +217,7 @@ def test_garbage_mixed_with_frames_at_rate_every_intact_frame_decoded(tmp_path, 
     import random
 
     rng = random.Random(5)
-    frames = encode(stream(int(0.4 * capacity * 3)))
+    frames = packets(int(0.4 * capacity * 3))
     datagrams, garbage_bytes = [], 0
     for f in frames:
         if rng.random() < 0.2:
@@ -237,24 +252,25 @@ def test_kernel_drop_counter_would_count_every_overflow(tmp_path):
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
     rx.bind(("127.0.0.1", 0))
-    packets = encode(stream(20_000))
     pk = tmp_path / "p.bin"
-    write_packets(pk, packets)
+    write_packets(pk, packets(20_000))
     host, port = rx.getsockname()
     proc = subprocess.Popen([sys.executable, str(SENDER), str(pk), host, str(port), "0", "40"],
                             stdout=subprocess.PIPE, text=True)
     got, dropped = 0, 0
-    rx.settimeout(3.0)
+    rx.settimeout(0.3)
     time.sleep(0.3)  # let the burst overflow the socket buffer before reading
-    try:
-        while True:
+    while True:
+        try:
             data, anc, _flags, _addr = rx.recvmsg(65536, socket.CMSG_SPACE(4))
-            got += 1
-            for level, kind, value in anc:
-                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL:
-                    dropped = struct.unpack("I", value[:4])[0]
-    except socket.timeout:
-        pass
+        except socket.timeout:
+            if proc.poll() is None:
+                continue
+            break  # the sender has exited and the socket is empty: loopback delivered (or dropped) at send
+        got += 1
+        for level, kind, value in anc:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL:
+                dropped = struct.unpack("I", value[:4])[0]
     out, _ = proc.communicate(timeout=30)
     rx.close()
     sent = json.loads(out)["sent"]

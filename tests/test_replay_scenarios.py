@@ -50,8 +50,16 @@ GYRO_FDI = tuple(n for n in SCENARIOS if n.startswith("gyro_") and n not in ("gy
 #: scenarios without link conditions: the link must make no difference at all
 CLEAN_LINK = tuple(n for n in SCENARIOS if n not in GYRO_FDI
                    and link_settings(load_scenario(n)) == link_settings(load_scenario("static")))
-#: (scenario, link) pairs replayed for the expectation, each with every seed
+#: (scenario, link) pairs replayed for the expectation with seed 1
 RUNS = tuple((n, link) for n in SCENARIOS for link in (("udp",) if n in GYRO_FDI else LINKS))
+
+
+def links_of(name: str, seed: int) -> tuple:
+    """The links ``name`` is replayed over with ``seed``: with seed 1 every link of ``RUNS``; with the others UDP,
+    and serial and CAN only where the scenario's link conditions make the transport matter (a clean-link run is
+    the same on every link: test_same_seed_same_metrics_on_every_link, on seed 1)."""
+    links = tuple(link for n, link in RUNS if n == name)
+    return links if seed == SEEDS[0] or name not in CLEAN_LINK else ("udp",)
 #: this file's work units (tests/conftest.py): the runs of one link and seed; then the tests comparing them
 _FILE = "test_replay_scenarios.py"
 CHECKS = pytest.mark.xdist_group(f"{_FILE}::checks")
@@ -145,7 +153,7 @@ def test_bundled_by_name_from_another_directory(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------------------------------------- outcome per link
 @pytest.mark.parametrize("name,link,seed", [pytest.param(n, link, seed, marks=unit(link, seed), id=f"{n}-{link}-{seed}")
-                                             for seed in SEEDS for n, link in RUNS])
+                                             for seed in SEEDS for n in SCENARIOS for link in links_of(n, seed)])
 def test_expected_verdict_and_flags(replay, name, link, seed):
     res = replay(name, link, seed)
     s = res.summary
@@ -155,6 +163,11 @@ def test_expected_verdict_and_flags(replay, name, link, seed):
     assert r["stimuli_received"] == r["stimuli_scheduled"] == r["stimuli_sent"]
     assert r["stimuli_late"] == 0
     assert not s["interrupted"]
+    # the run ended when every byte the payload sent was read (over UDP the host may drop a datagram at max speed)
+    if link == "udp":
+        assert s["link"]["bytes_in"] <= r["payload_bytes_sent"]
+    else:
+        assert s["link"]["bytes_in"] == r["payload_bytes_sent"]
     assert e["matched"], json.dumps(e, indent=1)
     assert res.exit_code == 0
     assert s["verdict"] == expectation(load_scenario(name)).verdict
@@ -197,8 +210,8 @@ def test_fault_flags_raise_within_stated_latency(replay, name):
     scn = load_scenario(name)
     exp = expectation(scn)
     t0 = first_fault_s(scn)
-    for link in (("udp",) if name in GYRO_FDI else LINKS):
-        for seed in SEEDS:
+    for seed in SEEDS:
+        for link in links_of(name, seed):
             s = replay(name, link, seed).summary
             raised = _raised(s)
             for flag in exp.flags:
@@ -251,8 +264,9 @@ def test_inprocess_twin_matches_link_replay(replay, tmp_path):
 @CHECKS
 @pytest.mark.parametrize("name", CLEAN_LINK)
 def test_same_seed_same_metrics_on_every_link(replay, name):
-    """Without link conditions the link changes nothing: same verdict, flags and metrics on UDP, serial and CAN."""
-    for seed in SEEDS:
+    """Without link conditions the link changes nothing: same verdict, flags and metrics on UDP, serial and CAN
+    (seed 1: the other seeds of a clean-link scenario are replayed over UDP only, ``links_of``)."""
+    for seed in SEEDS[:1]:
         ref = replay(name, "udp", seed).summary
         for link in ("serial", "can"):
             s = replay(name, link, seed).summary

@@ -307,6 +307,11 @@ def _cmd_live(args) -> int:
     stim = None
     if args.stimulus:
         stim, on_item = _hil_stimulus(args, source, display.update)
+    def stop_stimulus():
+        if stim is not None:  # before the link closes: a stimulus sent on a closed link would be an error
+            stim.stop_event.set()
+            stim.join(timeout=2)
+
     def post(summary, paths):
         if stim is not None:
             summary["stimulus"] = {"scenario": args.stimulus, "sent": stim.sent, "scheduled": stim.scheduled,
@@ -319,11 +324,9 @@ def _cmd_live(args) -> int:
             res = run_station(source, args.out, config, force=True, source_desc=args.link, stop_is_end=True,
                               on_ready=ready,
                               duration_s=args.duration, on_item=on_item, on_event=display.event,
-                              write_report=not args.no_report, post=post, live=live)
+                              write_report=not args.no_report, post=post, live=live, on_stop=stop_stimulus)
     finally:
-        if stim is not None:
-            stim.stop_event.set()
-            stim.join(timeout=2)
+        stop_stimulus()  # (run_station did, unless it failed before it ran)
         if live is not None:
             live.stop()
     if not args.quiet:

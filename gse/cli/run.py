@@ -122,6 +122,7 @@ def run_station(
     length_s: float | None = None,
     more_reasons: Callable[[dict], list] | None = None,
     live=None,
+    on_stop: Callable[[], None] | None = None,
 ) -> RunResult:
     """Run ``source`` through a Station into ``out_dir``. ``duration_s`` (wall clock) bounds a live run.
 
@@ -149,7 +150,8 @@ def run_station(
     the first telemetry to the end). ``more_reasons(summary)``: further reasons the run is inconclusive (replay:
     late stimuli), taken before the verdict is stored in the MCAP. ``live``: a live stream the recorder feeds
     with every channel and message it records (``gse.reporting.foxglove_live.FoxgloveLive``, ``--foxglove``); the caller
-    starts and stops it.
+    starts and stops it. ``on_stop()`` is called once the run ends, before the source is closed (``gse live
+    --stimulus`` ends its stimulator there, so that nothing is sent on a closed link).
     """
     out = prepare_out_dir(out_dir, force)
     mcap_path = out / "run.mcap"
@@ -254,8 +256,12 @@ def run_station(
                                         "reasons": json.dumps(reasons, sort_keys=True)})
     finally:
         try:
-            source.close()
-            rec.close()
+            try:
+                if on_stop is not None:
+                    on_stop()
+            finally:
+                source.close()
+                rec.close()
         finally:
             _restore_sigint(old_handler)
     summary["interrupted"] = interrupted
