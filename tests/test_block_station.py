@@ -87,7 +87,7 @@ def test_fault_scenarios_same_bytes(tmp_path, name, block_size):
     path = _tlog(tmp_path / f"{name}.tlog", name)
     ref, info = assert_same(tmp_path, path, block_size)
     assert info["kernel_items"] > 0 and info["python_items"] > 0
-    if {f["name"] for f in ref["flags"]} - {"STALE_DATA", "LINK_DEGRADED"}:  # a flag the kernel stops at
+    if {f["name"] for f in ref["flags"]} & {"GYRO_FAULT", "GYRO_SATURATED", "REFERENCE_INCONSISTENT"}:  # the kernel stops at these
         assert info["stops"], info
 
 
@@ -105,15 +105,17 @@ def test_kernel_runs_while_a_gyro_is_excluded(tmp_path):
     assert excluded[0] is None and excluded[-1] == 1
 
 
-def test_kernel_takes_over_again_while_flags_stay_raised(tmp_path):
-    """After ATTITUDE_DIVERGENCE and COVARIANCE_MISMATCH raise (and stay raised) the kernel runs again: it stops
-    only at the transitions, and its metrics list the raised flags as the per-item station does (same bytes)."""
+def test_kernel_raises_the_comparison_flags_and_runs_on(tmp_path):
+    """ATTITUDE_DIVERGENCE and COVARIANCE_MISMATCH raise (and stay raised) in the kernel: it notes each transition
+    and ``Monitor.compare_event`` builds its event as for the per-item station, without a stop; its metrics list
+    the raised flags as the per-item station does (same bytes). Python takes only the start-up (before the
+    reference's first ACS attitude)."""
     path = _tlog(tmp_path / "bias_sign.tlog", "onboard_bias_sign")
     ref, info = assert_same(tmp_path, path, 3000)
     assert {f["name"] for f in ref["flags"]} >= {"ATTITUDE_DIVERGENCE", "COVARIANCE_MISMATCH"}
     assert all(f["cleared_s"] is None for f in ref["flags"])
-    assert info["kernel_items"] > 0.85 * ref["raw_units"], info
-    assert set(info["stops"]) == {"flag transition"}, info  # (the start-up's suspension ends in the kernel)
+    assert not info["stops"], info
+    assert info["python_items"] < 0.02 * ref["raw_units"], info
 
 
 @pytest.mark.parametrize("burst", [1, 6])

@@ -5,12 +5,14 @@
 items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
-Python: a divergence, gyro or reference flag raising or clearing, a rejected or late sample, a second payload,
+Python: a gyro or reference flag raising or clearing (GYRO_FAULT, GYRO_SATURATED, REFERENCE_INCONSISTENT: their
+evidence, and GYRO_FAULT's reference rewind, are Python's), a rejected or late sample, a second payload,
 signing, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
 metrics list the flags raised at each comparison), and so are input gaps, the comparison's suspension
-(``rules.input_gap_rule``, ``rules.settle_rule``) and the link-health flags STALE_DATA and LINK_DEGRADED: the
-kernel notes each suspension, resume and link-flag transition with the numbers its event needs (``evr``/``evf``),
-``Monitor.suspended_event`` / ``resumed_event`` / ``stale_event`` / ``link_event`` build the event from them (the
+(``rules.input_gap_rule``, ``rules.settle_rule``), the comparison flags ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and
+COVARIANCE_MISMATCH and the link-health flags STALE_DATA and LINK_DEGRADED: the kernel notes each suspension,
+resume and flag transition with the numbers its event needs (``evr``/``evf``), ``Monitor.suspended_event`` /
+``resumed_event`` / ``compare_event`` / ``stale_event`` / ``link_event`` build the event from them (the
 per-item station's builders), and its records go where ``Station._emit`` would write them. At the first other
 item the kernel stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
@@ -60,14 +62,23 @@ TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_atti
 # stream; ``Monitor.resumed_event``), STALE_DATA raised or cleared (the transition, the flag's held time and run
 # start, the monitor's first time and each stream's last time; ``Monitor.stale_event``), LINK_DEGRADED raised or
 # cleared (the transition, held time, run start, the link window's first and last snapshot; its loss in ``evf``;
-# ``Monitor.link_event``).
+# ``Monitor.link_event``), a comparison flag raised or cleared (the transition, held time, run start, the flag and
+# the payload's EST_DIVERGED bit; the comparison's numbers, the flag's peak and the worst σ factor in ``evf``;
+# ``Monitor.compare_event``).
 EV_KIND, EV_TIME, EV_LOG = range(3)
 EV_STREAM, EV_COUNT = 3, 4
 EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(3, 10)
 EV_TRANSITION, EV_HELD, EV_RUN_START, EV_T0, EV_SEEN = 3, 4, 5, 6, 7  # EV_SEEN..+5: has and time of gyro, ACS, est.
 EV_WINDOW = 6  # EV_WINDOW..+6: the link window's first time, frames, lost, bad frames, and its last frames, lost, bad
+EV_FLAG, EV_DIVERGED = 6, 7
 EV_COLUMNS = 13
-EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK = 0, 1, 2, 3
+EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE = 0, 1, 2, 3, 4
+# ``evf`` columns: the loss (LINK_DEGRADED); the comparison's 25 numbers, the flag's peak, the worst σ factor
+EVF_LOSS, EVF_CMP, EVF_PEAK, EVF_WORST = 0, 0, 25, 26
+EVF_COLUMNS = 27
+#: events per released sample at most: a gyro sample's suspension, STALE_DATA and LINK_DEGRADED; an ACS
+#: attitude's suspension, resume and those two; an estimate's three comparison flags and those two
+EVENTS_PER_SAMPLE = 5
 
 _i8, _f8 = np.int64, np.float64
 
@@ -106,9 +117,9 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
     state, then its heap, keys, free slots, the slots' rows and their flags: ``gse.station.reorder``). Returns
     ``(code, k, n_out, n_cmp, n_link, n_events)``: code 0 when every item was taken, else the bail-out code and the
-    item it stopped before (state then unusable). The comparison's suspensions and resumes are rows of ``evr``
-    (``EV_*`` columns), recorded after the records of the sample that made them, as ``Station._handle`` emits its
-    events."""
+    item it stopped before (state then unusable). The events it does not stop at (suspensions, resumes, the
+    comparison and link-health flags' transitions) are rows of ``evr`` and ``evf`` (``EV_*``, ``EVF_*`` columns),
+    recorded after the records of the sample that made them, as ``Station._handle`` emits its events."""
     m = 0
     ncmp = 0
     nlk = 0
@@ -222,10 +233,8 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 REF.propagate_to(ref, rmd, q, b, P, th)
                 rules.comparison_numbers(sl_f[h, 0:4], sl_f[h, 4:7], sl_f[h, 7:28], q, b, P, cmp_out)
                 suspended = ms[0].suspended != 0
-                ra, rb, rc, _ = rules.compare_rule(ms, fl, mc, cmp_out, th, (sl_i[h, 2] & EST_DIVERGED) != 0,
-                                                   suspended)
-                if ra != 0 or rb != 0 or rc != 0:
-                    return 10, k, m, ncmp, nlk, nev
+                diverged = (sl_i[h, 2] & EST_DIVERGED) != 0
+                ra, rb, rc, worst = rules.compare_rule(ms, fl, mc, cmp_out, th, diverged, suspended)
                 # the records: reference estimate (+ pose) and metrics, at the estimate's receive time
                 ci_ = cmp_i[ncmp]
                 cf_ = cmp_f[ncmp]
@@ -256,6 +265,12 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 if not suspended:  # the metrics' angle and bias norm
                     rules.histogram_add(hc[0], hs, 0, cf_[29], c.hist_lo, c.hist_per_decade)
                     rules.histogram_add(hc[1], hs, 1, cf_[34], c.hist_lo, c.hist_per_decade)
+                if ra != 0:  # the comparison flags raised or cleared, in Monitor.on_compare's order
+                    nev = _note_compare(evr, evf, nev, th, log_ns, fl, rules.F_ATT, ra, cmp_out, worst, diverged)
+                if rb != 0:
+                    nev = _note_compare(evr, evf, nev, th, log_ns, fl, rules.F_BIAS, rb, cmp_out, worst, diverged)
+                if rc != 0:
+                    nev = _note_compare(evr, evf, nev, th, log_ns, fl, rules.F_COV, rc, cmp_out, worst, diverged)
             # every sample: Monitor.on_time (STALE_DATA), the channel's times and the link check
             r_stale = rules.stale_rule(ms, fl, mc, th)
             if r_stale != 0:  # STALE_DATA raised or cleared
@@ -344,7 +359,21 @@ def _note_link(evr, evf, nev, t_us, log_ns, ms, fl, linkq, r, loss):
         ev_[EV_WINDOW + j] = linkq[0, j]
     for j in range(3):
         ev_[EV_WINDOW + 4 + j] = linkq[last, 1 + j]
-    evf[nev] = loss
+    evf[nev, EVF_LOSS] = loss
+    return nev + 1
+
+
+@njit(cache=True)
+def _note_compare(evr, evf, nev, t_us, log_ns, fl, flag, r, cmp, worst, diverged):
+    """Comparison flag ``flag``'s transition ``r``: the flag's held time, run start and peak, the comparison's
+    numbers ``cmp``, the worst σ factor and the payload's EST_DIVERGED bit (``Monitor.compare_event``)."""
+    f = fl[flag]
+    ev_ = evr[nev]
+    ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = EV_COMPARE, t_us, log_ns
+    ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START] = r, f.held_us, f.run_start_us
+    ev_[EV_FLAG], ev_[EV_DIVERGED] = flag, 1 if diverged else 0
+    evf[nev, EVF_CMP:EVF_CMP + 25] = cmp
+    evf[nev, EVF_PEAK], evf[nev, EVF_WORST] = f.peak, worst
     return nev + 1
 
 
@@ -510,8 +539,9 @@ class BlockRunner:
             s = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in st.items()}
             npend = int(st["ro"][0]["n"])
             # records: a unit's raw and sample (+ pose); per released sample its comparison's three, a link record
-            # and at most four events (suspended, resumed, STALE_DATA, LINK_DEGRADED) of two records each
-            cap = 3 * n + 12 * (n + npend) + 8
+            # and at most EVENTS_PER_SAMPLE events of two records each
+            per = EVENTS_PER_SAMPLE * (n + npend) + 4
+            cap = 3 * n + 4 * (n + npend) + 2 * per + 8
             out_tpl = np.empty(cap, np.int64)
             out_row = np.empty(cap, np.int64)
             out_log = np.empty(cap, np.int64)
@@ -519,8 +549,8 @@ class BlockRunner:
             cmp_i = np.empty((n + npend + 1, 9), np.int64)
             cmp_f = np.empty((n + npend + 1, 45), np.float64)
             lk = np.empty((n + npend + 1, 2), np.int64)
-            evr = np.zeros((4 * (n + npend) + 4, EV_COLUMNS), np.int64)
-            evf = np.zeros(4 * (n + npend) + 4, np.float64)
+            evr = np.zeros((per, EV_COLUMNS), np.int64)
+            evf = np.empty((per, EVF_COLUMNS), np.float64)
             code, k, m, ncmp, nlk, nev = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
                 s["ks"], s["kc"], s["chs"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
@@ -658,16 +688,19 @@ class BlockRunner:
             return []
         mon = self.station.channels[sid].monitor
         out = []
-        for r, loss in zip(evr.tolist(), evf.tolist()):
+        for r, f in zip(evr.tolist(), evf.tolist()):
             t = r[EV_TIME]
-            if r[EV_KIND] == EV_SUSPENDED:
+            if r[EV_KIND] == EV_COMPARE:
+                e = mon.compare_event(r[EV_FLAG], t, r[EV_TRANSITION], f[EVF_CMP:EVF_CMP + 25], bool(r[EV_DIVERGED]),
+                                      f[EVF_WORST], f[EVF_PEAK], r[EV_HELD], r[EV_RUN_START])
+            elif r[EV_KIND] == EV_SUSPENDED:
                 e = mon.suspended_event(t, rules.GAP_STREAMS[r[EV_STREAM]], r[EV_COUNT])
             elif r[EV_KIND] == EV_STALE:
                 sn = r[EV_SEEN:EV_SEEN + 6]
                 e = mon.stale_event(t, r[EV_TRANSITION], r[EV_HELD], r[EV_RUN_START], r[EV_T0],
                                     [sn[1] if sn[0] else None, sn[3] if sn[2] else None, sn[5] if sn[4] else None])
             elif r[EV_KIND] == EV_LINK:
-                e = mon.link_event(t, r[EV_TRANSITION], r[EV_HELD], r[EV_RUN_START], loss, r[EV_WINDOW:EV_WINDOW + 4],
+                e = mon.link_event(t, r[EV_TRANSITION], r[EV_HELD], r[EV_RUN_START], f[EVF_LOSS], r[EV_WINDOW:EV_WINDOW + 4],
                                    [0] + r[EV_WINDOW + 4:EV_WINDOW + 7])
             else:
                 e = mon.resumed_event(t, r[EV_REASON], r[EV_SETTLED], r[EV_SINCE] if r[EV_HAS_SINCE] else None,
@@ -810,7 +843,7 @@ def warm_up_kernel() -> None:
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
                np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
                ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2, i2,
-               np.zeros(1))
+               f2)
 
 
 def warm_up_parts() -> None:

@@ -512,46 +512,56 @@ class Monitor:
         susp = bool(self.state[0]["suspended"])
         diverged = bool(onb.status & EST_DIVERGED)  # the payload says its own filter has diverged
         ra, rb, rc, worst = rules.compare_rule(self.state, self.flag_state, self.constants, cmp, t, diverged, susp)
-        (angle, dx, dy, dz, att_d2, att_ok, bx, by, bz, bnorm, bias_d2, bias_ok,
-         *sr) = cmp.tolist()
-        if not att_ok:
-            att_d2 = None
-        if not bias_ok:
-            bias_d2 = None
-        ratios = [sr[i] if sr[6 + i] else None for i in range(6)]
-        events: list[Event] = []
-        fl = self.flag_state
-        if ra:
-            ac = self.config.attitude_divergence
-            events.append(self._step(
-                "ATTITUDE_DIVERGENCE", t, ra,
-                {"att_d2": att_d2, "threshold": ac.threshold, "diff_angle_deg": angle * _R2D,
-                 "min_diff_deg": ac.min_diff * _R2D, "peak_att_d2": float(fl[rules.F_ATT]["peak"]),
-                 "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D], "payload_reports_diverged": diverged},
-                f"attitude D2 {att_d2 if att_d2 is not None else float('nan'):.2f} vs {ac.threshold:g}, "
-                f"difference {angle * _R2D:.3f} deg" + ("; payload reports EST_DIVERGED" if diverged else "")))
-        if rb:
-            bc = self.config.bias_divergence
-            events.append(self._step(
-                "BIAS_DIVERGENCE", t, rb,
-                {"bias_d2": bias_d2, "threshold": bc.threshold,
-                 "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D], "bias_diff_norm_dps": bnorm * _R2D,
-                 "min_diff_dps": bc.min_diff * _R2D, "peak_bias_d2": float(fl[rules.F_BIAS]["peak"])},
-                f"bias D2 {bias_d2:.2f} vs {bc.threshold:g}, |db| {bnorm * _R2D:.4f} deg/s"))
-        if rc:
-            hi = self.config.covariance_mismatch.threshold
-            lo = 1.0 / hi
-            events.append(self._step(
-                "COVARIANCE_MISMATCH", t, rc,
-                {"sigma_ratio": list(ratios), "bounds": [lo, hi], "threshold": hi,
-                 "axes_outside": [a for a, q in zip(_AXES, ratios) if q is not None and not lo <= q <= hi],
-                 "worst_factor": worst if math.isfinite(worst) else None},
-                f"sigma ratios {[round(q, 3) for q in ratios if q is not None]} vs [{lo:g}, {hi:g}]"))
-
+        events = [self.compare_event(f, t, r, cmp, diverged, worst)
+                  for f, r in ((rules.F_ATT, ra), (rules.F_BIAS, rb), (rules.F_COV, rc)) if r]
         nums = self._metrics_out
         rules.metrics_numbers(self.state, cmp, _R2D, nums)
         metrics = rules.metrics_dict(t, onb.system_id, nums.tolist(), susp, self._raised_list())
         return metrics, events
+
+    def compare_event(self, flag: int, time_us: int, r: int, cmp, diverged: bool, worst: float,
+                      peak: float | None = None, held_us: int | None = None,
+                      run_start_us: int | None = None) -> Event:
+        """The event and record of comparison flag ``flag``'s transition ``r`` at ``time_us`` (``rules.F_ATT``,
+        ``F_BIAS``, ``F_COV``), from the comparison's numbers ``cmp`` (``rules.comparison_numbers``), the payload's
+        EST_DIVERGED bit and the worst σ factor (``rules.compare_rule``); the flag's peak, held time and run start
+        (None: its state's now)."""
+        (angle, dx, dy, dz, att_d2, att_ok, bx, by, bz, bnorm, bias_d2, bias_ok,
+         *sr) = cmp.tolist() if isinstance(cmp, np.ndarray) else list(cmp)
+        if not att_ok:
+            att_d2 = None
+        if not bias_ok:
+            bias_d2 = None
+        if peak is None:
+            peak = float(self.flag_state[flag]["peak"])
+        if flag == rules.F_ATT:
+            ac = self.config.attitude_divergence
+            return self._step(
+                "ATTITUDE_DIVERGENCE", time_us, r,
+                {"att_d2": att_d2, "threshold": ac.threshold, "diff_angle_deg": angle * _R2D,
+                 "min_diff_deg": ac.min_diff * _R2D, "peak_att_d2": peak,
+                 "diff_vector_deg": [dx * _R2D, dy * _R2D, dz * _R2D], "payload_reports_diverged": diverged},
+                f"attitude D2 {att_d2 if att_d2 is not None else float('nan'):.2f} vs {ac.threshold:g}, "
+                f"difference {angle * _R2D:.3f} deg" + ("; payload reports EST_DIVERGED" if diverged else ""),
+                held_us, run_start_us)
+        if flag == rules.F_BIAS:
+            bc = self.config.bias_divergence
+            return self._step(
+                "BIAS_DIVERGENCE", time_us, r,
+                {"bias_d2": bias_d2, "threshold": bc.threshold,
+                 "bias_diff_dps": [bx * _R2D, by * _R2D, bz * _R2D], "bias_diff_norm_dps": bnorm * _R2D,
+                 "min_diff_dps": bc.min_diff * _R2D, "peak_bias_d2": peak},
+                f"bias D2 {bias_d2:.2f} vs {bc.threshold:g}, |db| {bnorm * _R2D:.4f} deg/s", held_us, run_start_us)
+        ratios = [sr[i] if sr[6 + i] else None for i in range(6)]
+        hi = self.config.covariance_mismatch.threshold
+        lo = 1.0 / hi
+        return self._step(
+            "COVARIANCE_MISMATCH", time_us, r,
+            {"sigma_ratio": list(ratios), "bounds": [lo, hi], "threshold": hi,
+             "axes_outside": [a for a, q in zip(_AXES, ratios) if q is not None and not lo <= q <= hi],
+             "worst_factor": worst if math.isfinite(worst) else None},
+            f"sigma ratios {[round(q, 3) for q in ratios if q is not None]} vs [{lo:g}, {hi:g}]", held_us,
+            run_start_us)
 
     # ---------------------------------------------------------------------------------------------------- link
     def on_link(self, time_us: int, stats: LinkStats) -> list[Event]:
