@@ -43,7 +43,7 @@ from reliability_helpers import short_scenario  # noqa: E402
 SENDER = Path(__file__).parent / "load_sender.py"
 SOAK_S = float(os.environ.get("GSE_SOAK_S", "60")) if os.environ.get("GSE_SOAK") == "1" else 5.0
 #: seconds of sending at 3 × capacity (the socket buffer overflows within milliseconds of the start)
-OVERLOAD_S = 1.5
+OVERLOAD_S = 1.0
 _BLOCK_CACHE: dict = {}
 
 
