@@ -1398,9 +1398,10 @@ class CanItems:
         """The next item of the current block that ``read()`` would return."""
         return self._k if self._block is not None else 0
 
-    def commit_block(self, start: int, end: int, counts: dict) -> None:
+    def commit_block(self, start: int, end: int, counts: dict, rejected=()) -> None:
         """The station took items ``start..end-1`` of the current block (``start`` = ``block_pos``): their counts
-        (and the malformed lines before them) are applied as ``read()`` would have."""
+        (and the malformed lines before them) are applied as ``read()`` would have. (``rejected`` is empty: the
+        decoder validated the block, its rejections are in its counts.)"""
         blk = self._block
         stop = blk.items[end - 1][0] + 1
         self._result.apply_all(self.stats, blk.items[start][1], blk.items[end - 1][1] + 1)  # frames in order
@@ -1408,9 +1409,10 @@ class CanItems:
         self._pos = stop
         self._k = end
 
-    def stats_at(self, k: int, counts: dict, start: int = 0) -> dict:
+    def stats_at(self, k: int, counts: dict, start: int = 0, rejected=()) -> dict:
         """``stats.as_dict()`` as it will be after item ``k`` of the current block (the source at ``block_pos``).
-        Asked for increasing ``k`` (the link records of a kernel run), each call carries on from the last."""
+        Asked for increasing ``k`` (the link records of a kernel run), each call carries on from the last.
+        (``rejected`` is empty, as for ``commit_block``.)"""
         import copy
 
         stop = self._block.items[k][0] + 1

@@ -182,10 +182,11 @@ class Batched:
         """Items of the current batch not handed out yet (a live run processes them before it ends)."""
         return self._ni - self._k
 
-    def stats_at(self, k: int, counts: dict, start: int = 0) -> dict:
+    def stats_at(self, k: int, counts: dict, start: int = 0, rejected=()) -> dict:
         """``stats.as_dict()`` as it will be after item ``k`` of the current batch, the source being at item
         ``start`` now (``block_pos``), given the samples accepted per type name in items ``start..k``
-        (``counts``). Without signing only."""
+        (``counts``) and those the value checks rejected (``rejected``: ``(type name, system id, reason)``).
+        Without signing only."""
         st = self.stats
         d = st.as_dict()
         b_in, b_dec = self._bin[k], self._bdec[k]
@@ -199,6 +200,12 @@ class Batched:
             c = st.counts.copy()
             c.update(counts)
             d["counts"] = dict(sorted(c.items()))
+        if rejected:
+            rj, by = st.rejected.copy(), st.rejected_by_source.copy()
+            for name, sysid, reason in rejected:
+                rj[reason] += 1
+                by["%s/%d" % (name, sysid)] += 1
+            d["rejected"], d["rejected_by_source"] = dict(sorted(rj.items())), dict(sorted(by.items()))
         if self._gapped:
             lb = st.lost_by_stream.copy()
             for i, gs in self._gapped.items():
@@ -208,11 +215,16 @@ class Batched:
             d["lost_by_stream"] = dict(sorted(lb.items()))
         return d
 
-    def commit_block(self, start: int, end: int, counts: dict) -> None:
+    def commit_block(self, start: int, end: int, counts: dict, rejected=()) -> None:
         """The station took items ``start..end-1`` of the current batch (``start`` = ``block_pos`` < ``end``):
         move the stats to their values after item ``end-1``, as reading those items would (``counts``: samples
-        accepted per type name); ``read()`` goes on from item ``end``."""
+        accepted per type name; ``rejected``: those the value checks rejected, ``(type name, system id, reason)``,
+        counted as ``count_rejected`` counts them, without the log entry the station would take at once);
+        ``read()`` goes on from item ``end``."""
         st = self.stats
+        for name, sysid, reason in rejected:
+            st.rejected[reason] += 1
+            st.rejected_by_source["%s/%d" % (name, sysid)] += 1
         for i in sorted(self._gapped):
             if start <= i < end:
                 for stream, g in self._gapped[i]:

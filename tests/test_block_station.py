@@ -155,6 +155,42 @@ def test_lost_packets_kernel_takes_short_gaps_and_suspensions(tmp_path, burst, m
         assert notes.count("suspended:") >= 2 and notes.count("resumed") >= 2, (notes, info)
 
 
+def test_rejected_values_are_taken_by_the_kernel(tmp_path):
+    """Samples the value checks reject — NaN and non-unit onboard estimates (each an InvalidEstimate in the window: a
+    bad ATTITUDE_DIVERGENCE evaluation, which raises and clears the flag), some sent twice; gyro rates beyond full
+    scale, NaN ACS attitudes and status — are the kernel's: their raw units recorded, the rejections counted by
+    reason and source as the per-item station counts them (the link records of the same kernel run included), no
+    stop for them. Same bytes and summary both ways."""
+    rng = random.Random(11)
+    nan = float("nan")
+    samples = []
+    for s in simulate(dataclasses.replace(load_scenario("static"), duration_s=200.0), seed=5):
+        t = s.time_us * 1e-6
+        name = type(s).__name__
+        if name == "OnboardEstimate" and 40.0 <= t < 55.0:  # a stretch of unusable output: the flag raises, clears
+            s = dataclasses.replace(s, q=(nan, 0.0, 0.0, 1.0) if rng.random() < 0.5 else (0.5, 0.5, 0.5, 0.9))
+            if rng.random() < 0.2:
+                samples.append(s)  # received twice: the second copy is a duplicate
+        elif name == "GyroSample" and rng.random() < 0.01:
+            s = dataclasses.replace(s, rates=(50.0, 0.0, 0.0, 0.0))  # rad/s, beyond the full scale
+        elif name == "AcsAttitude" and rng.random() < 0.03:
+            s = dataclasses.replace(s, q=(nan, 0.0, 0.0, 1.0))
+        elif name == "PayloadStatus" and rng.random() < 0.05:
+            s = dataclasses.replace(s, cpu_load=nan)
+        samples.append(s)
+    path = tmp_path / "rejected.tlog"
+    write_tlog(path, samples)
+    ref, info = assert_same(tmp_path, path, None)
+    rej = ref["link"]["rejected"]
+    assert rej.get("non_finite", 0) > 20 and rej.get("quaternion_norm", 0) > 20, rej
+    assert rej.get("rate_beyond_full_scale", 0) > 5, rej
+    assert ref["payloads"]["1"]["invalid_estimates"] > 100
+    att = [f for f in ref["flags"] if f["name"] == "ATTITUDE_DIVERGENCE"]
+    assert att and att[0]["evidence"].get("invalid_estimate") and att[0]["cleared_s"] is not None, att
+    assert set(info["stops"]) <= {"repeated invalid estimate"}, info  # (the second copies: Python counts them)
+    assert info["python_items"] < 0.1 * ref["raw_units"], info
+
+
 def test_corrupted_file_same_bytes(tmp_path):
     """Flipped bytes (CRC failures, garbage runs) and cut-out stretches (lost packets, gyro and ACS gaps)."""
     path = _tlog(tmp_path / "static.tlog", "static", duration_s=200.0)

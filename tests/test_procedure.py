@@ -113,7 +113,8 @@ def test_reset_round_trip_failed_waits_and_a_raised_flag(gse_station, simulated_
 
 def test_block_samples_are_the_items_samples(tmp_path):
     """What the API hands out from the block path is what the per-item station takes, item for item: a log with
-    rejected values (NaN estimates) makes the kernel hand items over to ``Station.process`` and take over again."""
+    rejected values (NaN estimates: items the kernel takes without a sample) after a start-up that goes through
+    ``Station.process``."""
     from replay.payload import simulate
     from replay.recordings import write_tlog
     from replay.scenario import load_scenario
@@ -125,7 +126,7 @@ def test_block_samples_are_the_items_samples(tmp_path):
     res = run_station(BulkTlogSource(path, block_size=20000), tmp_path / "out", StationConfig(),
                       write_report=False, on_item=lambda station, blk: got.extend(block_samples(blk)) if blk else None)
     info = res.summary["block_path"]
-    assert info["kernel_items"] > 0 and info["python_items"] > 0 and info["stops"].get("rejected value")
+    assert info["kernel_items"] > 0 and info["python_items"] > 0 and res.summary["link"]["rejected"]["non_finite"]
     src = TlogSource(path)
     want = []
     while (item := src.read()) is not None:

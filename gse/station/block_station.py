@@ -37,7 +37,7 @@ from numba import njit
 
 from decoders.bulk_sources import NO_SAMPLE
 from decoders.samples import EST_DIVERGED
-from decoders.validate import jump_us, time_step, value_reason
+from decoders.validate import VALUE_REASONS, jump_us, time_step, value_reason
 
 from gse.recording import block_record as BR
 from gse.station import reference as REF
@@ -64,15 +64,17 @@ TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_atti
 # cleared (the transition, held time, run start, the link window's first and last snapshot; its loss in ``evf``;
 # ``Monitor.link_event``), a comparison flag raised or cleared (the transition, held time, run start, the flag and
 # the payload's EST_DIVERGED bit; the comparison's numbers, the flag's peak and the worst σ factor in ``evf``;
-# ``Monitor.compare_event``).
+# ``Monitor.compare_event``), ATTITUDE_DIVERGENCE raised or cleared by a rejected estimate (the transition, held
+# time, run start, the rejection's ``VALUE_REASONS`` code; ``Monitor.invalid_event``).
 EV_KIND, EV_TIME, EV_LOG = range(3)
 EV_STREAM, EV_COUNT = 3, 4
 EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(3, 10)
 EV_TRANSITION, EV_HELD, EV_RUN_START, EV_T0, EV_SEEN = 3, 4, 5, 6, 7  # EV_SEEN..+5: has and time of gyro, ACS, est.
 EV_WINDOW = 6  # EV_WINDOW..+6: the link window's first time, frames, lost, bad frames, and its last frames, lost, bad
 EV_FLAG, EV_DIVERGED = 6, 7
+EV_VALUE_REASON = 6
 EV_COLUMNS = 13
-EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE = 0, 1, 2, 3, 4
+EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE, EV_INVALID = 0, 1, 2, 3, 4, 5
 # ``evf`` columns: the loss (LINK_DEGRADED); the comparison's 25 numbers, the flag's peak, the worst σ factor
 EVF_LOSS, EVF_CMP, EVF_PEAK, EVF_WORST = 0, 0, 25, 26
 EVF_COLUMNS = 27
@@ -89,6 +91,8 @@ KERNEL_STATE = np.dtype([
     ("raw_units", _i8), ("last_rx_ns", _i8),  # Station.raw_units, Station.last_rx_ns
     ("counts", _i8, 4),  # samples taken (Station.counts)
     ("has_newest", _i8, 4), ("newest_us", _i8, 4),  # the validator's newest accepted time of each stream
+    ("invalid_estimates", _i8),  # InvalidEstimates released (PayloadChannel.invalid_estimates)
+    ("has_invalid", _i8), ("invalid_us", _i8),  # the newest InvalidEstimate the window has seen (its duplicates)
 ])
 #: The kernel's constants, from the station, the validator's limits and the histograms (``_import``, set by name).
 KERNEL_CONSTANTS = np.dtype([
@@ -105,21 +109,23 @@ KERNEL_CONSTANTS = np.dtype([
 RETRY = 2
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
-BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 4: "rejected value", 5: "time check",
-        6: "late", 10: "flag transition", 11: "link window", 12: "reorder heap full", 14: "silence"}
+BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 5: "time check", 6: "late",
+        7: "repeated invalid estimate", 10: "flag transition", 11: "link window", 12: "reorder heap full",
+        14: "silence"}
 
 
 @njit(cache=True)
 def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                ks, kc, chs, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
                ro, heap, keys, free, sl_i, sl_f, sl_l, has_row, has_item,
-               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf):
+               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf, rej):
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
     state, then its heap, keys, free slots, the slots' rows and their flags: ``gse.station.reorder``). Returns
     ``(code, k, n_out, n_cmp, n_link, n_events)``: code 0 when every item was taken, else the bail-out code and the
     item it stopped before (state then unusable). The events it does not stop at (suspensions, resumes, the
     comparison and link-health flags' transitions) are rows of ``evr`` and ``evf`` (``EV_*``, ``EVF_*`` columns),
-    recorded after the records of the sample that made them, as ``Station._handle`` emits its events."""
+    recorded after the records of the sample that made them, as ``Station._handle`` emits its events. ``rej[k]``:
+    the ``VALUE_REASONS`` code of item ``k``'s sample if the value checks rejected it (its raw unit taken)."""
     m = 0
     ncmp = 0
     nlk = 0
@@ -155,47 +161,75 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
         t = rt[k]
         # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check (a block
         # validated when decoded has only samples accepted as the newest of their stream)
-        if c.validated == 0 and value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) != 0:
-            return 4, k, m, ncmp, nlk, nev
-        # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a time
-        # refused, or at or behind the newest (the reorder window's case), is Station.process's with the
-        # validator's whole state, clock-reset count included)
-        if c.validated == 0:
-            tr, newest, _, _, _, _ = time_step(t, st.has_newest[kd] != 0, st.newest_us[kd], 0, 0, c.jump_us, False,
-                                               0, 1)
-            if tr != 0 or not newest:
-                return 5, k, m, ncmp, nlk, nev
-            st.has_newest[kd] = 1
-            st.newest_us[kd] = t
-        # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
-        st.raw_units += 1
-        st.last_rx_ns = t_rx
-        pub = t * 1000
-        out_tpl[m] = T_RAW
-        out_row[m] = k
-        out_log[m] = t_rx
-        out_pub[m] = t_rx
-        m += 1
-        tpl = T_GYRO if kd == 0 else T_ACS if kd == 1 else T_EST if kd == 2 else T_STATUS
-        out_tpl[m] = tpl
-        out_row[m] = k
-        out_log[m] = t_rx
-        out_pub[m] = pub
-        m += 1
-        if kd == 1 or kd == 2:
-            out_tpl[m] = tpl + 1
+        vr = value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) if c.validated == 0 else 0
+        if vr != 0:
+            # Station.process of a sample the validator rejects for its values: the raw unit recorded and counted,
+            # not the sample (``rej``: the source counts the rejection); an onboard estimate's goes in the window
+            # as an InvalidEstimate, any other is not released before the next sample (nothing new in the window)
+            if kd == 2 and st.has_invalid != 0 and t <= st.invalid_us:
+                return 7, k, m, ncmp, nlk, nev  # a repeat, or behind one: the duplicate count is Python's
+            st.raw_units += 1
+            st.last_rx_ns = t_rx
+            out_tpl[m] = T_RAW
+            out_row[m] = k
+            out_log[m] = t_rx
+            out_pub[m] = t_rx
+            m += 1
+            rej[k] = vr
+            if kd != 2:
+                continue
+            slot = RO.push(ro, heap, keys, free, t, kd)
+            if slot == RO.LATE:
+                return 6, k, m, ncmp, nlk, nev
+            if slot == RO.FULL:
+                return 12, k, m, ncmp, nlk, nev
+            st.has_invalid = 1
+            st.invalid_us = t
+            sl_i[slot, :] = 0
+            sl_i[slot, 0] = sid
+            sl_i[slot, RO.INVALID] = 1
+            sl_i[slot, RO.INVALID_REASON] = vr
+            sl_f[slot, :] = 0.0
+        else:
+            # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a
+            # time refused, or at or behind the newest (the reorder window's case), is Station.process's with the
+            # validator's whole state, clock-reset count included)
+            if c.validated == 0:
+                tr, newest, _, _, _, _ = time_step(t, st.has_newest[kd] != 0, st.newest_us[kd], 0, 0, c.jump_us,
+                                                   False, 0, 1)
+                if tr != 0 or not newest:
+                    return 5, k, m, ncmp, nlk, nev
+                st.has_newest[kd] = 1
+                st.newest_us[kd] = t
+            # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
+            st.raw_units += 1
+            st.last_rx_ns = t_rx
+            pub = t * 1000
+            out_tpl[m] = T_RAW
+            out_row[m] = k
+            out_log[m] = t_rx
+            out_pub[m] = t_rx
+            m += 1
+            tpl = T_GYRO if kd == 0 else T_ACS if kd == 1 else T_EST if kd == 2 else T_STATUS
+            out_tpl[m] = tpl
             out_row[m] = k
             out_log[m] = t_rx
             out_pub[m] = pub
             m += 1
-        st.counts[kd] += 1
-        slot = RO.push(ro, heap, keys, free, t, kd)
-        if slot == RO.LATE:
-            return 6, k, m, ncmp, nlk, nev
-        if slot == RO.FULL:
-            return 12, k, m, ncmp, nlk, nev
-        sl_i[slot, :] = ri[k, :]
-        sl_f[slot, :] = rf[k, :]
+            if kd == 1 or kd == 2:
+                out_tpl[m] = tpl + 1
+                out_row[m] = k
+                out_log[m] = t_rx
+                out_pub[m] = pub
+                m += 1
+            st.counts[kd] += 1
+            slot = RO.push(ro, heap, keys, free, t, kd)
+            if slot == RO.LATE:
+                return 6, k, m, ncmp, nlk, nev
+            if slot == RO.FULL:
+                return 12, k, m, ncmp, nlk, nev
+            sl_i[slot, :] = ri[k, :]
+            sl_f[slot, :] = rf[k, :]
         sl_l[slot, :] = rlink[k, :]
         has_row[slot] = 1
         has_item[slot] = 0
@@ -229,6 +263,11 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 if rules.settle_rule(ms, mc, th, accepted) != 0:  # the comparison resumes
                     nev = _note_resumed(evr, nev, th, log_ns, ms)
                 rules.acs_rule(ms, th)
+            elif hk == 2 and sl_i[h, RO.INVALID] != 0:  # an InvalidEstimate: Monitor.on_invalid_estimates
+                st.invalid_estimates += 1
+                r_inv = rules.invalid_estimate_rule(fl, mc, th, 1)
+                if r_inv != 0:
+                    nev = _note_invalid(evr, nev, th, log_ns, fl, r_inv, sl_i[h, RO.INVALID_REASON])
             elif hk == 2:  # onboard estimate: the comparison (Monitor.on_compare) and its records
                 REF.propagate_to(ref, rmd, q, b, P, th)
                 rules.comparison_numbers(sl_f[h, 0:4], sl_f[h, 4:7], sl_f[h, 7:28], q, b, P, cmp_out)
@@ -364,6 +403,17 @@ def _note_link(evr, evf, nev, t_us, log_ns, ms, fl, linkq, r, loss):
 
 
 @njit(cache=True)
+def _note_invalid(evr, nev, t_us, log_ns, fl, r, reason):
+    """ATTITUDE_DIVERGENCE's transition ``r`` made by a rejected onboard estimate (its ``VALUE_REASONS`` code):
+    the flag's held time and run start (``Monitor.invalid_event``)."""
+    f = fl[rules.F_ATT]
+    ev_ = evr[nev]
+    ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = EV_INVALID, t_us, log_ns
+    ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START], ev_[EV_VALUE_REASON] = r, f.held_us, f.run_start_us, reason
+    return nev + 1
+
+
+@njit(cache=True)
 def _note_compare(evr, evf, nev, t_us, log_ns, fl, flag, r, cmp, worst, diverged):
     """Comparison flag ``flag``'s transition ``r``: the flag's held time, run start and peak, the comparison's
     numbers ``cmp``, the worst σ factor and the payload's EST_DIVERGED bit (``Monitor.compare_event``)."""
@@ -450,8 +500,9 @@ def _rows_of_block(blk):
 def block_samples(blk) -> list:
     """The samples the station accepted from a batch ``BlockRunner.process`` has taken, in item order: what the
     batch's ``Received`` items would carry read one by one (``summary.json`` ``counts`` counts them). An item the
-    kernel took has one accepted sample (the kernel stops before any other item that has one: several frames, a
-    rejected value, a failed time check), rebuilt from the batch's columns as a carried sample is; an item
+    kernel took has one accepted sample, or none when its value checks rejected it (``blk.rejected``; the kernel
+    stops before any other item that has one: several frames, a failed time check), rebuilt from the batch's
+    columns as a carried sample is; an item
     ``Station.process`` took, the samples of its ``Received``. ``gse.cli.procedure`` (the test-procedure API) reads
     a live run's telemetry with it."""
     taken = [(k0, end, None) for k0, end in blk.kernel_ranges] + [(k, k + 1, item) for k, item in blk.read_items]
@@ -467,7 +518,7 @@ def block_samples(blk) -> list:
         kind, _, rt, _, _, ri, rf = rows
         for k in range(k0, end):
             c = int(kind[k])
-            if c >= 0:
+            if c >= 0 and not blk.rejected[k]:
                 out.append(RO.sample_of_row(c, int(rt[k]), ri[k].tolist(), rf[k].tolist()))
     return out
 
@@ -506,6 +557,7 @@ class BlockRunner:
         src = self.source
         rows = None
         blk.kernel_ranges, blk.read_items = [], []  # what took each item (``block_samples``)
+        blk.rejected = np.zeros(n, np.int64)  # the value checks' reason code of each item the kernel rejected
         self._blk = blk
         while src.block_pos < n:
             k0 = src.block_pos
@@ -551,12 +603,13 @@ class BlockRunner:
             lk = np.empty((n + npend + 1, 2), np.int64)
             evr = np.zeros((per, EV_COLUMNS), np.int64)
             evf = np.empty((per, EVF_COLUMNS), np.float64)
+            rej = np.zeros(n, np.int64)
             code, k, m, ncmp, nlk, nev = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
                 s["ks"], s["kc"], s["chs"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
                 s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"],
                 s["ro"], s["heap"], s["keys"], s["free"], s["ints"], s["floats"], s["link"], s["has_row"], s["has_item"],
-                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf)
+                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf, rej)
             if code == 0:
                 break
             why = BAIL.get(int(code), str(code))
@@ -567,6 +620,7 @@ class BlockRunner:
         else:  # pragma: no cover - the second run covers only items the first one took
             raise AssertionError("block kernel stopped twice")
         events = self._events(s["sid"], evr[:nev], evf[:nev])
+        blk.rejected[k0:end] = rej[k0:end]
         self._record(blk, k0, end, rows, out_tpl[:m], out_row[:m], out_log[:m], out_pub[:m], cmp_i[:ncmp],
                      cmp_f[:ncmp], lk[:nlk], events)
         self._export(blk, k0, end, s, rt, ri, cmp_i[:ncmp], cmp_f[:ncmp])
@@ -609,6 +663,9 @@ class BlockRunner:
             last = self._validator.newest(sid, name)
             if last is not None:
                 st["has_newest"][c], st["newest_us"][c] = 1, last
+        last = ro.newest_seen(RO.InvalidEstimate)
+        if last is not None:
+            st["has_invalid"], st["invalid_us"] = 1, last
         kc = rules.named_record(
             KERNEL_CONSTANTS, "kernel constants", system_id=sid, link_period_us=station.link_period_us,
             window_us=station.window_us, recorded=station.recorded, silence_ns=station.silence_ns,
@@ -651,11 +708,16 @@ class BlockRunner:
         for name in ("heap", "keys", "free", "ints", "floats", "link", "has_row", "has_item"):
             getattr(ro, name)[:] = s[name]
         ro.state[:] = s["ro"]
-        # (only the taken samples not behind the window: a duplicate of an older one is late anyway)
+        # (only the taken samples not behind the window: a duplicate of an older one is late anyway; a sample the
+        # value checks rejected is none, an estimate's InvalidEstimate is)
         kd = blk.kind[k0:end]
-        live = (k0 + np.flatnonzero((rt[k0:end] >= ro.released_until) & (kd >= 0) & (kd < len(RO.CLASSES)))).tolist()
+        rej = blk.rejected[k0:end]
+        live = (k0 + np.flatnonzero((rt[k0:end] >= ro.released_until) & (kd >= 0) & (kd < len(RO.CLASSES))
+                                    & ((rej == 0) | (kd == 2)))).tolist()
         ro.note_seen([(RO.CLASSES[c], int(rt[k]), int(ri[k, 2]) if c == 1 else int(ri[k, 1]) if c == 0 else None)
+                      if not blk.rejected[k] else (RO.InvalidEstimate, int(rt[k]), None)
                       for k, c in zip(live, blk.kind[live].tolist())])
+        ch.invalid_estimates += int(st["invalid_estimates"])
 
         counts = {}
         for c in range(4):
@@ -666,7 +728,7 @@ class BlockRunner:
                 if not blk.validated:
                     self._validator.accept_newest(sid, _NAMES[c], int(st["newest_us"][c]))
         station.raw_units, station.last_rx_ns = int(st["raw_units"]), int(st["last_rx_ns"])
-        src.commit_block(k0, end, counts)
+        src.commit_block(k0, end, counts, self._rejections(blk, k0, end))
 
     # ---------------------------------------------------------------------------------------------- records
     def _block_index(self, blk, kind):
@@ -681,6 +743,13 @@ class BlockRunner:
             self._index_of = blk
         return self._index
 
+    @staticmethod
+    def _rejections(blk, k0: int, end: int) -> list[tuple[str, int, str]]:
+        """The samples of items ``k0..end-1`` the kernel's value checks rejected, as the source counts them:
+        ``(type name, system id, reason)``."""
+        idx = (k0 + np.flatnonzero(blk.rejected[k0:end])).tolist()
+        return [(_NAMES[int(blk.kind[k])], int(blk.sysid[k]), VALUE_REASONS[int(blk.rejected[k])]) for k in idx]
+
     def _events(self, sid: int, evr, evf) -> list[tuple[dict, int]]:
         """The kernel run's events (``evr`` rows) as ``Monitor`` builds them, each with its log time (ns), handed to
         the station in order (``Station.note_event``: its list and the live display) as ``Station._emit`` does."""
@@ -690,7 +759,10 @@ class BlockRunner:
         out = []
         for r, f in zip(evr.tolist(), evf.tolist()):
             t = r[EV_TIME]
-            if r[EV_KIND] == EV_COMPARE:
+            if r[EV_KIND] == EV_INVALID:
+                e = mon.invalid_event(t, r[EV_TRANSITION], {VALUE_REASONS[r[EV_VALUE_REASON]]: 1}, r[EV_HELD],
+                                      r[EV_RUN_START])
+            elif r[EV_KIND] == EV_COMPARE:
                 e = mon.compare_event(r[EV_FLAG], t, r[EV_TRANSITION], f[EVF_CMP:EVF_CMP + 25], bool(r[EV_DIVERGED]),
                                       f[EVF_WORST], f[EVF_PEAK], r[EV_HELD], r[EV_RUN_START])
             elif r[EV_KIND] == EV_SUSPENDED:
@@ -781,11 +853,15 @@ class BlockRunner:
             from gse.recording.recorder import encode_json
 
             before = cum[k0 - 1] if k0 else 0  # items before k0 were read (and counted) by the source already
+            rejected = np.flatnonzero(blk.rejected[k0:end]) + k0  # items whose sample was not accepted
             lits = []
             for k, t in lk.tolist():
                 taken = (cum[k] - before).tolist()
+                rj = self._rejections(blk, k0, k + 1) if len(rejected) and rejected[0] <= k else []
+                for name, _, _ in rj:
+                    taken[_NAMES.index(name)] -= 1
                 cnt = {_NAMES[c]: taken[c] for c in range(4) if taken[c]}
-                d = self.source.stats_at(k, cnt, k0)
+                d = self.source.stats_at(k, cnt, k0, rj)
                 d["time_us"] = t
                 d["system_id"] = int(self._import_sid)
                 lits.append(encode_json(d))
@@ -843,7 +919,7 @@ def warm_up_kernel() -> None:
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
                np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
                ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2, i2,
-               f2)
+               f2, i1)
 
 
 def warm_up_parts() -> None:

@@ -492,12 +492,17 @@ class Monitor:
         non-unit quaternion, negative variance): the onboard filter's output is unusable, which is a bad evaluation
         of ATTITUDE_DIVERGENCE (held for its persistence like any other), never a silent stop of the stream."""
         r = rules.invalid_estimate_rule(self.flag_state, self.constants, time_us, int(count))
-        if not r:
-            return []
-        return [self._step("ATTITUDE_DIVERGENCE", time_us, r,
-                           {"invalid_estimate": True, "reasons": dict(reasons or {}),
-                            "threshold": self.config.attitude_divergence.threshold},
-                           "onboard estimates rejected as invalid (non-finite or non-unit state)")]
+        return [self.invalid_event(time_us, r, reasons)] if r else []
+
+    def invalid_event(self, time_us: int, r: int, reasons: dict | None, held_us: int | None = None,
+                      run_start_us: int | None = None) -> Event:
+        """The event and record of ATTITUDE_DIVERGENCE's transition ``r`` at ``time_us`` made by rejected onboard
+        estimates (``reasons``: count per rejection reason); the flag's held time and run start (None: its state's
+        now)."""
+        return self._step("ATTITUDE_DIVERGENCE", time_us, r,
+                          {"invalid_estimate": True, "reasons": dict(reasons or {}),
+                           "threshold": self.config.attitude_divergence.threshold},
+                          "onboard estimates rejected as invalid (non-finite or non-unit state)", held_us, run_start_us)
 
     # ---------------------------------------------------------------------------------------------------- compare
     def on_compare(self, onb: OnboardEstimate, ref_q, ref_b, ref_P) -> tuple[dict, list[Event]]:

@@ -29,18 +29,7 @@ from gse.station import rules
 from gse.station.config import StationConfig
 from gse.station.monitor import Event, FlagRecord, Monitor
 from gse.station.reference import ReferenceFilter
-from gse.station.reorder import LinkSnapshot, ReorderBuffer
-
-@dataclass(frozen=True, slots=True)
-class InvalidEstimate:
-    """An onboard estimate the decoder rejected for its values (NaN/inf, non-unit quaternion, negative variance):
-    put in payload-time order with the samples, so the monitor sees the payload's unusable output exactly when the
-    payload produced it, however the link was read."""
-
-    system_id: int
-    time_us: int
-    reason: str
-
+from gse.station.reorder import InvalidEstimate, LinkSnapshot, ReorderBuffer
 
 #: Receive times (ns since the Unix epoch) from 2^63 on cannot be MCAP log times (u64, and int64 in numpy): a raw
 #: unit stamped outside [0, 2^63) — a corrupt file time stamp — is counted and recorded at the last good time.

@@ -15,14 +15,28 @@ Python sample and its tag when the per-item station did; each side builds the ot
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from decoders.samples import DOWNLINK_TYPES, KIND, AcsAttitude, GyroSample, OnboardEstimate, PayloadStatus
+from decoders.validate import VALUE_REASONS
 
 _i8 = np.int64
+
+
+@dataclass(frozen=True, slots=True)
+class InvalidEstimate:
+    """An onboard estimate the decoder rejected for its values (NaN/inf, non-unit quaternion, negative variance):
+    put in payload-time order with the samples, so the monitor sees the payload's unusable output exactly when the
+    payload produced it, however the link was read. Its rank is the estimate's; as a row it is an estimate's row
+    with ``ints[INVALID] = 1`` and the ``VALUE_REASONS`` code in ``ints[INVALID_REASON]``."""
+
+    system_id: int
+    time_us: int
+    reason: str
 
 
 class LinkSnapshot(NamedTuple):
@@ -46,6 +60,8 @@ REORDER_STATE = np.dtype([("newest", _i8), ("released_until", _i8), ("seq", _i8)
 
 #: Columns of a slot's row: ints, floats, link (frames in, lost, CRC failures, malformed, receive time ns).
 ROW_INTS, ROW_FLOATS, ROW_LINK = 6, 28, 5
+#: An estimate row's ints that mark an ``InvalidEstimate`` (1) and hold its reason code (a valid estimate's are 0)
+INVALID_REASON, INVALID = 4, 5
 
 #: Returned by ``push``: the sample is late (older than the last released), or no slot is free.
 LATE, FULL = -1, -2
@@ -126,15 +142,19 @@ def pop_ready(st, heap, keys, free, window_us, flush):
 
 def row_of_sample(s, tag):
     """A sample and its tag as a slot's row ``(ints, floats, link)`` (lists; the layout of
-    ``gse.station.block_station._rows_of_block``), or None for a sample no row models (``InvalidEstimate``)."""
-    c = KIND.get(type(s))
+    ``gse.station.block_station._rows_of_block``; an ``InvalidEstimate`` as an estimate's, marked), or None for a
+    sample no row models."""
+    invalid = type(s) is InvalidEstimate
+    c = KIND[OnboardEstimate] if invalid else KIND.get(type(s))
     if c is None:
         return None
     rx, snap = tag
     ints = [0] * ROW_INTS
     fl = [0.0] * ROW_FLOATS
     ints[0] = s.system_id
-    if c == 0:
+    if invalid:
+        ints[INVALID], ints[INVALID_REASON] = 1, VALUE_REASONS.index(s.reason)
+    elif c == 0:
         ints[1], ints[2] = s.counter, s.status
         fl[0:4] = s.rates
         fl[4] = s.temperature_c
@@ -158,6 +178,8 @@ def sample_of_row(c, t, ints, fl):
     sid = ints[0]
     if c == 0:
         return GyroSample(sid, t, ints[1], tuple(fl[0:4]), ints[2], fl[4])
+    if c == 2 and ints[INVALID]:
+        return InvalidEstimate(sid, t, VALUE_REASONS[ints[INVALID_REASON]])
     if c == 1:
         return AcsAttitude(sid, t, ints[1], tuple(fl[0:4]), tuple(fl[4:10]), ints[2])
     if c == 2:
@@ -283,6 +305,12 @@ class ReorderBuffer:
             if key[1] >= floor:
                 seen[key] = key[1]
         self._seen = seen
+
+    def newest_seen(self, cls) -> int | None:
+        """The newest time (µs) of the samples of type ``cls`` the window has seen and still tells duplicates
+        by (None: none)."""
+        times = [t for (c, t, _), _v in self._seen.items() if c is cls]
+        return max(times) if times else None
 
     def pending_slots(self) -> np.ndarray:
         """The slots in the window (heap order)."""
