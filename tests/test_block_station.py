@@ -155,6 +155,25 @@ def test_lost_packets_kernel_takes_short_gaps_and_suspensions(tmp_path, burst, m
         assert notes.count("suspended:") >= 2 and notes.count("resumed") >= 2, (notes, info)
 
 
+def test_reference_inconsistent_raises_and_clears_in_the_kernel(tmp_path):
+    """An ACS that reports a hundredth of its attitude variance for 40 s: the reference's NIS is far above χ²(3)'s,
+    REFERENCE_INCONSISTENT raises, and clears once the ACS is honest again. The kernel notes both transitions
+    (``Monitor.reference_event`` builds them from its numbers, the NIS window's values included): no stop, same
+    bytes and summary as the per-item station."""
+    samples = []
+    for s in simulate(dataclasses.replace(load_scenario("static"), duration_s=200.0), seed=2):
+        if type(s).__name__ == "AcsAttitude" and 60e6 <= s.time_us < 100e6:
+            s = dataclasses.replace(s, cov=tuple(c / 100.0 for c in s.cov))
+        samples.append(s)
+    path = tmp_path / "overconfident_acs.tlog"
+    write_tlog(path, samples)
+    ref, info = assert_same(tmp_path, path, None)
+    inc = [f for f in ref["flags"] if f["name"] == "REFERENCE_INCONSISTENT"]
+    assert inc and 60.0 < inc[0]["raised_s"] < 100.0 and inc[0]["cleared_s"] is not None, ref["flags"]
+    assert len(inc[0]["evidence"]["nis"]) == inc[0]["evidence"]["window"]
+    assert not info["stops"], info
+
+
 def test_rejected_values_are_taken_by_the_kernel(tmp_path):
     """Samples the value checks reject — NaN and non-unit onboard estimates (each an InvalidEstimate in the window: a
     bad ATTITUDE_DIVERGENCE evaluation, which raises and clears the flag), some sent twice; gyro rates beyond full

@@ -5,14 +5,15 @@
 items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
-Python: a gyro or reference flag raising or clearing (GYRO_FAULT, GYRO_SATURATED, REFERENCE_INCONSISTENT: their
-evidence, and GYRO_FAULT's reference rewind, are Python's), a rejected or late sample, a second payload,
+Python: a gyro flag raising or clearing (GYRO_FAULT, GYRO_SATURATED: their evidence, and GYRO_FAULT's reference
+rewind, are Python's), a late sample or a repeated invalid estimate, a second payload,
 signing, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
 metrics list the flags raised at each comparison), and so are input gaps, the comparison's suspension
-(``rules.input_gap_rule``, ``rules.settle_rule``), the comparison flags ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and
-COVARIANCE_MISMATCH and the link-health flags STALE_DATA and LINK_DEGRADED: the kernel notes each suspension,
-resume and flag transition with the numbers its event needs (``evr``/``evf``), ``Monitor.suspended_event`` /
-``resumed_event`` / ``compare_event`` / ``stale_event`` / ``link_event`` build the event from them (the
+(``rules.input_gap_rule``, ``rules.settle_rule``), samples the value checks reject, the comparison flags
+ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and COVARIANCE_MISMATCH, REFERENCE_INCONSISTENT and the link-health flags
+STALE_DATA and LINK_DEGRADED: the kernel notes each suspension, resume and flag transition with the numbers its
+event needs (``evr``/``evf``), ``Monitor.suspended_event`` / ``resumed_event`` / ``compare_event`` /
+``invalid_event`` / ``reference_event`` / ``stale_event`` / ``link_event`` build the event from them (the
 per-item station's builders), and its records go where ``Station._emit`` would write them. At the first other
 item the kernel stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
@@ -65,7 +66,9 @@ TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_atti
 # ``Monitor.link_event``), a comparison flag raised or cleared (the transition, held time, run start, the flag and
 # the payload's EST_DIVERGED bit; the comparison's numbers, the flag's peak and the worst σ factor in ``evf``;
 # ``Monitor.compare_event``), ATTITUDE_DIVERGENCE raised or cleared by a rejected estimate (the transition, held
-# time, run start, the rejection's ``VALUE_REASONS`` code; ``Monitor.invalid_event``).
+# time, run start, the rejection's ``VALUE_REASONS`` code; ``Monitor.invalid_event``), REFERENCE_INCONSISTENT
+# raised or cleared (the transition, held time, run start, the NIS window's size and rejections, its mean and
+# values in ``evf``; ``Monitor.reference_event``).
 EV_KIND, EV_TIME, EV_LOG = range(3)
 EV_STREAM, EV_COUNT = 3, 4
 EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(3, 10)
@@ -73,13 +76,17 @@ EV_TRANSITION, EV_HELD, EV_RUN_START, EV_T0, EV_SEEN = 3, 4, 5, 6, 7  # EV_SEEN.
 EV_WINDOW = 6  # EV_WINDOW..+6: the link window's first time, frames, lost, bad frames, and its last frames, lost, bad
 EV_FLAG, EV_DIVERGED = 6, 7
 EV_VALUE_REASON = 6
+EV_NIS_N, EV_REJECTIONS = 6, 7
 EV_COLUMNS = 13
-EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE, EV_INVALID = 0, 1, 2, 3, 4, 5
-# ``evf`` columns: the loss (LINK_DEGRADED); the comparison's 25 numbers, the flag's peak, the worst σ factor
+EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE, EV_INVALID, EV_REFERENCE = 0, 1, 2, 3, 4, 5, 6
+# ``evf`` columns: the loss (LINK_DEGRADED); the comparison's 25 numbers, the flag's peak, the worst σ factor; the
+# NIS window's mean and values (REFERENCE_INCONSISTENT: as many columns as the window has rows, at least)
 EVF_LOSS, EVF_CMP, EVF_PEAK, EVF_WORST = 0, 0, 25, 26
+EVF_MEAN, EVF_NIS = 0, 1
 EVF_COLUMNS = 27
 #: events per released sample at most: a gyro sample's suspension, STALE_DATA and LINK_DEGRADED; an ACS
-#: attitude's suspension, resume and those two; an estimate's three comparison flags and those two
+#: attitude's suspension, REFERENCE_INCONSISTENT, resume and those two; an estimate's three comparison flags and
+#: those two
 EVENTS_PER_SAMPLE = 5
 
 _i8, _f8 = np.int64, np.float64
@@ -258,8 +265,9 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 missing, _, nis, accepted = REF.on_acs(ref, rmd, q, b, P, cp, th, sl_i[h, 2], qm, R)
                 if missing > 0 and rules.input_gap_rule(ms, mc, th, rules.GAP_ACS, missing) != 0:
                     nev = _note_suspended(evr, nev, th, log_ns, rules.GAP_ACS, missing)  # (the filter has started: _import)
-                if rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted) != 0:
-                    return 10, k, m, ncmp, nlk, nev
+                r_ref = rules.reference_rule(ms, fl, mc, nisw, th, nis, accepted)
+                if r_ref != 0:  # REFERENCE_INCONSISTENT raised or cleared
+                    nev = _note_reference(evr, evf, nev, th, log_ns, ms, fl, nisw, r_ref)
                 if rules.settle_rule(ms, mc, th, accepted) != 0:  # the comparison resumes
                     nev = _note_resumed(evr, nev, th, log_ns, ms)
                 rules.acs_rule(ms, th)
@@ -399,6 +407,23 @@ def _note_link(evr, evf, nev, t_us, log_ns, ms, fl, linkq, r, loss):
     for j in range(3):
         ev_[EV_WINDOW + 4 + j] = linkq[last, 1 + j]
     evf[nev, EVF_LOSS] = loss
+    return nev + 1
+
+
+@njit(cache=True)
+def _note_reference(evr, evf, nev, t_us, log_ns, ms, fl, nisw, r):
+    """REFERENCE_INCONSISTENT's transition ``r``: the flag's held time and run start, the NIS window's size and
+    gate rejections, its mean and values (in ``evf``; ``Monitor.reference_event``)."""
+    f = fl[rules.F_REF]
+    n = ms[0].nis_n
+    mean, rej = rules.window_nis(nisw, n)
+    ev_ = evr[nev]
+    ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = EV_REFERENCE, t_us, log_ns
+    ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START] = r, f.held_us, f.run_start_us
+    ev_[EV_NIS_N], ev_[EV_REJECTIONS] = n, rej
+    evf[nev, EVF_MEAN] = mean
+    for j in range(n):
+        evf[nev, EVF_NIS + j] = nisw[j, 0]
     return nev + 1
 
 
@@ -602,7 +627,7 @@ class BlockRunner:
             cmp_f = np.empty((n + npend + 1, 45), np.float64)
             lk = np.empty((n + npend + 1, 2), np.int64)
             evr = np.zeros((per, EV_COLUMNS), np.int64)
-            evf = np.empty((per, EVF_COLUMNS), np.float64)
+            evf = np.empty((per, max(EVF_COLUMNS, EVF_NIS + len(s["nisw"]))), np.float64)
             rej = np.zeros(n, np.int64)
             code, k, m, ncmp, nlk, nev = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
@@ -759,7 +784,11 @@ class BlockRunner:
         out = []
         for r, f in zip(evr.tolist(), evf.tolist()):
             t = r[EV_TIME]
-            if r[EV_KIND] == EV_INVALID:
+            if r[EV_KIND] == EV_REFERENCE:
+                n = r[EV_NIS_N]
+                e = mon.reference_event(t, r[EV_TRANSITION], f[EVF_MEAN], r[EV_REJECTIONS], f[EVF_NIS:EVF_NIS + n],
+                                        r[EV_HELD], r[EV_RUN_START])
+            elif r[EV_KIND] == EV_INVALID:
                 e = mon.invalid_event(t, r[EV_TRANSITION], {VALUE_REASONS[r[EV_VALUE_REASON]]: 1}, r[EV_HELD],
                                       r[EV_RUN_START])
             elif r[EV_KIND] == EV_COMPARE:

@@ -426,18 +426,26 @@ class Monitor:
         r = rules.reference_rule(self.state, self.flag_state, self.constants, self.nis_window, time_us,
                                  math.nan if nis is None else float(nis), bool(accepted))
         if r:
-            rc = self.config.reference_inconsistent
             n = int(self.state[0]["nis_n"])
             mean, rej = rules.window_nis(self.nis_window, n)
-            events.append(self._step(
-                "REFERENCE_INCONSISTENT", time_us, r,
-                {"mean_nis": mean, "threshold": rc.threshold, "window": n, "rejections": rej,
-                 "max_rejections": rc.max_rejections, "nis": self.nis_window[:n, 0].tolist()},
-                f"mean NIS {mean:.2f} over {n} updates (threshold {rc.threshold:.3f}), "
-                f"{rej} gate rejections (max {rc.max_rejections})"))
+            events.append(self.reference_event(time_us, r, mean, rej, self.nis_window[:n, 0].tolist()))
         if rules.settle_rule(self.state, self.constants, time_us, bool(accepted)):
             events.append(self._resumed(time_us))
         return events
+
+    def reference_event(self, time_us: int, r: int, mean: float, rejections: int, nis: list,
+                        held_us: int | None = None, run_start_us: int | None = None) -> Event:
+        """The event and record of REFERENCE_INCONSISTENT's transition ``r`` at ``time_us``: the NIS window's values
+        ``nis`` (oldest first), their mean and gate rejections (``rules.window_nis``); the flag's held time and run
+        start (None: its state's now)."""
+        rc = self.config.reference_inconsistent
+        n = len(nis)
+        return self._step(
+            "REFERENCE_INCONSISTENT", time_us, r,
+            {"mean_nis": mean, "threshold": rc.threshold, "window": n, "rejections": rejections,
+             "max_rejections": rc.max_rejections, "nis": list(nis)},
+            f"mean NIS {mean:.2f} over {n} updates (threshold {rc.threshold:.3f}), "
+            f"{rejections} gate rejections (max {rc.max_rejections})", held_us, run_start_us)
 
     # ---------------------------------------------------------------------------------------------------- gaps
     def on_input_gap(self, time_us: int, what: str, count: int) -> list[Event]:
