@@ -155,6 +155,17 @@ def test_lost_packets_kernel_takes_short_gaps_and_suspensions(tmp_path, burst, m
         assert notes.count("suspended:") >= 2 and notes.count("resumed") >= 2, (notes, info)
 
 
+def test_gyro_saturation_in_the_kernel(tmp_path):
+    """A tumble past the gyros' full scale (``gyro_saturation_tumble``): GYRO_SATURATED raises in the kernel
+    (``Monitor.saturated_event`` from its numbers), the reference leaves the saturated gyros out sample by sample,
+    and the divergence flags that follow raise and clear there too: no stop, same bytes and summary."""
+    path = _tlog(tmp_path / "tumble.tlog", "gyro_saturation_tumble")
+    ref, info = assert_same(tmp_path, path, None)
+    names = [f["name"] for f in ref["flags"]]
+    assert "GYRO_SATURATED" in names and "ATTITUDE_DIVERGENCE" in names, names
+    assert not info["stops"], info
+
+
 def test_reference_inconsistent_raises_and_clears_in_the_kernel(tmp_path):
     """An ACS that reports a hundredth of its attitude variance for 40 s: the reference's NIS is far above χ²(3)'s,
     REFERENCE_INCONSISTENT raises, and clears once the ACS is honest again. The kernel notes both transitions

@@ -5,15 +5,16 @@
 items through one compiled kernel that does what ``Station.process`` does item by item — the decoder's value and
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
-Python: a gyro flag raising or clearing (GYRO_FAULT, GYRO_SATURATED: their evidence, and GYRO_FAULT's reference
-rewind, are Python's), a late sample or a repeated invalid estimate, a second payload,
+Python: GYRO_FAULT raising or clearing (its evidence, the faulty gyro's isolation, and the reference's rewind are
+Python's), a late sample or a repeated invalid estimate, a second payload,
 signing, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
 metrics list the flags raised at each comparison), and so are input gaps, the comparison's suspension
 (``rules.input_gap_rule``, ``rules.settle_rule``), samples the value checks reject, the comparison flags
-ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and COVARIANCE_MISMATCH, REFERENCE_INCONSISTENT and the link-health flags
+ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and COVARIANCE_MISMATCH, REFERENCE_INCONSISTENT, GYRO_SATURATED and the link-health flags
 STALE_DATA and LINK_DEGRADED: the kernel notes each suspension, resume and flag transition with the numbers its
 event needs (``evr``/``evf``), ``Monitor.suspended_event`` / ``resumed_event`` / ``compare_event`` /
-``invalid_event`` / ``reference_event`` / ``stale_event`` / ``link_event`` build the event from them (the
+``invalid_event`` / ``reference_event`` / ``saturated_event`` / ``stale_event`` / ``link_event`` build the event
+from them (the
 per-item station's builders), and its records go where ``Station._emit`` would write them. At the first other
 item the kernel stops; the items before it
 are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
@@ -68,7 +69,8 @@ TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_atti
 # ``Monitor.compare_event``), ATTITUDE_DIVERGENCE raised or cleared by a rejected estimate (the transition, held
 # time, run start, the rejection's ``VALUE_REASONS`` code; ``Monitor.invalid_event``), REFERENCE_INCONSISTENT
 # raised or cleared (the transition, held time, run start, the NIS window's size and rejections, its mean and
-# values in ``evf``; ``Monitor.reference_event``).
+# values in ``evf``; ``Monitor.reference_event``), GYRO_SATURATED raised or cleared (the transition, held time, run
+# start, the sample's status bits, the saturated samples per gyro; ``Monitor.saturated_event``).
 EV_KIND, EV_TIME, EV_LOG = range(3)
 EV_STREAM, EV_COUNT = 3, 4
 EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(3, 10)
@@ -77,14 +79,15 @@ EV_WINDOW = 6  # EV_WINDOW..+6: the link window's first time, frames, lost, bad 
 EV_FLAG, EV_DIVERGED = 6, 7
 EV_VALUE_REASON = 6
 EV_NIS_N, EV_REJECTIONS = 6, 7
+EV_STATUS, EV_SATURATED_N = 6, 7  # EV_SATURATED_N..+3: saturated samples per gyro
 EV_COLUMNS = 13
-EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE, EV_INVALID, EV_REFERENCE = 0, 1, 2, 3, 4, 5, 6
+EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE, EV_INVALID, EV_REFERENCE, EV_SATURATED = range(8)
 # ``evf`` columns: the loss (LINK_DEGRADED); the comparison's 25 numbers, the flag's peak, the worst σ factor; the
 # NIS window's mean and values (REFERENCE_INCONSISTENT: as many columns as the window has rows, at least)
 EVF_LOSS, EVF_CMP, EVF_PEAK, EVF_WORST = 0, 0, 25, 26
 EVF_MEAN, EVF_NIS = 0, 1
 EVF_COLUMNS = 27
-#: events per released sample at most: a gyro sample's suspension, STALE_DATA and LINK_DEGRADED; an ACS
+#: events per released sample at most: a gyro sample's suspension, GYRO_SATURATED, STALE_DATA and LINK_DEGRADED; an ACS
 #: attitude's suspension, REFERENCE_INCONSISTENT, resume and those two; an estimate's three comparison flags and
 #: those two
 EVENTS_PER_SAMPLE = 5
@@ -255,8 +258,10 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 if miss > 0 and rules.input_gap_rule(ms, mc, th, rules.GAP_GYRO, miss) != 0:
                     nev = _note_suspended(evr, nev, th, log_ns, rules.GAP_GYRO, miss)
                 rg, rsat = rules.gyro_rule(ms, fl, mc, gw, th, sl_f[h, 0], sl_f[h, 1], sl_f[h, 2], sl_f[h, 3], sl_i[h, 2])
-                if rg != 0 or rsat != 0:
+                if rg != 0:  # GYRO_FAULT: its isolation and the reference's rewind are Python's
                     return 10, k, m, ncmp, nlk, nev
+                if rsat != 0:  # GYRO_SATURATED raised or cleared
+                    nev = _note_saturated(evr, nev, th, log_ns, ms, fl, rsat, sl_i[h, 2])
             elif hk == 1:  # ACS attitude: ReferenceFilter.on_acs, Monitor.on_reference_update, on_acs
                 R[0, 0], R[0, 1], R[0, 2] = sl_f[h, 4], sl_f[h, 5], sl_f[h, 6]
                 R[1, 0], R[1, 1], R[1, 2] = sl_f[h, 5], sl_f[h, 7], sl_f[h, 8]
@@ -407,6 +412,19 @@ def _note_link(evr, evf, nev, t_us, log_ns, ms, fl, linkq, r, loss):
     for j in range(3):
         ev_[EV_WINDOW + 4 + j] = linkq[last, 1 + j]
     evf[nev, EVF_LOSS] = loss
+    return nev + 1
+
+
+@njit(cache=True)
+def _note_saturated(evr, nev, t_us, log_ns, ms, fl, r, status):
+    """GYRO_SATURATED's transition ``r``: the flag's held time and run start, the sample's status bits and the
+    saturated samples per gyro (``Monitor.saturated_event``)."""
+    f = fl[rules.F_SAT]
+    ev_ = evr[nev]
+    ev_[EV_KIND], ev_[EV_TIME], ev_[EV_LOG] = EV_SATURATED, t_us, log_ns
+    ev_[EV_TRANSITION], ev_[EV_HELD], ev_[EV_RUN_START], ev_[EV_STATUS] = r, f.held_us, f.run_start_us, status
+    for j in range(4):
+        ev_[EV_SATURATED_N + j] = ms[0].saturated[j]
     return nev + 1
 
 
@@ -784,7 +802,10 @@ class BlockRunner:
         out = []
         for r, f in zip(evr.tolist(), evf.tolist()):
             t = r[EV_TIME]
-            if r[EV_KIND] == EV_REFERENCE:
+            if r[EV_KIND] == EV_SATURATED:
+                e = mon.saturated_event(t, r[EV_TRANSITION], r[EV_STATUS], r[EV_SATURATED_N:EV_SATURATED_N + 4],
+                                        r[EV_HELD], r[EV_RUN_START])
+            elif r[EV_KIND] == EV_REFERENCE:
                 n = r[EV_NIS_N]
                 e = mon.reference_event(t, r[EV_TRANSITION], f[EVF_MEAN], r[EV_REJECTIONS], f[EVF_NIS:EVF_NIS + n],
                                         r[EV_HELD], r[EV_RUN_START])

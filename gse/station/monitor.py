@@ -237,14 +237,20 @@ class Monitor:
             events.append(self._step("GYRO_FAULT", s.time_us, rg, self._gyro_evidence(s, chi2, stuck, rg > 0),
                                      self._gyro_message(chi2, stuck)))
         if rs:
-            sat = [i for i in range(4) if s.status & (1 << i)]
-            counts = [int(x) for x in self.state[0]["saturated"]]
-            msg = (f"gyro {sat} at full scale: not measurements, left out by the reference" if rs > 0
-                   else "no gyro at full scale")
-            events.append(self._step("GYRO_SATURATED", s.time_us, rs,
-                                     {"gyros": sat, "gyro": sat[0] if len(sat) == 1 else None,
-                                      "saturated_samples": counts}, msg))
+            events.append(self.saturated_event(s.time_us, rs, s.status, self.state[0]["saturated"].tolist()))
         return events
+
+    def saturated_event(self, time_us: int, r: int, status: int, counts: list, held_us: int | None = None,
+                        run_start_us: int | None = None) -> Event:
+        """The event and record of GYRO_SATURATED's transition ``r`` at ``time_us``: the sample's ``status`` bits
+        (gyro i at full scale: bit i) and the saturated samples per gyro so far; the flag's held time and run start
+        (None: its state's now)."""
+        sat = [i for i in range(4) if status & (1 << i)]
+        msg = (f"gyro {sat} at full scale: not measurements, left out by the reference" if r > 0
+               else "no gyro at full scale")
+        return self._step("GYRO_SATURATED", time_us, r,
+                          {"gyros": sat, "gyro": sat[0] if len(sat) == 1 else None,
+                           "saturated_samples": [int(x) for x in counts]}, msg, held_us, run_start_us)
 
     def _gyro_message(self, chi2: float, stuck: bool) -> str:
         c, m = self.constants[0], self.state[0]
