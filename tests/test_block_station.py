@@ -38,8 +38,9 @@ def _tlog(path, name, duration_s=None, seed=7):
     return path
 
 
-def _run(path, out, block, block_size, config=None):
-    src = BulkTlogSource(path) if block_size is None else BulkTlogSource(path, block_size=block_size)
+def _run(path, out, block, block_size, config=None, limits=None):
+    kw = {} if block_size is None else {"block_size": block_size}
+    src = BulkTlogSource(path, limits=limits, **kw)
     res = run_station(src, out, config or StationConfig(), source_desc="test", write_report=False, block=block)
     s = dict(res.summary)
     info = s.pop("block_path", None)
@@ -48,9 +49,11 @@ def _run(path, out, block, block_size, config=None):
     return s, (out / "run.mcap").read_bytes(), info
 
 
-def assert_same(tmp_path, path, block_size, config=None):
-    ref, ref_mcap, none = _run(path, tmp_path / "item", False, block_size, config)
-    got, got_mcap, info = _run(path, tmp_path / "block", True, block_size, config)
+def assert_same(tmp_path, path, block_size, config=None, limits=None):
+    """Both paths on ``path`` (``limits``: the decoder's, as ``gse analyze`` passes the station's; None: a decoder's
+    own, no reorder window in its time check)."""
+    ref, ref_mcap, none = _run(path, tmp_path / "item", False, block_size, config, limits)
+    got, got_mcap, info = _run(path, tmp_path / "block", True, block_size, config, limits)
     assert none is None
     assert got == ref
     assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
@@ -217,8 +220,37 @@ def test_rejected_values_are_taken_by_the_kernel(tmp_path):
     assert ref["payloads"]["1"]["invalid_estimates"] > 100
     att = [f for f in ref["flags"] if f["name"] == "ATTITUDE_DIVERGENCE"]
     assert att and att[0]["evidence"].get("invalid_estimate") and att[0]["cleared_s"] is not None, att
-    assert set(info["stops"]) <= {"repeated invalid estimate"}, info  # (the second copies: Python counts them)
+    assert not info["stops"], info
+    assert ref["ordering"]["duplicate"] > 5  # the second copies of the invalid estimates
     assert info["python_items"] < 0.1 * ref["raw_units"], info
+
+
+def test_reordered_repeated_and_late_samples_are_taken_by_the_kernel(tmp_path):
+    """A link that reorders packets within the reorder window, delivers some twice and a few far too late: the
+    kernel orders the reordered ones in the window, counts the repeats as duplicates and the late ones as late
+    (``reorder.seen``, the one duplicate rule, on the same arrays as ``ReorderBuffer``), without a stop; a sample
+    behind its stream's newest by more than the window is rejected as ``time_backwards``, which is Python's. Same
+    bytes and summary as the per-item station."""
+    rng = random.Random(4)
+    samples = list(simulate(dataclasses.replace(load_scenario("static"), duration_s=200.0), seed=6))
+    for i in range(len(samples) - 8):
+        if samples[i].time_us > 20_000_000 and rng.random() < 0.05:  # a swap with a neighbour up to 5 packets on
+            j = i + rng.randint(1, 5)
+            samples[i], samples[j] = samples[j], samples[i]
+    out = []
+    for s in samples:
+        out.append(s)
+        if s.time_us > 20_000_000 and rng.random() < 0.02:
+            out.append(s)  # delivered twice
+    for i in rng.sample(range(len(out) // 3, len(out) - 40), 4):  # a packet held back past the window
+        out.insert(i + 30, out.pop(i))
+    path = tmp_path / "reordered.tlog"
+    write_tlog(path, out)
+    ref, info = assert_same(tmp_path, path, None, limits=StationConfig().limits())  # as gse analyze reads it
+    assert ref["ordering"]["duplicate"] > 20 and ref["ordering"]["late"] + ref["link"]["rejected"].get(
+        "time_backwards", 0) > 0, (ref["ordering"], ref["link"]["rejected"])
+    assert set(info["stops"]) <= {"time check"} and info["stops"].get("time check", 0) <= 4, info
+    assert info["python_items"] < 0.02 * ref["raw_units"], info
 
 
 def test_corrupted_file_same_bytes(tmp_path):

@@ -6,9 +6,9 @@ items through one compiled kernel that does what ``Station.process`` does item b
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
 Python: GYRO_FAULT raising or clearing (its evidence, the faulty gyro's isolation, and the reference's rewind are
-Python's), a late sample or a repeated invalid estimate, a second payload,
-signing, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the
-metrics list the flags raised at each comparison), and so are input gaps, the comparison's suspension
+Python's), a sample the time check refuses, a second payload, signing, a silence of the link, a stream the kernel
+does not model. Flags that stay raised are modelled (the metrics list the flags raised at each comparison), and
+so are samples reordered, repeated or late within the reorder window, input gaps, the comparison's suspension
 (``rules.input_gap_rule``, ``rules.settle_rule``), samples the value checks reject, the comparison flags
 ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and COVARIANCE_MISMATCH, REFERENCE_INCONSISTENT, GYRO_SATURATED and the link-health flags
 STALE_DATA and LINK_DEGRADED: the kernel notes each suspension, resume and flag transition with the numbers its
@@ -39,7 +39,7 @@ from numba import njit
 
 from decoders.bulk_sources import NO_SAMPLE
 from decoders.samples import EST_DIVERGED
-from decoders.validate import VALUE_REASONS, jump_us, time_step, value_reason
+from decoders.validate import VALUE_REASONS, jump_us, time_step, value_reason, window_us
 
 from gse.recording import block_record as BR
 from gse.station import reference as REF
@@ -102,7 +102,7 @@ KERNEL_STATE = np.dtype([
     ("counts", _i8, 4),  # samples taken (Station.counts)
     ("has_newest", _i8, 4), ("newest_us", _i8, 4),  # the validator's newest accepted time of each stream
     ("invalid_estimates", _i8),  # InvalidEstimates released (PayloadChannel.invalid_estimates)
-    ("has_invalid", _i8), ("invalid_us", _i8),  # the newest InvalidEstimate the window has seen (its duplicates)
+    ("late", _i8), ("duplicate", _i8),  # samples the reorder window refused (ReorderBuffer.late, .duplicate)
 ])
 #: The kernel's constants, from the station, the validator's limits and the histograms (``_import``, set by name).
 KERNEL_CONSTANTS = np.dtype([
@@ -110,6 +110,7 @@ KERNEL_CONSTANTS = np.dtype([
     ("recorded", _i8), ("silence_ns", _i8),  # LINK_SILENT on a recording's receive times (ns)
     ("validated", _i8),  # the block's samples were validated when it was decoded (a CAN block)
     ("full_scale_rad_s", _f8), ("quaternion_norm_tol", _f8), ("jump_us", _f8),  # the validator's limits
+    ("has_val_window", _i8), ("val_window_us", _i8),  # how far behind its stream's newest a sample passes
     ("hist_lo", _f8), ("hist_per_decade", _f8), ("r2d", _f8),
 ])
 
@@ -119,18 +120,17 @@ KERNEL_CONSTANTS = np.dtype([
 RETRY = 2
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
-BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 5: "time check", 6: "late",
-        7: "repeated invalid estimate", 10: "flag transition", 11: "link window", 12: "reorder heap full",
-        14: "silence"}
+BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 5: "time check", 10: "flag transition",
+        11: "link window", 12: "reorder heap full", 14: "silence"}
 
 
 @njit(cache=True)
 def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                ks, kc, chs, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
-               ro, heap, keys, free, sl_i, sl_f, sl_l, has_row, has_item,
+               ro, heap, keys, free, edge, sl_i, sl_f, sl_l, has_row, has_item,
                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf, rej):
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
-    state, then its heap, keys, free slots, the slots' rows and their flags: ``gse.station.reorder``). Returns
+    state, then its heap, keys, free slots, edge, the slots' rows and their flags: ``gse.station.reorder``). Returns
     ``(code, k, n_out, n_cmp, n_link, n_events)``: code 0 when every item was taken, else the bail-out code and the
     item it stopped before (state then unusable). The events it does not stop at (suspensions, resumes, the
     comparison and link-health flags' transitions) are rows of ``evr`` and ``evf`` (``EV_*``, ``EVF_*`` columns),
@@ -172,12 +172,11 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
         # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check (a block
         # validated when decoded has only samples accepted as the newest of their stream)
         vr = value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) if c.validated == 0 else 0
+        behind = False  # at or behind the newest of its stream, within the window: maybe a duplicate
         if vr != 0:
             # Station.process of a sample the validator rejects for its values: the raw unit recorded and counted,
             # not the sample (``rej``: the source counts the rejection); an onboard estimate's goes in the window
             # as an InvalidEstimate, any other is not released before the next sample (nothing new in the window)
-            if kd == 2 and st.has_invalid != 0 and t <= st.invalid_us:
-                return 7, k, m, ncmp, nlk, nev  # a repeat, or behind one: the duplicate count is Python's
             st.raw_units += 1
             st.last_rx_ns = t_rx
             out_tpl[m] = T_RAW
@@ -188,29 +187,21 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             rej[k] = vr
             if kd != 2:
                 continue
-            slot = RO.push(ro, heap, keys, free, t, kd)
-            if slot == RO.LATE:
-                return 6, k, m, ncmp, nlk, nev
-            if slot == RO.FULL:
-                return 12, k, m, ncmp, nlk, nev
-            st.has_invalid = 1
-            st.invalid_us = t
-            sl_i[slot, :] = 0
-            sl_i[slot, 0] = sid
-            sl_i[slot, RO.INVALID] = 1
-            sl_i[slot, RO.INVALID_REASON] = vr
-            sl_f[slot, :] = 0.0
+            ident = RO.INVALID_IDENT
+            behind = True  # (its time was not checked)
         else:
-            # (decoders.validate.time_step, the one time rule; the kernel takes only "accepted as the newest": a
-            # time refused, or at or behind the newest (the reorder window's case), is Station.process's with the
+            # (decoders.validate.time_step, the one time rule: a time refused is Station.process's, with the
             # validator's whole state, clock-reset count included)
             if c.validated == 0:
                 tr, newest, _, _, _, _ = time_step(t, st.has_newest[kd] != 0, st.newest_us[kd], 0, 0, c.jump_us,
-                                                   False, 0, 1)
-                if tr != 0 or not newest:
+                                                   c.has_val_window != 0, c.val_window_us, 1)
+                if tr != 0:
                     return 5, k, m, ncmp, nlk, nev
-                st.has_newest[kd] = 1
-                st.newest_us[kd] = t
+                if newest:
+                    st.has_newest[kd] = 1
+                    st.newest_us[kd] = t
+                else:
+                    behind = True
             # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
             st.raw_units += 1
             st.last_rx_ns = t_rx
@@ -233,19 +224,31 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 out_pub[m] = pub
                 m += 1
             st.counts[kd] += 1
-            slot = RO.push(ro, heap, keys, free, t, kd)
-            if slot == RO.LATE:
-                return 6, k, m, ncmp, nlk, nev
+            ident = ri[k, 1] if kd == 0 else ri[k, 2] if kd == 1 else RO.NO_COUNTER
+        # ReorderBuffer.add: late, a duplicate (only a sample behind its stream's newest can be one), or pushed
+        if t < ro[0].released_until:
+            st.late += 1
+        elif behind and RO.seen(ro, heap, keys, edge, t, kd, ident):
+            st.duplicate += 1
+        else:
+            slot = RO.push(ro, heap, keys, free, t, kd, ident)
             if slot == RO.FULL:
                 return 12, k, m, ncmp, nlk, nev
-            sl_i[slot, :] = ri[k, :]
-            sl_f[slot, :] = rf[k, :]
-        sl_l[slot, :] = rlink[k, :]
-        has_row[slot] = 1
-        has_item[slot] = 0
+            if vr != 0:
+                sl_i[slot, :] = 0
+                sl_i[slot, 0] = sid
+                sl_i[slot, RO.INVALID] = 1
+                sl_i[slot, RO.INVALID_REASON] = vr
+                sl_f[slot, :] = 0.0
+            else:
+                sl_i[slot, :] = ri[k, :]
+                sl_f[slot, :] = rf[k, :]
+            sl_l[slot, :] = rlink[k, :]
+            has_row[slot] = 1
+            has_item[slot] = 0
         # -- release, and Station._handle of each released sample (row h of the slot table)
         while True:
-            h = RO.pop_ready(ro, heap, keys, free, window, False)
+            h = RO.pop_ready(ro, heap, keys, free, edge, window, False)
             if h < 0:
                 break
             th = keys[h, 0]
@@ -566,10 +569,6 @@ def block_samples(blk) -> list:
     return out
 
 
-def _key(s):
-    return (type(s), s.time_us, getattr(s, "counter", None))
-
-
 class BlockRunner:
     """Runs ``SampleBlock`` batches through a ``Station``: the compiled kernel where it can, ``Station.process``
     item by item where it cannot (see the module docstring). ``stats``: items taken by the kernel and by Python,
@@ -651,7 +650,8 @@ class BlockRunner:
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
                 s["ks"], s["kc"], s["chs"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
                 s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"],
-                s["ro"], s["heap"], s["keys"], s["free"], s["ints"], s["floats"], s["link"], s["has_row"], s["has_item"],
+                s["ro"], s["heap"], s["keys"], s["free"], s["edge"], s["ints"], s["floats"], s["link"], s["has_row"],
+                s["has_item"],
                 out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf, rej)
             if code == 0:
                 break
@@ -706,20 +706,18 @@ class BlockRunner:
             last = self._validator.newest(sid, name)
             if last is not None:
                 st["has_newest"][c], st["newest_us"][c] = 1, last
-        last = ro.newest_seen(RO.InvalidEstimate)
-        if last is not None:
-            st["has_invalid"], st["invalid_us"] = 1, last
         kc = rules.named_record(
             KERNEL_CONSTANTS, "kernel constants", system_id=sid, link_period_us=station.link_period_us,
             window_us=station.window_us, recorded=station.recorded, silence_ns=station.silence_ns,
             validated=blk.validated, full_scale_rad_s=lim.gyro_full_scale_rad_s,
-            quaternion_norm_tol=lim.quaternion_norm_tol, jump_us=float(jump_us(lim)), hist_lo=h0.lo,
+            quaternion_norm_tol=lim.quaternion_norm_tol, jump_us=float(jump_us(lim)),
+            has_val_window=window_us(lim) >= 0, val_window_us=window_us(lim), hist_lo=h0.lo,
             hist_per_decade=h0.per_decade, r2d=_R2D)
         return {"ks": ks, "kc": kc, "chs": ch.times, "ms": mon.state, "fl": mon.flag_state,
                 "mc": mon.constants, "gw": mon.gyro_window, "ref": ref.state, "rmd": ref.model,
                 "q": ref.q, "b": ref.b, "P": ref.P, "cp": ref.checkpoints, "recent": ref.recent, "hc": hc,
                 "hs": np.concatenate((h0.totals, h1.totals)), "nisw": mon.nis_window, "linkq": mon.link_window,
-                "ro": ro.state, "heap": ro.heap, "keys": ro.keys, "free": ro.free, "ints": ro.ints,
+                "ro": ro.state, "heap": ro.heap, "keys": ro.keys, "free": ro.free, "edge": ro.edge, "ints": ro.ints,
                 "floats": ro.floats, "link": ro.link, "has_row": ro.has_row, "has_item": ro.has_item, "sid": sid}
 
     # ---------------------------------------------------------------------------------------------- state out
@@ -747,19 +745,12 @@ class BlockRunner:
             ch.last_metrics = rules.metrics_dict(last_i[6], last_i[0], cmp_f[-1, 29:45].tolist(), bool(last_i[7]),
                                                  list(_flag_names(last_i[8])))
 
-        # the reorder window's arrays, and the keys a duplicate could match
-        for name in ("heap", "keys", "free", "ints", "floats", "link", "has_row", "has_item"):
+        # the reorder window's arrays and its counts
+        for name in ("heap", "keys", "free", "edge", "ints", "floats", "link", "has_row", "has_item"):
             getattr(ro, name)[:] = s[name]
         ro.state[:] = s["ro"]
-        # (only the taken samples not behind the window: a duplicate of an older one is late anyway; a sample the
-        # value checks rejected is none, an estimate's InvalidEstimate is)
-        kd = blk.kind[k0:end]
-        rej = blk.rejected[k0:end]
-        live = (k0 + np.flatnonzero((rt[k0:end] >= ro.released_until) & (kd >= 0) & (kd < len(RO.CLASSES))
-                                    & ((rej == 0) | (kd == 2)))).tolist()
-        ro.note_seen([(RO.CLASSES[c], int(rt[k]), int(ri[k, 2]) if c == 1 else int(ri[k, 1]) if c == 0 else None)
-                      if not blk.rejected[k] else (RO.InvalidEstimate, int(rt[k]), None)
-                      for k, c in zip(live, blk.kind[live].tolist())])
+        ro.late += int(st["late"])
+        ro.duplicate += int(st["duplicate"])
         ch.invalid_estimates += int(st["invalid_estimates"])
 
         counts = {}
@@ -968,8 +959,8 @@ def warm_up_kernel() -> None:
                mon.state, mon.flag_state, mon.constants,
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
                np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
-               ro.free, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2, i2,
-               f2, i1)
+               ro.free, ro.edge, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2,
+               i2, f2, i1)
 
 
 def warm_up_parts() -> None:

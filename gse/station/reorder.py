@@ -3,14 +3,16 @@
 A sample is pushed into a slot of a fixed table and its slot onto a binary heap ordered by (payload time, rank,
 arrival sequence); the rank orders samples of one time (gyro, ACS attitude, estimate, status: the kind codes of
 ``decoders.bulk_sources``). A slot is released when it is older than the newest sample by more than the window, or
-at the end (``flush``). A sample older than the last one released is *late*: refused, not pushed.
+at the end (``flush``). A sample older than the last one released is *late*: refused, not pushed. A sample whose
+kind, time and identity (its counter; an estimate or status has none) are those of a sample pushed before and not
+yet behind the window — pending, or released at the window's edge time — is a *duplicate* (a packet received
+twice): refused too (``seen``; the window remembers the last ``EDGE_MAX`` samples released at its edge time).
 
-``push`` and ``pop_ready`` are compiled and are the rule: :class:`ReorderBuffer` (the per-item station) and the
-block kernel (``gse.station.block_station.run_kernel``) call them on the same arrays. A slot carries its sample
+``push``, ``seen`` and ``pop_ready`` are compiled and are the rule: :class:`ReorderBuffer` (the per-item station)
+and the block kernel (``gse.station.block_station.run_kernel``) call them on the same arrays. A slot carries its sample
 as the row the kernel reads (``ints``, ``floats``, ``link``: ``row_of_sample``) when the kernel pushed it, or as the
 Python sample and its tag when the per-item station did; each side builds the other form only when it needs it
-(``ReorderBuffer.release`` a sample from a row, ``sample_of_row``; the kernel's import a row from a sample). Exact duplicates (same kind, time and counter) are counted by
-``ReorderBuffer`` (the kernel never sees one: it stops at any sample not the newest of its stream).
+(``ReorderBuffer.release`` a sample from a row, ``sample_of_row``; the kernel's import a row from a sample).
 """
 
 from __future__ import annotations
@@ -55,8 +57,15 @@ class LinkSnapshot(NamedTuple):
 CLASSES = DOWNLINK_TYPES
 
 #: The window's scalars: the newest time pushed, the time of the last slot released, the arrival sequence, the
-#: heap's fill and the free slots' count (µs of payload time).
-REORDER_STATE = np.dtype([("newest", _i8), ("released_until", _i8), ("seq", _i8), ("n", _i8), ("free_n", _i8)])
+#: heap's fill, the free slots' count and the samples released at the edge time ``released_until`` (µs of payload
+#: time).
+REORDER_STATE = np.dtype([("newest", _i8), ("released_until", _i8), ("seq", _i8), ("n", _i8), ("free_n", _i8),
+                          ("edge_n", _i8)])
+#: Samples released at the window's edge time whose (rank, identity) are kept for ``seen`` (rows of ``edge``)
+EDGE_MAX = 16
+#: A slot's identity (``keys`` column 3) beside its time and rank: the counter of a gyro sample or ACS attitude,
+#: else ``NO_COUNTER``; an ``InvalidEstimate`` (an estimate's rank) ``INVALID_IDENT``
+NO_COUNTER, INVALID_IDENT = -1, -2
 
 #: Columns of a slot's row: ints, floats, link (frames in, lost, CRC failures, malformed, receive time ns).
 ROW_INTS, ROW_FLOATS, ROW_LINK = 6, 28, 5
@@ -80,9 +89,26 @@ def _less(a, b, keys):
 
 
 @njit(cache=True)
-def push(st, heap, keys, free, t_us, rank):
-    """Take a sample of payload time ``t_us`` and ``rank``: its slot (the caller fills the slot's row), or ``LATE``
-    (older than the last sample released: not taken) or ``FULL`` (no free slot)."""
+def seen(st, heap, keys, edge, t_us, rank, ident):
+    """Whether a sample of payload time ``t_us``, ``rank`` and identity ``ident`` was pushed before and is not behind
+    the window: pending, or one of the last ``EDGE_MAX`` released at the edge time (a duplicate)."""
+    s = st[0]
+    for i in range(s.n):
+        slot = heap[i]
+        if keys[slot, 0] == t_us and keys[slot, 1] == rank and keys[slot, 3] == ident:
+            return True
+    if t_us == s.released_until:
+        for j in range(min(s.edge_n, EDGE_MAX)):
+            if edge[j, 0] == rank and edge[j, 1] == ident:
+                return True
+    return False
+
+
+@njit(cache=True)
+def push(st, heap, keys, free, t_us, rank, ident):
+    """Take a sample of payload time ``t_us``, ``rank`` and identity ``ident``: its slot (the caller fills the slot's
+    row), or ``LATE`` (older than the last sample released: not taken) or ``FULL`` (no free slot). (The caller
+    asks ``seen`` first where a duplicate is possible.)"""
     s = st[0]
     if t_us < s.released_until:
         return LATE
@@ -93,6 +119,7 @@ def push(st, heap, keys, free, t_us, rank):
     keys[slot, 0] = t_us
     keys[slot, 1] = rank
     keys[slot, 2] = s.seq
+    keys[slot, 3] = ident
     s.seq += 1
     i = s.n
     heap[i] = slot
@@ -110,7 +137,7 @@ def push(st, heap, keys, free, t_us, rank):
 
 
 @njit(cache=True)
-def pop_ready(st, heap, keys, free, window_us, flush):
+def pop_ready(st, heap, keys, free, edge, window_us, flush):
     """The next slot to release, or -1: the earliest sample, when it is older than the newest by more than
     ``window_us`` (any with ``flush``). The slot is free again after the call: read its row before the next push."""
     s = st[0]
@@ -134,10 +161,24 @@ def pop_ready(st, heap, keys, free, window_us, flush):
             i = c
         else:
             break
+    if keys[top, 0] != s.released_until:  # a new edge time
+        s.edge_n = 0
     s.released_until = keys[top, 0]
+    if s.edge_n < EDGE_MAX:
+        edge[s.edge_n, 0] = keys[top, 1]
+        edge[s.edge_n, 1] = keys[top, 3]
+        s.edge_n += 1
     free[s.free_n] = top
     s.free_n += 1
     return top
+
+
+def ident_of(s) -> int:
+    """A sample's identity for ``seen`` (``keys`` column 3)."""
+    if type(s) is InvalidEstimate:
+        return INVALID_IDENT
+    c = getattr(s, "counter", None)
+    return NO_COUNTER if c is None else int(c)
 
 
 def row_of_sample(s, tag):
@@ -206,7 +247,8 @@ class ReorderBuffer:
         s["newest"] = s["released_until"] = _NEVER
         s["free_n"] = capacity
         self.heap = np.zeros(capacity, _i8)  # slots, a binary heap of the first ``n``
-        self.keys = np.zeros((capacity, 3), _i8)  # per slot: time (µs), rank, arrival sequence
+        self.keys = np.zeros((capacity, 4), _i8)  # per slot: time (µs), rank, arrival sequence, identity
+        self.edge = np.zeros((EDGE_MAX, 2), _i8)  # rank and identity of the samples released at the edge time
         self.ints = np.zeros((capacity, ROW_INTS), _i8)
         self.floats = np.zeros((capacity, ROW_FLOATS), np.float64)
         self.link = np.zeros((capacity, ROW_LINK), _i8)
@@ -214,7 +256,6 @@ class ReorderBuffer:
         self.has_item = np.zeros(capacity, _i8)  # the slot holds a Python sample and tag (``items``)
         self.free = np.arange(capacity - 1, -1, -1, dtype=_i8)  # free slots, the first ``free_n``
         self.items: list = [None] * capacity
-        self._seen: dict = {}  # key -> time_us, for duplicates, pruned behind the window
         self.late = 0
         self.duplicate = 0
 
@@ -250,15 +291,14 @@ class ReorderBuffer:
         if t < self.state[0]["released_until"]:
             self.late += 1
             return
-        key = (type(s), t, getattr(s, "counter", None))
-        if key in self._seen:
+        rank, ident = self._rank_of[type(s)], ident_of(s)
+        if seen(self.state, self.heap, self.keys, self.edge, t, rank, ident):
             self.duplicate += 1
             return
-        slot = push(self.state, self.heap, self.keys, self.free, t, self._rank_of[type(s)])
+        slot = push(self.state, self.heap, self.keys, self.free, t, rank, ident)
         if slot == FULL:
             self._grow()
-            slot = push(self.state, self.heap, self.keys, self.free, t, self._rank_of[type(s)])
-        self._seen[key] = t
+            slot = push(self.state, self.heap, self.keys, self.free, t, rank, ident)
         self.items[slot] = (s, tag)
         self.has_item[slot] = 1
         self.has_row[slot] = 0
@@ -276,9 +316,9 @@ class ReorderBuffer:
 
     def _release(self, flush: bool) -> list:
         out = []
-        st, heap, keys, free, w = self.state, self.heap, self.keys, self.free, self.window_us
+        st, heap, keys, free, edge, w = self.state, self.heap, self.keys, self.free, self.edge, self.window_us
         while True:
-            slot = pop_ready(st, heap, keys, free, w, flush)
+            slot = pop_ready(st, heap, keys, free, edge, w, flush)
             if slot < 0:
                 break
             if self.has_item[slot]:
@@ -286,31 +326,11 @@ class ReorderBuffer:
                 self.items[slot] = None
                 self.has_item[slot] = 0
             else:  # pushed by the kernel: its sample from its row
-                t, kind, _ = keys[slot].tolist()
+                t, kind, _, _ = keys[slot].tolist()
                 ln = self.link[slot].tolist()
                 out.append((sample_of_row(kind, t, self.ints[slot].tolist(), self.floats[slot].tolist()),
                             (ln[4], LinkSnapshot(ln[0], ln[1], ln[2], ln[3]))))
-        n = int(st[0]["n"])
-        if len(self._seen) > 4 * n + 64:
-            floor = int(st[0]["released_until"])
-            self._seen = {k: v for k, v in self._seen.items() if v >= floor}
         return out
-
-    def note_seen(self, keys) -> None:
-        """Samples taken elsewhere (the kernel): their ``(type, time_us, counter)`` keys, for the duplicate count;
-        keys behind the window are dropped."""
-        floor = self.released_until
-        seen = {k: v for k, v in self._seen.items() if v >= floor}
-        for key in keys:
-            if key[1] >= floor:
-                seen[key] = key[1]
-        self._seen = seen
-
-    def newest_seen(self, cls) -> int | None:
-        """The newest time (µs) of the samples of type ``cls`` the window has seen and still tells duplicates
-        by (None: none)."""
-        times = [t for (c, t, _), _v in self._seen.items() if c is cls]
-        return max(times) if times else None
 
     def pending_slots(self) -> np.ndarray:
         """The slots in the window (heap order)."""
@@ -318,7 +338,7 @@ class ReorderBuffer:
 
 
 def warm_up() -> None:
-    """Load (or compile) ``push`` and ``pop_ready`` now, as the per-item station calls them."""
+    """Load (or compile) ``seen``, ``push`` and ``pop_ready`` now, as the per-item station calls them."""
     ro = ReorderBuffer(0, {GyroSample: 0})
     ro.add(GyroSample(1, 1, 1, (0.0, 0.0, 0.0, 0.0), 0, 20.0), (0, LinkSnapshot(0, 0, 0, 0)))
     ro.release()
