@@ -185,8 +185,7 @@ class Batched:
     def stats_at(self, k: int, counts: dict, start: int = 0, rejected=()) -> dict:
         """``stats.as_dict()`` as it will be after item ``k`` of the current batch, the source being at item
         ``start`` now (``block_pos``), given the samples accepted per type name in items ``start..k``
-        (``counts``) and those the value checks rejected (``rejected``: ``(type name, system id, reason)``).
-        Without signing only."""
+        (``counts``) and those the value checks rejected (``rejected``: ``(type name, system id, reason)``)."""
         st = self.stats
         d = st.as_dict()
         b_in, b_dec = self._bin[k], self._bdec[k]
@@ -200,6 +199,10 @@ class Batched:
             c = st.counts.copy()
             c.update(counts)
             d["counts"] = dict(sorted(c.items()))
+        if self._sig is not None:  # the signing outcomes of the frames of items start..k
+            sg = st.signing.copy()
+            sg.update(self._sig[self._f0[start]:self._f1[k]])
+            d["signing"] = dict(sorted(sg.items()))
         if rejected:
             rj, by = st.rejected.copy(), st.rejected_by_source.copy()
             for name, sysid, reason in rejected:
@@ -222,6 +225,8 @@ class Batched:
         counted as ``count_rejected`` counts them, without the log entry the station would take at once);
         ``read()`` goes on from item ``end``."""
         st = self.stats
+        if self._sig is not None:
+            st.signing.update(self._sig[self._f0[start]:self._f1[end - 1]])
         for name, sysid, reason in rejected:
             st.rejected[reason] += 1
             st.rejected_by_source["%s/%d" % (name, sysid)] += 1

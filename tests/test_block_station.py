@@ -38,9 +38,9 @@ def _tlog(path, name, duration_s=None, seed=7):
     return path
 
 
-def _run(path, out, block, block_size, config=None, limits=None):
+def _run(path, out, block, block_size, config=None, limits=None, signing_key=None):
     kw = {} if block_size is None else {"block_size": block_size}
-    src = BulkTlogSource(path, limits=limits, **kw)
+    src = BulkTlogSource(path, limits=limits, signing_key=signing_key, **kw)
     res = run_station(src, out, config or StationConfig(), source_desc="test", write_report=False, block=block)
     s = dict(res.summary)
     info = s.pop("block_path", None)
@@ -49,11 +49,11 @@ def _run(path, out, block, block_size, config=None, limits=None):
     return s, (out / "run.mcap").read_bytes(), info
 
 
-def assert_same(tmp_path, path, block_size, config=None, limits=None):
+def assert_same(tmp_path, path, block_size, config=None, limits=None, signing_key=None):
     """Both paths on ``path`` (``limits``: the decoder's, as ``gse analyze`` passes the station's; None: a decoder's
-    own, no reorder window in its time check)."""
-    ref, ref_mcap, none = _run(path, tmp_path / "item", False, block_size, config, limits)
-    got, got_mcap, info = _run(path, tmp_path / "block", True, block_size, config, limits)
+    own, no reorder window in its time check; ``signing_key``: the link's)."""
+    ref, ref_mcap, none = _run(path, tmp_path / "item", False, block_size, config, limits, signing_key)
+    got, got_mcap, info = _run(path, tmp_path / "block", True, block_size, config, limits, signing_key)
     assert none is None
     assert got == ref
     assert got_mcap == ref_mcap, "block path MCAP differs from the per-item one"
@@ -251,6 +251,28 @@ def test_reordered_repeated_and_late_samples_are_taken_by_the_kernel(tmp_path):
         "time_backwards", 0) > 0, (ref["ordering"], ref["link"]["rejected"])
     assert set(info["stops"]) <= {"time check"} and info["stops"].get("time check", 0) <= 4, info
     assert info["python_items"] < 0.02 * ref["raw_units"], info
+
+
+def test_signed_link_is_the_kernels(tmp_path):
+    """A signed link (MAVLink 2 signing, the station holding the key) with a few packets signed with a wrong key and
+    a few unsigned: the kernel takes it (the signing outcomes counted per frame as the items are committed, and in
+    the link records), the refused frames' units recorded as raw bytes only. Same bytes and summary."""
+    from decoders.mavlink import MavlinkEncoder
+    from decoders.mavlink_sources import TlogWriter
+    from replay.recordings import EPOCH_US, PAYLOAD_COMPONENT
+
+    key, wrong = bytes(range(32)), bytes(32)
+    good, forged, plain = (MavlinkEncoder(1, PAYLOAD_COMPONENT, signing_key=k) for k in (key, wrong, None))
+    rng = random.Random(8)
+    path = tmp_path / "signed.tlog"
+    with TlogWriter(path) as w:
+        for s in simulate(dataclasses.replace(load_scenario("static"), duration_s=120.0), seed=4):
+            r = rng.random()
+            w.write((forged if r < 0.01 else plain if r < 0.02 else good).encode(s), EPOCH_US + s.time_us)
+    ref, info = assert_same(tmp_path, path, None, signing_key=key)
+    sig = ref["link"]["signing"]
+    assert sig.get("accepted", 0) > 2000 and sig.get("bad_signature") and sig.get("unsigned"), sig
+    assert not info["stops"] and info["python_items"] < 0.02 * ref["raw_units"], info
 
 
 def test_corrupted_file_same_bytes(tmp_path):

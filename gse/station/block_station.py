@@ -6,7 +6,7 @@ items through one compiled kernel that does what ``Station.process`` does item b
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
 Python: GYRO_FAULT raising or clearing (its evidence, the faulty gyro's isolation, and the reference's rewind are
-Python's), a sample the time check refuses, a second payload, signing, a silence of the link, a stream the kernel
+Python's), a sample the time check refuses, a second payload, a silence of the link, a stream the kernel
 does not model. Flags that stay raised are modelled (the metrics list the flags raised at each comparison), and
 so are samples reordered, repeated or late within the reorder window, input gaps, the comparison's suspension
 (``rules.input_gap_rule``, ``rules.settle_rule``), samples the value checks reject, the comparison flags
@@ -603,12 +603,11 @@ class BlockRunner:
         self._blk = blk
         while src.block_pos < n:
             k0 = src.block_pos
-            if not blk.signed:
-                if rows is None:
-                    rows = _rows_of_block(blk)
-                st = self._import(blk)
-                if st is not None and self._run(blk, st, rows, k0, n) == n:
-                    continue
+            if rows is None:
+                rows = _rows_of_block(blk)
+            st = self._import(blk)
+            if st is not None and self._run(blk, st, rows, k0, n) == n:
+                continue
             self._python(min(RETRY, n - src.block_pos))
 
     def _python(self, count: int) -> None:
