@@ -156,13 +156,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
         if c.recorded != 0 and rules.silence_over(st.last_rx_ns, t_rx, c.silence_ns):
             return 14, k, m, ncmp, nlk, nev  # LINK_SILENT raises and clears here: Station.process
         if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
-            st.raw_units += 1
-            st.last_rx_ns = t_rx
-            out_tpl[m] = T_RAW
-            out_row[m] = k
-            out_log[m] = t_rx
-            out_pub[m] = t_rx
-            m += 1
+            m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
             continue
         if kd < 0:
             return 1, k, m, ncmp, nlk, nev
@@ -177,13 +171,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             # Station.process of a sample the validator rejects for its values: the raw unit recorded and counted,
             # not the sample (``rej``: the source counts the rejection); an onboard estimate's goes in the window
             # as an InvalidEstimate, any other is not released before the next sample (nothing new in the window)
-            st.raw_units += 1
-            st.last_rx_ns = t_rx
-            out_tpl[m] = T_RAW
-            out_row[m] = k
-            out_log[m] = t_rx
-            out_pub[m] = t_rx
-            m += 1
+            m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
             rej[k] = vr
             if kd != 2:
                 continue
@@ -203,14 +191,8 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 else:
                     behind = True
             # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
-            st.raw_units += 1
-            st.last_rx_ns = t_rx
+            m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
             pub = t * 1000
-            out_tpl[m] = T_RAW
-            out_row[m] = k
-            out_log[m] = t_rx
-            out_pub[m] = t_rx
-            m += 1
             tpl = T_GYRO if kd == 0 else T_ACS if kd == 1 else T_EST if kd == 2 else T_STATUS
             out_tpl[m] = tpl
             out_row[m] = k
@@ -352,6 +334,19 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                     out_pub[m] = evr[e, EV_TIME] * 1000
                     m += 1
     return 0, k1, m, ncmp, nlk, nev
+
+
+@njit(cache=True)
+def _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx):
+    """Item ``k``'s raw unit, received at ``t_rx`` (ns), counted and recorded (``Station.process``, record ``m``):
+    the next record's index."""
+    st.raw_units += 1
+    st.last_rx_ns = t_rx
+    out_tpl[m] = T_RAW
+    out_row[m] = k
+    out_log[m] = t_rx
+    out_pub[m] = t_rx
+    return m + 1
 
 
 @njit(cache=True)
