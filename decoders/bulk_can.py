@@ -1409,7 +1409,7 @@ class CanItems:
         self._pos = stop
         self._k = end
 
-    def stats_at(self, k: int, counts: dict, start: int = 0, rejected=()) -> dict:
+    def stats_at(self, k: int, counts: dict, start: int = 0, rejected=None) -> dict:
         """``stats.as_dict()`` as it will be after item ``k`` of the current block (the source at ``block_pos``).
         Asked for increasing ``k`` (the link records of a kernel run), each call carries on from the last.
         (``rejected`` is empty, as for ``commit_block``.)"""

@@ -182,10 +182,11 @@ class Batched:
         """Items of the current batch not handed out yet (a live run processes them before it ends)."""
         return self._ni - self._k
 
-    def stats_at(self, k: int, counts: dict, start: int = 0, rejected=()) -> dict:
+    def stats_at(self, k: int, counts: dict, start: int = 0, rejected=None) -> dict:
         """``stats.as_dict()`` as it will be after item ``k`` of the current batch, the source being at item
         ``start`` now (``block_pos``), given the samples accepted per type name in items ``start..k``
-        (``counts``) and those the value checks rejected (``rejected``: ``(type name, system id, reason)``)."""
+        (``counts``) and those the value checks rejected there (``rejected``: their counts by reason and by source,
+        ``"type name/system id"``, as ``count_rejected`` keys them)."""
         st = self.stats
         d = st.as_dict()
         b_in, b_dec = self._bin[k], self._bdec[k]
@@ -205,9 +206,8 @@ class Batched:
             d["signing"] = dict(sorted(sg.items()))
         if rejected:
             rj, by = st.rejected.copy(), st.rejected_by_source.copy()
-            for name, sysid, reason in rejected:
-                rj[reason] += 1
-                by["%s/%d" % (name, sysid)] += 1
+            rj.update(rejected[0])
+            by.update(rejected[1])
             d["rejected"], d["rejected_by_source"] = dict(sorted(rj.items())), dict(sorted(by.items()))
         if self._gapped:
             lb = st.lost_by_stream.copy()

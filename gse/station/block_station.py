@@ -33,6 +33,7 @@ writes) and handed to the recorder in one ``Recorder.write_block`` call per batc
 from __future__ import annotations
 
 import math
+from collections import Counter
 
 import numpy as np
 from numba import njit
@@ -888,15 +889,20 @@ class BlockRunner:
             from gse.recording.recorder import encode_json
 
             before = cum[k0 - 1] if k0 else 0  # items before k0 were read (and counted) by the source already
-            rejected = np.flatnonzero(blk.rejected[k0:end]) + k0  # items whose sample was not accepted
+            rej_at = (k0 + np.flatnonzero(blk.rejected[k0:end])).tolist()  # items whose sample was rejected
+            rej = self._rejections(blk, k0, end)
+            by_reason, by_source, rej_kind, j = Counter(), Counter(), [0] * 4, 0  # the rejections up to item k
             lits = []
             for k, t in lk.tolist():
+                while j < len(rej_at) and rej_at[j] <= k:
+                    name, sysid, reason = rej[j]
+                    by_reason[reason] += 1
+                    by_source["%s/%d" % (name, sysid)] += 1
+                    rej_kind[_NAMES.index(name)] += 1
+                    j += 1
                 taken = (cum[k] - before).tolist()
-                rj = self._rejections(blk, k0, k + 1) if len(rejected) and rejected[0] <= k else []
-                for name, _, _ in rj:
-                    taken[_NAMES.index(name)] -= 1
-                cnt = {_NAMES[c]: taken[c] for c in range(4) if taken[c]}
-                d = self.source.stats_at(k, cnt, k0, rj)
+                cnt = {_NAMES[c]: taken[c] - rej_kind[c] for c in range(4) if taken[c] - rej_kind[c]}
+                d = self.source.stats_at(k, cnt, k0, (by_reason, by_source) if j else None)
                 d["time_us"] = t
                 d["system_id"] = int(self._import_sid)
                 lits.append(encode_json(d))
