@@ -21,8 +21,8 @@ must not blind the station for the rest of the pass.
 
 The time line is one function, ``time_step`` (scalars in, scalars out, compiled): ``Validator.check`` calls its
 Python form per sample, the CAN decoder's compiled pass per row of a block (``bulk_can``), and the block station's
-kernel per row (``gse.station.block_station.run_kernel``, which takes only the outcome "accepted as the newest" and hands
-every other one to the station's per-item path).
+kernel per row (``gse.station.block_station.run_kernel``, on the stream's time line as ``Validator.time_line``
+gives it and ``set_time_line`` takes it back).
 """
 
 from __future__ import annotations
@@ -205,12 +205,24 @@ class Validator:
         """The newest accepted time (µs) of a stream (``system_id``, sample type name), or None before any."""
         return self._last.get((system_id, type_name))
 
-    def accept_newest(self, system_id: int, type_name: str, time_us: int) -> None:
-        """``time_us`` was accepted as the stream's newest time (by the block kernel's ``time_step``): the stream is
-        then on its own time line, with no clock-reset candidate pending."""
+    def time_line(self, system_id: int, type_name: str) -> tuple[int | None, int, int]:
+        """A stream's time line as ``time_step`` takes it: the newest accepted time (None before any), and the
+        clock-reset candidate (how many refused samples agree as a new time line, 0: none; the newest of them)."""
         key = (system_id, type_name)
-        self._last[key] = time_us
-        self._pending.pop(key, None)
+        count, prev = self._pending.get(key, (0, 0))
+        return self._last.get(key), count, prev
+
+    def set_time_line(self, system_id: int, type_name: str, newest: int, count: int, prev: int,
+                      resets: int = 0) -> None:
+        """A stream's time line as ``time_step`` left it elsewhere (the block kernel), with the clock resets it
+        completed there."""
+        key = (system_id, type_name)
+        self._last[key] = newest
+        if count:
+            self._pending[key] = (count, prev)
+        else:
+            self._pending.pop(key, None)
+        self.clock_resets += resets
 
     def _check_values(self, s) -> str | None:
         kr = value_row(s)

@@ -228,9 +228,9 @@ def test_rejected_values_are_taken_by_the_kernel(tmp_path):
 def test_reordered_repeated_and_late_samples_are_taken_by_the_kernel(tmp_path):
     """A link that reorders packets within the reorder window, delivers some twice and a few far too late: the
     kernel orders the reordered ones in the window, counts the repeats as duplicates and the late ones as late
-    (``reorder.seen``, the one duplicate rule, on the same arrays as ``ReorderBuffer``), without a stop; a sample
-    behind its stream's newest by more than the window is rejected as ``time_backwards``, which is Python's. Same
-    bytes and summary as the per-item station."""
+    (``reorder.seen``, the one duplicate rule, on the same arrays as ``ReorderBuffer``), and rejects as
+    ``time_backwards`` a sample behind its stream's newest by more than the window (``validate.time_step``, the one
+    time rule), without a stop. Same bytes and summary as the per-item station."""
     rng = random.Random(4)
     samples = list(simulate(dataclasses.replace(load_scenario("static"), duration_s=200.0), seed=6))
     for i in range(len(samples) - 8):
@@ -249,7 +249,7 @@ def test_reordered_repeated_and_late_samples_are_taken_by_the_kernel(tmp_path):
     ref, info = assert_same(tmp_path, path, None, limits=StationConfig().limits())  # as gse analyze reads it
     assert ref["ordering"]["duplicate"] > 20 and ref["ordering"]["late"] + ref["link"]["rejected"].get(
         "time_backwards", 0) > 0, (ref["ordering"], ref["link"]["rejected"])
-    assert set(info["stops"]) <= {"time check"} and info["stops"].get("time check", 0) <= 4, info
+    assert not info["stops"], info
     assert info["python_items"] < 0.02 * ref["raw_units"], info
 
 
@@ -273,6 +273,30 @@ def test_signed_link_is_the_kernels(tmp_path):
     sig = ref["link"]["signing"]
     assert sig.get("accepted", 0) > 2000 and sig.get("bad_signature") and sig.get("unsigned"), sig
     assert not info["stops"] and info["python_items"] < 0.02 * ref["raw_units"], info
+
+
+def test_payload_clock_reset_in_the_kernel(tmp_path):
+    """The payload reboots at 100 s: its clock starts again from 0. The first samples of the new time line are
+    refused as ``time_backwards`` until ``clock_reset_after`` of them agree, then the validator takes the new time
+    line (a clock reset). The kernel runs ``time_step`` on the streams' whole time lines (the reset candidates
+    included): every refusal counted, the reset completed, as in the per-item station (same bytes and summary).
+    (The reorder window then counts the new time line's samples as late: the station's rule today.)"""
+    before = list(simulate(dataclasses.replace(load_scenario("static"), duration_s=100.0), seed=8))
+    after = list(simulate(dataclasses.replace(load_scenario("static"), duration_s=60.0), seed=9))
+    path = tmp_path / "reboot.tlog"
+    from replay.recordings import EPOCH_US
+
+    write_tlog(path, before)
+    with open(path, "ab") as f:  # the reboot's samples, received after the first 100 s (the .tlog time stamps)
+        tmp = tmp_path / "after.tlog"
+        write_tlog(tmp, after, epoch_us=EPOCH_US + 100_500_000)
+        f.write(tmp.read_bytes())
+    limits = StationConfig().limits()
+    ref, info = assert_same(tmp_path, path, None, limits=limits)
+    # each of the four streams: clock_reset_after refused, the last of them completing the reset ...
+    assert ref["link"]["rejected"] == {"time_backwards": 4 * limits.clock_reset_after}, ref["link"]["rejected"]
+    assert ref["counts"]["gyro"] > 1500  # ... and the new time line's samples accepted after it
+    assert not info["stops"], info
 
 
 def test_corrupted_file_same_bytes(tmp_path):

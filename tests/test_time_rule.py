@@ -203,8 +203,8 @@ def test_can_decoder_follows_the_rule(seed):
 def test_block_station_kernel_follows_the_rule(tmp_path, monkeypatch):
     """A recorded pass whose status stream has the adversarial times (the rest the simulated payload's): the block
     station (kernel where it can, ``Station.process`` where the kernel hands over) gives the same summary and MCAP
-    bytes as the per-item station, its rejections are the oracle's, and the kernel took the status samples the
-    rule accepts as the newest and stopped at the others ("time check")."""
+    bytes as the per-item station, its rejections are the oracle's, and the kernel took every item, the refused
+    times and the clock resets included (it runs ``time_step`` on the streams' whole time lines)."""
     monkeypatch.setattr(time, "time_ns", lambda: 1_765_000_000_000_000_000)
     jump_us, window_us = 2_000_000, 500_000
     cfg = StationConfig(station=StationSettings(max_time_jump_s=jump_us / 1e6, reorder_window_s=window_us / 1e6))
@@ -242,4 +242,4 @@ def test_block_station_kernel_follows_the_rule(tmp_path, monkeypatch):
     rejected = ref["link"]["rejected"]
     assert rejected.get("time_backwards", 0) == want.count("time_backwards")
     assert rejected.get("time_jump", 0) == want.count("time_jump")
-    assert info["kernel_items"] > 0 and info["stops"].get("time check", 0) > 0
+    assert info["kernel_items"] > 0.9 * ref["raw_units"] and not info["stops"], info

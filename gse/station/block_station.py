@@ -6,9 +6,9 @@ items through one compiled kernel that does what ``Station.process`` does item b
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
 Python: GYRO_FAULT raising or clearing (its evidence, the faulty gyro's isolation, and the reference's rewind are
-Python's), a sample the time check refuses, a second payload, a silence of the link, a stream the kernel
-does not model. Flags that stay raised are modelled (the metrics list the flags raised at each comparison), and
-so are samples reordered, repeated or late within the reorder window, input gaps, the comparison's suspension
+Python's), a second payload, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the metrics list the flags raised at each comparison), and
+so are samples reordered, repeated or late within the reorder window, samples the time rule refuses (with the
+validator's clock resets), input gaps, the comparison's suspension
 (``rules.input_gap_rule``, ``rules.settle_rule``), samples the value checks reject, the comparison flags
 ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and COVARIANCE_MISMATCH, REFERENCE_INCONSISTENT, GYRO_SATURATED and the link-health flags
 STALE_DATA and LINK_DEGRADED: the kernel notes each suspension, resume and flag transition with the numbers its
@@ -40,7 +40,7 @@ from numba import njit
 
 from decoders.bulk_sources import NO_SAMPLE
 from decoders.samples import EST_DIVERGED
-from decoders.validate import VALUE_REASONS, jump_us, time_step, value_reason, window_us
+from decoders.validate import TIME_REASONS, VALUE_REASONS, jump_us, time_step, value_reason, window_us
 
 from gse.recording import block_record as BR
 from gse.station import reference as REF
@@ -104,6 +104,8 @@ KERNEL_STATE = np.dtype([
     ("has_newest", _i8, 4), ("newest_us", _i8, 4),  # the validator's newest accepted time of each stream
     ("invalid_estimates", _i8),  # InvalidEstimates released (PayloadChannel.invalid_estimates)
     ("late", _i8), ("duplicate", _i8),  # samples the reorder window refused (ReorderBuffer.late, .duplicate)
+    ("pending_n", _i8, 4), ("pending_us", _i8, 4),  # the validator's clock-reset candidate of each stream
+    ("clock_resets", _i8),  # clock resets completed (Validator.clock_resets)
 ])
 #: The kernel's constants, from the station, the validator's limits and the histograms (``_import``, set by name).
 KERNEL_CONSTANTS = np.dtype([
@@ -112,6 +114,7 @@ KERNEL_CONSTANTS = np.dtype([
     ("validated", _i8),  # the block's samples were validated when it was decoded (a CAN block)
     ("full_scale_rad_s", _f8), ("quaternion_norm_tol", _f8), ("jump_us", _f8),  # the validator's limits
     ("has_val_window", _i8), ("val_window_us", _i8),  # how far behind its stream's newest a sample passes
+    ("clock_reset_after", _i8),
     ("hist_lo", _f8), ("hist_per_decade", _f8), ("r2d", _f8),
 ])
 
@@ -121,7 +124,7 @@ KERNEL_CONSTANTS = np.dtype([
 RETRY = 2
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
-BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 5: "time check", 10: "flag transition",
+BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 10: "flag transition",
         11: "link window", 12: "reorder heap full", 14: "silence"}
 
 
@@ -136,7 +139,8 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
     item it stopped before (state then unusable). The events it does not stop at (suspensions, resumes, the
     comparison and link-health flags' transitions) are rows of ``evr`` and ``evf`` (``EV_*``, ``EVF_*`` columns),
     recorded after the records of the sample that made them, as ``Station._handle`` emits its events. ``rej[k]``:
-    the ``VALUE_REASONS`` code of item ``k``'s sample if the value checks rejected it (its raw unit taken)."""
+    the rejection code of item ``k``'s sample if the value checks or the time rule refused it (its raw unit taken;
+    ``VALUE_REASONS + TIME_REASONS`` of ``decoders.validate``)."""
     m = 0
     ncmp = 0
     nlk = 0
@@ -179,18 +183,23 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             ident = RO.INVALID_IDENT
             behind = True  # (its time was not checked)
         else:
-            # (decoders.validate.time_step, the one time rule: a time refused is Station.process's, with the
-            # validator's whole state, clock-reset count included)
+            # (decoders.validate.time_step, the one time rule, on the stream's time line: a time refused is a
+            # rejection like a value, and may complete a clock reset)
             if c.validated == 0:
-                tr, newest, _, _, _, _ = time_step(t, st.has_newest[kd] != 0, st.newest_us[kd], 0, 0, c.jump_us,
-                                                   c.has_val_window != 0, c.val_window_us, 1)
+                tr, newest, last, cnt, prev, reset = time_step(
+                    t, st.has_newest[kd] != 0, st.newest_us[kd], st.pending_n[kd], st.pending_us[kd], c.jump_us,
+                    c.has_val_window != 0, c.val_window_us, c.clock_reset_after)
+                st.has_newest[kd] = 1
+                st.newest_us[kd] = last
+                st.pending_n[kd] = cnt
+                st.pending_us[kd] = prev
+                if reset:
+                    st.clock_resets += 1
                 if tr != 0:
-                    return 5, k, m, ncmp, nlk, nev
-                if newest:
-                    st.has_newest[kd] = 1
-                    st.newest_us[kd] = t
-                else:
-                    behind = True
+                    m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
+                    rej[k] = tr
+                    continue
+                behind = not newest
             # -- Station.process: the raw unit and the sample recorded, counted, put in the reorder window
             m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
             pub = t * 1000
@@ -698,15 +707,17 @@ class BlockRunner:
         hc = np.stack((h0.counts, h1.counts)).astype(np.int64)
         st["raw_units"], st["last_rx_ns"] = station.raw_units, station.last_rx_ns
         for c, name in enumerate(_NAMES):
-            last = self._validator.newest(sid, name)
+            last, count, prev = self._validator.time_line(sid, name)
             if last is not None:
                 st["has_newest"][c], st["newest_us"][c] = 1, last
+                st["pending_n"][c], st["pending_us"][c] = count, prev
         kc = rules.named_record(
             KERNEL_CONSTANTS, "kernel constants", system_id=sid, link_period_us=station.link_period_us,
             window_us=station.window_us, recorded=station.recorded, silence_ns=station.silence_ns,
             validated=blk.validated, full_scale_rad_s=lim.gyro_full_scale_rad_s,
             quaternion_norm_tol=lim.quaternion_norm_tol, jump_us=float(jump_us(lim)),
-            has_val_window=window_us(lim) >= 0, val_window_us=window_us(lim), hist_lo=h0.lo,
+            has_val_window=window_us(lim) >= 0, val_window_us=window_us(lim),
+            clock_reset_after=lim.clock_reset_after, hist_lo=h0.lo,
             hist_per_decade=h0.per_decade, r2d=_R2D)
         return {"ks": ks, "kc": kc, "chs": ch.times, "ms": mon.state, "fl": mon.flag_state,
                 "mc": mon.constants, "gw": mon.gyro_window, "ref": ref.state, "rmd": ref.model,
@@ -754,8 +765,11 @@ class BlockRunner:
             if k:
                 station.counts[_COUNT[c]] += k
                 counts[_NAMES[c]] = k
-                if not blk.validated:
-                    self._validator.accept_newest(sid, _NAMES[c], int(st["newest_us"][c]))
+        if not blk.validated:  # the validator's time lines, as the kernel's time_step left them
+            for c in np.flatnonzero(st["has_newest"]).tolist():
+                self._validator.set_time_line(sid, _NAMES[c], int(st["newest_us"][c]), int(st["pending_n"][c]),
+                                              int(st["pending_us"][c]))
+            self._validator.clock_resets += int(st["clock_resets"])
         station.raw_units, station.last_rx_ns = int(st["raw_units"]), int(st["last_rx_ns"])
         src.commit_block(k0, end, counts, self._rejections(blk, k0, end))
 
@@ -777,7 +791,7 @@ class BlockRunner:
         """The samples of items ``k0..end-1`` the kernel's value checks rejected, as the source counts them:
         ``(type name, system id, reason)``."""
         idx = (k0 + np.flatnonzero(blk.rejected[k0:end])).tolist()
-        return [(_NAMES[int(blk.kind[k])], int(blk.sysid[k]), VALUE_REASONS[int(blk.rejected[k])]) for k in idx]
+        return [(_NAMES[int(blk.kind[k])], int(blk.sysid[k]), _REJECTION_REASONS[int(blk.rejected[k])]) for k in idx]
 
     def _events(self, sid: int, evr, evf) -> list[tuple[dict, int]]:
         """The kernel run's events (``evr`` rows) as ``Monitor`` builds them, each with its log time (ns), handed to
@@ -922,6 +936,9 @@ def _flag_names(mask: int) -> tuple[str, ...]:
     """The names of the flags of bit mask ``mask`` (``_raised_mask``), in ``FLAG_NAMES`` order."""
     return tuple(n for i, n in enumerate(FLAG_NAMES) if mask >> i & 1)
 
+
+#: The rejection reasons by the kernel's code (``rej``): the value checks' then the time rule's (``decoders.validate``)
+_REJECTION_REASONS = VALUE_REASONS + TIME_REASONS
 
 #: The templates whose rows are the block's sample rows (``blk.row``), by template
 _OF_ITEM = np.isin(np.arange(len(TOPICS)), (T_GYRO, T_ACS, T_ACS_POSE, T_EST, T_EST_POSE, T_STATUS))
