@@ -84,6 +84,32 @@ def test_little_telemetry_is_inconclusive(tmp_path):
     assert _summary(tmp_path / "o2")["verdict_reasons"] == []
 
 
+def test_a_payload_reboot_that_leaves_samples_untested_is_inconclusive(tmp_path):
+    """The payload reboots 100 s into a 160-s pass: its clock starts again from 0. The validator accepts the new time
+    line after ``clock_reset_after`` samples, but the reorder window has released up to 100 s and counts the 60 s
+    after the reboot as late: received, recorded, never tested. That was a pass (exit 0) with 37 % of the data
+    untested; it is inconclusive. A few late samples (a link's odd delay) are not."""
+    before, after = _static_samples(100.0), _static_samples(60.0)
+    write_tlog(tmp_path / "pass.tlog", before)
+    write_tlog(tmp_path / "after.tlog", after, epoch_us=EPOCH_US + 100_500_000)
+    reboot = tmp_path / "reboot.tlog"
+    reboot.write_bytes((tmp_path / "pass.tlog").read_bytes() + (tmp_path / "after.tlog").read_bytes())
+    code = main(["analyze", str(reboot), "--out", str(tmp_path / "out"), "--quiet", "--no-report"])
+    s = _summary(tmp_path / "out")
+    assert code == EXIT_INCONCLUSIVE and s["data_verdict"] == "pass"
+    assert [r["reason"] for r in s["verdict_reasons"]] == ["untested_samples"]
+    assert s["ordering"]["late"] > 0.3 * sum(s["counts"].values())
+    # one sample in a hundred held back past the window: late, counted, still a pass
+    samples = _static_samples(100.0)
+    for i in range(300, len(samples) - 40, 100):
+        samples.insert(i + 30, samples.pop(i))
+    write_tlog(tmp_path / "late.tlog", samples)
+    assert main(["analyze", str(tmp_path / "late.tlog"), "--out", str(tmp_path / "o2"), "--quiet", "--no-report"]) \
+        == EXIT_PASS
+    s = _summary(tmp_path / "o2")
+    assert 0 < s["ordering"]["late"] + s["link"]["rejected"].get("time_backwards", 0) and s["verdict_reasons"] == []
+
+
 def test_no_acs_means_no_comparison(tmp_path):
     samples = [s for s in _static_samples(30.0) if type(s).__name__ != "AcsAttitude"]
     write_tlog(tmp_path / "noacs.tlog", samples)

@@ -10,6 +10,10 @@ The monitor judges the payload from its data (``fail`` when a flag in ``fail_on`
 - ``no_comparison``: the onboard estimate was never compared with the reference (no estimates, or the reference
   never started: no ACS attitudes);
 - ``interrupted``: a replay or an analysis was interrupted before the end of its data;
+- ``untested_samples``: more than ``MAX_LATE`` of the accepted samples arrived behind what the reorder window had
+  already released (*late*: counted, never tested): the payload's clock went back (a reboot starts a new time line,
+  which the validator accepts but the window cannot go back to) or the link delivered them later than
+  ``reorder_window_s``;
 - ``reference_degraded``: the reference filter was itself inconsistent (REFERENCE_INCONSISTENT raised) for more
   than half of the run's payload time, or had no body rate (two or more gyros saturated or excluded: the rate
   held) for more than half of its gyro samples;
@@ -30,6 +34,9 @@ EXIT_CODES = {"pass": EXIT_PASS, "fail": EXIT_FAIL, "inconclusive": EXIT_INCONCL
 MIN_COVERAGE = 0.5
 #: REFERENCE_INCONSISTENT raised for more than this fraction of the payload time: the reference is degraded.
 MAX_DEGRADED = 0.5
+#: More than this fraction of the accepted samples late (behind the reorder window: never tested): the run did not
+#: test what it received.
+MAX_LATE = 0.05
 
 
 def reason(code: str, message: str) -> dict:
@@ -71,6 +78,12 @@ def inconclusive_reasons(summary: dict, *, interrupted: bool, length_s: float | 
             out.append(reason("little_telemetry",
                               f"{gyro} gyro samples decoded where the run's {length_s:.1f} s imply about "
                               f"{expected:.0f} ({100.0 * gyro / expected:.0f} %)"))
+    late = summary.get("ordering", {}).get("late", 0)
+    if late > MAX_LATE * telemetry:
+        out.append(reason("untested_samples",
+                          f"{late} of {telemetry} samples ({100.0 * late / telemetry:.0f} %) arrived behind what the "
+                          "reorder window had released and were never tested: the payload's clock went back (a "
+                          "reboot?) or the link delivered them later than reorder_window_s"))
     compared = summary.get("metrics", {}).get("diff_angle_deg", {}).get("n", 0)
     if not compared and not any(f["name"] in ("ATTITUDE_DIVERGENCE", "BIAS_DIVERGENCE", "COVARIANCE_MISMATCH")
                                 for f in summary.get("flags", [])):
