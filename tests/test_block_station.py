@@ -313,7 +313,9 @@ def test_corrupted_file_same_bytes(tmp_path):
     bad.write_bytes(bytes(data))
     ref, info = assert_same(tmp_path, bad, 5000)
     assert ref["link"]["crc_failures"] > 0 and ref["link"]["lost_packets"] > 0
-    assert info["kernel_items"] > 0 and info["stops"]
+    # the cut-out stretches are silences of the receive times too: LINK_SILENT raised and cleared in the kernel
+    assert "LINK_SILENT" in {f["name"] for f in ref["flags"]}
+    assert info["kernel_items"] > 0.9 * ref["raw_units"] and not info["stops"], info
 
 
 def test_two_payloads_stay_item_by_item(tmp_path):

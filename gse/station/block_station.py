@@ -6,8 +6,9 @@ items through one compiled kernel that does what ``Station.process`` does item b
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
 Python: GYRO_FAULT raising or clearing (its evidence, the faulty gyro's isolation, and the reference's rewind are
-Python's), a second payload, a silence of the link, a stream the kernel does not model. Flags that stay raised are modelled (the metrics list the flags raised at each comparison), and
-so are samples reordered, repeated or late within the reorder window, samples the time rule refuses (with the
+Python's), a second payload, the end of a live link's silence, a stream the kernel does not model. Flags that stay raised are modelled (the metrics list the flags raised at each comparison), and
+so are a recording's silences (LINK_SILENT raised and cleared at the unit that ends one), samples reordered,
+repeated or late within the reorder window, samples the time rule refuses (with the
 validator's clock resets), input gaps, the comparison's suspension
 (``rules.input_gap_rule``, ``rules.settle_rule``), samples the value checks reject, the comparison flags
 ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and COVARIANCE_MISMATCH, REFERENCE_INCONSISTENT, GYRO_SATURATED and the link-health flags
@@ -71,7 +72,9 @@ TOPICS = ("/raw/*", "/payload/gyro", "/payload/acs_attitude", "/payload/acs_atti
 # time, run start, the rejection's ``VALUE_REASONS`` code; ``Monitor.invalid_event``), REFERENCE_INCONSISTENT
 # raised or cleared (the transition, held time, run start, the NIS window's size and rejections, its mean and
 # values in ``evf``; ``Monitor.reference_event``), GYRO_SATURATED raised or cleared (the transition, held time, run
-# start, the sample's status bits, the saturated samples per gyro; ``Monitor.saturated_event``).
+# start, the sample's status bits, the saturated samples per gyro; ``Monitor.saturated_event``), LINK_SILENT raised
+# and cleared by a silence of a recording's receive times (the last receive time before it and the one after, ns;
+# ``Station.silence_raised`` / ``silence_cleared``).
 EV_KIND, EV_TIME, EV_LOG = range(3)
 EV_STREAM, EV_COUNT = 3, 4
 EV_REASON, EV_SETTLED, EV_HAS_SINCE, EV_SINCE, EV_GAPS, EV_MISSING_GYRO, EV_MISSING_ACS = range(3, 10)
@@ -81,8 +84,10 @@ EV_FLAG, EV_DIVERGED = 6, 7
 EV_VALUE_REASON = 6
 EV_NIS_N, EV_REJECTIONS = 6, 7
 EV_STATUS, EV_SATURATED_N = 6, 7  # EV_SATURATED_N..+3: saturated samples per gyro
+EV_LAST_RX, EV_RX = 3, 4
 EV_COLUMNS = 13
-EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE, EV_INVALID, EV_REFERENCE, EV_SATURATED = range(8)
+(EV_SUSPENDED, EV_RESUMED, EV_STALE, EV_LINK, EV_COMPARE, EV_INVALID, EV_REFERENCE, EV_SATURATED, EV_SILENT_RAISE,
+ EV_SILENT_CLEAR) = range(10)
 # ``evf`` columns: the loss (LINK_DEGRADED); the comparison's 25 numbers, the flag's peak, the worst σ factor; the
 # NIS window's mean and values (REFERENCE_INCONSISTENT: as many columns as the window has rows, at least)
 EVF_LOSS, EVF_CMP, EVF_PEAK, EVF_WORST = 0, 0, 25, 26
@@ -125,7 +130,7 @@ RETRY = 2
 
 # Bail-out codes (why the kernel stopped before an item): for tests and for the docs' counters.
 BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 10: "flag transition",
-        11: "link window", 12: "reorder heap full", 14: "silence"}
+        11: "link window", 12: "reorder heap full"}
 
 
 @njit(cache=True)
@@ -159,7 +164,17 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
         if t_rx <= 0:
             return 3, k, m, ncmp, nlk, nev
         if c.recorded != 0 and rules.silence_over(st.last_rx_ns, t_rx, c.silence_ns):
-            return 14, k, m, ncmp, nlk, nev  # LINK_SILENT raises and clears here: Station.process
+            # a recording's silence (Station._heard): LINK_SILENT raised and cleared, before the unit's records
+            t_sil = chs[0].last_us if chs[0].has_times != 0 else 0
+            e0 = nev
+            nev = _note_silence(evr, nev, t_sil, st.last_rx_ns, t_rx, c.silence_ns)
+            for e in range(e0, nev):
+                for tp in (T_EVENT, T_EVENT_LOG):
+                    out_tpl[m] = tp
+                    out_row[m] = e
+                    out_log[m] = evr[e, EV_LOG]
+                    out_pub[m] = evr[e, EV_TIME] * 1000
+                    m += 1
         if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
             m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
             continue
@@ -424,6 +439,19 @@ def _note_link(evr, evf, nev, t_us, log_ns, ms, fl, linkq, r, loss):
 
 
 @njit(cache=True)
+def _note_silence(evr, nev, t_us, last_ns, rx_ns, silence_ns):
+    """A silence of a recording's receive times from ``last_ns`` to ``rx_ns``: LINK_SILENT raised (logged at
+    ``last_ns + silence_ns``) and cleared (at ``rx_ns``), at the payload time ``t_us`` of the last sample processed
+    (``Station.silence_raised`` / ``silence_cleared``)."""
+    for j in range(2):
+        ev_ = evr[nev + j]
+        ev_[EV_KIND], ev_[EV_TIME] = EV_SILENT_RAISE + j, t_us
+        ev_[EV_LOG] = last_ns + silence_ns if j == 0 else rx_ns
+        ev_[EV_LAST_RX], ev_[EV_RX] = last_ns, rx_ns
+    return nev + 2
+
+
+@njit(cache=True)
 def _note_saturated(evr, nev, t_us, log_ns, ms, fl, r, status):
     """GYRO_SATURATED's transition ``r``: the flag's held time and run start, the sample's status bits and the
     saturated samples per gyro (``Monitor.saturated_event``)."""
@@ -638,7 +666,7 @@ class BlockRunner:
             npend = int(st["ro"][0]["n"])
             # records: a unit's raw and sample (+ pose); per released sample its comparison's three, a link record
             # and at most EVENTS_PER_SAMPLE events of two records each
-            per = EVENTS_PER_SAMPLE * (n + npend) + 4
+            per = EVENTS_PER_SAMPLE * (n + npend) + 2 * n + 4  # (+ a silence's two before any unit)
             cap = 3 * n + 4 * (n + npend) + 2 * per + 8
             out_tpl = np.empty(cap, np.int64)
             out_row = np.empty(cap, np.int64)
@@ -798,11 +826,16 @@ class BlockRunner:
         the station in order (``Station.note_event``: its list and the live display) as ``Station._emit`` does."""
         if not len(evr):
             return []
-        mon = self.station.channels[sid].monitor
+        station = self.station
+        mon = station.channels[sid].monitor
         out = []
         for r, f in zip(evr.tolist(), evf.tolist()):
             t = r[EV_TIME]
-            if r[EV_KIND] == EV_SATURATED:
+            if r[EV_KIND] == EV_SILENT_RAISE:
+                e = station.silence_raised(r[EV_LAST_RX], t)
+            elif r[EV_KIND] == EV_SILENT_CLEAR:
+                e = station.silence_cleared(r[EV_LAST_RX], r[EV_RX], t)
+            elif r[EV_KIND] == EV_SATURATED:
                 e = mon.saturated_event(t, r[EV_TRANSITION], r[EV_STATUS], r[EV_SATURATED_N:EV_SATURATED_N + 4],
                                         r[EV_HELD], r[EV_RUN_START])
             elif r[EV_KIND] == EV_REFERENCE:

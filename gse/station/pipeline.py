@@ -153,39 +153,44 @@ class Station:
         """Nothing arrived on a live link up to ``now_ns`` (host clock): raises LINK_SILENT once the silence
         has lasted ``link_silence_s``. A recording's silences are found from its receive times (``process``)."""
         if not self.silent and _silence_over(self.last_rx_ns, now_ns, self.silence_ns):
-            self._silence_raise()
+            self._emit(None, [self.silence_raised(self.last_rx_ns, self._silence_time_us())],
+                       self.last_rx_ns + self.silence_ns)
 
     def _heard(self, rx: int) -> None:
         """A raw unit received at ``rx`` (ns), before ``last_rx_ns`` moves to it: ends a silence, or finds one in
         a recording's receive times."""
         last = self.last_rx_ns
         if not self.silent and self.recorded and _silence_over(last, rx, self.silence_ns):
-            self._silence_raise()
+            self._emit(None, [self.silence_raised(last, self._silence_time_us())], last + self.silence_ns)
         if self.silent:
-            self.silent = False
-            silent_s = (rx - last) * 1e-9
-            sid, f = self.silences[-1]
-            f.cleared_s = f.raised_s + silent_s  # payload time does not run while nothing is heard: ground time
-            f.clear_evidence = {"silent_s": round(silent_s, 3), "resumed_rx_unix_s": round(rx * 1e-9, 3)}
-            self._emit(None, [Event(self._silence_time_us(), "LINK_SILENT", "clear",
-                                    f"link heard again after {silent_s:.1f} s of silence (ground clock)",
-                                    f.clear_evidence, sid)], rx)
+            self._emit(None, [self.silence_cleared(last, rx, self._silence_time_us())], rx)
 
     def _silence_time_us(self) -> int:
         """Payload time of the last sample processed of the payload last heard (0 before any)."""
         ch = self.channels.get(self._last_sid)
         return 0 if ch is None or ch.last_time_us is None else ch.last_time_us
 
-    def _silence_raise(self) -> None:
-        last = self.last_rx_ns
+    def silence_raised(self, last_ns: int, t_us: int) -> Event:
+        """LINK_SILENT raised: nothing received since ``last_ns`` (ground clock, ns) for ``link_silence_s``; ``t_us``
+        the payload time of the last sample processed of the payload last heard. The event (emitted at
+        ``last_ns + silence_ns``), its flag record kept."""
         thr_s = self.silence_ns * 1e-9
-        t_us = self._silence_time_us()
         sid = 0 if self._last_sid is None else self._last_sid
-        ev = {"threshold_s": thr_s, "last_rx_unix_s": round(last * 1e-9, 3)}
+        ev = {"threshold_s": thr_s, "last_rx_unix_s": round(last_ns * 1e-9, 3)}
         self.silent = True
         self.silences.append((sid, FlagRecord("LINK_SILENT", t_us * 1e-6, None, ev)))
-        self._emit(None, [Event(t_us, "LINK_SILENT", "raise", f"nothing received for {thr_s:g} s (ground clock)",
-                                ev, sid)], last + self.silence_ns)
+        return Event(t_us, "LINK_SILENT", "raise", f"nothing received for {thr_s:g} s (ground clock)", ev, sid)
+
+    def silence_cleared(self, last_ns: int, rx_ns: int, t_us: int) -> Event:
+        """LINK_SILENT cleared: a raw unit received at ``rx_ns`` after the silence since ``last_ns`` (ns); ``t_us``
+        as for ``silence_raised``. The event (emitted at ``rx_ns``), its flag record closed."""
+        self.silent = False
+        silent_s = (rx_ns - last_ns) * 1e-9
+        sid, f = self.silences[-1]
+        f.cleared_s = f.raised_s + silent_s  # payload time does not run while nothing is heard: ground time
+        f.clear_evidence = {"silent_s": round(silent_s, 3), "resumed_rx_unix_s": round(rx_ns * 1e-9, 3)}
+        return Event(t_us, "LINK_SILENT", "clear", f"link heard again after {silent_s:.1f} s of silence (ground clock)",
+                     f.clear_evidence, sid)
 
     # ------------------------------------------------------------------ input
     def process(self, item: Received) -> None:
