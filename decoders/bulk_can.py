@@ -352,6 +352,8 @@ class FrameBlock:
 
 #: reason codes of a frame's sample: ``validate.VALUE_REASONS`` (0 accepted, 1..4), then the time checks
 _REASONS = VALUE_REASONS + TIME_REASONS
+#: Sample kind code (``decoders.samples.KIND``) by type name: a rejection record's kind
+_KIND_OF_NAME = {c.__name__: k for c, k in KIND.items()}
 _BACKWARDS, _JUMP = 5, 6
 _NO_SAMPLE, _IN_PYTHON = -1, -2  # no sample completed; a sample the Validator itself checks
 _KIND_DECODED, _KIND_UNKNOWN, _KIND_MALFORMED, _KIND_ERROR = 0, 1, 2, 3
@@ -540,9 +542,10 @@ class BlockResult:
             st.rejected_by_source[f"{rej[0]}/{rej[1]}"] += 1
             st.rejected_log.append(rej)
 
-    def apply_all(self, st: LinkStats, lo: int = 0, hi: int | None = None) -> None:
+    def apply_all(self, st: LinkStats, lo: int = 0, hi: int | None = None, log: bool = True) -> None:
         """Every frame's counts (the same totals, keys and key order as applying them one by one); with ``lo``,
-        ``hi``: frames ``lo..hi-1``."""
+        ``hi``: frames ``lo..hi-1``; ``log``: the rejections' ``rejected_log`` entries too (not when the block
+        station took the frames: it acted on their rejections itself)."""
         length, kind, gap, inc, res, tidx = (a[lo:hi] for a in self._arrays)
         if not len(length):
             return
@@ -565,7 +568,8 @@ class BlockResult:
                 rej = self.rej[j]
                 st.rejected[rej[3]] += 1
                 st.rejected_by_source[f"{rej[0]}/{rej[1]}"] += 1
-                st.rejected_log.append(rej)
+                if log:
+                    st.rejected_log.append(rej)
         acc = np.flatnonzero(res == 0)
         if acc.size:
             types, first, counts = np.unique(tidx[acc], return_index=True, return_counts=True)
@@ -1239,11 +1243,13 @@ class CanSampleBlock:
     """One decoded block of a CAN source as columns, for ``gse.station.block_station`` (the CAN counterpart of
     ``decoders.bulk_sources.SampleBlock``). Items are the block's frames, in order; per item ``k``: ``rx_ns``
     (receive time, ns; −1 where it does not fit in int64), ``kind`` (the sample's kind code, ``decoders.samples.KIND``;
-    ``NO_SAMPLE`` for a frame that completed no sample; −1 otherwise: a rejected sample, one not newer than the last
-    of its stream, a type the block station does not model), ``sysid``, ``row`` (its index among the items of its
-    kind), ``samples[k]`` (the sample it completed, or None), ``frame(k)``, and the link counters after it
-    (``frames_in``, ``lost``, ``crc``, ``malformed``). The samples were validated when the block was decoded
-    (``validated``): the station does not check them again."""
+    ``NO_SAMPLE`` for a frame that completed no sample; −1 otherwise: one not newer than the last of its stream, a
+    type the block station does not model, a rejection without a payload time), ``sysid``, ``row`` (its index among
+    the items of its kind), ``samples[k]`` (the sample it completed, or None), ``rejected_code[k]`` (the
+    ``VALUE_REASONS + TIME_REASONS`` code of a sample the decoder rejected, its kind and time those of the rejection
+    record; 0: none), ``frame(k)``, and the link counters after it (``frames_in``, ``lost``, ``crc``,
+    ``malformed``). The samples were validated when the block was decoded (``validated``): the station does not
+    check them again."""
 
     transport = "can"
     raw_topic = "/raw/can"
@@ -1264,10 +1270,18 @@ class CanSampleBlock:
         self.rx_ns = np.array([t if 0 <= t < (1 << 63) else -1 for t in rx], np.int64)
         kind = np.full(n, NO_SAMPLE, np.int64)
         sysid = np.zeros(n, np.int64)
+        self.rejected_code = np.zeros(n, np.int64)
+        self.rejected_time = np.zeros(n, np.int64)
         newest = src._newest
         for k, (smp, e) in enumerate(zip(self.samples, frames)):
             if res.res[e] > 0:  # rejected: the station counts it (an invalid estimate is its input)
-                kind[k] = -1
+                name, sid, t, _ = res.rej[e]
+                c = _KIND_OF_NAME.get(name)
+                if c is None or not isinstance(t, int) or not 0 <= t < (1 << 62):
+                    kind[k] = -1
+                else:
+                    kind[k], sysid[k] = c, sid
+                    self.rejected_code[k], self.rejected_time[k] = res.res[e], t
             elif smp is not None:
                 c = KIND.get(type(smp))
                 key = (smp.system_id, type(smp))
@@ -1404,7 +1418,7 @@ class CanItems:
         decoder validated the block, its rejections are in its counts.)"""
         blk = self._block
         stop = blk.items[end - 1][0] + 1
-        self._result.apply_all(self.stats, blk.items[start][1], blk.items[end - 1][1] + 1)  # frames in order
+        self._result.apply_all(self.stats, blk.items[start][1], blk.items[end - 1][1] + 1, log=False)  # in order
         self.stats.malformed += (stop - self._pos) - (end - start)  # the other events: malformed lines
         self._pos = stop
         self._k = end

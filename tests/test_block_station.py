@@ -390,7 +390,7 @@ def _can_run(path, out, block, block_frames):
 
 
 @pytest.mark.parametrize("name,block_frames,corrupt", [("static", 2000, False), ("gyro_bias_step", 700, False),
-                                                       ("static", 1500, True)])
+                                                       ("static", 1500, True), ("onboard_state_nan", 2000, False)])
 def test_can_file_same_bytes(tmp_path, name, block_frames, corrupt):
     """A candump .log through the block station: the kernel takes the CAN block's samples (decoded and validated
     by the CAN decoder, a block at a time) and the per-item station the rest; same MCAP bytes and summary as one
@@ -418,6 +418,9 @@ def test_can_file_same_bytes(tmp_path, name, block_frames, corrupt):
     assert info["kernel_items"] > (0.5 if name == "static" else 0.1) * ref["raw_units"]
     if corrupt:  # the damage reached the station (its gaps and link flags the kernel takes: same bytes above)
         assert ref["link"]["malformed"] > 0 and ref["link"]["lost_packets"] > 0
+    if name == "onboard_state_nan":  # the decoder's rejections (NaN estimates: InvalidEstimates) are the kernel's
+        assert ref["link"]["rejected"]["non_finite"] > 100 and ref["payloads"]["1"]["invalid_estimates"] > 100
+        assert info["python_items"] < 0.05 * ref["raw_units"] and "not one sample" not in info["stops"], info
 
 
 def test_can_mcap_replay_same_bytes(tmp_path):

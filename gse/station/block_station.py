@@ -123,6 +123,10 @@ KERNEL_CONSTANTS = np.dtype([
     ("hist_lo", _f8), ("hist_per_decade", _f8), ("r2d", _f8),
 ])
 
+#: The value rejections that make an onboard estimate an ``InvalidEstimate`` (``gse.station.pipeline``)
+_NON_FINITE, _QUATERNION_NORM, _COVARIANCE_NEGATIVE = (VALUE_REASONS.index(r) for r in (
+    "non_finite", "quaternion_norm", "covariance_negative"))
+
 #: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again: few,
 #: since a kernel run that stops at once costs little (``_import`` and one short call) and an item through Python
 #: ~45 µs (2026-12-25, a log with an overloaded link's losses: 2 → 7.0 s, 32 → 9.2–14.5 s).
@@ -137,7 +141,7 @@ BAIL = {1: "not one sample", 2: "other payload", 3: "receive time", 10: "flag tr
 def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                ks, kc, chs, ms, fl, mc, gw, ref, rmd, q, b, P, cp, recent, hc, hs, nisw, linkq,
                ro, heap, keys, free, edge, sl_i, sl_f, sl_l, has_row, has_item,
-               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf, rej):
+               out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf, rej, pre):
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
     state, then its heap, keys, free slots, edge, the slots' rows and their flags: ``gse.station.reorder``). Returns
     ``(code, k, n_out, n_cmp, n_link, n_events)``: code 0 when every item was taken, else the bail-out code and the
@@ -145,7 +149,8 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
     comparison and link-health flags' transitions) are rows of ``evr`` and ``evf`` (``EV_*``, ``EVF_*`` columns),
     recorded after the records of the sample that made them, as ``Station._handle`` emits its events. ``rej[k]``:
     the rejection code of item ``k``'s sample if the value checks or the time rule refused it (its raw unit taken;
-    ``VALUE_REASONS + TIME_REASONS`` of ``decoders.validate``)."""
+    ``VALUE_REASONS + TIME_REASONS`` of ``decoders.validate``); ``pre[k]``: that code as the decoder found it, for a
+    block validated when it was decoded (a CAN block's ``rejected_code``)."""
     m = 0
     ncmp = 0
     nlk = 0
@@ -185,7 +190,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
         t = rt[k]
         # -- the decoder's value checks (decoders.validate.value_reason), then the stream's time check (a block
         # validated when decoded has only samples accepted as the newest of their stream)
-        vr = value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) if c.validated == 0 else 0
+        vr = value_reason(kd, rf[k], c.full_scale_rad_s, c.quaternion_norm_tol) if c.validated == 0 else pre[k]
         behind = False  # at or behind the newest of its stream, within the window: maybe a duplicate
         if vr != 0:
             # Station.process of a sample the validator rejects for its values: the raw unit recorded and counted,
@@ -193,7 +198,8 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             # as an InvalidEstimate, any other is not released before the next sample (nothing new in the window)
             m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
             rej[k] = vr
-            if kd != 2:
+            if kd != 2 or not (vr == _NON_FINITE or vr == _QUATERNION_NORM or vr == _COVARIANCE_NEGATIVE):
+                # (an InvalidEstimate only for an estimate's values: a refused time is a rejection alone)
                 continue
             ident = RO.INVALID_IDENT
             behind = True  # (its time was not checked)
@@ -517,11 +523,13 @@ def _rows_of_block(blk):
     kind = blk.kind.copy()
     if blk.transport == "can":
         lim = 1 << 62  # a time the row cannot hold (from 2**62 µs on, or negative): the per-item station's
-        for k in np.flatnonzero(kind >= 0).tolist():
+        rejected = np.flatnonzero(blk.rejected_code)  # the decoder's rejections: their time only (no sample)
+        rt[rejected] = blk.rejected_time[rejected]
+        for k in np.flatnonzero((kind >= 0) & (blk.rejected_code == 0)).tolist():
             x = blk.samples[k]
             if not (0 <= x.time_us < lim and 0 <= getattr(x, "acs_time_us", 0) < lim):
                 kind[k] = -1
-        idx = np.flatnonzero(kind >= 0)
+        idx = np.flatnonzero((kind >= 0) & (blk.rejected_code == 0))
         if len(idx):
             tag = (0, RO.LinkSnapshot(0, 0, 0, 0))
             smp = [blk.samples[k] for k in idx.tolist()]
@@ -678,13 +686,14 @@ class BlockRunner:
             evr = np.zeros((per, EV_COLUMNS), np.int64)
             evf = np.empty((per, max(EVF_COLUMNS, EVF_NIS + len(s["nisw"]))), np.float64)
             rej = np.zeros(n, np.int64)
+            pre = getattr(blk, "rejected_code", rej)  # (a MAVLink block's values are checked in the kernel)
             code, k, m, ncmp, nlk, nev = run_kernel(
                 k0, end, kind, blk.sysid, rx, rt, rlink, ri, rf,
                 s["ks"], s["kc"], s["chs"], s["ms"], s["fl"], s["mc"], s["gw"], s["ref"], s["rmd"], s["q"], s["b"], s["P"],
                 s["cp"], s["recent"], s["hc"], s["hs"], s["nisw"], s["linkq"],
                 s["ro"], s["heap"], s["keys"], s["free"], s["edge"], s["ints"], s["floats"], s["link"], s["has_row"],
                 s["has_item"],
-                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf, rej)
+                out_tpl, out_row, out_log, out_pub, cmp_i, cmp_f, lk, evr, evf, rej, pre)
             if code == 0:
                 break
             why = BAIL.get(int(code), str(code))
@@ -1010,7 +1019,7 @@ def warm_up_kernel() -> None:
                mon.gyro_window, ref.state, ref.model, ref.q, ref.b, ref.P, ref.checkpoints, ref.recent, i2,
                np.zeros(2, rules.HISTOGRAM_STATE), mon.nis_window, mon.link_window, ro.state, ro.heap, ro.keys,
                ro.free, ro.edge, ro.ints, ro.floats, ro.link, ro.has_row, ro.has_item, i1, i1, i1, i1, i2, f2, i2,
-               i2, f2, i1)
+               i2, f2, i1, i1)
 
 
 def warm_up_parts() -> None:
