@@ -201,10 +201,6 @@ class Validator:
             self.clock_resets += 1
         return None if reason == 0 else TIME_REASONS[reason - TIME_BACKWARDS]
 
-    def newest(self, system_id: int, type_name: str) -> int | None:
-        """The newest accepted time (µs) of a stream (``system_id``, sample type name), or None before any."""
-        return self._last.get((system_id, type_name))
-
     def time_line(self, system_id: int, type_name: str) -> tuple[int | None, int, int]:
         """A stream's time line as ``time_step`` takes it: the newest accepted time (None before any), and the
         clock-reset candidate (how many refused samples agree as a new time line, 0: none; the newest of them)."""

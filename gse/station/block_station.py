@@ -6,29 +6,28 @@ items through one compiled kernel that does what ``Station.process`` does item b
 time checks, the reorder window, the reference MEKF (``gse.station.reference``), the monitor's tests and their persistence,
 the histograms, and the order, log and publish times of every record — as long as nothing happens that needs
 Python: GYRO_FAULT raising or clearing (its evidence, the faulty gyro's isolation, and the reference's rewind are
-Python's), a second payload, the end of a live link's silence, a stream the kernel does not model. Flags that stay raised are modelled (the metrics list the flags raised at each comparison), and
-so are a recording's silences (LINK_SILENT raised and cleared at the unit that ends one), samples reordered,
-repeated or late within the reorder window, samples the time rule refuses (with the
-validator's clock resets), input gaps, the comparison's suspension
-(``rules.input_gap_rule``, ``rules.settle_rule``), samples the value checks reject, the comparison flags
-ATTITUDE_DIVERGENCE, BIAS_DIVERGENCE and COVARIANCE_MISMATCH, REFERENCE_INCONSISTENT, GYRO_SATURATED and the link-health flags
-STALE_DATA and LINK_DEGRADED: the kernel notes each suspension, resume and flag transition with the numbers its
-event needs (``evr``/``evf``), ``Monitor.suspended_event`` / ``resumed_event`` / ``compare_event`` /
-``invalid_event`` / ``reference_event`` / ``saturated_event`` / ``stale_event`` / ``link_event`` build the event
-from them (the
-per-item station's builders), and its records go where ``Station._emit`` would write them. At the first other
-item the kernel stops; the items before it
-are committed (run again on the state as it was, so nothing of the stopping item is kept), and the rest of the
-batch goes through ``Station.process`` one ``Received`` item at a time, exactly as without the block path.
+Python's), a second payload, the end of a live link's silence, a stream the kernel does not model.
+
+Everything else is modelled: flags that stay raised (the metrics list the flags raised at each comparison); the
+transitions of every other flag, the comparison's suspension and resume (``rules.input_gap_rule``,
+``rules.settle_rule``) and a recording's silences, which the kernel notes with the numbers their events need
+(``evr``/``evf``) for the per-item station's builders (``Monitor.suspended_event`` / ``resumed_event`` /
+``compare_event`` / ``invalid_event`` / ``reference_event`` / ``saturated_event`` / ``stale_event`` /
+``link_event``, ``Station.silence_raised`` / ``silence_cleared``), their records going where ``Station._emit``
+writes them; samples the value checks or the time rule reject (with the validator's clock resets); samples
+reordered, repeated or late within the reorder window. At the first other item the kernel stops; the items before it
+are committed (run again on the state as it was, so nothing of the stopping item is kept), ``RETRY`` items from it
+go through ``Station.process`` one ``Received`` item at a time, exactly as without the block path, and the kernel
+takes over again.
 
 Both paths call the same rules on the same records: the monitor's (``gse.station.rules``), the reference's
 (``gse.station.reference``), the reorder window's (``gse.station.reorder``) and the channel's clocks. Each kernel
-run takes a copy of them (``_import``; the station's own counters and the validator's newest times as the named
+run takes a copy of them (``_import``; the station's own counters and the validator's time lines as the named
 ``KERNEL_STATE`` record) and a commit copies them back (``_export``), so the two paths can alternate at any item;
 ``tests/test_block_station.py`` checks that both write the same MCAP bytes and the same summary.
 
 Records are rendered from the kernel's numbers by ``gse.recording.block_record`` templates (the bytes ``gse.recording.recorder``
-writes) and handed to the recorder in one ``Recorder.write_block`` call per batch.
+writes) and handed to the recorder in one ``Recorder.write_parts`` call per kernel run.
 """
 
 from __future__ import annotations
@@ -123,9 +122,8 @@ KERNEL_CONSTANTS = np.dtype([
     ("hist_lo", _f8), ("hist_per_decade", _f8), ("r2d", _f8),
 ])
 
-#: The value rejections that make an onboard estimate an ``InvalidEstimate`` (``gse.station.pipeline``)
-_NON_FINITE, _QUATERNION_NORM, _COVARIANCE_NEGATIVE = (VALUE_REASONS.index(r) for r in (
-    "non_finite", "quaternion_norm", "covariance_negative"))
+#: The codes of the value rejections that make an onboard estimate an ``InvalidEstimate`` (``reorder.INVALID_REASONS``)
+_INVALID_A, _INVALID_B, _INVALID_C = (VALUE_REASONS.index(r) for r in RO.INVALID_REASONS)
 
 #: Items taken by ``Station.process`` after the kernel stopped (or could not start) before it tries again: few,
 #: since a kernel run that stops at once costs little (``_import`` and one short call) and an item through Python
@@ -145,9 +143,9 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
     """Items ``k0..k1-1`` of a block (row ``k`` of the row table), with the reorder window's arrays (``ro`` its
     state, then its heap, keys, free slots, edge, the slots' rows and their flags: ``gse.station.reorder``). Returns
     ``(code, k, n_out, n_cmp, n_link, n_events)``: code 0 when every item was taken, else the bail-out code and the
-    item it stopped before (state then unusable). The events it does not stop at (suspensions, resumes, the
-    comparison and link-health flags' transitions) are rows of ``evr`` and ``evf`` (``EV_*``, ``EVF_*`` columns),
-    recorded after the records of the sample that made them, as ``Station._handle`` emits its events. ``rej[k]``:
+    item it stopped before (state then unusable). The events it does not stop at (every flag's transition but
+    GYRO_FAULT's, the comparison's suspensions and resumes, a recording's silences) are rows of ``evr`` and
+    ``evf`` (``EV_*``, ``EVF_*`` columns), recorded where ``Station._emit`` writes them. ``rej[k]``:
     the rejection code of item ``k``'s sample if the value checks or the time rule refused it (its raw unit taken;
     ``VALUE_REASONS + TIME_REASONS`` of ``decoders.validate``); ``pre[k]``: that code as the decoder found it, for a
     block validated when it was decoded (a CAN block's ``rejected_code``)."""
@@ -173,13 +171,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             t_sil = chs[0].last_us if chs[0].has_times != 0 else 0
             e0 = nev
             nev = _note_silence(evr, nev, t_sil, st.last_rx_ns, t_rx, c.silence_ns)
-            for e in range(e0, nev):
-                for tp in (T_EVENT, T_EVENT_LOG):
-                    out_tpl[m] = tp
-                    out_row[m] = e
-                    out_log[m] = evr[e, EV_LOG]
-                    out_pub[m] = evr[e, EV_TIME] * 1000
-                    m += 1
+            m = _event_records(evr, e0, nev, out_tpl, out_row, out_log, out_pub, m)
         if kd == NO_SAMPLE:  # Station.process of a unit without samples: its raw bytes recorded, nothing else
             m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
             continue
@@ -198,9 +190,8 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
             # as an InvalidEstimate, any other is not released before the next sample (nothing new in the window)
             m = _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx)
             rej[k] = vr
-            if kd != 2 or not (vr == _NON_FINITE or vr == _QUATERNION_NORM or vr == _COVARIANCE_NEGATIVE):
-                # (an InvalidEstimate only for an estimate's values: a refused time is a rejection alone)
-                continue
+            if kd != 2 or not (vr == _INVALID_A or vr == _INVALID_B or vr == _INVALID_C):
+                continue  # (an InvalidEstimate only for an estimate's values: a refused time is a rejection alone)
             ident = RO.INVALID_IDENT
             behind = True  # (its time was not checked)
         else:
@@ -357,13 +348,7 @@ def run_kernel(k0, k1, kind, sysid, rx, rt, rlink, ri, rf,
                 out_pub[m] = log_ns
                 m += 1
                 nlk += 1
-            for e in range(e0, nev):  # Station._emit: the sample's events after its other records
-                for tp in (T_EVENT, T_EVENT_LOG):
-                    out_tpl[m] = tp
-                    out_row[m] = e
-                    out_log[m] = log_ns
-                    out_pub[m] = evr[e, EV_TIME] * 1000
-                    m += 1
+            m = _event_records(evr, e0, nev, out_tpl, out_row, out_log, out_pub, m)  # after its other records
     return 0, k1, m, ncmp, nlk, nev
 
 
@@ -378,6 +363,20 @@ def _raw_unit(st, out_tpl, out_row, out_log, out_pub, m, k, t_rx):
     out_log[m] = t_rx
     out_pub[m] = t_rx
     return m + 1
+
+
+@njit(cache=True)
+def _event_records(evr, e0, e1, out_tpl, out_row, out_log, out_pub, m):
+    """The two records of each noted event ``e0..e1-1`` (``Station._emit``: ``/monitor/events`` and
+    ``/monitor/log``, at the event's log time, published at its payload time), from record ``m``: the next one."""
+    for e in range(e0, e1):
+        for tp in (T_EVENT, T_EVENT_LOG):
+            out_tpl[m] = tp
+            out_row[m] = e
+            out_log[m] = evr[e, EV_LOG]
+            out_pub[m] = evr[e, EV_TIME] * 1000
+            m += 1
+    return m
 
 
 @njit(cache=True)
@@ -587,9 +586,9 @@ def _rows_of_block(blk):
 def block_samples(blk) -> list:
     """The samples the station accepted from a batch ``BlockRunner.process`` has taken, in item order: what the
     batch's ``Received`` items would carry read one by one (``summary.json`` ``counts`` counts them). An item the
-    kernel took has one accepted sample, or none when its value checks rejected it (``blk.rejected``; the kernel
-    stops before any other item that has one: several frames, a failed time check), rebuilt from the batch's
-    columns as a carried sample is; an item
+    kernel took has one accepted sample, or none when the value checks or the time rule rejected it
+    (``blk.rejected``; the kernel stops before an item of several frames), rebuilt from the batch's columns as a
+    carried sample is; an item
     ``Station.process`` took, the samples of its ``Received``. ``gse.cli.procedure`` (the test-procedure API) reads
     a live run's telemetry with it."""
     taken = [(k0, end, None) for k0, end in blk.kernel_ranges] + [(k, k + 1, item) for k, item in blk.read_items]
@@ -640,7 +639,7 @@ class BlockRunner:
         src = self.source
         rows = None
         blk.kernel_ranges, blk.read_items = [], []  # what took each item (``block_samples``)
-        blk.rejected = np.zeros(n, np.int64)  # the value checks' reason code of each item the kernel rejected
+        blk.rejected = np.zeros(n, np.int64)  # the rejection code of each item whose sample the kernel rejected
         self._blk = blk
         while src.block_pos < n:
             k0 = src.block_pos
@@ -870,7 +869,7 @@ class BlockRunner:
                 e = mon.resumed_event(t, r[EV_REASON], r[EV_SETTLED], r[EV_SINCE] if r[EV_HAS_SINCE] else None,
                                       r[EV_GAPS], [r[EV_MISSING_GYRO], r[EV_MISSING_ACS]])
             d = e.as_dict()
-            self.station.note_event(d)
+            station.note_event(d)
             out.append((d, r[EV_LOG]))
         return out
 

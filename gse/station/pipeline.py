@@ -29,7 +29,7 @@ from gse.station import rules
 from gse.station.config import StationConfig
 from gse.station.monitor import Event, FlagRecord, Monitor
 from gse.station.reference import ReferenceFilter
-from gse.station.reorder import InvalidEstimate, LinkSnapshot, ReorderBuffer
+from gse.station.reorder import INVALID_REASONS, InvalidEstimate, LinkSnapshot, ReorderBuffer
 
 #: Receive times (ns since the Unix epoch) from 2^63 on cannot be MCAP log times (u64, and int64 in numpy): a raw
 #: unit stamped outside [0, 2^63) — a corrupt file time stamp — is counted and recorded at the last good time.
@@ -41,7 +41,7 @@ _channel_time = rules.channel_time
 _silence_over = rules.silence_over.py_func
 
 #: Rejection reasons that say the payload's values are bad (its time stamp is then still trusted).
-_VALUE_REASONS = frozenset({"non_finite", "quaternion_norm", "covariance_negative"})
+_VALUE_REASONS = frozenset(INVALID_REASONS)
 
 #: Processing order of samples stamped with the same payload time: their kind code (an invalid estimate's is the
 #: estimate's).

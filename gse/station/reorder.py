@@ -41,6 +41,10 @@ class InvalidEstimate:
     reason: str
 
 
+#: The rejection reasons that make an onboard estimate an ``InvalidEstimate`` (its values; a refused time does not)
+INVALID_REASONS = ("non_finite", "quaternion_norm", "covariance_negative")
+
+
 class LinkSnapshot(NamedTuple):
     """The link counters right after one raw unit was decoded: what the monitor's link check sees for the samples
     of that unit, so LINK_DEGRADED follows the data in payload-time order rather than how far the decoder has read
